@@ -1,0 +1,55 @@
+"""Small batched 3-vector helpers used by the analytic formulas."""
+
+from __future__ import annotations
+
+import torch
+
+
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Batched inner product over the last dim, keeping it (``(*, 1)``)."""
+    return (a * b).sum(dim=-1, keepdim=True)
+
+
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Batched cross product of 3-vectors, broadcasting."""
+    a, b = torch.broadcast_tensors(a, b)
+    return torch.linalg.cross(a, b, dim=-1)
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """[v]_x, the (*, 3, 3) matrix with [v]_x u = v x u."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).unflatten(-1, (3, 3))
+
+
+def vee_antisymmetric(m: torch.Tensor) -> torch.Tensor:
+    """The 3-vector e with <M, [u]_x> = e . u for every u (Frobenius inner product)."""
+    return torch.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], dim=-1)
+
+
+def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Batched M v with broadcasting of the batch dims."""
+    return (m @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def rmatvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Batched M^T v with broadcasting of the batch dims."""
+    return (v.unsqueeze(-2) @ m).squeeze(-2)
+
+
+def outer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Batched a b^T."""
+    return a.unsqueeze(-1) * b.unsqueeze(-2)
+
+
+def eye_like(x: torch.Tensor, n: int, batch: torch.Size) -> torch.Tensor:
+    """An (batch, n, n) identity with x's dtype and device."""
+    return torch.eye(n, dtype=x.dtype, device=x.device).expand(*batch, n, n)
+
+
+def sum_to(grad: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor | None:
+    """Reduce a gradient computed at the broadcast shape back to its input's shape."""
+    if grad is None or grad.shape == like.shape:
+        return grad
+    return grad.sum_to_size(like.shape)
