@@ -11,8 +11,14 @@ def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Batched cross product of 3-vectors, broadcasting."""
-    a, b = torch.broadcast_tensors(a, b)
+    """Batched cross product of 3-vectors, broadcasting.
+
+    ``expand`` rather than ``torch.broadcast_tensors``: the latter has no batching rule in
+    the legacy vmap behind ``autograd.grad(is_grads_batched=True)`` and
+    ``autograd.functional.jacobian(vectorize=True)``.
+    """
+    shape = torch.broadcast_shapes(a.shape, b.shape)
+    a, b = a.expand(shape), b.expand(shape)
     return torch.linalg.cross(a, b, dim=-1)
 
 
