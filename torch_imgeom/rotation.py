@@ -123,7 +123,9 @@ def rotation_matrix_vjp(grad: torch.Tensor, needs: tuple[bool, ...], omega: torc
 
 def _rotation_matrix_jvp(tangents: tuple[torch.Tensor | None, ...], omega: torch.Tensor) -> torch.Tensor:
     _, jac = rotation_matrix_jacobians(omega)
-    return jvp_from_jacobians([jac], tangents, [1]).unflatten(-1, (3, 3))
+    flat = jvp_from_jacobians([jac], tangents, [1])
+    # reshape, not unflatten: the legacy vmap of batched forward grads has no unflatten rule
+    return flat.reshape(*flat.shape[:-1], 3, 3)
 
 
 register(
