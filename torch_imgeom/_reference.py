@@ -20,7 +20,18 @@ def skew(v: torch.Tensor) -> torch.Tensor:
 
 
 def sinc(x: torch.Tensor) -> torch.Tensor:
-    return torch.sinc(x / math.pi)
+    """sinc(x) = integral_0^1 cos(x t) dt by 24-point Gauss-Legendre for |x| < 4 (no
+    cancellation in it or its derivatives), sin(x)/x beyond (well conditioned there)."""
+    import numpy as np
+
+    nodes, weights = np.polynomial.legendre.leggauss(24)
+    t = torch.as_tensor((nodes + 1) / 2, dtype=x.dtype, device=x.device)
+    w = torch.as_tensor(weights / 2, dtype=x.dtype, device=x.device)
+    near = x.abs() < 4
+    x_near = torch.where(near, x, torch.zeros_like(x))
+    x_far = torch.where(near, torch.full_like(x, 4.0), x)
+    quadrature = (torch.cos(x_near.unsqueeze(-1) * t) * w).sum(-1)
+    return torch.where(near, quadrature, torch.sin(x_far) / x_far)
 
 
 def rotation_matrix(omega: torch.Tensor) -> torch.Tensor:
