@@ -232,16 +232,21 @@ def eps(dtype: torch.dtype) -> float:
     return torch.finfo(dtype).eps
 
 
-def assert_close_scaled(actual: torch.Tensor, expected: torch.Tensor, tol: float, what: str = "") -> float:
+def assert_close_scaled(
+    actual: torch.Tensor, expected: torch.Tensor, tol: float | torch.Tensor, what: str = ""
+) -> float:
     """|actual - expected| <= tol * (1 + |expected|) elementwise; returns the worst ratio.
 
     ``expected`` is float64; the ratio is the error in units of ``tol * (1 + |expected|)``.
+    ``tol`` may be a tensor broadcasting against ``expected`` (a per-sample condition).
     """
     assert actual.shape == expected.shape, f"{what}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
     if actual.numel() == 0:
         return 0.0
     diff = (actual.to(F64) - expected.to(F64)).abs()
+    assert not torch.isnan(diff).any(), f"{what}: nan where the expected value is {expected[torch.isnan(diff)]}"
     bound = tol * (1.0 + expected.to(F64).abs())
     ratio = (diff / bound).max().item()
-    assert ratio <= 1.0, f"{what}: worst error is {ratio:.3g} x the tolerance {tol:.3g} * (1 + |expected|)"
+    shown = f"{tol:.3g}" if isinstance(tol, float) else "tol"
+    assert ratio <= 1.0, f"{what}: worst error is {ratio:.3g} x the tolerance {shown} * (1 + |expected|)"
     return ratio
