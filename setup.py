@@ -1,6 +1,85 @@
-"""Install torch_imgeom. The optional C++ extension in csrc/ is added here when present."""
+"""Install torch_imgeom, with its C++ extension ``torch_imgeom._C`` built by default.
+
+Environment variables:
+    TORCH_IMGEOM_NO_EXT=1     skip the extension (pure-torch path only).
+    TORCH_IMGEOM_FORCE_EXT=1  fail the install if the extension does not build (``make test``
+                              and CI set it, so the C++ path is always tested there).
+    TORCH_IMGEOM_NATIVE=1     compile for this machine's CPU (-march=native): faster, not portable.
+
+Without FORCE_EXT a failed compilation is reported and the install goes on without the
+extension; ``torch_imgeom.cpp_extension_error()`` then says why it is missing.
+"""
+
+import os
+import sys
 
 from setuptools import find_packages, setup
+
+
+def _flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+NO_EXT = _flag("TORCH_IMGEOM_NO_EXT")
+FORCE_EXT = _flag("TORCH_IMGEOM_FORCE_EXT")
+
+
+def _extension_setup() -> dict:
+    """ext_modules and cmdclass for the C++ extension, or {} when it is skipped."""
+    if NO_EXT:
+        if FORCE_EXT:
+            raise SystemExit("TORCH_IMGEOM_NO_EXT and TORCH_IMGEOM_FORCE_EXT are both set")
+        print("torch_imgeom: TORCH_IMGEOM_NO_EXT=1, not building the C++ extension", file=sys.stderr)
+        return {}
+    try:
+        import torch
+        from torch.utils.cpp_extension import BuildExtension, CppExtension
+    except Exception as error:
+        if FORCE_EXT:
+            raise
+        print(f"torch_imgeom: torch is not importable ({error}); building without the C++ extension", file=sys.stderr)
+        return {}
+
+    cxx = ["-O3", "-fno-math-errno"]
+    link = []
+    # at::parallel_for is a header template: with torch's OpenMP backend its
+    # `#pragma omp parallel` only takes effect when this code is compiled with -fopenmp.
+    if "ATen parallel backend: OpenMP" in torch.__config__.parallel_info():
+        cxx.append("-fopenmp")
+        link.append("-fopenmp")
+    if _flag("TORCH_IMGEOM_NATIVE"):
+        cxx.append("-march=native")
+
+    class OptionalBuildExtension(BuildExtension):
+        """Report a failed compilation and go on, unless TORCH_IMGEOM_FORCE_EXT is set."""
+
+        def run(self) -> None:
+            try:
+                super().run()
+            except Exception as error:
+                if FORCE_EXT:
+                    raise
+                print(
+                    f"torch_imgeom: building the C++ extension failed ({error}); installing without it", file=sys.stderr
+                )
+
+        def build_extension(self, ext) -> None:  # noqa: ANN001
+            try:
+                super().build_extension(ext)
+            except Exception as error:
+                if FORCE_EXT:
+                    raise
+                print(f"torch_imgeom: compiling {ext.name} failed ({error}); installing without it", file=sys.stderr)
+
+    extension = CppExtension(
+        name="torch_imgeom._C",
+        sources=["csrc/imgeom_kernels.cpp"],
+        depends=["csrc/imgeom_math.h", "csrc/imgeom_loops.h"],
+        extra_compile_args={"cxx": cxx},
+        extra_link_args=link,
+    )
+    return {"ext_modules": [extension], "cmdclass": {"build_ext": OptionalBuildExtension}}
+
 
 setup(
     name="torch_imgeom",
@@ -12,4 +91,5 @@ setup(
     extras_require={
         "test": ["pytest", "hypothesis", "numpy", "kornia", "ruff"],
     },
+    **_extension_setup(),
 )

@@ -5,8 +5,8 @@ and forward mode included); ``torch_imgeom.jacobians`` gives the explicit batche
 Jacobians of the same ops.
 """
 
-from . import jacobians
-from ._dispatch import has_cpp_extension, use_backend
+from . import _cpp, jacobians  # noqa: F401  (_cpp: registers the C++ ops with torch.library)
+from ._dispatch import cpp_extension_error, current_backend, has_cpp_extension, use_backend
 from .affine import affine_transform
 from .homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
 from .norm import vector_norm
@@ -20,6 +20,8 @@ __all__ = [
     "affine_transform",
     "angle_axis_to_rotation_matrix",
     "apply_homography",
+    "cpp_extension_error",
+    "current_backend",
     "deparameterize_homogeneous",
     "has_cpp_extension",
     "jacobians",

@@ -1,0 +1,194 @@
+// Batch plumbing shared by every kernel: broadcasting the inputs without copying them,
+// the parallel loop over the flattened batch, and reductions of gradients of inputs
+// that were broadcast (a camera shared by a million points).
+#pragma once
+
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+#include <ATen/ATen.h>
+#include <ATen/ExpandUtils.h>
+#include <ATen/AccumulateType.h>
+
+#include <algorithm>
+#include <array>
+#include <vector>
+
+namespace imgeom {
+
+// Elements per task: the per-element work is tens to hundreds of flops.
+constexpr int64_t kGrain = 4096;
+
+// One input seen as rows of `row` scalars over the flattened broadcast batch:
+// element i starts at data + i * stride; stride is 0 for an input shared by the batch.
+struct FlatInput {
+  at::Tensor storage;  // keeps a copy alive when one was needed
+  int64_t stride = 0;
+  int64_t row = 0;
+  std::vector<int64_t> shape;  // the input's own shape, for reducing its gradient
+  std::vector<int64_t> tail;   // its non-batch dims
+  int64_t batch_numel = 0;     // product of its own batch dims: 1 means broadcast over the batch
+};
+
+struct Batch {
+  std::vector<int64_t> shape;
+  int64_t numel = 0;
+  std::vector<FlatInput> inputs;
+
+  template <typename T>
+  const T* ptr(size_t j) const {
+    return inputs[j].storage.template const_data_ptr<T>();
+  }
+};
+
+inline int64_t product(at::IntArrayRef s) {
+  int64_t p = 1;
+  for (auto v : s) p *= v;
+  return p;
+}
+
+inline std::vector<int64_t> concat(at::IntArrayRef a, at::IntArrayRef b) {
+  std::vector<int64_t> out(a.begin(), a.end());
+  out.insert(out.end(), b.begin(), b.end());
+  return out;
+}
+
+// Flatten each input to (N, row) over the broadcast batch. An input whose batch dims
+// are all broadcast (size 1 or stride 0) is read once with stride 0; an input with the
+// full batch is used in place when contiguous; only a partially broadcast input
+// (e.g. (3, 1) against (1, 4)) is materialized.
+inline Batch flatten_batch(const std::vector<at::Tensor>& xs, const std::vector<int64_t>& tail_dims) {
+  Batch b;
+  std::vector<int64_t> shape;
+  for (size_t j = 0; j < xs.size(); ++j) {
+    auto batch_j = xs[j].sizes().slice(0, xs[j].dim() - tail_dims[j]);
+    shape = at::infer_size(shape, batch_j);
+  }
+  b.shape = shape;
+  b.numel = product(shape);
+  for (size_t j = 0; j < xs.size(); ++j) {
+    const at::Tensor& x = xs[j];
+    const int64_t batch_rank = x.dim() - tail_dims[j];
+    auto tail = x.sizes().slice(batch_rank);
+    FlatInput f;
+    f.row = product(tail);
+    f.shape = x.sizes().vec();
+    f.tail = tail.vec();
+    f.batch_numel = product(x.sizes().slice(0, batch_rank));
+    bool shared = true;  // every batch dim has size 1 or stride 0
+    for (int64_t d = 0; d < batch_rank; ++d) shared = shared && (x.size(d) == 1 || x.stride(d) == 0);
+    if (shared && x.numel() > 0) {
+      at::Tensor first = x;
+      for (int64_t d = 0; d < batch_rank; ++d) first = first.select(0, 0);
+      f.storage = first.contiguous().reshape({1, f.row});
+      f.stride = 0;
+    } else if (product(x.sizes().slice(0, batch_rank)) == b.numel) {
+      f.storage = x.contiguous().reshape({b.numel, f.row});
+      f.stride = f.row;
+    } else {
+      f.storage = x.expand(concat(shape, tail)).contiguous().reshape({b.numel, f.row});
+      f.stride = f.row;
+    }
+    b.inputs.push_back(f);
+  }
+  return b;
+}
+
+inline void check_inputs(const char* name, const std::vector<at::Tensor>& xs) {
+  for (const auto& x : xs) {
+    TORCH_CHECK(x.device().is_cpu(), name, ": the C++ kernel takes CPU tensors, got ", x.device());
+    TORCH_CHECK(x.scalar_type() == at::kFloat || x.scalar_type() == at::kDouble, name,
+                ": the C++ kernel takes float32 or float64, got ", x.scalar_type());
+    TORCH_CHECK(x.scalar_type() == xs[0].scalar_type(), name, ": arguments must share one dtype, got ",
+                xs[0].scalar_type(), " and ", x.scalar_type());
+  }
+}
+
+inline at::Tensor empty_rows(const Batch& b, at::IntArrayRef tail, const at::Tensor& like) {
+  return at::empty(concat(b.shape, tail), like.options());
+}
+
+// Run body(i) for every element, in parallel chunks.
+template <typename F>
+inline void for_each_element(int64_t n, const F& body) {
+  at::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) body(i);
+  });
+}
+
+// Gradients of the inputs of one backward call: written in place over the batch, or,
+// for an input broadcast over the batch (no batch elements of its own, N > 1), summed
+// per chunk in acc_t and then over chunks, deterministically for a given thread count.
+// (An input read with stride 0 because it was expanded still has one gradient per element.)
+template <typename T, size_t K>
+struct GradientSink {
+  using acc_t = at::acc_type<T, /*is_cuda=*/false>;
+  const Batch& batch;
+  std::array<at::Tensor, K> out;  // (N, row) or (1, row) when reduced
+  std::array<bool, K> reduced{};
+  std::array<int64_t, K> offset{};  // into the per-chunk scratch/accumulators
+  int64_t reduced_size = 0;
+
+  GradientSink(const Batch& b, const at::Tensor& like) : batch(b) {
+    for (size_t j = 0; j < K; ++j) {
+      const FlatInput& f = b.inputs[j];
+      reduced[j] = f.batch_numel == 1 && b.numel > 1;
+      offset[j] = reduced_size;
+      if (reduced[j]) reduced_size += f.row;
+      out[j] = at::empty({reduced[j] ? int64_t(1) : b.numel, f.row}, like.options());
+    }
+  }
+
+  // body(i, grads) writes the gradient of element i into grads[j] (row scalars each).
+  template <typename F>
+  void run(const F& body) {
+    const int64_t n = batch.numel;
+    if (n == 0) {
+      for (size_t j = 0; j < K; ++j) out[j].zero_();
+      return;
+    }
+    const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (n + kGrain - 1) / kGrain));
+    std::vector<acc_t> acc(chunks * reduced_size, acc_t(0));
+    std::array<T*, K> base;
+    for (size_t j = 0; j < K; ++j) base[j] = out[j].template mutable_data_ptr<T>();
+    at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+      std::vector<T> scratch(reduced_size);
+      for (int64_t c = c0; c < c1; ++c) {
+        acc_t* a = acc.data() + c * reduced_size;
+        const int64_t begin = n * c / chunks, end = n * (c + 1) / chunks;
+        std::array<T*, K> g;
+        for (int64_t i = begin; i < end; ++i) {
+          for (size_t j = 0; j < K; ++j)
+            g[j] = reduced[j] ? scratch.data() + offset[j] : base[j] + i * batch.inputs[j].row;
+          body(i, g);
+          for (int64_t t = 0; t < reduced_size; ++t) a[t] += scratch[t];
+        }
+      }
+    });
+    for (size_t j = 0; j < K; ++j) {
+      if (!reduced[j]) continue;
+      T* o = base[j];
+      for (int64_t t = 0; t < batch.inputs[j].row; ++t) {
+        acc_t s = 0;
+        for (int64_t c = 0; c < chunks; ++c) s += acc[c * reduced_size + offset[j] + t];
+        o[t] = static_cast<T>(s);
+      }
+    }
+  }
+
+  // Each gradient with its input's shape.
+  std::vector<at::Tensor> finish() const {
+    std::vector<at::Tensor> grads;
+    for (size_t j = 0; j < K; ++j) {
+      const FlatInput& f = batch.inputs[j];
+      at::Tensor g = out[j];
+      if (reduced[j] || g.numel() == product(f.shape)) {
+        grads.push_back(g.reshape(f.shape));
+      } else {  // partially broadcast: reduce the full-batch gradient to the input's shape
+        grads.push_back(at::sum_to(g.reshape(concat(batch.shape, f.tail)), f.shape));
+      }
+    }
+    return grads;
+  }
+};
+
+}  // namespace imgeom

@@ -1,0 +1,548 @@
+// Per-element math of every torch_imgeom op, templated on the scalar type.
+//
+// This header is the C++ twin of the torch-path formulas in torch_imgeom/{scalar,
+// homogeneous,projection,affine,norm,rotation}.py: the same expressions in the same
+// order, so both paths agree to rounding. The loops over the batch live in
+// imgeom_kernels.cpp; nothing here allocates or knows about tensors.
+//
+// Series thresholds, term counts and coefficients mirror torch_imgeom/_series.py (the
+// one place on the Python side that decides them): Taylor in theta^2 below theta = 1,
+// 9 terms for double, 6 for float; atan(sqrt t)/sqrt t below t = 1e-4 with 5 terms.
+// The coefficients are the doubles that _series.py derives from exact fractions,
+// printed with repr() (17 significant digits round-trip exactly).
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+namespace imgeom {
+
+// --- series (mirror of _series.py) ---------------------------------------------------
+
+constexpr double kSeriesBelow = 1.0;  // _series.SERIES_BELOW (on the angle)
+constexpr double kAtanSeriesBelow = 1e-4;  // _series.ATAN_SERIES_BELOW (on t)
+constexpr double kPi = 3.141592653589793;
+
+template <typename T> struct SeriesTerms;
+template <> struct SeriesTerms<double> { static constexpr int value = 9; };  // SERIES_TERMS[float64]
+template <> struct SeriesTerms<float> { static constexpr int value = 6; };   // SERIES_TERMS[float32]
+
+constexpr double kSinc[9] = {1.0, -0.16666666666666666, 0.008333333333333333, -0.0001984126984126984,
+                             2.7557319223985893e-06, -2.505210838544172e-08, 1.6059043836821613e-10,
+                             -7.647163731819816e-13, 2.8114572543455206e-15};
+constexpr double kSincDerivOverX[9] = {-0.3333333333333333, 0.03333333333333333, -0.0011904761904761906,
+                                       2.2045855379188714e-05, -2.505210838544172e-07, 1.9270852604185937e-09,
+                                       -1.0706029224547743e-11, 4.498331606952833e-14, -1.4797143443923793e-16};
+constexpr double kOneMinusCosDerivOverX[9] = {
+    -0.08333333333333333, 0.005555555555555556, -0.00014880952380952382, 2.204585537918871e-06,
+    -2.08767569878681e-08, 1.376489471727567e-10,  -6.691268265342339e-13,  2.499073114973796e-15,
+    -7.398571721961897e-18};
+constexpr double kXMinusSinOverCube[9] = {0.16666666666666666,    -0.008333333333333333,  0.0001984126984126984,
+                                          -2.7557319223985893e-06, 2.505210838544172e-08,  -1.6059043836821613e-10,
+                                          7.647163731819816e-13,   -2.8114572543455206e-15, 8.22063524662433e-18};
+constexpr double kAtanRatio[5] = {1.0, -0.3333333333333333, 0.2, -0.14285714285714285, 0.1111111111111111};
+
+// Horner in s from the last coefficient, each coefficient rounded to T first (as torch
+// does with a Python float operand).
+template <typename T, int Terms>
+inline T horner(T s, const double* c) {
+  T out = static_cast<T>(c[Terms - 1]);
+  for (int j = Terms - 2; j >= 0; --j) out = out * s + static_cast<T>(c[j]);
+  return out;
+}
+
+// sin(x)/x as a function of s = x^2; x is the angle where the caller has it.
+template <typename T>
+inline T sinc_sq_arg(T s, T x) {
+  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSinc);
+  return std::sin(x) / x;
+}
+template <typename T>
+inline T sinc_sq_arg(T s) {
+  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSinc);
+  const T x = std::sqrt(s);
+  return std::sin(x) / x;
+}
+
+// sinc'(x)/x = (x cos x - sin x)/x^3; -1/3 at 0.
+template <typename T>
+inline T sinc_deriv_over_x(T s, T x) {
+  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSincDerivOverX);
+  return (std::cos(x) - std::sin(x) / x) / (x * x);
+}
+template <typename T>
+inline T sinc_deriv_over_x(T s) {
+  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSincDerivOverX);
+  const T x = std::sqrt(s);
+  return (std::cos(x) - std::sin(x) / x) / (x * x);
+}
+
+// (1 - cos x)/x^2 = sinc(x/2)^2 / 2, cancellation-free.
+template <typename T>
+inline T one_minus_cos_over_sq(T s) {
+  const T half_sinc = sinc_sq_arg(s * static_cast<T>(0.25));
+  return static_cast<T>(0.5) * half_sinc * half_sinc;
+}
+
+// d/dx[(1 - cos x)/x^2]/x = (x sin x - 2 (1 - cos x))/x^4; -1/12 at 0.
+template <typename T>
+inline T one_minus_cos_deriv_over_x(T s) {
+  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow))
+    return horner<T, SeriesTerms<T>::value>(s, kOneMinusCosDerivOverX);
+  const T x = std::sqrt(s);
+  const T half = std::sin(static_cast<T>(0.5) * x);
+  return (std::sin(x) / x - static_cast<T>(4.0) * half * half / s) / s;
+}
+
+// (x - sin x)/x^3; 1/6 at 0.
+template <typename T>
+inline T x_minus_sin_over_cube(T s) {
+  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kXMinusSinOverCube);
+  const T x = std::sqrt(s);
+  return (static_cast<T>(1.0) - std::sin(x) / x) / s;
+}
+
+// atan(sqrt t)/sqrt t for t >= 0; 1 at 0.
+template <typename T>
+inline T atan_sqrt_ratio(T t) {
+  if (t < static_cast<T>(kAtanSeriesBelow)) return horner<T, 5>(t, kAtanRatio);
+  const T r = std::sqrt(t);
+  return std::atan(r) / r;
+}
+
+// --- small vector helpers -------------------------------------------------------------
+
+template <typename T>
+inline T dot3(const T* a, const T* b) {
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+template <typename T>
+inline void cross3(const T* a, const T* b, T* out) {
+  const T x = a[1] * b[2] - a[2] * b[1];
+  const T y = a[2] * b[0] - a[0] * b[2];
+  const T z = a[0] * b[1] - a[1] * b[0];
+  out[0] = x;
+  out[1] = y;
+  out[2] = z;
+}
+template <typename T>
+inline T dot_n(const T* a, const T* b, int64_t n) {
+  T s = 0;
+  for (int64_t i = 0; i < n; ++i) s += a[i] * b[i];
+  return s;
+}
+
+// --- sinc (scalar.py) -----------------------------------------------------------------
+
+template <typename T>
+inline T sinc_value(T x) {
+  return sinc_sq_arg(x * x, x);
+}
+template <typename T>
+inline T sinc_derivative(T x) {
+  return x * sinc_deriv_over_x(x * x, x);
+}
+
+// --- Rodrigues (rotation.py) ------------------------------------------------------------
+
+// A = sinc(theta), B = (1 - cos)/theta^2, C = A'/theta, D = B'/theta.
+template <typename T>
+struct Rodrigues {
+  T a, b, c, d;
+};
+template <typename T>
+inline Rodrigues<T> rodrigues(const T* omega, bool derivatives) {
+  const T s = dot3(omega, omega);
+  Rodrigues<T> r;
+  r.a = sinc_sq_arg(s);
+  r.b = one_minus_cos_over_sq(s);
+  r.c = derivatives ? sinc_deriv_over_x(s) : T(0);
+  r.d = derivatives ? one_minus_cos_deriv_over_x(s) : T(0);
+  return r;
+}
+
+// v' = v + A omega x v + B omega x (omega x v)
+template <typename T>
+inline void rotate_with(const Rodrigues<T>& k, const T* omega, const T* v, T* out) {
+  T u[3], w[3];
+  cross3(omega, v, u);
+  cross3(omega, u, w);
+  for (int i = 0; i < 3; ++i) out[i] = v[i] + k.a * u[i] + k.b * w[i];
+}
+
+// R = I + A K + B K^2, K = [omega]_x, row by row.
+template <typename T>
+inline void rotation_matrix_with(const Rodrigues<T>& k, const T* w, T* R) {
+  const T K[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) {
+      const T k2 = K[r * 3 + 0] * K[0 * 3 + c] + K[r * 3 + 1] * K[1 * 3 + c] + K[r * 3 + 2] * K[2 * 3 + c];
+      R[r * 3 + c] = T(r == c) + k.a * K[r * 3 + c] + k.b * k2;
+    }
+}
+
+// (J_omega^T g, R^T g); grad_v = rotate(-omega, g).
+template <typename T>
+inline void rotate_vjp_with(const Rodrigues<T>& k, const T* omega, const T* v, const T* g, T* g_omega, T* g_v) {
+  T u[3], w[3], vxg[3], uxg[3], wxg[3], vxwxg[3];
+  cross3(omega, v, u);
+  cross3(omega, u, w);
+  cross3(v, g, vxg);
+  cross3(u, g, uxg);
+  cross3(omega, g, wxg);
+  cross3(v, wxg, vxwxg);
+  const T coef = k.c * dot3(u, g) + k.d * dot3(w, g);
+  for (int i = 0; i < 3; ++i) g_omega[i] = k.a * vxg[i] + coef * omega[i] + k.b * (uxg[i] - vxwxg[i]);
+  const T minus_omega[3] = {-omega[0], -omega[1], -omega[2]};
+  rotate_with(k, minus_omega, g, g_v);  // A, B are even in omega
+}
+
+// dv'/domega = A [-v]_x + u (C omega)^T + w (D omega)^T + B ([omega]_x [-v]_x - [u]_x), row by row.
+template <typename T>
+inline void rotate_jacobian_omega_with(const Rodrigues<T>& k, const T* omega, const T* v, T* J) {
+  T u[3], w[3];
+  cross3(omega, v, u);
+  cross3(omega, u, w);
+  const T mv[9] = {0, v[2], -v[1], -v[2], 0, v[0], v[1], -v[0], 0};  // [-v]_x
+  const T K[9] = {0, -omega[2], omega[1], omega[2], 0, -omega[0], -omega[1], omega[0], 0};
+  const T U[9] = {0, -u[2], u[1], u[2], 0, -u[0], -u[1], u[0], 0};
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) {
+      const T kmv = K[r * 3 + 0] * mv[0 * 3 + c] + K[r * 3 + 1] * mv[1 * 3 + c] + K[r * 3 + 2] * mv[2 * 3 + c];
+      J[r * 3 + c] = k.a * mv[r * 3 + c] + u[r] * (k.c * omega[c]) + w[r] * (k.d * omega[c]) + k.b * (kmv - U[r * 3 + c]);
+    }
+}
+
+// dR/domega_k = C w_k K + A E_k + D w_k K^2 + B (E_k K + K E_k); J[(r*3+c)*3 + k].
+template <typename T>
+inline void rotation_matrix_jacobian_with(const Rodrigues<T>& k, const T* w, T* J) {
+  const T K[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
+  T K2[9];
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c)
+      K2[r * 3 + c] = K[r * 3 + 0] * K[0 * 3 + c] + K[r * 3 + 1] * K[1 * 3 + c] + K[r * 3 + 2] * K[2 * 3 + c];
+  for (int e = 0; e < 3; ++e) {
+    T E[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};  // [e_e]_x
+    const T ev[3] = {T(e == 0), T(e == 1), T(e == 2)};
+    E[1] = -ev[2]; E[2] = ev[1]; E[3] = ev[2]; E[5] = -ev[0]; E[6] = -ev[1]; E[7] = ev[0];
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) {
+        T ek = 0, ke = 0;
+        for (int j = 0; j < 3; ++j) {
+          ek += E[r * 3 + j] * K[j * 3 + c];
+          ke += K[r * 3 + j] * E[j * 3 + c];
+        }
+        J[(r * 3 + c) * 3 + e] =
+            k.c * w[e] * K[r * 3 + c] + k.a * E[r * 3 + c] + k.d * w[e] * K2[r * 3 + c] + k.b * (ek + ke);
+      }
+  }
+}
+
+// sum_ij G_ij dR_ij/domega = (C <G,K> + D <G,K^2>) omega + A vee(G) + B vee(G K^T + K^T G).
+template <typename T>
+inline void rotation_matrix_vjp_with(const Rodrigues<T>& k, const T* w, const T* G, T* out) {
+  const T K[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
+  T gk = 0, gk2 = 0, S[9];
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) {
+      T k2 = 0, s = 0;
+      for (int j = 0; j < 3; ++j) {
+        k2 += K[r * 3 + j] * K[j * 3 + c];
+        s += G[r * 3 + j] * K[c * 3 + j] + K[j * 3 + r] * G[j * 3 + c];  // (G K^T + K^T G)_rc
+      }
+      gk += G[r * 3 + c] * K[r * 3 + c];
+      gk2 += G[r * 3 + c] * k2;
+      S[r * 3 + c] = s;
+    }
+  const T coef = k.c * gk + k.d * gk2;
+  const T veeG[3] = {G[7] - G[5], G[2] - G[6], G[3] - G[1]};
+  const T veeS[3] = {S[7] - S[5], S[2] - S[6], S[3] - S[1]};
+  for (int i = 0; i < 3; ++i) out[i] = coef * w[i] + k.a * veeG[i] + k.b * veeS[i];
+}
+
+// --- dehomogenization (projection.py) ---------------------------------------------------
+
+// D^T g = (g/w, -(g . x~)/w) with x~ = h[:2] * (1/w), as the torch path rounds it.
+template <typename T>
+inline void dehomogenize_vjp(const T* h, const T* g, T* q) {
+  const T inv_w = T(1) / h[2];
+  const T p0 = h[0] * inv_w, p1 = h[1] * inv_w;
+  const T s0 = g[0] * inv_w, s1 = g[1] * inv_w;
+  q[0] = s0;
+  q[1] = s1;
+  q[2] = -(s0 * p0 + s1 * p1);
+}
+
+// D = [[1/w, 0, -x~/w], [0, 1/w, -y~/w]], row by row (2 x 3).
+template <typename T>
+inline void dehomogenize_jacobian(const T* h, T* D) {
+  const T inv_w = T(1) / h[2];
+  const T p0 = h[0] * inv_w, p1 = h[1] * inv_w;
+  D[0] = inv_w; D[1] = 0; D[2] = -p0 * inv_w;
+  D[3] = 0; D[4] = inv_w; D[5] = -p1 * inv_w;
+}
+
+// x~ = dehom(M x), M (3 x K) row by row.
+template <typename T, int K>
+inline void projective_value(const T* M, const T* x, T* out) {
+  T h[3];
+  for (int r = 0; r < 3; ++r) {
+    T s = 0;
+    for (int j = 0; j < K; ++j) s += M[r * K + j] * x[j];
+    h[r] = s;
+  }
+  out[0] = h[0] / h[2];
+  out[1] = h[1] / h[2];
+}
+
+template <typename T, int K>
+inline void projective_vjp(const T* M, const T* x, const T* g, T* g_M, T* g_x) {
+  T h[3], q[3];
+  for (int r = 0; r < 3; ++r) {
+    T s = 0;
+    for (int j = 0; j < K; ++j) s += M[r * K + j] * x[j];
+    h[r] = s;
+  }
+  dehomogenize_vjp(h, g, q);
+  for (int r = 0; r < 3; ++r)
+    for (int j = 0; j < K; ++j) g_M[r * K + j] = q[r] * x[j];
+  for (int j = 0; j < K; ++j) g_x[j] = M[0 * K + j] * q[0] + M[1 * K + j] * q[1] + M[2 * K + j] * q[2];
+}
+
+// J_M[r][c*K + j] = D[r][c] x_j (m = vec(M^T)); J_x = D M.
+template <typename T, int K>
+inline void projective_jacobians(const T* M, const T* x, T* out, T* J_M, T* J_x) {
+  T h[3], D[6];
+  for (int r = 0; r < 3; ++r) {
+    T s = 0;
+    for (int j = 0; j < K; ++j) s += M[r * K + j] * x[j];
+    h[r] = s;
+  }
+  out[0] = h[0] / h[2];
+  out[1] = h[1] / h[2];
+  dehomogenize_jacobian(h, D);
+  for (int r = 0; r < 2; ++r) {
+    for (int c = 0; c < 3; ++c)
+      for (int j = 0; j < K; ++j) J_M[r * 3 * K + c * K + j] = D[r * 3 + c] * x[j];
+    for (int j = 0; j < K; ++j)
+      J_x[r * K + j] = D[r * 3 + 0] * M[0 * K + j] + D[r * 3 + 1] * M[1 * K + j] + D[r * 3 + 2] * M[2 * K + j];
+  }
+}
+
+// --- x~ = dehom(R(omega) X + t) ---------------------------------------------------------------
+
+template <typename T>
+inline void normalized_value(const T* omega, const T* t, const T* X, T* out) {
+  const Rodrigues<T> k = rodrigues(omega, false);
+  T h[3];
+  rotate_with(k, omega, X, h);
+  for (int i = 0; i < 3; ++i) h[i] += t[i];
+  out[0] = h[0] / h[2];
+  out[1] = h[1] / h[2];
+}
+
+template <typename T>
+inline void normalized_vjp(const T* omega, const T* t, const T* X, const T* g, T* g_omega, T* g_t, T* g_X) {
+  const Rodrigues<T> k = rodrigues(omega, true);
+  T h[3];
+  rotate_with(k, omega, X, h);
+  for (int i = 0; i < 3; ++i) h[i] += t[i];
+  dehomogenize_vjp(h, g, g_t);
+  rotate_vjp_with(k, omega, X, g_t, g_omega, g_X);
+}
+
+template <typename T>
+inline void normalized_jacobians(const T* omega, const T* t, const T* X, T* out, T* J_omega, T* J_t, T* J_X) {
+  const Rodrigues<T> k = rodrigues(omega, true);
+  T h[3], Jr[9], R[9];
+  rotate_with(k, omega, X, h);
+  for (int i = 0; i < 3; ++i) h[i] += t[i];
+  out[0] = h[0] / h[2];
+  out[1] = h[1] / h[2];
+  dehomogenize_jacobian(h, J_t);
+  rotate_jacobian_omega_with(k, omega, X, Jr);
+  rotation_matrix_with(k, omega, R);
+  for (int r = 0; r < 2; ++r)
+    for (int c = 0; c < 3; ++c) {
+      J_omega[r * 3 + c] = J_t[r * 3 + 0] * Jr[0 * 3 + c] + J_t[r * 3 + 1] * Jr[1 * 3 + c] + J_t[r * 3 + 2] * Jr[2 * 3 + c];
+      J_X[r * 3 + c] = J_t[r * 3 + 0] * R[0 * 3 + c] + J_t[r * 3 + 1] * R[1 * 3 + c] + J_t[r * 3 + 2] * R[2 * 3 + c];
+    }
+}
+
+// --- affine (affine.py): v' = A v + t, A (m x n) ------------------------------------------------
+
+template <typename T>
+inline void affine_value(const T* A, const T* t, const T* v, T* out, int64_t m, int64_t n) {
+  for (int64_t i = 0; i < m; ++i) out[i] = dot_n(A + i * n, v, n) + t[i];
+}
+template <typename T>
+inline void affine_vjp(const T* A, const T* v, const T* g, T* g_A, T* g_t, T* g_v, int64_t m, int64_t n) {
+  for (int64_t i = 0; i < m; ++i) {
+    for (int64_t j = 0; j < n; ++j) g_A[i * n + j] = g[i] * v[j];
+    g_t[i] = g[i];
+  }
+  for (int64_t j = 0; j < n; ++j) {
+    T s = 0;
+    for (int64_t i = 0; i < m; ++i) s += A[i * n + j] * g[i];
+    g_v[j] = s;
+  }
+}
+template <typename T>
+inline void affine_jacobians(const T* A, const T* t, const T* v, T* out, T* J_A, T* J_t, T* J_v, int64_t m,
+                             int64_t n) {
+  affine_value(A, t, v, out, m, n);
+  for (int64_t i = 0; i < m; ++i) {
+    for (int64_t c = 0; c < m * n; ++c) J_A[i * m * n + c] = 0;
+    for (int64_t j = 0; j < n; ++j) J_A[i * m * n + i * n + j] = v[j];
+    for (int64_t c = 0; c < m; ++c) J_t[i * m + c] = T(i == c);
+    for (int64_t j = 0; j < n; ++j) J_v[i * n + j] = A[i * n + j];
+  }
+}
+
+// --- norm (norm.py) -------------------------------------------------------------------------------
+
+template <typename T>
+inline T norm_value(const T* v, int64_t n) {
+  return std::sqrt(dot_n(v, v, n));
+}
+// g * v / ||v||, zero subgradient at v = 0; out may be a Jacobian row (g = 1).
+template <typename T>
+inline void norm_vjp(const T* v, T g, T* out, int64_t n) {
+  const T norm = norm_value(v, n);
+  for (int64_t i = 0; i < n; ++i) out[i] = norm > 0 ? g * (v[i] / norm) : T(0);
+}
+
+// --- homogeneous (homogeneous.py) -------------------------------------------------------------------
+
+// Sign-flipped (a, b) of v_bar = (a, b) and the scalars of v = 2 g b.
+template <typename T>
+struct Parameterization {
+  T sign, a, g, phi_sq, rho_sq;
+};
+template <typename T>
+inline Parameterization<T> parameterization_parts(const T* v_bar, int64_t n) {
+  Parameterization<T> p;
+  p.sign = v_bar[0] < 0 ? T(-1) : T(1);
+  p.a = p.sign * v_bar[0];
+  const T a_sq = p.a * p.a;
+  T b_sq = 0;
+  for (int64_t i = 1; i < n; ++i) {
+    const T b = p.sign * v_bar[i];
+    b_sq += b * b;
+  }
+  const bool near = b_sq <= a_sq;
+  const T a_safe = near ? p.a : T(1);
+  const T ratio = (near ? b_sq : T(0)) / (a_safe * a_safe);
+  const T g_near = atan_sqrt_ratio(ratio);
+  const T b_norm_far = std::sqrt(near ? T(1) : b_sq);
+  const T phi_far = std::atan2(b_norm_far, p.a);
+  p.g = near ? g_near / a_safe : phi_far / b_norm_far;
+  p.phi_sq = near ? ratio * g_near * g_near : phi_far * phi_far;
+  p.rho_sq = a_sq + b_sq;
+  return p;
+}
+// E / rho^3 with E = 4 F(2 phi) / sinc(phi)^3.
+template <typename T>
+inline T curvature_term(const Parameterization<T>& p) {
+  const T sinc_phi = sinc_sq_arg(p.phi_sq);
+  const T e = T(4) * x_minus_sin_over_cube(T(4) * p.phi_sq) / (sinc_phi * sinc_phi * sinc_phi);
+  return e / (p.rho_sq * std::sqrt(p.rho_sq));
+}
+template <typename T>
+inline void parameterize_value(const T* v_bar, T* out, int64_t n) {
+  const Parameterization<T> p = parameterization_parts(v_bar, n);
+  for (int64_t i = 1; i < n; ++i) out[i - 1] = T(2) * p.g * (p.sign * v_bar[i]);
+}
+template <typename T>
+inline void parameterize_vjp(const T* v_bar, const T* g, T* out, int64_t n) {
+  const Parameterization<T> p = parameterization_parts(v_bar, n);
+  const T curv = curvature_term(p);
+  T b_dot_g = 0;
+  for (int64_t i = 1; i < n; ++i) b_dot_g += (p.sign * v_bar[i]) * g[i - 1];
+  out[0] = p.sign * (T(-2) * b_dot_g / p.rho_sq);
+  for (int64_t i = 1; i < n; ++i)
+    out[i] = p.sign * (T(2) * p.g * g[i - 1] - T(2) * curv * b_dot_g * (p.sign * v_bar[i]));
+}
+// J (n-1 x n): [i][0] = sign (-2 b_i / rho^2), [i][1+j] = sign (2 g d_ij - 2 curv b_i b_j).
+template <typename T>
+inline void parameterize_jacobians(const T* v_bar, T* out, T* J, int64_t n) {
+  const Parameterization<T> p = parameterization_parts(v_bar, n);
+  const T curv = curvature_term(p);
+  for (int64_t i = 1; i < n; ++i) {
+    const T b_i = p.sign * v_bar[i];
+    out[i - 1] = T(2) * p.g * b_i;
+    J[(i - 1) * n] = p.sign * (T(-2) * b_i / p.rho_sq);
+    for (int64_t j = 1; j < n; ++j) {
+      const T b_j = p.sign * v_bar[j];
+      J[(i - 1) * n + j] = p.sign * ((i == j ? T(2) * p.g : T(0)) - T(2) * curv * b_i * b_j);
+    }
+  }
+}
+
+// v_bar = (cos(theta/2), sinc(theta/2)/2 v), v of size m = n - 1.
+template <typename T>
+inline void deparameterize_value(const T* v, T* out, int64_t m) {
+  const T theta_sq = dot_n(v, v, m);
+  out[0] = std::cos(T(0.5) * std::sqrt(theta_sq));
+  const T half_sinc = sinc_sq_arg(T(0.25) * theta_sq);
+  for (int64_t i = 0; i < m; ++i) out[i + 1] = T(0.5) * half_sinc * v[i];
+}
+template <typename T>
+inline void deparameterize_vjp(const T* v, const T* g, T* out, int64_t m) {
+  const T theta_sq = dot_n(v, v, m);
+  const T half_sinc = sinc_sq_arg(T(0.25) * theta_sq);
+  const T sdx = sinc_deriv_over_x(T(0.25) * theta_sq);
+  const T v_dot_gb = dot_n(v, g + 1, m);
+  for (int64_t i = 0; i < m; ++i)
+    out[i] = T(-0.25) * half_sinc * g[0] * v[i] + T(0.5) * half_sinc * g[i + 1] + T(0.125) * sdx * v_dot_gb * v[i];
+}
+// J (n x m): row 0 = -sinc(theta/2) v^T / 4; rows 1.. = sinc(theta/2)/2 I + sinc'(theta/2)/(4 theta) v v^T.
+template <typename T>
+inline void deparameterize_jacobians(const T* v, T* out, T* J, int64_t m) {
+  deparameterize_value(v, out, m);
+  const T theta_sq = dot_n(v, v, m);
+  const T half_sinc = sinc_sq_arg(T(0.25) * theta_sq);
+  const T sdx = T(0.125) * sinc_deriv_over_x(T(0.25) * theta_sq);
+  for (int64_t j = 0; j < m; ++j) J[j] = T(-0.25) * half_sinc * v[j];
+  for (int64_t i = 0; i < m; ++i)
+    for (int64_t j = 0; j < m; ++j) J[(i + 1) * m + j] = (i == j ? T(0.5) * half_sinc : T(0)) + sdx * (v[i] * v[j]);
+}
+
+// Wrap of eq. 4: wrap(v) = f v, d wrap / dv = f I + c v v^T.
+template <typename T>
+inline void wrap_scalars(const T* v, int64_t m, T* factor, T* slope) {
+  const T theta = norm_value(v, m);
+  const T pi = static_cast<T>(kPi), two_pi = static_cast<T>(2.0 * kPi);
+  if (theta > pi) {
+    const T turns = std::ceil((theta - pi) / two_pi);
+    *factor = T(1) - two_pi * turns / theta;
+    *slope = two_pi * turns / (theta * theta * theta);
+  } else {
+    *factor = T(1);
+    *slope = T(0);
+  }
+}
+template <typename T>
+inline void normalize_value(const T* v, T* out, int64_t m) {
+  T f, c;
+  wrap_scalars(v, m, &f, &c);
+  for (int64_t i = 0; i < m; ++i) out[i] = f * v[i];
+}
+template <typename T>
+inline void normalize_vjp(const T* v, const T* g, T* out, int64_t m) {
+  T f, c;
+  wrap_scalars(v, m, &f, &c);
+  const T vg = dot_n(v, g, m);
+  for (int64_t i = 0; i < m; ++i) out[i] = f * g[i] + c * vg * v[i];
+}
+template <typename T>
+inline void normalize_jacobians(const T* v, T* out, T* J, int64_t m) {
+  T f, c;
+  wrap_scalars(v, m, &f, &c);
+  for (int64_t i = 0; i < m; ++i) {
+    out[i] = f * v[i];
+    for (int64_t j = 0; j < m; ++j) J[i * m + j] = (i == j ? f : T(0)) + c * (v[i] * v[j]);
+  }
+}
+
+}  // namespace imgeom

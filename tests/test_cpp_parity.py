@@ -1,0 +1,145 @@
+"""The C++ path and the torch path agree: values, gradients, double gradients, Jacobians.
+
+float64 to ~1e-12 and float32 to a few ulps, normwise (largest error over largest
+magnitude), on every batch pattern (same batch, broadcast, partially broadcast, empty),
+on non-contiguous inputs, and with 1 and 2 threads.
+"""
+
+import pytest
+import torch
+from test_cpp_cases import ARITY, CASES, batch_patterns, make_inputs, non_contiguous
+
+import torch_imgeom
+
+pytestmark = pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+
+# Normwise relative tolerance: float64 ~1e-12; float32 a few ulps (eps = 1.19e-7).
+TOLERANCE = {torch.float64: 1e-12, torch.float32: 8 * torch.finfo(torch.float32).eps}
+NAMES = sorted(CASES)
+
+
+def assert_close(actual, expected, dtype, what):
+    assert actual.shape == expected.shape, f"{what}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
+    assert actual.dtype == expected.dtype, what
+    if expected.numel() == 0:
+        return
+    scale = max(expected.abs().max().item(), 1.0)
+    error = (actual - expected).abs().max().item()
+    assert error <= TOLERANCE[dtype] * scale, f"{what}: max error {error:.3e} at scale {scale:.3e}"
+
+
+def _grads_and_second_order(fn, inputs, seed):
+    """Value, first gradients (random cotangent) and second-order gradients of <grads, random>."""
+    leaves = [x.detach().clone().requires_grad_(True) for x in inputs]
+    value = fn(*leaves)
+    g = torch.Generator().manual_seed(seed)
+    cotangent = torch.randn(value.shape, generator=g, dtype=torch.float64).to(value.dtype).requires_grad_(True)
+    grads = torch.autograd.grad(value, leaves, cotangent, create_graph=True)
+    probes = [torch.randn(x.shape, generator=g, dtype=torch.float64).to(x.dtype) for x in leaves]
+    second = sum((gr * p).sum() for gr, p in zip(grads, probes, strict=True))
+    second_grads = torch.autograd.grad(second, [*leaves, cotangent], allow_unused=True)
+    second_grads = [
+        torch.zeros_like(x) if s is None else s for s, x in zip(second_grads, [*leaves, cotangent], strict=True)
+    ]
+    return value.detach(), [gr.detach() for gr in grads], second_grads
+
+
+def _on(backend, fn, *args):
+    with torch_imgeom.use_backend(backend):
+        return fn(*args)
+
+
+def _compare_everything(name, inputs, dtype):
+    fn, jac_fn, _ = CASES[name]
+    probe = [x.detach().requires_grad_(True) for x in inputs]
+    assert "Cpp" in type(_on("cpp", fn, *probe).grad_fn).__name__, "the cpp backend did not run the C++ kernels"
+    assert "Cpp" not in type(_on("torch", fn, *probe).grad_fn).__name__
+    cpp = _on("cpp", _grads_and_second_order, fn, inputs, 1)
+    ref = _on("torch", _grads_and_second_order, fn, inputs, 1)
+    assert_close(cpp[0], ref[0], dtype, f"{name} value")
+    for i, (a, b) in enumerate(zip(cpp[1], ref[1], strict=True)):
+        assert_close(a, b, dtype, f"{name} grad {i}")
+    for i, (a, b) in enumerate(zip(cpp[2], ref[2], strict=True)):
+        assert_close(a, b, dtype, f"{name} second-order grad {i}")
+    jac_cpp = _on("cpp", jac_fn, *inputs)
+    jac_ref = _on("torch", jac_fn, *inputs)
+    assert len(jac_cpp) == len(jac_ref)
+    for i, (a, b) in enumerate(zip(jac_cpp, jac_ref, strict=True)):
+        assert_close(a, b, dtype, f"{name} jacobian output {i}")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
+@pytest.mark.parametrize("name", NAMES)
+def test_cpp_matches_torch_on_every_batch_pattern(name, dtype):
+    for seed, (pattern, batches) in enumerate(batch_patterns(name).items()):
+        inputs = make_inputs(name, batches, dtype, seed=seed)
+        try:
+            _compare_everything(name, inputs, dtype)
+        except AssertionError as error:
+            raise AssertionError(f"pattern {pattern}: {error}") from None
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_cpp_matches_torch_on_non_contiguous_inputs(name):
+    batches = [(5, 2)] * ARITY[name]
+    inputs = tuple(non_contiguous(x) for x in make_inputs(name, batches, torch.float64, seed=3))
+    assert any(not x.is_contiguous() for x in inputs)
+    _compare_everything(name, inputs, torch.float64)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("name", NAMES)
+def test_cpp_matches_torch_with_threads(name, threads):
+    """Batches above the parallel grain, a shared first argument (its gradient reduced)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        k = ARITY[name]
+        batches = [(20000,)] * k if k == 1 else [(), *[(20000,)] * (k - 1)]
+        inputs = make_inputs(name, batches, torch.float64, seed=4)
+        fn, jac_fn, _ = CASES[name]
+        cpp = _on("cpp", _first_order, fn, inputs)
+        ref = _on("torch", _first_order, fn, inputs)
+        for i, (a, b) in enumerate(zip(cpp, ref, strict=True)):
+            assert_close(a, b, torch.float64, f"{name} output {i}")
+        for i, (a, b) in enumerate(zip(_on("cpp", jac_fn, *inputs), _on("torch", jac_fn, *inputs), strict=True)):
+            assert_close(a, b, torch.float64, f"{name} jacobian output {i}")
+    finally:
+        torch.set_num_threads(before)
+
+
+def _first_order(fn, inputs):
+    leaves = [x.detach().clone().requires_grad_(True) for x in inputs]
+    value = fn(*leaves)
+    g = torch.Generator().manual_seed(9)
+    cotangent = torch.randn(value.shape, generator=g, dtype=torch.float64).to(value.dtype)
+    return [value.detach(), *torch.autograd.grad(value, leaves, cotangent)]
+
+
+def test_shared_camera_gradient_is_reduced_in_the_kernel():
+    """A camera shared by many points gets one (3, 4) gradient, the sum over the points."""
+    P, X = make_inputs("project_points", [(), (50000,)], torch.float64, seed=5)
+    P.requires_grad_(True)
+    with torch_imgeom.use_backend("cpp"):
+        (grad_P,) = torch.autograd.grad(torch_imgeom.project_points(P, X).sum(), [P])
+    with torch_imgeom.use_backend("torch"):
+        (ref,) = torch.autograd.grad(torch_imgeom.project_points(P, X).sum(), [P])
+    assert grad_P.shape == (3, 4)
+    assert_close(grad_P, ref, torch.float64, "shared camera gradient")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_backward_kernel_of_expanded_inputs_keeps_one_gradient_per_element(name):
+    """Inputs expanded with stride 0 are read once but still get a gradient per element."""
+    from torch_imgeom._cpp import torch_path_vjp
+    from torch_imgeom._registry import OPS
+
+    op = OPS[name]
+    one = make_inputs(name, [()] * ARITY[name], torch.float64, seed=7)
+    expanded = tuple(x.expand(6, *x.shape) for x in one)
+    grad_shape = CASES[name][0](*expanded).shape
+    grad = torch.randn(grad_shape, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    got = getattr(torch.ops.torch_imgeom, f"{name}_backward")(grad, *expanded)
+    got = (got,) if isinstance(got, torch.Tensor) else got
+    for i, (a, b) in enumerate(zip(got, torch_path_vjp(op, grad, *expanded), strict=True)):
+        assert_close(a, b, torch.float64, f"{name} grad {i}")
