@@ -320,8 +320,6 @@ def test_normalize_at_edge_inputs(backend):
 
 @pytest.mark.parametrize("w", [1e-3, -1e-6, 1e-12])
 def test_projection_with_small_w(w, backend, dtype):
-    if dtype == torch.float32 and abs(w) < 1e-8:
-        pytest.skip("w below float32's resolution of P X: covered in float64")
     P = torch.tensor([[1.0, 0.0, 0.0, 0.5], [0.0, 2.0, 0.0, -0.5], [0.0, 0.0, 1.0, 0.0]], dtype=dtype)
     X = torch.tensor([[0.3, -0.7, w, 1.0], [1.5, 0.2, 2 * w, 1.0]], dtype=dtype)
     value, J_P, J_X = jacobians.project_points(P, X)
