@@ -6,29 +6,48 @@ PIP := $(PY) -m pip
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
 TORCH_SPEC := torch==2.13.0
 
-.PHONY: venv demo test bench lint clean
+.PHONY: venv ext demo test bench lint clean
+
+# The C++ extension torch_imgeom._C is built by the editable install (setup.py). Built
+# with --no-build-isolation against the torch above, never a freshly resolved one.
+EXT_SOURCES := $(wildcard csrc/*.cpp csrc/*.h)
 
 $(VENV)/.installed: setup.py pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 	$(PIP) install --quiet $(TORCH_SPEC)
+	$(PIP) install --quiet setuptools wheel ninja
 	$(PIP) install --quiet --no-build-isolation -e '.[test]'
-	touch $@
+	touch $@ $(VENV)/.ext-built
 
 venv: $(VENV)/.installed
+
+# Rebuild the extension when its sources change; with TORCH_IMGEOM_FORCE_EXT=1 a failed
+# build fails here, and the import check fails when the library does not load.
+$(VENV)/.ext-built: $(VENV)/.installed $(EXT_SOURCES)
+	$(PIP) install --quiet --no-build-isolation --no-deps -e .
+	touch $@
+
+ext: $(VENV)/.ext-built
+	$(PY) -c "import torch_imgeom as t; assert t.has_cpp_extension(), t.cpp_extension_error(); print('torch_imgeom._C loaded')"
 
 demo: venv
 	$(PY) -m torch_imgeom.verify
 
-test: venv
+# CI and `make test` always build and test the C++ path (both backends run in pytest).
+test: export TORCH_IMGEOM_FORCE_EXT = 1
+test: ext
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 
-bench: venv
+# Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
+# benchmarks/bench_refine.py when present; writes benchmarks/results.md and the plots.
+bench: export TORCH_IMGEOM_FORCE_EXT = 1
+bench: ext
 	$(PY) benchmarks/run.py
 
 lint: venv
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info torch_imgeom/_C*.so
