@@ -33,6 +33,10 @@ ext: $(VENV)/.ext-built
 
 demo: venv
 	$(PY) -m torch_imgeom.verify
+	@echo '--- [2/3] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
+	$(PY) -u examples/pose_refinement.py --jacrev-cameras 200
+	@echo '--- [3/3] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
+	$(PY) -u examples/bal_pose_refinement.py
 
 # CI and `make test` always build and test the C++ path (both backends run in pytest).
 test: export TORCH_IMGEOM_FORCE_EXT = 1

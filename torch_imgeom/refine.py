@@ -220,6 +220,7 @@ def levenberg_marquardt(
     B, P = x0.shape
     dtype, device = x0.dtype, x0.device
     keep = _keep_weights(fn, B, weights, mask, x0)
+    has_dropped = keep is not None and bool((keep == 0).any())
     if skip is not None and (
         not isinstance(skip, torch.Tensor) or skip.dtype != torch.bool or tuple(skip.shape) != (B,)
     ):
@@ -240,12 +241,15 @@ def levenberg_marquardt(
             r, J = residual_fn(full)
             r, J = r[index], J[index]
         _check_residuals(fn, r, J, x.shape[0], P, shapes, residual_block_size)
+        # Each row of J is scaled once, by its weight times sqrt(rho') (IRLS).
+        row_scale = None
         if keep is not None:
-            w = keep[index]
-            dropped = w == 0
-            # Dropped residuals may be nan (padding): zero them, do not multiply.
-            r = torch.where(dropped, 0.0, r * w)
-            J = torch.where(dropped.unsqueeze(-1), 0.0, J * w.unsqueeze(-1))
+            w = _take(keep, index, B)
+            if has_dropped:
+                # Dropped residuals may be nan (padding): zero them, do not multiply.
+                r = torch.where(w == 0, 0.0, r)
+            r = r * w
+            row_scale = w
         if loss == "trivial":
             cost = 0.5 * (r * r).sum(-1)
         else:
@@ -254,7 +258,11 @@ def levenberg_marquardt(
             cost = 0.5 * rho.sum(-1)
             root = torch.sqrt(drho).repeat_interleave(residual_block_size, dim=-1)
             r = r * root
-            J = J * root.unsqueeze(-1)
+            row_scale = root if row_scale is None else row_scale * root
+        if row_scale is not None:
+            J = J * row_scale.unsqueeze(-1)
+            if has_dropped:
+                J = torch.where((w == 0).unsqueeze(-1), 0.0, J)
         Jt = J.transpose(-1, -2)
         return cost, Jt @ J, (Jt @ r.unsqueeze(-1)).squeeze(-1)
 
@@ -329,6 +337,11 @@ def levenberg_marquardt(
 
         status[status == Status.RUNNING] = Status.MAX_ITERATIONS
     return LMResult(x=x, initial_cost=initial_cost, final_cost=cost, iterations=iterations, status=status)
+
+
+def _take(values: torch.Tensor, index: torch.Tensor, B: int) -> torch.Tensor:
+    """``values[index]``, without a copy while every problem is still running."""
+    return values if index.numel() == B else values[index]
 
 
 def _keep_weights(
@@ -453,7 +466,7 @@ def refine_pose(
         )
     check_same_dtype_device(fn, {"omega": omega, "t": t, "X": X})
     point_mask = mask if mask is not None else torch.ones(B, N, dtype=torch.bool, device=X.device)
-    residual_mask = point_mask.repeat_interleave(2, dim=-1)
+    residual_mask = None if mask is None else mask.repeat_interleave(2, dim=-1)
     residual_weights = None if weights is None else weights.repeat_interleave(2, dim=-1)
     if weights is not None:
         check_tensor(fn, "weights", weights)
@@ -463,12 +476,12 @@ def refine_pose(
     def terms(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Residuals (K, 2N), Jacobian (K, 2N, 6) and which kept points are at depth <= 0 (K, N)."""
         projected, J_omega, J_t, _ = jacobians.project_points_normalized(
-            params[:, None, :3], params[:, None, 3:], X[index]
+            params[:, None, :3], params[:, None, 3:], _take(X, index, B)
         )
         # J_t is the dehomogenization Jacobian (eq. 24): its (0, 0) entry is 1 / depth.
-        behind = (J_t[..., 0, 0] <= 0) & point_mask[index]
+        behind = (J_t[..., 0, 0] <= 0) & _take(point_mask, index, B)
         J = torch.cat([J_omega, J_t], dim=-1)
-        return (projected - x[index]).flatten(1), J.flatten(1, 2), behind
+        return (projected - _take(x, index, B)).flatten(1), J.flatten(1, 2), behind
 
     def residuals(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         r, J, behind = terms(params, index)
@@ -614,8 +627,8 @@ def refine_homography(
 
     def residuals(v: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h, J_h = jacobians.deparameterize_homogeneous(v)
-        mapped, J_H, _ = jacobians.apply_homography(h.reshape(-1, 1, 3, 3), x1_h[index])
-        return (mapped - x2[index]).flatten(1), (J_H @ J_h.unsqueeze(1)).flatten(1, 2)
+        mapped, J_H, _ = jacobians.apply_homography(h.reshape(-1, 1, 3, 3), _take(x1_h, index, B))
+        return (mapped - _take(x2, index, B)).flatten(1), (J_H @ J_h.unsqueeze(1)).flatten(1, 2)
 
     result = levenberg_marquardt(
         residuals,
