@@ -422,3 +422,13 @@ def test_refine_homography_rejects_bad_arguments():
         refine_homography(H.reshape(2, 9), x1, x2)
     with pytest.raises(ValueError, match=r"'x2' must have shape \(2, 6, 2\), got \(2, 6, 3\)"):
         refine_homography(H, x1, torch.zeros(2, 6, 3, dtype=F64))
+
+
+def test_chunked_evaluation_gives_the_same_result():
+    _, _, X, x, omega0, t0 = pose_problems(7, 20, noise=1e-3, seed=14)
+    whole = refine_pose(omega0, t0, X, x, chunk_size=None)
+    chunked = refine_pose(omega0, t0, X, x, chunk_size=3)
+    torch.testing.assert_close(chunked.x, whole.x, atol=1e-15, rtol=0)
+    assert torch.equal(chunked.iterations, whole.iterations) and torch.equal(chunked.status, whole.status)
+    with pytest.raises(ValueError, match=r"'chunk_size' must be a positive int or None, got 0"):
+        refine_pose(omega0, t0, X, x, chunk_size=0)

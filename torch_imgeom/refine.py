@@ -131,6 +131,7 @@ def levenberg_marquardt(
     residual_block_size: int = 1,
     update_fn: UpdateFn | None = None,
     indexed: bool = False,
+    chunk_size: int | None = 512,
     skip: torch.Tensor | None = None,
     max_iterations: int = 50,
     function_tolerance: float = 1e-6,
@@ -172,6 +173,8 @@ def levenberg_marquardt(
         residual_block_size: residuals per loss block (2 for image points); divides ``M``.
         update_fn: ``update_fn(x, dx) -> x_new`` for manifolds, ``x + dx`` by default.
         indexed: call ``residual_fn(x, index)`` on the running problems only.
+        chunk_size: with ``indexed``, evaluate at most this many problems per call (``None``:
+            all at once). Bounds the memory of ``J`` and keeps it in cache; the result is the same.
         skip: boolean ``(B,)``, problems to leave at ``x0`` with status ``SKIPPED``.
         max_iterations: iterations per problem, accepted or not.
         function_tolerance, gradient_tolerance, parameter_tolerance: the tests above.
@@ -215,6 +218,8 @@ def levenberg_marquardt(
     )
     if not isinstance(max_iterations, int) or max_iterations < 0:
         raise ValueError(f"{fn}: 'max_iterations' must be a nonnegative int, got {max_iterations!r}")
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"{fn}: 'chunk_size' must be a positive int or None, got {chunk_size!r}")
     if not isinstance(residual_block_size, int) or residual_block_size < 1:
         raise ValueError(f"{fn}: 'residual_block_size' must be a positive int, got {residual_block_size!r}")
     B, P = x0.shape
@@ -232,7 +237,14 @@ def levenberg_marquardt(
     shapes: dict[str, int] = {}
 
     def evaluate(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(cost, J^T J, J^T r) of the weighted, reweighted problems ``index`` at ``x``."""
+        """(cost, J^T J, J^T r) of the weighted, reweighted problems ``index`` at ``x``, chunk by chunk."""
+        if not indexed or chunk_size is None or index.numel() <= chunk_size:
+            return evaluate_chunk(x, index)
+        starts = range(0, index.numel(), chunk_size)
+        parts = [evaluate_chunk(x[i : i + chunk_size], index[i : i + chunk_size]) for i in starts]
+        return tuple(torch.cat(items) for items in zip(*parts, strict=True))
+
+    def evaluate_chunk(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if indexed:
             r, J = residual_fn(x, index)
         else:
