@@ -265,10 +265,12 @@ def levenberg_marquardt(
         if loss == "trivial":
             cost = 0.5 * (r * r).sum(-1)
         else:
-            blocks = r.reshape(r.shape[0], -1, residual_block_size)
-            rho, drho = _robust(loss, loss_scale, (blocks * blocks).sum(-1))
+            squares = r * r
+            # Strided slices: much faster than a sum over a trailing dim of size 2.
+            block_sq = sum(squares[:, j::residual_block_size] for j in range(residual_block_size))
+            rho, drho = _robust(loss, loss_scale, block_sq)
             cost = 0.5 * rho.sum(-1)
-            root = torch.sqrt(drho).repeat_interleave(residual_block_size, dim=-1)
+            root = torch.sqrt(drho).unsqueeze(-1).expand(-1, -1, residual_block_size).reshape(r.shape)
             r = r * root
             row_scale = root if row_scale is None else row_scale * root
         if row_scale is not None:
@@ -352,8 +354,14 @@ def levenberg_marquardt(
 
 
 def _take(values: torch.Tensor, index: torch.Tensor, B: int) -> torch.Tensor:
-    """``values[index]``, without a copy while every problem is still running."""
-    return values if index.numel() == B else values[index]
+    """``values[index]`` for sorted unique ``index``; a view, not a copy, when it is a range."""
+    n = index.numel()
+    if n == B:
+        return values
+    first = int(index[0]) if n else 0
+    if n and int(index[-1]) - first + 1 == n:
+        return values[first : first + n]
+    return values[index]
 
 
 def _keep_weights(
