@@ -1,6 +1,6 @@
 """Refine 10,000 synthetic camera poses (100 points each) at once, against ground truth.
 
-    python examples/pose_refinement.py [--cameras B] [--points N] [--jacrev-cameras K] [--float32]
+    python examples/pose_refinement.py [--cameras B] [--points N] [--jacrev-cameras K (500)] [--float32]
 
 Each camera sees its own random points in front of it; observations get Gaussian noise
 (1e-3 in normalized image units, about 1 px at f = 1000) and 10% of them are replaced by
@@ -86,7 +86,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cameras", type=int, default=10_000)
     parser.add_argument("--points", type=int, default=100)
-    parser.add_argument("--jacrev-cameras", type=int, default=1_000,
+    parser.add_argument("--jacrev-cameras", type=int, default=500,
                         help="cameras for the jacrev comparison (0 to skip; default %(default)s)")
     parser.add_argument("--float32", action="store_true")
     args = parser.parse_args(argv)

@@ -1,0 +1,48 @@
+"""The refinement examples run end to end on small sizes and report what they claim."""
+
+import pathlib
+import sys
+
+import pytest
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "examples"))
+
+import homography_refinement
+import pose_refinement
+import training_pose_loss
+
+
+def test_pose_refinement_example(capsys):
+    assert pose_refinement.main(["--cameras", "40", "--points", "30", "--jacrev-cameras", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "converged 40/40" in out
+    assert "vmap(jacrev) Jacobians, first 8 cameras" in out
+    difference = float(out.rsplit("largest solution difference ", 1)[1].split()[0])
+    assert difference < 1e-10
+
+
+def test_refined_poses_beat_the_start():
+    p = pose_refinement.make_pose_problems(30, 40)
+    result = pose_refinement.refine_pose(p["omega0"], p["t0"], p["X"], p["x"], loss="huber", loss_scale=3e-3)
+    start_rot, _ = pose_refinement.pose_errors(p["omega0"], p["t0"], p)
+    rot, trans = pose_refinement.pose_errors(result.omega, result.t, p)
+    assert (rot < start_rot).all() and rot.max() < 1.0 and trans.max() < 0.1
+
+
+def test_homography_example(capsys):
+    assert homography_refinement.main(["--homographies", "30", "--points", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "converged 30/30" in out and "within the ball |v| <= pi: True" in out
+
+
+@pytest.mark.parametrize("steps", [300])
+def test_training_loss_falls(capsys, steps):
+    # Tiny tensors: one thread avoids OpenMP's overhead (large on a busy 2-core machine).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        assert training_pose_loss.main(["--steps", str(steps), "--batch", "64"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    assert "lower" in capsys.readouterr().out
