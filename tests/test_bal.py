@@ -89,8 +89,8 @@ def test_blank_lines_and_missing_final_newline_are_fine():
         (TINY + "7 8 9\n", r"3 tokens of trailing data after the 39 that header 2 2 3 needs"),
         (TINY.replace("1 1 5.0", "2 1 5.0"), r"observation 2 has camera index 2, expected 0..1"),
         (TINY.replace("1 1 5.0", "1 -1 5.0"), r"observation 2 has point index -1, expected 0..1"),
-        (TINY.replace("1 0 3.0", "1.5 0 3.0"), r"camera indices must be integers, got '1.5'"),
-        (TINY.replace("3.0 4.0", "3.0 abc"), r"observations must be numbers, got 'abc'"),
+        (TINY.replace("1 0 3.0", "1.5 0 3.0"), r"camera indices must be integers, got '1.5' at token 7"),
+        (TINY.replace("3.0 4.0", "3.0 abc"), r"observations must be numbers, got 'abc' at token 10"),
         (TINY.replace("500", "nan", 1), r"camera parameters contain non-finite values"),
     ],
 )

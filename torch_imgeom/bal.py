@@ -15,9 +15,9 @@ focal length are chained here by hand.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from . import jacobians
@@ -59,29 +59,17 @@ class BALProblem:
         return self.observations.shape[0]
 
 
-def _parse_ints(tokens: list[str], source: str, what: str, first_token: int) -> np.ndarray:
+def _parse(tokens: list[str], positions: Sequence[int], kind: type, source: str, what: str) -> list[int] | list[float]:
+    """``kind`` (int or float) of each token; the error names the first bad one and its position."""
     try:
-        return np.array([int(tok) for tok in tokens], dtype=np.int64)
+        return [kind(tok) for tok in tokens]
     except ValueError:
-        for i, tok in enumerate(tokens):
+        for tok, position in zip(tokens, positions, strict=True):
             try:
-                int(tok)
+                kind(tok)
             except ValueError:
-                raise ValueError(
-                    f"{source}: {what} must be integers, got {tok!r} at token {first_token + i}"
-                ) from None
-        raise
-
-
-def _parse_floats(tokens: list[str], source: str, what: str, first_token: int) -> np.ndarray:
-    try:
-        return np.array(tokens, dtype=np.float64)
-    except ValueError:
-        for i, tok in enumerate(tokens):
-            try:
-                float(tok)
-            except ValueError:
-                raise ValueError(f"{source}: {what} must be numbers, got {tok!r} at token {first_token + i}") from None
+                expected = "integers" if kind is int else "numbers"
+                raise ValueError(f"{source}: {what} must be {expected}, got {tok!r} at token {position}") from None
         raise
 
 
@@ -113,7 +101,7 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
     tokens = text.split()
     if len(tokens) < 3:
         raise ValueError(f"{source}: truncated: expected a header 'num_cameras num_points num_observations'")
-    n_cam, n_pt, n_obs = (int(v) for v in _parse_ints(tokens[:3], source, "the header counts", 0))
+    n_cam, n_pt, n_obs = _parse(tokens[:3], range(3), int, source, "the header counts")
     if n_cam < 1 or n_pt < 1 or n_obs < 1:
         raise ValueError(f"{source}: header counts must be positive, got {n_cam} {n_pt} {n_obs}")
     obs_end = 3 + 4 * n_obs
@@ -135,29 +123,43 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
             f"{source}: {len(tokens) - expected} tokens of trailing data after the {expected} that header "
             f"{n_cam} {n_pt} {n_obs} needs (wrong counts?)"
         )
-    obs_tokens = np.array(tokens[3:obs_end], dtype=object).reshape(n_obs, 4)
-    cam_idx = _parse_ints(list(obs_tokens[:, 0]), source, "camera indices", 3)
-    pt_idx = _parse_ints(list(obs_tokens[:, 1]), source, "point indices", 3)
-    xy = _parse_floats(list(obs_tokens[:, 2:].reshape(-1)), source, "observations", 3).reshape(n_obs, 2)
-    cameras = _parse_floats(tokens[obs_end:cam_end], source, "camera parameters", obs_end).reshape(n_cam, 9)
-    points = _parse_floats(tokens[cam_end:], source, "point coordinates", cam_end).reshape(n_pt, 3)
+    obs = tokens[3:obs_end]
+    cam_idx = torch.tensor(_parse(obs[0::4], range(3, obs_end, 4), int, source, "camera indices"), dtype=torch.int64)
+    pt_idx = torch.tensor(_parse(obs[1::4], range(4, obs_end, 4), int, source, "point indices"), dtype=torch.int64)
+    xy = torch.tensor(
+        _parse(
+            [tok for i, tok in enumerate(obs) if i % 4 >= 2],
+            [i + 3 for i in range(4 * n_obs) if i % 4 >= 2],
+            float,
+            source,
+            "observations",
+        ),
+        dtype=torch.float64,
+    ).reshape(n_obs, 2)
+    cameras = torch.tensor(
+        _parse(tokens[obs_end:cam_end], range(obs_end, cam_end), float, source, "camera parameters"),
+        dtype=torch.float64,
+    ).reshape(n_cam, 9)
+    points = torch.tensor(
+        _parse(tokens[cam_end:], range(cam_end, expected), float, source, "point coordinates"), dtype=torch.float64
+    ).reshape(n_pt, 3)
     for name, idx, count in (("camera", cam_idx, n_cam), ("point", pt_idx, n_pt)):
-        bad = np.flatnonzero((idx < 0) | (idx >= count))
-        if bad.size:
+        bad = ((idx < 0) | (idx >= count)).nonzero().flatten()
+        if bad.numel():
             i = int(bad[0])
             raise ValueError(
                 f"{source}: observation {i} has {name} index {int(idx[i])}, expected 0..{count - 1} "
-                f"({bad.size} such observations)"
+                f"({bad.numel()} such observations)"
             )
     for name, values in (("observations", xy), ("camera parameters", cameras), ("point coordinates", points)):
-        if not np.isfinite(values).all():
+        if not torch.isfinite(values).all():
             raise ValueError(f"{source}: {name} contain non-finite values")
     return BALProblem(
-        cameras=torch.from_numpy(cameras).to(dtype),
-        points=torch.from_numpy(points).to(dtype),
-        camera_index=torch.from_numpy(cam_idx),
-        point_index=torch.from_numpy(pt_idx),
-        observations=torch.from_numpy(xy).to(dtype),
+        cameras=cameras.to(dtype),
+        points=points.to(dtype),
+        camera_index=cam_idx,
+        point_index=pt_idx,
+        observations=xy.to(dtype),
     )
 
 
