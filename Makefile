@@ -17,18 +17,18 @@ $(VENV)/.installed: setup.py pyproject.toml
 	$(PIP) install --quiet --upgrade pip
 	$(PIP) install --quiet $(TORCH_SPEC)
 	$(PIP) install --quiet setuptools wheel ninja
-	$(PIP) install --quiet --no-build-isolation -e '.[test]'
-	touch $@ $(VENV)/.ext-built
+	TORCH_IMGEOM_FORCE_EXT= TORCH_IMGEOM_NO_EXT=1 $(PIP) install --quiet --no-build-isolation -e '.[test]'
+	touch $@
 
-venv: $(VENV)/.installed
+venv: $(VENV)/.ext-built
 
-# Rebuild the extension when its sources change; with TORCH_IMGEOM_FORCE_EXT=1 a failed
-# build fails here, and the import check fails when the library does not load.
+# Build the extension once, and again when its sources change; with TORCH_IMGEOM_FORCE_EXT=1
+# a failed build fails here, and the import check of `ext` fails when the library does not load.
 $(VENV)/.ext-built: $(VENV)/.installed $(EXT_SOURCES)
 	$(PIP) install --quiet --no-build-isolation --no-deps -e .
 	touch $@
 
-ext: $(VENV)/.ext-built
+ext: venv
 	$(PY) -c "import torch_imgeom as t; assert t.has_cpp_extension(), t.cpp_extension_error(); print('torch_imgeom._C loaded')"
 
 demo: venv
