@@ -432,3 +432,10 @@ def test_chunked_evaluation_gives_the_same_result():
     assert torch.equal(chunked.iterations, whole.iterations) and torch.equal(chunked.status, whole.status)
     with pytest.raises(ValueError, match=r"'chunk_size' must be a positive int or None, got 0"):
         refine_pose(omega0, t0, X, x, chunk_size=0)
+
+
+def test_underdetermined_problems_are_flagged_without_a_mask():
+    H, x1, x2 = homography_problems(2, 3)  # 6 residuals for 8 parameters
+    result = refine_homography(H, x1, x2)
+    assert result.status_names() == ["TOO_FEW_RESIDUALS"] * 2
+    torch.testing.assert_close(result.H, H / torch.linalg.matrix_norm(H, keepdim=True) * torch.sign(H[:, :1, :1]))

@@ -286,9 +286,8 @@ def levenberg_marquardt(
         iterations = torch.zeros(B, dtype=torch.int64, device=device)
         cost, JtJ, grad = evaluate(x, all_index)
         initial_cost = cost.clone()
-        if keep is not None:
-            too_few = (keep != 0).sum(-1) < P
-            status[too_few] = Status.TOO_FEW_RESIDUALS
+        kept = (keep != 0).sum(-1) if keep is not None else torch.full((B,), shapes["M"], device=device)
+        status[kept < P] = Status.TOO_FEW_RESIDUALS
         status[(status == Status.RUNNING) & ~torch.isfinite(cost)] = Status.NUMERICAL_FAILURE
         if skip is not None:
             status[skip] = Status.SKIPPED
