@@ -38,6 +38,8 @@ def apply(name: str, *inputs: torch.Tensor) -> torch.Tensor:
     op, _ = _checked(name, inputs)
     if _runs_on_cpp(name, inputs):
         return _cpp_module().apply(name, *inputs)
+    if torch.compiler.is_compiling():
+        return op.traceable_function.apply(*inputs)
     return op.function.apply(*inputs)
 
 

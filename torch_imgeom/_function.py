@@ -19,8 +19,13 @@ VjpFn = Callable[..., Sequence[torch.Tensor | None]]
 JvpFn = Callable[..., torch.Tensor]
 
 
-def analytic_function(name: str, value: ValueFn, vjp: VjpFn, jvp: JvpFn) -> type[torch.autograd.Function]:
+def analytic_function(
+    name: str, value: ValueFn, vjp: VjpFn, jvp: JvpFn | None
+) -> type[torch.autograd.Function]:
     """Make a ``torch.autograd.Function`` from an op's value, VJP and JVP.
+
+    With ``jvp=None`` the Function has no forward-mode rule: Dynamo cannot trace a Function
+    with a custom ``jvp``, so ``torch.compile`` gets this variant (see ``_dispatch``).
 
     Args:
         name: class name, shown in ``grad_fn``.
@@ -28,7 +33,7 @@ def analytic_function(name: str, value: ValueFn, vjp: VjpFn, jvp: JvpFn) -> type
         vjp: ``vjp(grad_output, needs, *inputs) -> grads``: one gradient per input at the
             broadcast batch shape (``None`` where ``needs[i]`` is false).
         jvp: ``jvp(tangents, *inputs) -> tangent_output``: tangents hold ``None`` for
-            inputs without one.
+            inputs without one; or None.
     """
 
     def forward(*inputs: torch.Tensor) -> torch.Tensor:
@@ -36,7 +41,8 @@ def analytic_function(name: str, value: ValueFn, vjp: VjpFn, jvp: JvpFn) -> type
 
     def setup_context(ctx, inputs, output) -> None:  # noqa: ANN001
         ctx.save_for_backward(*inputs)
-        ctx.save_for_forward(*inputs)
+        if jvp is not None:
+            ctx.save_for_forward(*inputs)
 
     def backward(ctx, grad_output: torch.Tensor):  # noqa: ANN001, ANN202
         inputs = ctx.saved_tensors
@@ -48,17 +54,15 @@ def analytic_function(name: str, value: ValueFn, vjp: VjpFn, jvp: JvpFn) -> type
     def forward_ad(ctx, *tangents: torch.Tensor | None) -> torch.Tensor:  # noqa: ANN001
         return jvp(tangents, *ctx.saved_tensors)
 
-    return type(
-        name,
-        (torch.autograd.Function,),
-        {
-            "generate_vmap_rule": True,
-            "forward": staticmethod(forward),
-            "setup_context": staticmethod(setup_context),
-            "backward": staticmethod(backward),
-            "jvp": staticmethod(forward_ad),
-        },
-    )
+    members = {
+        "generate_vmap_rule": True,
+        "forward": staticmethod(forward),
+        "setup_context": staticmethod(setup_context),
+        "backward": staticmethod(backward),
+    }
+    if jvp is not None:
+        members["jvp"] = staticmethod(forward_ad)
+    return type(name, (torch.autograd.Function,), members)
 
 
 def contract(jacobian: torch.Tensor, tangent: torch.Tensor, in_dims: int) -> torch.Tensor:

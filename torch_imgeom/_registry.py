@@ -29,6 +29,8 @@ class Op:
         vjp: analytic vector-Jacobian product, see ``analytic_function``.
         jvp: analytic Jacobian-vector product.
         jacobians: ``(value, J_1, ..., J_k)`` on the torch path.
+        function / traceable_function: the autograd.Function in eager mode (with forward
+            mode) and under ``torch.compile`` (without: Dynamo cannot trace a custom jvp).
         extra_check: further shape rules (e.g. ``n >= 2``), raising ValueError.
         value_dims: number of trailing (non-batch) dims of the value.
         elementwise: the op maps each entry alone; its "Jacobian" is the derivative
@@ -46,10 +48,15 @@ class Op:
     value_dims: int = 1
     elementwise: bool = False
     function: type[torch.autograd.Function] = field(init=False)
+    traceable_function: type[torch.autograd.Function] = field(init=False)
 
     def __post_init__(self) -> None:
         class_name = "".join(part.title() for part in self.name.split("_")) + "Function"
         object.__setattr__(self, "function", analytic_function(class_name, self.value, self.vjp, self.jvp))
+        # The same Function without forward mode, for torch.compile (Dynamo rejects a custom jvp).
+        object.__setattr__(
+            self, "traceable_function", analytic_function(class_name + "Traceable", self.value, self.vjp, None)
+        )
 
 
 OPS: dict[str, Op] = {}
