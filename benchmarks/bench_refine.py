@@ -30,6 +30,7 @@ Writes benchmarks/results_refine.md and benchmarks/refine_time_vs_B.png.
 """
 
 import argparse
+import os
 import pathlib
 import platform
 import sys
@@ -209,6 +210,7 @@ def main(argv=None):
     for _, _, run, _ in methods:
         run(warm)
 
+    load_start = os.getloadavg()[0]
     table = {}  # (method, loss, B) -> (seconds, cost difference, converged, total cost, time ratio)
     for B in sizes:
         p = make_pose_problems(B, args.points, outlier_fraction=0.0, seed=B)
@@ -226,12 +228,13 @@ def main(argv=None):
             table[(name, loss, B)] = (seconds, rel, converged, float(costs.sum()), seconds / ref_seconds)
             print(f"{seconds:.3f} s ({seconds / ref_seconds:.1f}x), total cost {float(costs.sum()):.9e}, "
                   f"largest relative cost difference {rel:.1e}, converged {converged}/{B}", flush=True)
-    write_results(args.output, table, methods, sizes, args.points)
+    loads = (load_start, os.getloadavg()[0])
+    write_results(args.output, table, methods, sizes, args.points, loads)
     plot(HERE / "refine_time_vs_B.png", table, methods, sizes)
     return 0
 
 
-def write_results(path, table, methods, sizes, points):
+def write_results(path, table, methods, sizes, points, loads):
     lines = [
         "## Batched pose refinement (`benchmarks/bench_refine.py`)",
         "",
@@ -263,6 +266,9 @@ def write_results(path, table, methods, sizes, points):
         "tolerances (pycolmap does not expose them). scipy (no robust loss with 'lm'): `method='lm'`, "
         "`ftol = xtol = gtol = 1e-10`, analytic Jacobian per problem. The autodiff rows run the same solver "
         "with Jacobians from `torch.func.vmap(torch.func.jacrev(...))` / `jacfwd` of the autograd ops.",
+        "",
+        f"Machine load (1-minute load average; the 2 cores are shared with other jobs): {loads[0]:.1f} at the "
+        f"start, {loads[1]:.1f} at the end of this run. Load moves the ratios: compare rows of one run only.",
         "",
         "![time against B](refine_time_vs_B.png)",
         "",
