@@ -60,7 +60,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("file", nargs="?", default=str(DEFAULT), help="a BAL file (default: %(default)s)")
     parser.add_argument("--float32", action="store_true", help="solve in float32 instead of float64")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     dtype = torch.float32 if args.float32 else torch.float64
     problem, _, result, seconds = refine_bal_poses(args.file, dtype=dtype)
     initial, final = float(result.initial_cost.sum()), float(result.final_cost.sum())

@@ -43,7 +43,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--homographies", type=int, default=2_000)
     parser.add_argument("--points", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     B, N = args.homographies, args.points
     H, x1, x2, clean = make_homography_problems(B, N)
     print(f"homography refinement: {B} homographies x {N} correspondences, noise {NOISE_PX} px, float64")

@@ -89,7 +89,10 @@ def main(argv=None):
     parser.add_argument("--jacrev-cameras", type=int, default=500,
                         help="cameras for the jacrev comparison (0 to skip; default %(default)s)")
     parser.add_argument("--float32", action="store_true")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     dtype = torch.float32 if args.float32 else torch.float64
     B, N = args.cameras, args.points
     problems = make_pose_problems(B, N, dtype=dtype)

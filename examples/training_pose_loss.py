@@ -31,7 +31,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     obj = 0.7 * torch.randn(N_POINTS, 3, generator=g)  # the object, in its own (world) frame

@@ -14,7 +14,8 @@ import training_pose_loss
 
 
 def test_pose_refinement_example(capsys):
-    assert pose_refinement.main(["--cameras", "40", "--points", "30", "--jacrev-cameras", "8"]) == 0
+    args = ["--cameras", "40", "--points", "30", "--jacrev-cameras", "8", "--threads", str(torch.get_num_threads())]
+    assert pose_refinement.main(args) == 0
     out = capsys.readouterr().out
     assert "converged 40/40" in out
     assert "vmap(jacrev) Jacobians, first 8 cameras" in out
@@ -31,7 +32,8 @@ def test_refined_poses_beat_the_start():
 
 
 def test_homography_example(capsys):
-    assert homography_refinement.main(["--homographies", "30", "--points", "20"]) == 0
+    args = ["--homographies", "30", "--points", "20", "--threads", str(torch.get_num_threads())]
+    assert homography_refinement.main(args) == 0
     out = capsys.readouterr().out
     assert "converged 30/30" in out and "within the ball |v| <= pi: True" in out
 
@@ -40,9 +42,8 @@ def test_homography_example(capsys):
 def test_training_loss_falls(capsys, steps):
     # Tiny tensors: one thread avoids OpenMP's overhead (large on a busy 2-core machine).
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     try:
-        assert training_pose_loss.main(["--steps", str(steps), "--batch", "64"]) == 0
+        assert training_pose_loss.main(["--steps", str(steps), "--batch", "64", "--threads", "1"]) == 0
     finally:
         torch.set_num_threads(threads)
     assert "lower" in capsys.readouterr().out
