@@ -59,12 +59,22 @@ def check_same_dtype_device(fn: str, tensors: dict[str, torch.Tensor]) -> None:
 
 
 def broadcast_batch(fn: str, batches: dict[str, tuple[int, ...]]) -> torch.Size:
-    """Broadcast the batch shapes (leading dims) of the arguments, or raise a ValueError."""
-    try:
-        return torch.broadcast_shapes(*batches.values())
-    except RuntimeError:
-        shown = ", ".join(f"'{k}' {_fmt_shape(v)}" for k, v in batches.items())
-        raise ValueError(f"{fn}: batch shapes do not broadcast: {shown}") from None
+    """Broadcast the batch shapes (leading dims) of the arguments, or raise a ValueError.
+
+    Plain Python on purpose: ``torch.broadcast_shapes`` costs ~30 us a call (and imports
+    sympy, ~0.6 s, on its first), and this runs on every op call.
+    """
+    ndim = max((len(s) for s in batches.values()), default=0)
+    out = [1] * ndim
+    for shape in batches.values():
+        for i, size in enumerate(shape, start=ndim - len(shape)):
+            if size == 1 or size == out[i]:
+                continue
+            if out[i] != 1:
+                shown = ", ".join(f"'{k}' {_fmt_shape(v)}" for k, v in batches.items())
+                raise ValueError(f"{fn}: batch shapes do not broadcast: {shown}")
+            out[i] = size
+    return torch.Size(out)
 
 
 def validate(
