@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from torch_imgeom._checks import broadcast_batch
@@ -10,6 +10,7 @@ from torch_imgeom._checks import broadcast_batch
 shapes = st.lists(st.integers(min_value=0, max_value=3), min_size=0, max_size=4).map(tuple)
 
 
+@settings(deadline=None)  # torch.broadcast_shapes imports sympy on its first call
 @given(st.lists(shapes, min_size=1, max_size=4))
 def test_broadcast_batch_matches_torch(batches):
     named = {f"x{i}": s for i, s in enumerate(batches)}
