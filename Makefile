@@ -46,8 +46,12 @@ test: ext
 
 # Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
 # benchmarks/bench_refine.py when present; writes benchmarks/results.md and the plots.
+$(VENV)/.bench-installed: $(VENV)/.installed
+	$(PIP) install --quiet matplotlib scipy pycolmap==4.2.1
+	touch $@
+
 bench: export TORCH_IMGEOM_FORCE_EXT = 1
-bench: ext
+bench: ext $(VENV)/.bench-installed
 	$(PY) benchmarks/run.py
 
 lint: venv

@@ -90,6 +90,8 @@ setup(
     install_requires=["torch>=2.4"],
     extras_require={
         "test": ["pytest", "hypothesis", "numpy", "kornia", "ruff"],
+        # make bench: plots, scipy's and COLMAP's solvers (pycolmap pulls only numpy, no torch)
+        "bench": ["matplotlib", "scipy", "pycolmap==4.2.1"],
     },
     **_extension_setup(),
 )

@@ -5,7 +5,7 @@ and forward mode included); ``torch_imgeom.jacobians`` gives the explicit batche
 Jacobians of the same ops.
 """
 
-from . import _cpp, jacobians  # noqa: F401  (_cpp: registers the C++ ops with torch.library)
+from . import _cpp, bal, jacobians, refine  # noqa: F401  (_cpp: registers the C++ ops with torch.library)
 from ._dispatch import cpp_extension_error, current_backend, has_cpp_extension, use_backend
 from .affine import affine_transform
 from .homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
@@ -20,6 +20,7 @@ __all__ = [
     "affine_transform",
     "angle_axis_to_rotation_matrix",
     "apply_homography",
+    "bal",
     "cpp_extension_error",
     "current_backend",
     "deparameterize_homogeneous",
@@ -29,6 +30,7 @@ __all__ = [
     "parameterize_homogeneous",
     "project_points",
     "project_points_normalized",
+    "refine",
     "rotate_angle_axis",
     "sinc",
     "use_backend",
