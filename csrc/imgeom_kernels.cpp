@@ -322,9 +322,8 @@ Tensor rotate_angle_axis(const Tensor& omega, const Tensor& v) {
       const Rodrigues<scalar_t> k = rodrigues(p0, false);
       for_each_element(b.numel, [&](int64_t i) { rotate_with(k, p0, IMGEOM_IN(1), o + 3 * i); });
     } else {
-      for_each_element(b.numel, [&](int64_t i) {
-        const scalar_t* w = IMGEOM_IN(0);
-        rotate_with(rodrigues(w, false), w, IMGEOM_IN(1), o + 3 * i);
+      for_each_rodrigues(b.numel, p0, s0, false, [&](int64_t i, const Rodrigues<scalar_t>& k) {
+        rotate_with(k, IMGEOM_IN(0), IMGEOM_IN(1), o + 3 * i);
       });
     }
   });
@@ -340,9 +339,8 @@ std::tuple<Tensor, Tensor> rotate_angle_axis_backward(const Tensor& grad, const 
     IMGEOM_BIND(b, 1);
     IMGEOM_BIND(b, 2);
     GradientSink<scalar_t, 2> sink(b, v);
-    sink.run([&](int64_t i, const std::array<scalar_t*, 2>& g) {
-      const scalar_t* w = IMGEOM_IN(0);
-      rotate_vjp_with(rodrigues(w, true), w, IMGEOM_IN(1), IMGEOM_IN(2), g[0], g[1]);
+    sink.run_rodrigues(p0, s0, true, [&](int64_t i, const std::array<scalar_t*, 2>& g, const Rodrigues<scalar_t>& k) {
+      rotate_vjp_with(k, IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), g[0], g[1]);
     });
     result = sink.finish();
   });
@@ -359,10 +357,9 @@ std::tuple<Tensor, Tensor, Tensor> rotate_angle_axis_jacobians(const Tensor& ome
     scalar_t* o = value.mutable_data_ptr<scalar_t>();
     scalar_t* jw = J_omega.mutable_data_ptr<scalar_t>();
     scalar_t* jv = J_v.mutable_data_ptr<scalar_t>();
-    for_each_element(b.numel, [&](int64_t i) {
+    for_each_rodrigues(b.numel, p0, s0, true, [&](int64_t i, const Rodrigues<scalar_t>& k) {
       const scalar_t* w = IMGEOM_IN(0);
       const scalar_t* x = IMGEOM_IN(1);
-      const Rodrigues<scalar_t> k = rodrigues(w, true);
       rotate_with(k, w, x, o + 3 * i);
       rotate_jacobian_omega_with(k, w, x, jw + 9 * i);
       rotation_matrix_with(k, w, jv + 9 * i);
@@ -378,9 +375,8 @@ Tensor angle_axis_to_rotation_matrix(const Tensor& omega) {
   IMGEOM_DISPATCH(omega, "angle_axis_to_rotation_matrix", [&] {
     IMGEOM_BIND(b, 0);
     scalar_t* o = out.mutable_data_ptr<scalar_t>();
-    for_each_element(b.numel, [&](int64_t i) {
-      const scalar_t* w = IMGEOM_IN(0);
-      rotation_matrix_with(rodrigues(w, false), w, o + 9 * i);
+    for_each_rodrigues(b.numel, p0, s0, false, [&](int64_t i, const Rodrigues<scalar_t>& k) {
+      rotation_matrix_with(k, IMGEOM_IN(0), o + 9 * i);
     });
   });
   return out;
@@ -396,9 +392,8 @@ Tensor angle_axis_to_rotation_matrix_backward(const Tensor& grad, const Tensor& 
     Batch only_omega = b;
     only_omega.inputs.resize(1);
     GradientSink<scalar_t, 1> sink(only_omega, omega);
-    sink.run([&](int64_t i, const std::array<scalar_t*, 1>& g) {
-      const scalar_t* w = IMGEOM_IN(0);
-      rotation_matrix_vjp_with(rodrigues(w, true), w, IMGEOM_IN(1), g[0]);
+    sink.run_rodrigues(p0, s0, true, [&](int64_t i, const std::array<scalar_t*, 1>& g, const Rodrigues<scalar_t>& k) {
+      rotation_matrix_vjp_with(k, IMGEOM_IN(0), IMGEOM_IN(1), g[0]);
     });
     result = sink.finish();
   });
@@ -413,9 +408,8 @@ std::tuple<Tensor, Tensor> angle_axis_to_rotation_matrix_jacobians(const Tensor&
     IMGEOM_BIND(b, 0);
     scalar_t* o = value.mutable_data_ptr<scalar_t>();
     scalar_t* J = jac.mutable_data_ptr<scalar_t>();
-    for_each_element(b.numel, [&](int64_t i) {
+    for_each_rodrigues(b.numel, p0, s0, true, [&](int64_t i, const Rodrigues<scalar_t>& k) {
       const scalar_t* w = IMGEOM_IN(0);
-      const Rodrigues<scalar_t> k = rodrigues(w, true);
       rotation_matrix_with(k, w, o + 9 * i);
       rotation_matrix_jacobian_with(k, w, J + 27 * i);
     });
@@ -434,8 +428,9 @@ Tensor project_points_normalized(const Tensor& omega, const Tensor& t, const Ten
     IMGEOM_BIND(b, 1);
     IMGEOM_BIND(b, 2);
     scalar_t* o = out.mutable_data_ptr<scalar_t>();
-    for_each_element(b.numel,
-                     [&](int64_t i) { normalized_value(IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), o + 2 * i); });
+    for_each_rodrigues(b.numel, p0, s0, false, [&](int64_t i, const Rodrigues<scalar_t>& k) {
+      normalized_value_with(k, IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), o + 2 * i);
+    });
   });
   return out;
 }
@@ -451,8 +446,8 @@ std::tuple<Tensor, Tensor, Tensor> project_points_normalized_backward(const Tens
     IMGEOM_BIND(b, 2);
     IMGEOM_BIND(b, 3);
     GradientSink<scalar_t, 3> sink(b, X);
-    sink.run([&](int64_t i, const std::array<scalar_t*, 3>& g) {
-      normalized_vjp(IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), IMGEOM_IN(3), g[0], g[1], g[2]);
+    sink.run_rodrigues(p0, s0, true, [&](int64_t i, const std::array<scalar_t*, 3>& g, const Rodrigues<scalar_t>& k) {
+      normalized_vjp_with(k, IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), IMGEOM_IN(3), g[0], g[1], g[2]);
     });
     result = sink.finish();
   });
@@ -473,8 +468,9 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> project_points_normalized_jacobians(c
     scalar_t* jw = J_omega.mutable_data_ptr<scalar_t>();
     scalar_t* jt = J_t.mutable_data_ptr<scalar_t>();
     scalar_t* jx = J_X.mutable_data_ptr<scalar_t>();
-    for_each_element(b.numel, [&](int64_t i) {
-      normalized_jacobians(IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), o + 2 * i, jw + 6 * i, jt + 6 * i, jx + 6 * i);
+    for_each_rodrigues(b.numel, p0, s0, true, [&](int64_t i, const Rodrigues<scalar_t>& k) {
+      normalized_jacobians_with(k, IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), o + 2 * i, jw + 6 * i, jt + 6 * i,
+                                jx + 6 * i);
     });
   });
   return {value, J_omega, J_t, J_X};

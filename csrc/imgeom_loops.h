@@ -9,14 +9,117 @@
 #include <ATen/ExpandUtils.h>
 #include <ATen/AccumulateType.h>
 
+#include "imgeom_math.h"
+
 #include <algorithm>
 #include <array>
 #include <vector>
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#define IMGEOM_SLEEF 1
+// SLEEF's AVX2 sin/cos (1 ulp), exported by libtorch_cpu: the functions torch.sin/torch.cos
+// run on this path's inputs. Weak, so that a torch without them loads this library and the
+// scalar libm loop runs instead.
+extern "C" {
+__m256 Sleef_sinf8_u10(__m256) __attribute__((weak));
+__m256 Sleef_cosf8_u10(__m256) __attribute__((weak));
+__m256d Sleef_sind4_u10(__m256d) __attribute__((weak));
+__m256d Sleef_cosd4_u10(__m256d) __attribute__((weak));
+}
+#endif
 
 namespace imgeom {
 
 // Elements per task: the per-element work is tens to hundreds of flops.
 constexpr int64_t kGrain = 4096;
+
+// --- sines and cosines a block at a time ---------------------------------------------------
+
+constexpr int64_t kTrigBlock = 64;  // a multiple of the vector widths (8 floats, 4 doubles)
+
+#ifdef IMGEOM_SLEEF
+inline bool vector_trig_available() {
+  static const bool ok = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+                         Sleef_sinf8_u10 != nullptr && Sleef_cosf8_u10 != nullptr &&
+                         Sleef_sind4_u10 != nullptr && Sleef_cosd4_u10 != nullptr;
+  return ok;
+}
+__attribute__((target("avx2,fma"))) inline void trig_block_avx2(const float* x, const float* h, float* sx,
+                                                                 float* cx, float* sh, bool cos_too) {
+  for (int64_t k = 0; k < kTrigBlock; k += 8) {
+    const __m256 vx = _mm256_loadu_ps(x + k);
+    _mm256_storeu_ps(sx + k, Sleef_sinf8_u10(vx));
+    if (cos_too) _mm256_storeu_ps(cx + k, Sleef_cosf8_u10(vx));
+    _mm256_storeu_ps(sh + k, Sleef_sinf8_u10(_mm256_loadu_ps(h + k)));
+  }
+}
+__attribute__((target("avx2,fma"))) inline void trig_block_avx2(const double* x, const double* h, double* sx,
+                                                                 double* cx, double* sh, bool cos_too) {
+  for (int64_t k = 0; k < kTrigBlock; k += 4) {
+    const __m256d vx = _mm256_loadu_pd(x + k);
+    _mm256_storeu_pd(sx + k, Sleef_sind4_u10(vx));
+    if (cos_too) _mm256_storeu_pd(cx + k, Sleef_cosd4_u10(vx));
+    _mm256_storeu_pd(sh + k, Sleef_sind4_u10(_mm256_loadu_pd(h + k)));
+  }
+}
+#endif
+
+// sx = sin(x), cx = cos(x) (when cos_too), sh = sin(h) over kTrigBlock entries.
+template <typename T>
+inline void trig_block(const T* x, const T* h, T* sx, T* cx, T* sh, bool cos_too) {
+#ifdef IMGEOM_SLEEF
+  if (vector_trig_available()) return trig_block_avx2(x, h, sx, cx, sh, cos_too);
+#endif
+  for (int64_t k = 0; k < kTrigBlock; ++k) {
+    sx[k] = std::sin(x[k]);
+    if (cos_too) cx[k] = std::cos(x[k]);
+    sh[k] = std::sin(h[k]);
+  }
+}
+
+// The Rodrigues coefficients of up to kTrigBlock consecutive elements, their sines and
+// cosines vectorized; the per-element math is rodrigues_from (imgeom_math.h).
+template <typename T>
+struct RodriguesBlock {
+  const T* omega = nullptr;
+  int64_t stride = 0;
+  bool derivatives = false;
+  Rodrigues<T> k[kTrigBlock];
+
+  RodriguesBlock(const T* w, int64_t s, bool d) : omega(w), stride(s), derivatives(d) {}
+
+  void fill(int64_t b0, int64_t m) {
+    alignas(32) T s[kTrigBlock], x[kTrigBlock], h[kTrigBlock], sx[kTrigBlock], cx[kTrigBlock], sh[kTrigBlock];
+    for (int64_t e = 0; e < kTrigBlock; ++e) {
+      if (e < m) {
+        const T* w = omega + (b0 + e) * stride;
+        s[e] = dot3(w, w);
+        x[e] = rodrigues_on_series(s[e]) ? T(1) : std::sqrt(s[e]);
+      } else {
+        s[e] = T(0);
+        x[e] = T(1);
+      }
+      h[e] = static_cast<T>(0.5) * x[e];
+    }
+    trig_block(x, h, sx, cx, sh, derivatives);
+    for (int64_t e = 0; e < m; ++e)
+      k[e] = rodrigues_from(s[e], x[e], sx[e], derivatives ? cx[e] : T(1), sh[e], derivatives);
+  }
+};
+
+// body(i, k) for every element, k its Rodrigues coefficients, in parallel chunks.
+template <typename T, typename F>
+inline void for_each_rodrigues(int64_t n, const T* omega, int64_t stride, bool derivatives, const F& body) {
+  at::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
+    RodriguesBlock<T> blk(omega, stride, derivatives);
+    for (int64_t b0 = begin; b0 < end; b0 += kTrigBlock) {
+      const int64_t m = std::min(kTrigBlock, end - b0);
+      blk.fill(b0, m);
+      for (int64_t e = 0; e < m; ++e) body(b0 + e, blk.k[e]);
+    }
+  });
+}
 
 // One input seen as rows of `row` scalars over the flattened broadcast batch:
 // element i starts at data + i * stride; stride is 0 for an input shared by the batch.
@@ -139,37 +242,86 @@ struct GradientSink {
   }
 
   // body(i, grads) writes the gradient of element i into grads[j] (row scalars each).
+  //
+  // Without reduced gradients this is a plain parallel loop writing in place. With them,
+  // each chunk writes a block of per-element gradients into its own scratch and adds them,
+  // element by element in order, into its own accumulators (thread-local memory: chunks
+  // never write to a shared cache line in the loop), stored into acc at the chunk's end.
   template <typename F>
   void run(const F& body) {
+    run_rodrigues(static_cast<const T*>(nullptr), 0, false,
+                  [&](int64_t i, const std::array<T*, K>& g, const Rodrigues<T>&) { body(i, g); });
+  }
+
+  // As run, with body(i, grads, k): k the Rodrigues coefficients of omega (element i at
+  // omega + i * stride), computed a block at a time; omega == nullptr: k is not computed.
+  template <typename F>
+  void run_rodrigues(const T* omega, int64_t omega_stride, bool derivatives, const F& body) {
     const int64_t n = batch.numel;
     if (n == 0) {
       for (size_t j = 0; j < K; ++j) out[j].zero_();
       return;
     }
-    const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (n + kGrain - 1) / kGrain));
-    std::vector<acc_t> acc(chunks * reduced_size, acc_t(0));
     std::array<T*, K> base;
-    for (size_t j = 0; j < K; ++j) base[j] = out[j].template mutable_data_ptr<T>();
-    at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
-      std::vector<T> scratch(reduced_size);
-      for (int64_t c = c0; c < c1; ++c) {
-        acc_t* a = acc.data() + c * reduced_size;
-        const int64_t begin = n * c / chunks, end = n * (c + 1) / chunks;
+    std::array<int64_t, K> row;
+    for (size_t j = 0; j < K; ++j) {
+      base[j] = out[j].template mutable_data_ptr<T>();
+      row[j] = batch.inputs[j].row;
+    }
+    const Rodrigues<T> none{};
+    if (reduced_size == 0) {
+      at::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
         std::array<T*, K> g;
-        for (int64_t i = begin; i < end; ++i) {
-          for (size_t j = 0; j < K; ++j)
-            g[j] = reduced[j] ? scratch.data() + offset[j] : base[j] + i * batch.inputs[j].row;
-          body(i, g);
-          for (int64_t t = 0; t < reduced_size; ++t) a[t] += scratch[t];
+        RodriguesBlock<T> blk(omega, omega_stride, derivatives);
+        for (int64_t b0 = begin; b0 < end; b0 += kTrigBlock) {
+          const int64_t m = std::min(kTrigBlock, end - b0);
+          if (omega) blk.fill(b0, m);
+          for (int64_t e = 0; e < m; ++e) {
+            const int64_t i = b0 + e;
+            for (size_t j = 0; j < K; ++j) g[j] = base[j] + i * row[j];
+            body(i, g, omega ? blk.k[e] : none);
+          }
         }
+      });
+      return;
+    }
+    const int64_t rs = reduced_size;
+    const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (n + kGrain - 1) / kGrain));
+    std::vector<acc_t> acc(chunks * rs, acc_t(0));
+    constexpr int64_t kBlock = kTrigBlock;  // elements per scratch block
+    at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+      std::vector<T> scratch_buf(kBlock * rs);
+      std::vector<acc_t> local_buf(rs);
+      T* __restrict scratch = scratch_buf.data();
+      acc_t* __restrict local = local_buf.data();
+      std::array<T*, K> g;
+      RodriguesBlock<T> blk(omega, omega_stride, derivatives);
+      for (int64_t c = c0; c < c1; ++c) {
+        std::fill(local, local + rs, acc_t(0));
+        const int64_t begin = n * c / chunks, end = n * (c + 1) / chunks;
+        for (int64_t b0 = begin; b0 < end; b0 += kBlock) {
+          const int64_t m = std::min(kBlock, end - b0);
+          if (omega) blk.fill(b0, m);
+          for (int64_t e = 0; e < m; ++e) {
+            const int64_t i = b0 + e;
+            for (size_t j = 0; j < K; ++j)
+              g[j] = reduced[j] ? scratch + e * rs + offset[j] : base[j] + i * row[j];
+            body(i, g, omega ? blk.k[e] : none);
+          }
+          for (int64_t e = 0; e < m; ++e) {
+            const T* __restrict s = scratch + e * rs;
+            for (int64_t t = 0; t < rs; ++t) local[t] += static_cast<acc_t>(s[t]);
+          }
+        }
+        std::copy(local, local + rs, acc.data() + c * rs);
       }
     });
     for (size_t j = 0; j < K; ++j) {
       if (!reduced[j]) continue;
       T* o = base[j];
-      for (int64_t t = 0; t < batch.inputs[j].row; ++t) {
+      for (int64_t t = 0; t < row[j]; ++t) {
         acc_t s = 0;
-        for (int64_t c = 0; c < chunks; ++c) s += acc[c * reduced_size + offset[j] + t];
+        for (int64_t c = 0; c < chunks; ++c) s += acc[c * rs + offset[j] + t];
         o[t] = static_cast<T>(s);
       }
     }

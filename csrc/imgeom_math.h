@@ -150,15 +150,56 @@ template <typename T>
 struct Rodrigues {
   T a, b, c, d;
 };
+//
+// The same expressions as sinc_sq_arg, one_minus_cos_over_sq, sinc_deriv_over_x and
+// one_minus_cos_deriv_over_x of s = theta^2 (bit for bit), sharing their transcendental
+// calls: one sqrt, sin(theta), cos(theta) and sin(theta / 2) at most, instead of four
+// sqrt and six sin/cos. B's closed form takes sin(sqrt(s / 4)) / sqrt(s / 4) and
+// sqrt(s / 4) == theta / 2 exactly (scaling by 4 is exact, sqrt commutes with it).
+template <typename T>
+inline bool rodrigues_on_series(T s) {
+  return s < static_cast<T>(kSeriesBelow * kSeriesBelow);
+}
+
+// The coefficients from s = theta^2 and, off the series (!rodrigues_on_series(s)), x = theta,
+// sin_x = sin(x), cos_x = cos(x) (read only with derivatives) and sin_half = sin(x / 2) (read
+// only with derivatives or when B is off its series, q >= 1); callers compute the sines and
+// cosines one at a time (rodrigues below) or a block at once (vectorized, imgeom_loops.h).
+template <typename T>
+inline Rodrigues<T> rodrigues_from(T s, T x, T sin_x, T cos_x, T sin_half, bool derivatives) {
+  constexpr int kTerms = SeriesTerms<T>::value;
+  const T q = s * static_cast<T>(0.25);  // (theta / 2)^2, for B
+  Rodrigues<T> r;
+  if (rodrigues_on_series(s)) {  // then q is on its series too
+    const T half_sinc = horner<T, kTerms>(q, kSinc);
+    r.a = horner<T, kTerms>(s, kSinc);
+    r.b = static_cast<T>(0.5) * half_sinc * half_sinc;
+    r.c = derivatives ? horner<T, kTerms>(s, kSincDerivOverX) : T(0);
+    r.d = derivatives ? horner<T, kTerms>(s, kOneMinusCosDerivOverX) : T(0);
+    return r;
+  }
+  const T half_x = static_cast<T>(0.5) * x;
+  const T half_sinc = rodrigues_on_series(q) ? horner<T, kTerms>(q, kSinc) : sin_half / half_x;
+  r.a = sin_x / x;
+  r.b = static_cast<T>(0.5) * half_sinc * half_sinc;
+  if (derivatives) {
+    r.c = (cos_x - sin_x / x) / (x * x);
+    r.d = (sin_x / x - static_cast<T>(4.0) * sin_half * sin_half / s) / s;
+  } else {
+    r.c = T(0);
+    r.d = T(0);
+  }
+  return r;
+}
+
 template <typename T>
 inline Rodrigues<T> rodrigues(const T* omega, bool derivatives) {
   const T s = dot3(omega, omega);
-  Rodrigues<T> r;
-  r.a = sinc_sq_arg(s);
-  r.b = one_minus_cos_over_sq(s);
-  r.c = derivatives ? sinc_deriv_over_x(s) : T(0);
-  r.d = derivatives ? one_minus_cos_deriv_over_x(s) : T(0);
-  return r;
+  if (rodrigues_on_series(s)) return rodrigues_from(s, T(1), T(0), T(1), T(0), derivatives);
+  const T x = std::sqrt(s);
+  const bool need_half = derivatives || !rodrigues_on_series(s * static_cast<T>(0.25));
+  return rodrigues_from(s, x, std::sin(x), derivatives ? std::cos(x) : T(1),
+                        need_half ? std::sin(static_cast<T>(0.5) * x) : T(0), derivatives);
 }
 
 // v' = v + A omega x v + B omega x (omega x v)
@@ -331,9 +372,9 @@ inline void projective_jacobians(const T* M, const T* x, T* out, T* J_M, T* J_x)
 
 // --- x~ = dehom(R(omega) X + t) ---------------------------------------------------------------
 
+// The *_with forms take the Rodrigues coefficients of omega (without / with derivatives).
 template <typename T>
-inline void normalized_value(const T* omega, const T* t, const T* X, T* out) {
-  const Rodrigues<T> k = rodrigues(omega, false);
+inline void normalized_value_with(const Rodrigues<T>& k, const T* omega, const T* t, const T* X, T* out) {
   T h[3];
   rotate_with(k, omega, X, h);
   for (int i = 0; i < 3; ++i) h[i] += t[i];
@@ -342,8 +383,8 @@ inline void normalized_value(const T* omega, const T* t, const T* X, T* out) {
 }
 
 template <typename T>
-inline void normalized_vjp(const T* omega, const T* t, const T* X, const T* g, T* g_omega, T* g_t, T* g_X) {
-  const Rodrigues<T> k = rodrigues(omega, true);
+inline void normalized_vjp_with(const Rodrigues<T>& k, const T* omega, const T* t, const T* X, const T* g,
+                                T* g_omega, T* g_t, T* g_X) {
   T h[3];
   rotate_with(k, omega, X, h);
   for (int i = 0; i < 3; ++i) h[i] += t[i];
@@ -352,8 +393,8 @@ inline void normalized_vjp(const T* omega, const T* t, const T* X, const T* g, T
 }
 
 template <typename T>
-inline void normalized_jacobians(const T* omega, const T* t, const T* X, T* out, T* J_omega, T* J_t, T* J_X) {
-  const Rodrigues<T> k = rodrigues(omega, true);
+inline void normalized_jacobians_with(const Rodrigues<T>& k, const T* omega, const T* t, const T* X, T* out,
+                                      T* J_omega, T* J_t, T* J_X) {
   T h[3], Jr[9], R[9];
   rotate_with(k, omega, X, h);
   for (int i = 0; i < 3; ++i) h[i] += t[i];
