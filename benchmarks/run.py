@@ -247,6 +247,8 @@ def write_results(rows: list[dict], bandwidth: float) -> str:
         f"- Versions: Python {platform.python_version()}, torch {torch.__version__}, "
         f"kornia {getattr(kornia, '__version__', 'not installed')}, torch_imgeom {torch_imgeom.__version__}",
         f"- Copy bandwidth measured in this run: {bandwidth / 1e9:.2f} GB/s (read + write)",
+        f"- Load average (1, 5, 15 min) at the end of the op benchmarks: {_load_average()} "
+        "(other jobs share the 2 cores: ratios are of runs measured side by side, still noisy)",
         "- Times are medians in ms; `x` columns are the time of that implementation over the C++ path's "
         "(higher = the C++ path is faster). `bound` is the memory-traffic bound of the forward: bytes read "
         "and written per element times N over the copy bandwidth; `cpp/bound` is how far the C++ forward is from it.",
@@ -273,6 +275,13 @@ def write_results(rows: list[dict], bandwidth: float) -> str:
     lines += ["", "(`fwd cpp`, `f+b cpp`, `jac cpp`, `bound`: ms; the other columns: ratio to the C++ path.)", ""]
     lines += ["![speedups at N = 1e6, float32](results.png)", ""]
     return "\n".join(lines)
+
+
+def _load_average() -> str:
+    try:
+        return ", ".join(f"{x:.2f}" for x in __import__("os").getloadavg())
+    except OSError:
+        return "unknown"
 
 
 def _cpu_model() -> str:
@@ -352,6 +361,7 @@ def plot(rows: list[dict], path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N <= 1e4 only, results not written")
+    parser.add_argument("--ops-only", action="store_true", help="do not run benchmarks/bench_refine.py")
     args = parser.parse_args()
     if not torch_imgeom.has_cpp_extension():
         raise SystemExit(f"the C++ extension is not built: {torch_imgeom.cpp_extension_error()}")
@@ -361,7 +371,7 @@ def main() -> None:
     text = write_results(rows, bandwidth)
     plot(rows, HERE / "results.png")
     refine = HERE / "bench_refine.py"
-    if refine.exists():
+    if refine.exists() and not args.ops_only:
         subprocess.run([sys.executable, str(refine)], check=True)
     refine_md = HERE / "results_refine.md"
     if refine_md.exists():
