@@ -64,7 +64,9 @@ def broadcast_batch(fn: str, batches: dict[str, tuple[int, ...]]) -> torch.Size:
     Plain Python on purpose: ``torch.broadcast_shapes`` costs ~30 us a call (and imports
     sympy, ~0.6 s, on its first), and this runs on every op call.
     """
-    ndim = max((len(s) for s in batches.values()), default=0)
+    ndim = 0
+    for shape in batches.values():  # no max(genexpr, default=...): Dynamo cannot trace it
+        ndim = max(ndim, len(shape))
     out = [1] * ndim
     for shape in batches.values():
         for i, size in enumerate(shape, start=ndim - len(shape)):
