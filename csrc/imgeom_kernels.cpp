@@ -457,7 +457,7 @@ std::tuple<Tensor, Tensor, Tensor> project_points_normalized_backward(const Tens
 std::tuple<Tensor, Tensor, Tensor, Tensor> project_points_normalized_jacobians(const Tensor& omega, const Tensor& t,
                                                                                const Tensor& X) {
   check_inputs("project_points_normalized_jacobians", {omega, t, X});
-  Batch b = flatten_batch({omega, t, X}, {1, 1, 1});
+  Batch b = flatten_batch({omega, t, X}, {1, 1, 1}, /*allow_inner=*/true);
   Tensor value = empty_rows(b, {2}, X), J_omega = empty_rows(b, {2, 3}, X), J_t = empty_rows(b, {2, 3}, X),
          J_X = empty_rows(b, {2, 3}, X);
   IMGEOM_DISPATCH(X, "project_points_normalized_jacobians", [&] {
@@ -468,9 +468,35 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> project_points_normalized_jacobians(c
     scalar_t* jw = J_omega.mutable_data_ptr<scalar_t>();
     scalar_t* jt = J_t.mutable_data_ptr<scalar_t>();
     scalar_t* jx = J_X.mutable_data_ptr<scalar_t>();
-    for_each_rodrigues(b.numel, p0, s0, true, [&](int64_t i, const Rodrigues<scalar_t>& k) {
-      normalized_jacobians_with(k, IMGEOM_IN(0), IMGEOM_IN(1), IMGEOM_IN(2), o + 2 * i, jw + 6 * i, jt + 6 * i,
-                                jx + 6 * i);
+    const int64_t n0 = b.inputs[0].inner, n1 = b.inputs[1].inner, n2 = b.inputs[2].inner;
+    auto row = [](const scalar_t* p, int64_t s, int64_t n, int64_t i) { return p + (n == 1 ? i : i / n) * s; };
+    if (n0 == 1) {
+      for_each_rodrigues(b.numel, p0, s0, true, [&](int64_t i, const Rodrigues<scalar_t>& k) {
+        normalized_jacobians_with(k, IMGEOM_IN(0), row(p1, s1, n1, i), row(p2, s2, n2, i), o + 2 * i, jw + 6 * i,
+                                  jt + 6 * i, jx + 6 * i);
+      });
+      return;
+    }
+    // omega constant over n0 consecutive elements (a camera and its points): its Rodrigues
+    // coefficients and R once per camera, a block of cameras at a time.
+    const int64_t cameras = b.numel / n0;
+    at::parallel_for(0, cameras, std::max<int64_t>(1, kGrain / n0), [&](int64_t begin, int64_t end) {
+      RodriguesBlock<scalar_t> blk(p0, s0, true);
+      scalar_t R[9];
+      for (int64_t c0 = begin; c0 < end; c0 += kTrigBlock) {
+        const int64_t m = std::min(kTrigBlock, end - c0);
+        blk.fill(c0, m);
+        for (int64_t e = 0; e < m; ++e) {
+          const int64_t c = c0 + e;
+          const scalar_t* w = p0 + c * s0;
+          const Rodrigues<scalar_t>& k = blk.k[e];
+          const scalar_t* tc = n1 == n0 ? p1 + c * s1 : nullptr;  // t per camera too (the usual case)
+          rotation_matrix_with(k, w, R);
+          for (int64_t i = c * n0; i < (c + 1) * n0; ++i)
+            normalized_jacobians_with_R(k, w, R, tc ? tc : row(p1, s1, n1, i), row(p2, s2, n2, i), o + 2 * i,
+                                        jw + 6 * i, jt + 6 * i, jx + 6 * i);
+        }
+      }
     });
   });
   return {value, J_omega, J_t, J_X};

@@ -130,6 +130,7 @@ struct FlatInput {
   std::vector<int64_t> shape;  // the input's own shape, for reducing its gradient
   std::vector<int64_t> tail;   // its non-batch dims
   int64_t batch_numel = 0;     // product of its own batch dims: 1 means broadcast over the batch
+  int64_t inner = 1;           // element i reads row i / inner (only with flatten_batch's allow_inner)
 };
 
 struct Batch {
@@ -159,7 +160,32 @@ inline std::vector<int64_t> concat(at::IntArrayRef a, at::IntArrayRef b) {
 // are all broadcast (size 1 or stride 0) is read once with stride 0; an input with the
 // full batch is used in place when contiguous; only a partially broadcast input
 // (e.g. (3, 1) against (1, 4)) is materialized.
-inline Batch flatten_batch(const std::vector<at::Tensor>& xs, const std::vector<int64_t>& tail_dims) {
+//
+// With allow_inner, a partially broadcast input that is constant along the innermost batch
+// dims only (a camera (B, 1, 3) against points (B, N, 3)) is not materialized either: its
+// outer rows are stored once and element i reads row i / inner (FlatInput::inner), so the
+// kernel must index it that way (IMGEOM_IN does not).
+inline bool inner_broadcast(const at::Tensor& x, int64_t batch_rank, at::IntArrayRef shape, FlatInput& f) {
+  const int64_t R = static_cast<int64_t>(shape.size());
+  const int64_t pad = R - batch_rank;
+  auto broadcast = [&](int64_t d) { return d < pad || x.size(d - pad) == 1 || x.stride(d - pad) == 0; };
+  int64_t p = R;
+  while (p > 0 && broadcast(p - 1)) --p;
+  if (p <= pad) return false;  // shared by the whole batch
+  for (int64_t d = 0; d < p; ++d)
+    if ((d < pad ? int64_t(1) : x.size(d - pad)) != shape[d]) return false;
+  const int64_t inner = product(shape.slice(p));
+  if (inner <= 1) return false;
+  at::Tensor outer = x;
+  for (int64_t d = batch_rank - 1; d >= p - pad; --d) outer = outer.select(d, 0);
+  f.storage = outer.contiguous().reshape({product(shape.slice(0, p)), f.row});
+  f.stride = f.row;
+  f.inner = inner;
+  return true;
+}
+
+inline Batch flatten_batch(const std::vector<at::Tensor>& xs, const std::vector<int64_t>& tail_dims,
+                           bool allow_inner = false) {
   Batch b;
   std::vector<int64_t> shape;
   for (size_t j = 0; j < xs.size(); ++j) {
@@ -187,6 +213,8 @@ inline Batch flatten_batch(const std::vector<at::Tensor>& xs, const std::vector<
     } else if (product(x.sizes().slice(0, batch_rank)) == b.numel) {
       f.storage = x.contiguous().reshape({b.numel, f.row});
       f.stride = f.row;
+    } else if (allow_inner && b.numel > 0 && x.numel() > 0 && inner_broadcast(x, batch_rank, shape, f)) {
+      // outer rows only, element i at row i / f.inner
     } else {
       f.storage = x.expand(concat(shape, tail)).contiguous().reshape({b.numel, f.row});
       f.stride = f.row;

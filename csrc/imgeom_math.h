@@ -392,22 +392,30 @@ inline void normalized_vjp_with(const Rodrigues<T>& k, const T* omega, const T* 
   rotate_vjp_with(k, omega, X, g_t, g_omega, g_X);
 }
 
+// The per-point part, R = rotation_matrix_with(k, omega) given (shared by the points of a camera).
 template <typename T>
-inline void normalized_jacobians_with(const Rodrigues<T>& k, const T* omega, const T* t, const T* X, T* out,
-                                      T* J_omega, T* J_t, T* J_X) {
-  T h[3], Jr[9], R[9];
+inline void normalized_jacobians_with_R(const Rodrigues<T>& k, const T* omega, const T* R, const T* t, const T* X,
+                                        T* out, T* J_omega, T* J_t, T* J_X) {
+  T h[3], Jr[9];
   rotate_with(k, omega, X, h);
   for (int i = 0; i < 3; ++i) h[i] += t[i];
   out[0] = h[0] / h[2];
   out[1] = h[1] / h[2];
   dehomogenize_jacobian(h, J_t);
   rotate_jacobian_omega_with(k, omega, X, Jr);
-  rotation_matrix_with(k, omega, R);
   for (int r = 0; r < 2; ++r)
     for (int c = 0; c < 3; ++c) {
       J_omega[r * 3 + c] = J_t[r * 3 + 0] * Jr[0 * 3 + c] + J_t[r * 3 + 1] * Jr[1 * 3 + c] + J_t[r * 3 + 2] * Jr[2 * 3 + c];
       J_X[r * 3 + c] = J_t[r * 3 + 0] * R[0 * 3 + c] + J_t[r * 3 + 1] * R[1 * 3 + c] + J_t[r * 3 + 2] * R[2 * 3 + c];
     }
+}
+
+template <typename T>
+inline void normalized_jacobians_with(const Rodrigues<T>& k, const T* omega, const T* t, const T* X, T* out,
+                                      T* J_omega, T* J_t, T* J_X) {
+  T R[9];
+  rotation_matrix_with(k, omega, R);
+  normalized_jacobians_with_R(k, omega, R, t, X, out, J_omega, J_t, J_X);
 }
 
 // --- affine (affine.py): v' = A v + t, A (m x n) ------------------------------------------------

@@ -143,3 +143,29 @@ def test_backward_kernel_of_expanded_inputs_keeps_one_gradient_per_element(name)
     got = (got,) if isinstance(got, torch.Tensor) else got
     for i, (a, b) in enumerate(zip(got, torch_path_vjp(op, grad, *expanded), strict=True)):
         assert_close(a, b, torch.float64, f"{name} grad {i}")
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
+@pytest.mark.parametrize(
+    "batches",
+    [[(300, 1), (300, 1), (300, 100)], [(2, 1, 1), (2, 3, 1), (2, 3, 4)], [(4, 1), (), (4, 9)], [(1,), (6, 1), (6, 5)]],
+    ids=["pose_refinement", "nested", "shared_t", "shared_omega"],
+)
+def test_per_camera_jacobians_of_the_normalized_projection(batches, dtype, threads):
+    """omega (B, 1, 3) against X (B, N, 3): the Jacobian kernel reads one camera per N points."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        inputs = make_inputs("project_points_normalized", batches, dtype, seed=6)
+        jac_fn = CASES["project_points_normalized"][1]
+        cpp, ref = _on("cpp", jac_fn, *inputs), _on("torch", jac_fn, *inputs)
+        for i, (a, b) in enumerate(zip(cpp, ref, strict=True)):
+            assert_close(a, b, dtype, f"jacobian output {i}")
+        # The same as with every input materialized to the full batch.
+        shape = torch.broadcast_shapes(*(x.shape for x in inputs))
+        full = _on("cpp", jac_fn, *(x.expand(shape).contiguous() for x in inputs))
+        for i, (a, b) in enumerate(zip(cpp, full, strict=True)):
+            assert torch.equal(a, b), f"jacobian output {i} differs from the materialized inputs"
+    finally:
+        torch.set_num_threads(before)
