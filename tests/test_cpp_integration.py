@@ -1,4 +1,5 @@
-"""The C++ ops inside PyTorch: opcheck, torch.compile, torch.func, and the backend choice."""
+"""The C++ ops inside PyTorch: opcheck, torch.func, and the backend choice (torch.compile on both
+paths: tests/test_compile.py)."""
 
 import os
 import subprocess
@@ -28,28 +29,6 @@ def test_opcheck(name, kind):
         op, args = getattr(torch.ops.torch_imgeom, f"{name}_jacobians"), inputs
     args = tuple(x.requires_grad_(True) for x in args)
     torch.library.opcheck(op, args)
-
-
-def _loss_of_every_op(inputs):
-    total = 0
-    for name in NAMES:
-        out = CASES[name][0](*inputs[name])
-        total = total + (out * out).sum()
-    return total
-
-
-def test_compile_fullgraph_matches_eager():
-    inputs = {name: make_inputs(name, [(5,)] * ARITY[name], torch.float64, seed=12) for name in NAMES}
-    leaves = [x.requires_grad_(True) for name in NAMES for x in inputs[name]]
-    with torch_imgeom.use_backend("cpp"):
-        eager = _loss_of_every_op(inputs)
-        eager_grads = torch.autograd.grad(eager, leaves)
-        torch._dynamo.reset()
-        compiled = torch.compile(_loss_of_every_op, fullgraph=True)(inputs)
-        compiled_grads = torch.autograd.grad(compiled, leaves)
-    torch.testing.assert_close(compiled, eager, rtol=1e-12, atol=0)
-    for a, b in zip(compiled_grads, eager_grads, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("name", NAMES)
