@@ -323,15 +323,21 @@ inline void dehomogenize_jacobian(const T* h, T* D) {
   D[3] = 0; D[4] = inv_w; D[5] = -p1 * inv_w;
 }
 
-// x~ = dehom(M x), M (3 x K) row by row.
+// h = M x, M (3 x K) row by row: the homogeneous image point of the projective ops.
 template <typename T, int K>
-inline void projective_value(const T* M, const T* x, T* out) {
-  T h[3];
+inline void projective_homogeneous(const T* M, const T* x, T* h) {
   for (int r = 0; r < 3; ++r) {
     T s = 0;
     for (int j = 0; j < K; ++j) s += M[r * K + j] * x[j];
     h[r] = s;
   }
+}
+
+// x~ = dehom(M x), M (3 x K) row by row.
+template <typename T, int K>
+inline void projective_value(const T* M, const T* x, T* out) {
+  T h[3];
+  projective_homogeneous<T, K>(M, x, h);
   out[0] = h[0] / h[2];
   out[1] = h[1] / h[2];
 }
@@ -339,11 +345,7 @@ inline void projective_value(const T* M, const T* x, T* out) {
 template <typename T, int K>
 inline void projective_vjp(const T* M, const T* x, const T* g, T* g_M, T* g_x) {
   T h[3], q[3];
-  for (int r = 0; r < 3; ++r) {
-    T s = 0;
-    for (int j = 0; j < K; ++j) s += M[r * K + j] * x[j];
-    h[r] = s;
-  }
+  projective_homogeneous<T, K>(M, x, h);
   dehomogenize_vjp(h, g, q);
   for (int r = 0; r < 3; ++r)
     for (int j = 0; j < K; ++j) g_M[r * K + j] = q[r] * x[j];
@@ -354,11 +356,7 @@ inline void projective_vjp(const T* M, const T* x, const T* g, T* g_M, T* g_x) {
 template <typename T, int K>
 inline void projective_jacobians(const T* M, const T* x, T* out, T* J_M, T* J_x) {
   T h[3], D[6];
-  for (int r = 0; r < 3; ++r) {
-    T s = 0;
-    for (int j = 0; j < K; ++j) s += M[r * K + j] * x[j];
-    h[r] = s;
-  }
+  projective_homogeneous<T, K>(M, x, h);
   out[0] = h[0] / h[2];
   out[1] = h[1] / h[2];
   dehomogenize_jacobian(h, D);
