@@ -6,7 +6,7 @@ PIP := $(PY) -m pip
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
 TORCH_SPEC := torch==2.13.0
 
-.PHONY: venv ext demo test bench lint clean
+.PHONY: venv ext demo test bench lint clean ceres
 
 # The C++ extension torch_imgeom._C is built by the editable install (setup.py). Built
 # with --no-build-isolation against the torch above, never a freshly resolved one.
@@ -53,6 +53,22 @@ $(VENV)/.bench-installed: $(VENV)/.installed
 bench: export TORCH_IMGEOM_FORCE_EXT = 1
 bench: ext $(VENV)/.bench-installed
 	$(PY) benchmarks/run.py
+
+# Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ceres_bal.cc;
+# results in benchmarks/ceres_reference.md). Debian's libceres-dev (Ceres 2.1) ships no
+# pkg-config file, only a CMake config; linking -lceres is enough (libceres.so carries its
+# own dependencies), -lglog since the driver calls glog. Eigen's headers are in /usr/include/eigen3.
+CERES_CXXFLAGS := -std=c++17 -O3 -DNDEBUG -I/usr/include/eigen3
+CERES_LDLIBS := -lceres -lglog -lpthread
+
+benchmarks/ceres_bal: benchmarks/ceres_bal.cc
+	$(CXX) $(CERES_CXXFLAGS) -o $@ $< $(CERES_LDLIBS)
+
+# Installs libceres-dev only when its header is missing, then builds the driver.
+ceres:
+	test -f /usr/include/ceres/ceres.h || apt-get install -y libceres-dev || \
+		(apt-get update && apt-get install -y libceres-dev)
+	$(MAKE) benchmarks/ceres_bal
 
 lint: venv
 	$(VENV)/bin/ruff check .
