@@ -24,6 +24,25 @@ NO_EXT = _flag("TORCH_IMGEOM_NO_EXT")
 FORCE_EXT = _flag("TORCH_IMGEOM_FORCE_EXT")
 
 
+def _write_series_header() -> None:
+    """Regenerate csrc/imgeom_series.h from torch_imgeom/_series.py (the one table)."""
+    import importlib.util
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    spec = importlib.util.spec_from_file_location("_imgeom_series", os.path.join(here, "torch_imgeom", "_series.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    path = os.path.join(here, "csrc", "imgeom_series.h")
+    text = module.cpp_header()
+    with open(path, encoding="utf-8") as f:
+        if f.read() == text:
+            return
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
+    print("torch_imgeom: regenerated csrc/imgeom_series.h from torch_imgeom/_series.py", file=sys.stderr)
+
+
 def _extension_setup() -> dict:
     """ext_modules and cmdclass for the C++ extension, or {} when it is skipped."""
     if NO_EXT:
@@ -40,7 +59,8 @@ def _extension_setup() -> dict:
         print(f"torch_imgeom: torch is not importable ({error}); building without the C++ extension", file=sys.stderr)
         return {}
 
-    cxx = ["-O3", "-fno-math-errno"]
+    _write_series_header()
+    cxx = ["-O3", "-fno-math-errno", "-Wall", "-Wextra"]
     link = []
     # at::parallel_for is a header template: with torch's OpenMP backend its
     # `#pragma omp parallel` only takes effect when this code is compiled with -fopenmp.
@@ -74,7 +94,7 @@ def _extension_setup() -> dict:
     extension = CppExtension(
         name="torch_imgeom._C",
         sources=["csrc/imgeom_kernels.cpp"],
-        depends=["csrc/imgeom_math.h", "csrc/imgeom_loops.h"],
+        depends=["csrc/imgeom_math.h", "csrc/imgeom_loops.h", "csrc/imgeom_ops.h", "csrc/imgeom_series.h"],
         extra_compile_args={"cxx": cxx},
         extra_link_args=link,
     )

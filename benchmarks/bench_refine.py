@@ -73,9 +73,7 @@ def from_omega(omega, t, X, x, loss):
 def run_ours(p, backend, loss):
     with torch_imgeom.use_backend(backend):
         start = time.perf_counter()
-        result = refine_pose(
-            p["omega0"], p["t0"], p["X"], p["x"], max_iterations=MAX_ITERATIONS, **loss, **TOLERANCES
-        )
+        result = refine_pose(p["omega0"], p["t0"], p["X"], p["x"], max_iterations=MAX_ITERATIONS, **loss, **TOLERANCES)
         seconds = time.perf_counter() - start
     return seconds, from_omega(result.omega, result.t, p["X"], p["x"], loss), int(result.converged.sum())
 
@@ -98,8 +96,13 @@ def run_autodiff(p, make_residuals, loss):
     with torch_imgeom.use_backend("auto"):
         start = time.perf_counter()
         result = levenberg_marquardt(
-            make_residuals(p["X"], p["x"]), x0, residual_block_size=2, indexed=True,
-            max_iterations=MAX_ITERATIONS, **loss, **TOLERANCES,
+            make_residuals(p["X"], p["x"]),
+            x0,
+            residual_block_size=2,
+            indexed=True,
+            max_iterations=MAX_ITERATIONS,
+            **loss,
+            **TOLERANCES,
         )
         seconds = time.perf_counter() - start
     converged = int(result.converged.sum())
@@ -226,8 +229,11 @@ def main(argv=None):
             ref_costs, ref_seconds = reference.setdefault(loss, (costs, seconds))
             rel = float(((costs - ref_costs).abs() / ref_costs).max())
             table[(name, loss, B)] = (seconds, rel, converged, float(costs.sum()), seconds / ref_seconds)
-            print(f"{seconds:.3f} s ({seconds / ref_seconds:.1f}x), total cost {float(costs.sum()):.9e}, "
-                  f"largest relative cost difference {rel:.1e}, converged {converged}/{B}", flush=True)
+            print(
+                f"{seconds:.3f} s ({seconds / ref_seconds:.1f}x), total cost {float(costs.sum()):.9e}, "
+                f"largest relative cost difference {rel:.1e}, converged {converged}/{B}",
+                flush=True,
+            )
     loads = (load_start, os.getloadavg()[0])
     write_results(args.output, table, methods, sizes, args.points, loads)
     plot(HERE / "refine_time_vs_B.png", table, methods, sizes)
@@ -242,7 +248,7 @@ def write_results(path, table, methods, sizes, points, loads):
         f"method; {platform.machine()}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}. "
         "Times are wall-clock seconds, best of 3 for runs under 20 s (one run above), side by side in one "
         "process; the ratio is against this "
-        "solver with analytic Jacobians on the same loss (first row of each loss). \"cost diff\" is the "
+        'solver with analytic Jacobians on the same loss (first row of each loss). "cost diff" is the '
         "largest relative difference of any camera's final cost from that row's.",
         "",
         "| method | loss | " + " | ".join(f"B = {B:,}" for B in sizes) + " |",

@@ -24,10 +24,10 @@ import time
 from pathlib import Path
 
 import torch
+from torch_imgeom._registry import OPS
 
 import torch_imgeom
 from torch_imgeom import jacobians as explicit_jacobians
-from torch_imgeom._registry import OPS
 
 HERE = Path(__file__).resolve().parent
 SIZES = [100, 10_000, 1_000_000]

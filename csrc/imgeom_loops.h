@@ -224,16 +224,6 @@ inline Batch flatten_batch(const std::vector<at::Tensor>& xs, const std::vector<
   return b;
 }
 
-inline void check_inputs(const char* name, const std::vector<at::Tensor>& xs) {
-  for (const auto& x : xs) {
-    TORCH_CHECK(x.device().is_cpu(), name, ": the C++ kernel takes CPU tensors, got ", x.device());
-    TORCH_CHECK(x.scalar_type() == at::kFloat || x.scalar_type() == at::kDouble, name,
-                ": the C++ kernel takes float32 or float64, got ", x.scalar_type());
-    TORCH_CHECK(x.scalar_type() == xs[0].scalar_type(), name, ": arguments must share one dtype, got ",
-                xs[0].scalar_type(), " and ", x.scalar_type());
-  }
-}
-
 inline at::Tensor empty_rows(const Batch& b, at::IntArrayRef tail, const at::Tensor& like) {
   return at::empty(concat(b.shape, tail), like.options());
 }

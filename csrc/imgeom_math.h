@@ -1,46 +1,31 @@
-// Per-element math of every torch_imgeom op, templated on the scalar type.
+// Per-element math of every torch_imgeom op, templated on the scalar type, and each op's
+// declaration for the kernel templates of imgeom_ops.h (the structs at the end).
 //
 // This header is the C++ twin of the torch-path formulas in torch_imgeom/{scalar,
 // homogeneous,projection,affine,norm,rotation}.py: the same expressions in the same
-// order, so both paths agree to rounding. The loops over the batch live in
-// imgeom_kernels.cpp; nothing here allocates or knows about tensors.
+// order, so both paths agree to rounding. Nothing here allocates or knows about tensors.
 //
-// Series thresholds, term counts and coefficients mirror torch_imgeom/_series.py (the
-// one place on the Python side that decides them): Taylor in theta^2 below theta = 1,
-// 9 terms for double, 6 for float; atan(sqrt t)/sqrt t below t = 1e-4 with 5 terms.
-// The coefficients are the doubles that _series.py derives from exact fractions,
-// printed with repr() (17 significant digits round-trip exactly).
+// Series thresholds, term counts and coefficients come from imgeom_series.h, generated from
+// torch_imgeom/_series.py (the one table): Taylor in theta^2 below theta = 1, 9 terms for
+// double, 6 for float; atan(sqrt t)/sqrt t below t = 1e-4 with 5 terms.
 #pragma once
 
+#include <array>
+#include <algorithm>
 #include <cmath>
+#include <cstddef>
 #include <cstdint>
+#include <vector>
+
+#include "imgeom_series.h"
 
 namespace imgeom {
 
-// --- series (mirror of _series.py) ---------------------------------------------------
+// --- series (imgeom_series.h) ----------------------------------------------------------
 
-constexpr double kSeriesBelow = 1.0;  // _series.SERIES_BELOW (on the angle)
-constexpr double kAtanSeriesBelow = 1e-4;  // _series.ATAN_SERIES_BELOW (on t)
 constexpr double kPi = 3.141592653589793;
-
-template <typename T> struct SeriesTerms;
-template <> struct SeriesTerms<double> { static constexpr int value = 9; };  // SERIES_TERMS[float64]
-template <> struct SeriesTerms<float> { static constexpr int value = 6; };   // SERIES_TERMS[float32]
-
-constexpr double kSinc[9] = {1.0, -0.16666666666666666, 0.008333333333333333, -0.0001984126984126984,
-                             2.7557319223985893e-06, -2.505210838544172e-08, 1.6059043836821613e-10,
-                             -7.647163731819816e-13, 2.8114572543455206e-15};
-constexpr double kSincDerivOverX[9] = {-0.3333333333333333, 0.03333333333333333, -0.0011904761904761906,
-                                       2.2045855379188714e-05, -2.505210838544172e-07, 1.9270852604185937e-09,
-                                       -1.0706029224547743e-11, 4.498331606952833e-14, -1.4797143443923793e-16};
-constexpr double kOneMinusCosDerivOverX[9] = {
-    -0.08333333333333333, 0.005555555555555556, -0.00014880952380952382, 2.204585537918871e-06,
-    -2.08767569878681e-08, 1.376489471727567e-10,  -6.691268265342339e-13,  2.499073114973796e-15,
-    -7.398571721961897e-18};
-constexpr double kXMinusSinOverCube[9] = {0.16666666666666666,    -0.008333333333333333,  0.0001984126984126984,
-                                          -2.7557319223985893e-06, 2.505210838544172e-08,  -1.6059043836821613e-10,
-                                          7.647163731819816e-13,   -2.8114572543455206e-15, 8.22063524662433e-18};
-constexpr double kAtanRatio[5] = {1.0, -0.3333333333333333, 0.2, -0.14285714285714285, 0.1111111111111111};
+template <typename T>
+constexpr int kTerms = series::Terms<T>::value;
 
 // Horner in s from the last coefficient, each coefficient rounded to T first (as torch
 // does with a Python float operand).
@@ -51,15 +36,22 @@ inline T horner(T s, const double* c) {
   return out;
 }
 
+// cos(x) as a function of s = x^2.
+template <typename T>
+inline T cos_sq_arg(T s) {
+  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kCosSqArg);
+  return std::cos(std::sqrt(s));
+}
+
 // sin(x)/x as a function of s = x^2; x is the angle where the caller has it.
 template <typename T>
 inline T sinc_sq_arg(T s, T x) {
-  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSinc);
+  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincSqArg);
   return std::sin(x) / x;
 }
 template <typename T>
 inline T sinc_sq_arg(T s) {
-  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSinc);
+  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincSqArg);
   const T x = std::sqrt(s);
   return std::sin(x) / x;
 }
@@ -67,12 +59,12 @@ inline T sinc_sq_arg(T s) {
 // sinc'(x)/x = (x cos x - sin x)/x^3; -1/3 at 0.
 template <typename T>
 inline T sinc_deriv_over_x(T s, T x) {
-  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSincDerivOverX);
+  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincDerivOverX);
   return (std::cos(x) - std::sin(x) / x) / (x * x);
 }
 template <typename T>
 inline T sinc_deriv_over_x(T s) {
-  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kSincDerivOverX);
+  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincDerivOverX);
   const T x = std::sqrt(s);
   return (std::cos(x) - std::sin(x) / x) / (x * x);
 }
@@ -87,8 +79,8 @@ inline T one_minus_cos_over_sq(T s) {
 // d/dx[(1 - cos x)/x^2]/x = (x sin x - 2 (1 - cos x))/x^4; -1/12 at 0.
 template <typename T>
 inline T one_minus_cos_deriv_over_x(T s) {
-  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow))
-    return horner<T, SeriesTerms<T>::value>(s, kOneMinusCosDerivOverX);
+  if (s < static_cast<T>(series::kBelowSq))
+    return horner<T, kTerms<T>>(s, series::kOneMinusCosDerivOverX);
   const T x = std::sqrt(s);
   const T half = std::sin(static_cast<T>(0.5) * x);
   return (std::sin(x) / x - static_cast<T>(4.0) * half * half / s) / s;
@@ -97,7 +89,7 @@ inline T one_minus_cos_deriv_over_x(T s) {
 // (x - sin x)/x^3; 1/6 at 0.
 template <typename T>
 inline T x_minus_sin_over_cube(T s) {
-  if (s < static_cast<T>(kSeriesBelow * kSeriesBelow)) return horner<T, SeriesTerms<T>::value>(s, kXMinusSinOverCube);
+  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kXMinusSinOverCube);
   const T x = std::sqrt(s);
   return (static_cast<T>(1.0) - std::sin(x) / x) / s;
 }
@@ -105,7 +97,7 @@ inline T x_minus_sin_over_cube(T s) {
 // atan(sqrt t)/sqrt t for t >= 0; 1 at 0.
 template <typename T>
 inline T atan_sqrt_ratio(T t) {
-  if (t < static_cast<T>(kAtanSeriesBelow)) return horner<T, 5>(t, kAtanRatio);
+  if (t < static_cast<T>(series::kAtanBelow)) return horner<T, series::kAtanTerms>(t, series::kAtanSqrtRatio);
   const T r = std::sqrt(t);
   return std::atan(r) / r;
 }
@@ -158,7 +150,7 @@ struct Rodrigues {
 // sqrt(s / 4) == theta / 2 exactly (scaling by 4 is exact, sqrt commutes with it).
 template <typename T>
 inline bool rodrigues_on_series(T s) {
-  return s < static_cast<T>(kSeriesBelow * kSeriesBelow);
+  return s < static_cast<T>(series::kBelowSq);
 }
 
 // The coefficients from s = theta^2 and, off the series (!rodrigues_on_series(s)), x = theta,
@@ -167,19 +159,18 @@ inline bool rodrigues_on_series(T s) {
 // cosines one at a time (rodrigues below) or a block at once (vectorized, imgeom_loops.h).
 template <typename T>
 inline Rodrigues<T> rodrigues_from(T s, T x, T sin_x, T cos_x, T sin_half, bool derivatives) {
-  constexpr int kTerms = SeriesTerms<T>::value;
   const T q = s * static_cast<T>(0.25);  // (theta / 2)^2, for B
   Rodrigues<T> r;
   if (rodrigues_on_series(s)) {  // then q is on its series too
-    const T half_sinc = horner<T, kTerms>(q, kSinc);
-    r.a = horner<T, kTerms>(s, kSinc);
+    const T half_sinc = horner<T, kTerms<T>>(q, series::kSincSqArg);
+    r.a = horner<T, kTerms<T>>(s, series::kSincSqArg);
     r.b = static_cast<T>(0.5) * half_sinc * half_sinc;
-    r.c = derivatives ? horner<T, kTerms>(s, kSincDerivOverX) : T(0);
-    r.d = derivatives ? horner<T, kTerms>(s, kOneMinusCosDerivOverX) : T(0);
+    r.c = derivatives ? horner<T, kTerms<T>>(s, series::kSincDerivOverX) : T(0);
+    r.d = derivatives ? horner<T, kTerms<T>>(s, series::kOneMinusCosDerivOverX) : T(0);
     return r;
   }
   const T half_x = static_cast<T>(0.5) * x;
-  const T half_sinc = rodrigues_on_series(q) ? horner<T, kTerms>(q, kSinc) : sin_half / half_x;
+  const T half_sinc = rodrigues_on_series(q) ? horner<T, kTerms<T>>(q, series::kSincSqArg) : sin_half / half_x;
   r.a = sin_x / x;
   r.b = static_cast<T>(0.5) * half_sinc * half_sinc;
   if (derivatives) {
@@ -361,8 +352,9 @@ inline void projective_jacobians(const T* M, const T* x, T* out, T* J_M, T* J_x)
   out[1] = h[1] / h[2];
   dehomogenize_jacobian(h, D);
   for (int r = 0; r < 2; ++r) {
+    // D[r][1 - r] is a structural zero: its block of J_M is written 0, not 0 * x (nan for x = inf).
     for (int c = 0; c < 3; ++c)
-      for (int j = 0; j < K; ++j) J_M[r * 3 * K + c * K + j] = D[r * 3 + c] * x[j];
+      for (int j = 0; j < K; ++j) J_M[r * 3 * K + c * K + j] = c == 1 - r ? T(0) : D[r * 3 + c] * x[j];
     for (int j = 0; j < K; ++j)
       J_x[r * K + j] = D[r * 3 + 0] * M[0 * K + j] + D[r * 3 + 1] * M[1 * K + j] + D[r * 3 + 2] * M[2 * K + j];
   }
@@ -448,9 +440,26 @@ inline void affine_jacobians(const T* A, const T* t, const T* v, T* out, T* J_A,
 
 // --- norm (norm.py) -------------------------------------------------------------------------------
 
+// 2^k with max |v_i| / 2^k in [1, 2): dividing by it is exact, and the squares of the scaled
+// entries neither overflow nor underflow. 1 when v is 0 or not finite (nothing to scale).
+template <typename T>
+inline T power_of_two_scale(const T* v, int64_t n) {
+  T largest = 0;
+  for (int64_t i = 0; i < n; ++i) largest = std::max(largest, std::abs(v[i]));
+  if (!(largest > T(0)) || !std::isfinite(largest)) return T(1);
+  return std::exp2(std::floor(std::log2(largest)));
+}
+
+// ||v||, without overflow or underflow of the squares.
 template <typename T>
 inline T norm_value(const T* v, int64_t n) {
-  return std::sqrt(dot_n(v, v, n));
+  const T scale = power_of_two_scale(v, n);
+  T s = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const T u = v[i] / scale;
+    s += u * u;
+  }
+  return scale * std::sqrt(s);
 }
 // g * v / ||v||, zero subgradient at v = 0; out may be a Jacobian row (g = 1).
 template <typename T>
@@ -461,28 +470,33 @@ inline void norm_vjp(const T* v, T g, T* out, int64_t n) {
 
 // --- homogeneous (homogeneous.py) -------------------------------------------------------------------
 
-// Sign-flipped (a, b) of v_bar = (a, b) and the scalars of v = 2 g b.
+// Sign-flipped, rescaled (a, b) of v_bar = (a, b) and the scalars of v = 2 g b: every
+// quantity is of u = v_bar / scale (scale = 2^k, exact), the Jacobian divides by scale.
 template <typename T>
 struct Parameterization {
-  T sign, a, g, phi_sq, rho_sq;
+  T scale, sign, g, phi_sq, rho_sq;
 };
 template <typename T>
 inline Parameterization<T> parameterization_parts(const T* v_bar, int64_t n) {
   Parameterization<T> p;
+  T largest = 0;
+  for (int64_t i = 0; i < n; ++i) largest = std::max(largest, std::abs(v_bar[i]));
+  // As the torch path: 2^floor(log2(max |v_i|)), which is 0 (nan result) for a zero vector.
+  p.scale = std::exp2(std::floor(std::log2(largest)));
   p.sign = v_bar[0] < 0 ? T(-1) : T(1);
-  p.a = p.sign * v_bar[0];
-  const T a_sq = p.a * p.a;
+  const T a = p.sign * (v_bar[0] / p.scale);
+  const T a_sq = a * a;
   T b_sq = 0;
   for (int64_t i = 1; i < n; ++i) {
-    const T b = p.sign * v_bar[i];
+    const T b = p.sign * (v_bar[i] / p.scale);
     b_sq += b * b;
   }
   const bool near = b_sq <= a_sq;
-  const T a_safe = near ? p.a : T(1);
+  const T a_safe = near ? a : T(1);
   const T ratio = (near ? b_sq : T(0)) / (a_safe * a_safe);
   const T g_near = atan_sqrt_ratio(ratio);
   const T b_norm_far = std::sqrt(near ? T(1) : b_sq);
-  const T phi_far = std::atan2(b_norm_far, p.a);
+  const T phi_far = std::atan2(b_norm_far, a);
   p.g = near ? g_near / a_safe : phi_far / b_norm_far;
   p.phi_sq = near ? ratio * g_near * g_near : phi_far * phi_far;
   p.rho_sq = a_sq + b_sq;
@@ -498,30 +512,32 @@ inline T curvature_term(const Parameterization<T>& p) {
 template <typename T>
 inline void parameterize_value(const T* v_bar, T* out, int64_t n) {
   const Parameterization<T> p = parameterization_parts(v_bar, n);
-  for (int64_t i = 1; i < n; ++i) out[i - 1] = T(2) * p.g * (p.sign * v_bar[i]);
+  for (int64_t i = 1; i < n; ++i) out[i - 1] = T(2) * p.g * (p.sign * (v_bar[i] / p.scale));
 }
 template <typename T>
 inline void parameterize_vjp(const T* v_bar, const T* g, T* out, int64_t n) {
   const Parameterization<T> p = parameterization_parts(v_bar, n);
   const T curv = curvature_term(p);
+  const T sign_over_scale = p.sign / p.scale;
   T b_dot_g = 0;
-  for (int64_t i = 1; i < n; ++i) b_dot_g += (p.sign * v_bar[i]) * g[i - 1];
-  out[0] = p.sign * (T(-2) * b_dot_g / p.rho_sq);
+  for (int64_t i = 1; i < n; ++i) b_dot_g += (p.sign * (v_bar[i] / p.scale)) * g[i - 1];
+  out[0] = sign_over_scale * (T(-2) * b_dot_g / p.rho_sq);
   for (int64_t i = 1; i < n; ++i)
-    out[i] = p.sign * (T(2) * p.g * g[i - 1] - T(2) * curv * b_dot_g * (p.sign * v_bar[i]));
+    out[i] = sign_over_scale * (T(2) * p.g * g[i - 1] - T(2) * curv * b_dot_g * (p.sign * (v_bar[i] / p.scale)));
 }
-// J (n-1 x n): [i][0] = sign (-2 b_i / rho^2), [i][1+j] = sign (2 g d_ij - 2 curv b_i b_j).
+// J (n-1 x n): [i][0] = -2 b_i / rho^2, [i][1+j] = 2 g d_ij - 2 curv b_i b_j, times sign / scale.
 template <typename T>
 inline void parameterize_jacobians(const T* v_bar, T* out, T* J, int64_t n) {
   const Parameterization<T> p = parameterization_parts(v_bar, n);
   const T curv = curvature_term(p);
+  const T sign_over_scale = p.sign / p.scale;
   for (int64_t i = 1; i < n; ++i) {
-    const T b_i = p.sign * v_bar[i];
+    const T b_i = p.sign * (v_bar[i] / p.scale);
     out[i - 1] = T(2) * p.g * b_i;
-    J[(i - 1) * n] = p.sign * (T(-2) * b_i / p.rho_sq);
+    J[(i - 1) * n] = sign_over_scale * (T(-2) * b_i / p.rho_sq);
     for (int64_t j = 1; j < n; ++j) {
-      const T b_j = p.sign * v_bar[j];
-      J[(i - 1) * n + j] = p.sign * ((i == j ? T(2) * p.g : T(0)) - T(2) * curv * b_i * b_j);
+      const T b_j = p.sign * (v_bar[j] / p.scale);
+      J[(i - 1) * n + j] = sign_over_scale * ((i == j ? T(2) * p.g : T(0)) - T(2) * curv * b_i * b_j);
     }
   }
 }
@@ -530,7 +546,7 @@ inline void parameterize_jacobians(const T* v_bar, T* out, T* J, int64_t n) {
 template <typename T>
 inline void deparameterize_value(const T* v, T* out, int64_t m) {
   const T theta_sq = dot_n(v, v, m);
-  out[0] = std::cos(T(0.5) * std::sqrt(theta_sq));
+  out[0] = cos_sq_arg(T(0.25) * theta_sq);  // cos(theta / 2)
   const T half_sinc = sinc_sq_arg(T(0.25) * theta_sq);
   for (int64_t i = 0; i < m; ++i) out[i + 1] = T(0.5) * half_sinc * v[i];
 }
@@ -591,5 +607,195 @@ inline void normalize_jacobians(const T* v, T* out, T* J, int64_t m) {
     for (int64_t j = 0; j < m; ++j) J[i * m + j] = (i == j ? f : T(0)) + c * (v[i] * v[j]);
   }
 }
+
+// --- the ops, declared for the kernel templates (imgeom_ops.h) ------------------------------
+//
+// Each struct names the op and its tensor arguments exactly as torch_imgeom declares them
+// (kArgs: "name:dims;..." with dims a comma list of sizes and symbols; kMinSizes:
+// "symbol:least,..."), gives the value's trailing shape, and maps one batch element:
+//   value(e, out), vjp(e, grad, grads), jacobians(e, out, jacs)
+// where e.in[j] points at input j's row, e.dims holds the symbols' sizes in the order they
+// first appear in kArgs, and e.k holds the Rodrigues coefficients of e.in[0] for ops with
+// kRodrigues (computed a block at a time, vectorized). tests/test_cpp.py checks that every
+// declaration agrees with its Python Op.
+
+template <typename T, size_t N>
+struct Elem {
+  std::array<const T*, N> in;
+  const int64_t* dims;
+  Rodrigues<T> k;
+};
+
+struct OpTraits {
+  static constexpr const char* kMinSizes = "";
+  static constexpr bool kRodrigues = false;
+  static constexpr bool kElementwise = false;
+};
+
+struct SincOp : OpTraits {
+  static constexpr const char* kName = "sinc";
+  static constexpr const char* kArgs = "x:";
+  static constexpr size_t kArity = 1;
+  static constexpr bool kElementwise = true;
+  static std::vector<int64_t> out_tail(const int64_t*) { return {}; }
+  template <typename T> static void value(const Elem<T, 1>& e, T* out) { *out = sinc_value(*e.in[0]); }
+  template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
+    grads[0][0] = *g * sinc_derivative(*e.in[0]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 1>& e, T* out, T* const* jacs) {
+    *out = sinc_value(*e.in[0]);
+    jacs[0][0] = sinc_derivative(*e.in[0]);
+  }
+};
+
+struct ParameterizeHomogeneousOp : OpTraits {
+  static constexpr const char* kName = "parameterize_homogeneous";
+  static constexpr const char* kArgs = "v_bar:n";
+  static constexpr const char* kMinSizes = "n:2";
+  static constexpr size_t kArity = 1;
+  static std::vector<int64_t> out_tail(const int64_t* d) { return {d[0] - 1}; }
+  template <typename T> static void value(const Elem<T, 1>& e, T* out) { parameterize_value(e.in[0], out, e.dims[0]); }
+  template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
+    parameterize_vjp(e.in[0], g, grads[0], e.dims[0]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 1>& e, T* out, T* const* jacs) {
+    parameterize_jacobians(e.in[0], out, jacs[0], e.dims[0]);
+  }
+};
+
+struct DeparameterizeHomogeneousOp : OpTraits {
+  static constexpr const char* kName = "deparameterize_homogeneous";
+  static constexpr const char* kArgs = "v:n-1";
+  static constexpr const char* kMinSizes = "n-1:1";
+  static constexpr size_t kArity = 1;
+  static std::vector<int64_t> out_tail(const int64_t* d) { return {d[0] + 1}; }
+  template <typename T> static void value(const Elem<T, 1>& e, T* out) { deparameterize_value(e.in[0], out, e.dims[0]); }
+  template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
+    deparameterize_vjp(e.in[0], g, grads[0], e.dims[0]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 1>& e, T* out, T* const* jacs) {
+    deparameterize_jacobians(e.in[0], out, jacs[0], e.dims[0]);
+  }
+};
+
+struct NormalizeHomogeneousParameterOp : OpTraits {
+  static constexpr const char* kName = "normalize_homogeneous_parameter";
+  static constexpr const char* kArgs = "v:m";
+  static constexpr const char* kMinSizes = "m:1";
+  static constexpr size_t kArity = 1;
+  static std::vector<int64_t> out_tail(const int64_t* d) { return {d[0]}; }
+  template <typename T> static void value(const Elem<T, 1>& e, T* out) { normalize_value(e.in[0], out, e.dims[0]); }
+  template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
+    normalize_vjp(e.in[0], g, grads[0], e.dims[0]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 1>& e, T* out, T* const* jacs) {
+    normalize_jacobians(e.in[0], out, jacs[0], e.dims[0]);
+  }
+};
+
+struct VectorNormOp : OpTraits {
+  static constexpr const char* kName = "vector_norm";
+  static constexpr const char* kArgs = "v:n";
+  static constexpr size_t kArity = 1;
+  static std::vector<int64_t> out_tail(const int64_t*) { return {}; }
+  template <typename T> static void value(const Elem<T, 1>& e, T* out) { *out = norm_value(e.in[0], e.dims[0]); }
+  template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
+    norm_vjp(e.in[0], *g, grads[0], e.dims[0]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 1>& e, T* out, T* const* jacs) {
+    *out = norm_value(e.in[0], e.dims[0]);
+    norm_vjp(e.in[0], T(1), jacs[0], e.dims[0]);
+  }
+};
+
+// dehom(M x) for a 3 x K matrix M: the camera (K = 4) and the homography (K = 3).
+template <int K>
+struct ProjectiveOp : OpTraits {
+  static constexpr size_t kArity = 2;
+  static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
+  template <typename T> static void value(const Elem<T, 2>& e, T* out) {
+    projective_value<T, K>(e.in[0], e.in[1], out);
+  }
+  template <typename T> static void vjp(const Elem<T, 2>& e, const T* g, T* const* grads) {
+    projective_vjp<T, K>(e.in[0], e.in[1], g, grads[0], grads[1]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 2>& e, T* out, T* const* jacs) {
+    projective_jacobians<T, K>(e.in[0], e.in[1], out, jacs[0], jacs[1]);
+  }
+};
+struct ProjectPointsOp : ProjectiveOp<4> {
+  static constexpr const char* kName = "project_points";
+  static constexpr const char* kArgs = "P:3,4;X:4";
+};
+struct ApplyHomographyOp : ProjectiveOp<3> {
+  static constexpr const char* kName = "apply_homography";
+  static constexpr const char* kArgs = "H:3,3;x:3";
+};
+
+struct AffineTransformOp : OpTraits {
+  static constexpr const char* kName = "affine_transform";
+  static constexpr const char* kArgs = "A:m,n;t:m;v:n";
+  static constexpr size_t kArity = 3;
+  static std::vector<int64_t> out_tail(const int64_t* d) { return {d[0]}; }
+  template <typename T> static void value(const Elem<T, 3>& e, T* out) {
+    affine_value(e.in[0], e.in[1], e.in[2], out, e.dims[0], e.dims[1]);
+  }
+  template <typename T> static void vjp(const Elem<T, 3>& e, const T* g, T* const* grads) {
+    affine_vjp(e.in[0], e.in[2], g, grads[0], grads[1], grads[2], e.dims[0], e.dims[1]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 3>& e, T* out, T* const* jacs) {
+    affine_jacobians(e.in[0], e.in[1], e.in[2], out, jacs[0], jacs[1], jacs[2], e.dims[0], e.dims[1]);
+  }
+};
+
+struct RotateAngleAxisOp : OpTraits {
+  static constexpr const char* kName = "rotate_angle_axis";
+  static constexpr const char* kArgs = "omega:3;v:3";
+  static constexpr size_t kArity = 2;
+  static constexpr bool kRodrigues = true;
+  static std::vector<int64_t> out_tail(const int64_t*) { return {3}; }
+  template <typename T> static void value(const Elem<T, 2>& e, T* out) { rotate_with(e.k, e.in[0], e.in[1], out); }
+  template <typename T> static void vjp(const Elem<T, 2>& e, const T* g, T* const* grads) {
+    rotate_vjp_with(e.k, e.in[0], e.in[1], g, grads[0], grads[1]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 2>& e, T* out, T* const* jacs) {
+    rotate_with(e.k, e.in[0], e.in[1], out);
+    rotate_jacobian_omega_with(e.k, e.in[0], e.in[1], jacs[0]);
+    rotation_matrix_with(e.k, e.in[0], jacs[1]);
+  }
+};
+
+struct AngleAxisToRotationMatrixOp : OpTraits {
+  static constexpr const char* kName = "angle_axis_to_rotation_matrix";
+  static constexpr const char* kArgs = "omega:3";
+  static constexpr size_t kArity = 1;
+  static constexpr bool kRodrigues = true;
+  static std::vector<int64_t> out_tail(const int64_t*) { return {3, 3}; }
+  template <typename T> static void value(const Elem<T, 1>& e, T* out) { rotation_matrix_with(e.k, e.in[0], out); }
+  template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
+    rotation_matrix_vjp_with(e.k, e.in[0], g, grads[0]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 1>& e, T* out, T* const* jacs) {
+    rotation_matrix_with(e.k, e.in[0], out);
+    rotation_matrix_jacobian_with(e.k, e.in[0], jacs[0]);
+  }
+};
+
+struct ProjectPointsNormalizedOp : OpTraits {
+  static constexpr const char* kName = "project_points_normalized";
+  static constexpr const char* kArgs = "omega:3;t:3;X:3";
+  static constexpr size_t kArity = 3;
+  static constexpr bool kRodrigues = true;
+  static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
+  template <typename T> static void value(const Elem<T, 3>& e, T* out) {
+    normalized_value_with(e.k, e.in[0], e.in[1], e.in[2], out);
+  }
+  template <typename T> static void vjp(const Elem<T, 3>& e, const T* g, T* const* grads) {
+    normalized_vjp_with(e.k, e.in[0], e.in[1], e.in[2], g, grads[0], grads[1], grads[2]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 3>& e, T* out, T* const* jacs) {
+    normalized_jacobians_with(e.k, e.in[0], e.in[1], e.in[2], out, jacs[0], jacs[1], jacs[2]);
+  }
+};
 
 }  // namespace imgeom

@@ -60,16 +60,22 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("file", nargs="?", default=str(DEFAULT), help="a BAL file (default: %(default)s)")
     parser.add_argument("--float32", action="store_true", help="solve in float32 instead of float64")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     dtype = torch.float32 if args.float32 else torch.float64
     problem, _, result, seconds = refine_bal_poses(args.file, dtype=dtype)
     initial, final = float(result.initial_cost.sum()), float(result.final_cost.sum())
     n_obs = problem.num_observations
-    print(f"BAL pose refinement: {pathlib.Path(args.file).name}, {problem.num_cameras} cameras as one batch, "
-          f"{problem.num_points} points and intrinsics fixed, {n_obs} observations, {dtype}")
+    print(
+        f"BAL pose refinement: {pathlib.Path(args.file).name}, {problem.num_cameras} cameras as one batch, "
+        f"{problem.num_points} points and intrinsics fixed, {n_obs} observations, {dtype}"
+    )
     print(f"initial cost: {initial:.9e}")
     print(f"final cost: {final:.9e}")
     reference = CERES_POSES_ONLY.get(pathlib.Path(args.file).name)

@@ -43,8 +43,12 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--homographies", type=int, default=2_000)
     parser.add_argument("--points", type=int, default=50)
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     B, N = args.homographies, args.points
@@ -61,12 +65,16 @@ def main(argv=None):
     for name, estimate in (("normalized DLT", H_dlt), ("refined", result.H)):
         to_observed = transfer_rms(estimate, x1, x2)
         to_truth = transfer_rms(estimate, x1, clean)
-        print(f"  {name:<15} transfer RMS to the noisy points {to_observed.mean():.4f} px, "
-              f"to the noise-free points {to_truth.mean():.4f} px (mean over homographies)")
+        print(
+            f"  {name:<15} transfer RMS to the noisy points {to_observed.mean():.4f} px, "
+            f"to the noise-free points {to_truth.mean():.4f} px (mean over homographies)"
+        )
     print(f"  ground truth    transfer RMS to the noisy points {transfer_rms(H, x1, x2).mean():.4f} px")
-    print(f"  cost {float(result.initial_cost.sum()):.6e} -> {float(result.final_cost.sum()):.6e}, iterations median "
-          f"{int(result.iterations.median())}, converged {int(result.converged.sum())}/{B}, "
-          f"parameters within the ball |v| <= pi: {bool((result.x.norm(dim=-1) <= torch.pi + 1e-12).all())}")
+    print(
+        f"  cost {float(result.initial_cost.sum()):.6e} -> {float(result.final_cost.sum()):.6e}, iterations median "
+        f"{int(result.iterations.median())}, converged {int(result.converged.sum())}/{B}, "
+        f"parameters within the ball |v| <= pi: {bool((result.x.norm(dim=-1) <= torch.pi + 1e-12).all())}"
+    )
     print(f"  time: DLT {dlt_seconds:.2f} s, refinement {seconds:.2f} s")
     return 0
 

@@ -63,9 +63,7 @@ def jacrev_pose_residuals(X, x):
 def refine_with_jacrev(problems, K, **options):
     X, x = problems["X"][:K], problems["x"][:K]
     x0 = torch.cat([problems["omega0"][:K], problems["t0"][:K]], -1)
-    return levenberg_marquardt(
-        jacrev_pose_residuals(X, x), x0, residual_block_size=2, indexed=True, **options
-    )
+    return levenberg_marquardt(jacrev_pose_residuals(X, x), x0, residual_block_size=2, indexed=True, **options)
 
 
 def pose_errors(omega, t, truth):
@@ -78,27 +76,39 @@ def pose_errors(omega, t, truth):
 
 def describe(name, omega, t, truth):
     rot, trans = pose_errors(omega, t, truth)
-    print(f"  {name:<28} rotation error median {rot.median():.4f} deg (max {rot.max():.3f}), "
-          f"translation error median {trans.median():.5f} (max {trans.max():.4f})")
+    print(
+        f"  {name:<28} rotation error median {rot.median():.4f} deg (max {rot.max():.3f}), "
+        f"translation error median {trans.median():.5f} (max {trans.max():.4f})"
+    )
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cameras", type=int, default=10_000)
     parser.add_argument("--points", type=int, default=100)
-    parser.add_argument("--jacrev-cameras", type=int, default=500,
-                        help="cameras for the jacrev comparison (0 to skip; default %(default)s)")
+    parser.add_argument(
+        "--jacrev-cameras",
+        type=int,
+        default=500,
+        help="cameras for the jacrev comparison (0 to skip; default %(default)s)",
+    )
     parser.add_argument("--float32", action="store_true")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     dtype = torch.float32 if args.float32 else torch.float64
     B, N = args.cameras, args.points
     problems = make_pose_problems(B, N, dtype=dtype)
-    print(f"synthetic pose refinement: {B} cameras x {N} points, {dtype}, noise {NOISE:g}, "
-          f"{int(problems['outliers'].sum())} outliers ({OUTLIER_FRACTION:.0%}), Huber loss scale {HUBER_SCALE:g}, "
-          f"C++ extension: {torch_imgeom.has_cpp_extension()}")
+    print(
+        f"synthetic pose refinement: {B} cameras x {N} points, {dtype}, noise {NOISE:g}, "
+        f"{int(problems['outliers'].sum())} outliers ({OUTLIER_FRACTION:.0%}), Huber loss scale {HUBER_SCALE:g}, "
+        f"C++ extension: {torch_imgeom.has_cpp_extension()}"
+    )
     options = {"loss": "huber", "loss_scale": HUBER_SCALE, "max_iterations": 100}
 
     start = time.perf_counter()
@@ -106,9 +116,11 @@ def main(argv=None):
     seconds = time.perf_counter() - start
     describe("start:", problems["omega0"], problems["t0"], problems)
     describe("refined (analytic, Huber):", result.omega, result.t, problems)
-    print(f"  cost {float(result.initial_cost.sum()):.4e} -> {float(result.final_cost.sum()):.4e}, "
-          f"iterations median {int(result.iterations.median())} max {int(result.iterations.max())}, "
-          f"converged {int(result.converged.sum())}/{B}")
+    print(
+        f"  cost {float(result.initial_cost.sum()):.4e} -> {float(result.final_cost.sum()):.4e}, "
+        f"iterations median {int(result.iterations.median())} max {int(result.iterations.max())}, "
+        f"converged {int(result.converged.sum())}/{B}"
+    )
     print(f"  analytic Jacobians: {seconds:.2f} s for {B} cameras ({1e6 * seconds / B:.0f} us per camera)")
 
     K = min(args.jacrev_cameras, B)
@@ -120,8 +132,10 @@ def main(argv=None):
         reference = refine_with_jacrev(problems, K, **options)
         jacrev_K = time.perf_counter() - start
         difference = (reference.x - sub.x).abs().max()
-        print(f"  same solver, vmap(jacrev) Jacobians, first {K} cameras: {jacrev_K:.2f} s vs analytic "
-              f"{analytic_K:.2f} s ({jacrev_K / analytic_K:.1f}x); largest solution difference {difference:.1e}")
+        print(
+            f"  same solver, vmap(jacrev) Jacobians, first {K} cameras: {jacrev_K:.2f} s vs analytic "
+            f"{analytic_K:.2f} s ({jacrev_K / analytic_K:.1f}x); largest solution difference {difference:.1e}"
+        )
     return 0
 
 

@@ -31,16 +31,22 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default %(default)s: OpenMP threads slow down badly on a busy machine)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     obj = 0.7 * torch.randn(N_POINTS, 3, generator=g)  # the object, in its own (world) frame
     net = torch.nn.Sequential(
-        torch.nn.Linear(2 * N_POINTS, 128), torch.nn.ReLU(),
-        torch.nn.Linear(128, 128), torch.nn.ReLU(),
+        torch.nn.Linear(2 * N_POINTS, 128),
+        torch.nn.ReLU(),
+        torch.nn.Linear(128, 128),
+        torch.nn.ReLU(),
         torch.nn.Linear(128, 6),
     )
     with torch.no_grad():  # start near "no rotation, object ~5.6 units ahead"
@@ -70,8 +76,10 @@ def main(argv=None):
                 rotation_error = torch.rad2deg((pose[:, :3] - omega).norm(dim=-1)).median()
             print(f"  step {step:4d}  loss {losses[-1]:.3e}  median |omega_pred - omega| {rotation_error:.2f} deg")
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
-    print(f"loss (mean of 20 steps): {first:.3e} at the start -> {last:.3e} at the end ({first / last:.0f}x lower), "
-          f"{time.perf_counter() - start:.1f} s")
+    print(
+        f"loss (mean of 20 steps): {first:.3e} at the start -> {last:.3e} at the end ({first / last:.0f}x lower), "
+        f"{time.perf_counter() - start:.1f} s"
+    )
     return 0 if last < first / 10 else 1
 
 

@@ -12,9 +12,19 @@ BATCH_SHAPES = [(), (1,), (7,), (3, 4, 5)]
 
 @pytest.fixture(params=BACKENDS)
 def backend(request):
-    """Run the test under each available backend (the C++ path when it is built)."""
-    with torch_imgeom.use_backend(request.param):
-        yield request.param
+    """Run the test under each available backend (the C++ path when it is built).
+
+    For an op without a C++ kernel 'cpp' would raise (tested on its own); such a test runs
+    under 'auto' instead, which is how users run that op.
+    """
+    name = request.param
+    params = getattr(request.node, "callspec", None)
+    case = params.params.get("case") if params is not None else None
+    op = getattr(case, "op", case)
+    if name == "cpp" and op is not None and hasattr(op, "cpp") and not op.cpp:
+        name = "auto"
+    with torch_imgeom.use_backend(name):
+        yield name
 
 
 @pytest.fixture(params=DTYPES, ids=["float32", "float64"])
@@ -25,3 +35,45 @@ def dtype(request):
 @pytest.fixture(params=BATCH_SHAPES, ids=lambda s: "batch" + "x".join(map(str, s)))
 def batch(request):
     return request.param
+
+
+# --- an op declared by the tests: torch path only, no kernel -------------------------------
+# It proves that a new op is covered by every generated test (tests/op_data.py reads the
+# registry at collection time) and that it runs under every backend choice ('auto' and
+# 'torch' take the torch path; 'cpp' raises, test_transforms.py checks).
+
+
+def _weighted_cube(w, x):
+    return w * x * x * x
+
+
+def _weighted_cube_vjp(grad, needs, w, x):
+    x2 = x * x
+    return (grad * x2 * x if needs[0] else None, 3.0 * grad * w * x2 if needs[1] else None)
+
+
+def _weighted_cube_jacobians(w, x):
+    x2 = x * x
+    return w * x2 * x, torch.diag_embed(x2 * x), torch.diag_embed(3.0 * w * x2)
+
+
+def _sample_weighted_cube(gen, b):
+    return torch.randn((*b[0], 3), generator=gen, dtype=torch.float64), torch.randn(
+        (*b[1], 3), generator=gen, dtype=torch.float64
+    )
+
+
+from torch_imgeom._checks import Arg  # noqa: E402
+from torch_imgeom._op import Op  # noqa: E402
+
+WEIGHTED_CUBE = Op(
+    name="weighted_cube",
+    args=(Arg("w", ("n",)), Arg("x", ("n",))),
+    out=("n",),
+    value=_weighted_cube,
+    vjp=_weighted_cube_vjp,
+    jacobians=_weighted_cube_jacobians,
+    reference=lambda w, x: w * x**3,
+    sample=_sample_weighted_cube,
+    cpp=False,
+)

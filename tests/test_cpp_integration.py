@@ -7,23 +7,22 @@ import sys
 
 import pytest
 import torch
-from test_cpp_cases import ARITY, CASES, make_inputs
+from op_data import CASES_BY_NAME, CPP_CASES, make_inputs
 
 import torch_imgeom
-from torch_imgeom._registry import OPS
 
 pytestmark = pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
-NAMES = sorted(CASES)
+NAMES = sorted(c.name for c in CPP_CASES)
 
 
 @pytest.mark.parametrize("kind", ["forward", "backward", "jacobians"])
 @pytest.mark.parametrize("name", NAMES)
 def test_opcheck(name, kind):
-    inputs = make_inputs(name, [(3,), *[(1,)] * (ARITY[name] - 1)], torch.float64, seed=11)
+    inputs = make_inputs(CASES_BY_NAME[name], [(3,), *[(1,)] * (CASES_BY_NAME[name].arity - 1)], torch.float64, seed=11)
     if kind == "forward":
         op, args = getattr(torch.ops.torch_imgeom, name), inputs
     elif kind == "backward":
-        grad = torch.randn(CASES[name][0](*inputs).shape, dtype=torch.float64)
+        grad = torch.randn(CASES_BY_NAME[name].fn(*inputs).shape, dtype=torch.float64)
         op, args = getattr(torch.ops.torch_imgeom, f"{name}_backward"), (grad, *inputs)
     else:
         op, args = getattr(torch.ops.torch_imgeom, f"{name}_jacobians"), inputs
@@ -33,8 +32,8 @@ def test_opcheck(name, kind):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_vmap_and_jacrev_on_cpp_match_the_jacobian_kernels(name):
-    fn, jac_fn, _ = CASES[name]
-    inputs = make_inputs(name, [(4,)] * ARITY[name], torch.float64, seed=13)
+    fn, jac_fn = CASES_BY_NAME[name].fn, CASES_BY_NAME[name].jac
+    inputs = make_inputs(CASES_BY_NAME[name], [(4,)] * CASES_BY_NAME[name].arity, torch.float64, seed=13)
     with torch_imgeom.use_backend("cpp"):
         torch.testing.assert_close(torch.func.vmap(fn)(*inputs), fn(*inputs), rtol=0, atol=0)
         _, *expected = jac_fn(*inputs)
@@ -44,7 +43,7 @@ def test_vmap_and_jacrev_on_cpp_match_the_jacobian_kernels(name):
 
 
 def test_auto_runs_cpp_for_cpu_float_and_torch_otherwise():
-    omega, v = make_inputs("rotate_angle_axis", [(4,), (4,)], torch.float32, seed=14)
+    omega, v = make_inputs(CASES_BY_NAME["rotate_angle_axis"], [(4,), (4,)], torch.float32, seed=14)
     omega.requires_grad_(True)
     with torch_imgeom.use_backend("auto"):
         assert "Cpp" in type(torch_imgeom.rotate_angle_axis(omega, v).grad_fn).__name__
@@ -55,7 +54,7 @@ def test_auto_runs_cpp_for_cpu_float_and_torch_otherwise():
 
 
 def test_explicit_cpp_with_unsupported_dtype_is_an_error_not_a_fallback():
-    omega, v = make_inputs("rotate_angle_axis", [(4,), (4,)], torch.float64, seed=15)
+    omega, v = make_inputs(CASES_BY_NAME["rotate_angle_axis"], [(4,), (4,)], torch.float64, seed=15)
     with torch_imgeom.use_backend("cpp"), pytest.raises(TypeError, match=r"backend 'cpp'.*float16"):
         torch_imgeom.rotate_angle_axis(omega.half(), v.half())
     with torch_imgeom.use_backend("cpp"), pytest.raises(TypeError, match=r"backend 'cpp'.*meta"):
@@ -80,7 +79,7 @@ def test_environment_variable_chooses_the_backend():
 
 
 def test_every_registry_op_has_kernels():
-    for name in OPS:
+    for name in NAMES:
         for suffix in ("", "_backward", "_jacobians"):
             assert hasattr(torch.ops.torch_imgeom, f"{name}{suffix}"), f"{name}{suffix}"
     assert torch_imgeom.cpp_extension_error() is None
@@ -94,7 +93,7 @@ def test_torch_parallel_backend_is_used_by_the_kernels():
     """
     info = torch.__config__.parallel_info()
     assert "parallel backend" in info
-    omega, v = make_inputs("rotate_angle_axis", [(100000,), (100000,)], torch.float32, seed=16)
+    omega, v = make_inputs(CASES_BY_NAME["rotate_angle_axis"], [(100000,), (100000,)], torch.float32, seed=16)
     before = torch.get_num_threads()
     try:
         results = []

@@ -7,7 +7,7 @@ on non-contiguous inputs, and with 1 and 2 threads.
 
 import pytest
 import torch
-from test_cpp_cases import ARITY, CASES, batch_patterns, make_inputs, non_contiguous
+from op_data import CASES_BY_NAME, CPP_CASES, batch_patterns, make_inputs, non_contiguous
 
 import torch_imgeom
 
@@ -15,7 +15,7 @@ pytestmark = pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C+
 
 # Normwise relative tolerance: float64 ~1e-12; float32 a few ulps (eps = 1.19e-7).
 TOLERANCE = {torch.float64: 1e-12, torch.float32: 8 * torch.finfo(torch.float32).eps}
-NAMES = sorted(CASES)
+NAMES = sorted(c.name for c in CPP_CASES)
 
 
 def assert_close(actual, expected, dtype, what):
@@ -50,7 +50,7 @@ def _on(backend, fn, *args):
 
 
 def _compare_everything(name, inputs, dtype):
-    fn, jac_fn, _ = CASES[name]
+    fn, jac_fn = CASES_BY_NAME[name].fn, CASES_BY_NAME[name].jac
     probe = [x.detach().requires_grad_(True) for x in inputs]
     assert "Cpp" in type(_on("cpp", fn, *probe).grad_fn).__name__, "the cpp backend did not run the C++ kernels"
     assert "Cpp" not in type(_on("torch", fn, *probe).grad_fn).__name__
@@ -71,8 +71,8 @@ def _compare_everything(name, inputs, dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
 @pytest.mark.parametrize("name", NAMES)
 def test_cpp_matches_torch_on_every_batch_pattern(name, dtype):
-    for seed, (pattern, batches) in enumerate(batch_patterns(name).items()):
-        inputs = make_inputs(name, batches, dtype, seed=seed)
+    for seed, (pattern, batches) in enumerate(batch_patterns(CASES_BY_NAME[name]).items()):
+        inputs = make_inputs(CASES_BY_NAME[name], batches, dtype, seed=seed)
         try:
             _compare_everything(name, inputs, dtype)
         except AssertionError as error:
@@ -81,8 +81,8 @@ def test_cpp_matches_torch_on_every_batch_pattern(name, dtype):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_cpp_matches_torch_on_non_contiguous_inputs(name):
-    batches = [(5, 2)] * ARITY[name]
-    inputs = tuple(non_contiguous(x) for x in make_inputs(name, batches, torch.float64, seed=3))
+    batches = [(5, 2)] * CASES_BY_NAME[name].arity
+    inputs = tuple(non_contiguous(x) for x in make_inputs(CASES_BY_NAME[name], batches, torch.float64, seed=3))
     assert any(not x.is_contiguous() for x in inputs)
     _compare_everything(name, inputs, torch.float64)
 
@@ -94,10 +94,10 @@ def test_cpp_matches_torch_with_threads(name, threads):
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        k = ARITY[name]
+        k = CASES_BY_NAME[name].arity
         batches = [(20000,)] * k if k == 1 else [(), *[(20000,)] * (k - 1)]
-        inputs = make_inputs(name, batches, torch.float64, seed=4)
-        fn, jac_fn, _ = CASES[name]
+        inputs = make_inputs(CASES_BY_NAME[name], batches, torch.float64, seed=4)
+        fn, jac_fn = CASES_BY_NAME[name].fn, CASES_BY_NAME[name].jac
         cpp = _on("cpp", _first_order, fn, inputs)
         ref = _on("torch", _first_order, fn, inputs)
         for i, (a, b) in enumerate(zip(cpp, ref, strict=True)):
@@ -118,7 +118,7 @@ def _first_order(fn, inputs):
 
 def test_shared_camera_gradient_is_reduced_in_the_kernel():
     """A camera shared by many points gets one (3, 4) gradient, the sum over the points."""
-    P, X = make_inputs("project_points", [(), (50000,)], torch.float64, seed=5)
+    P, X = make_inputs(CASES_BY_NAME["project_points"], [(), (50000,)], torch.float64, seed=5)
     P.requires_grad_(True)
     with torch_imgeom.use_backend("cpp"):
         (grad_P,) = torch.autograd.grad(torch_imgeom.project_points(P, X).sum(), [P])
@@ -128,20 +128,22 @@ def test_shared_camera_gradient_is_reduced_in_the_kernel():
     assert_close(grad_P, ref, torch.float64, "shared camera gradient")
 
 
+def _torch_vjp(op, grad, inputs):
+    grads = op.vjp(grad, (True,) * len(inputs), *inputs)
+    return tuple(g.sum_to_size(x.shape) for g, x in zip(grads, inputs, strict=True))
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_backward_kernel_of_expanded_inputs_keeps_one_gradient_per_element(name):
     """Inputs expanded with stride 0 are read once but still get a gradient per element."""
-    from torch_imgeom._cpp import torch_path_vjp
-    from torch_imgeom._registry import OPS
-
-    op = OPS[name]
-    one = make_inputs(name, [()] * ARITY[name], torch.float64, seed=7)
+    op = CASES_BY_NAME[name].op
+    one = make_inputs(CASES_BY_NAME[name], [()] * CASES_BY_NAME[name].arity, torch.float64, seed=7)
     expanded = tuple(x.expand(6, *x.shape) for x in one)
-    grad_shape = CASES[name][0](*expanded).shape
+    grad_shape = CASES_BY_NAME[name].fn(*expanded).shape
     grad = torch.randn(grad_shape, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
     got = getattr(torch.ops.torch_imgeom, f"{name}_backward")(grad, *expanded)
     got = (got,) if isinstance(got, torch.Tensor) else got
-    for i, (a, b) in enumerate(zip(got, torch_path_vjp(op, grad, *expanded), strict=True)):
+    for i, (a, b) in enumerate(zip(got, _torch_vjp(op, grad, expanded), strict=True)):
         assert_close(a, b, torch.float64, f"{name} grad {i}")
 
 
@@ -157,8 +159,8 @@ def test_per_camera_jacobians_of_the_normalized_projection(batches, dtype, threa
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        inputs = make_inputs("project_points_normalized", batches, dtype, seed=6)
-        jac_fn = CASES["project_points_normalized"][1]
+        inputs = make_inputs(CASES_BY_NAME["project_points_normalized"], batches, dtype, seed=6)
+        jac_fn = CASES_BY_NAME["project_points_normalized"].jac
         cpp, ref = _on("cpp", jac_fn, *inputs), _on("torch", jac_fn, *inputs)
         for i, (a, b) in enumerate(zip(cpp, ref, strict=True)):
             assert_close(a, b, dtype, f"jacobian output {i}")

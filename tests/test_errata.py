@@ -5,16 +5,16 @@ import math
 
 import pytest
 import torch
+from op_data import REF
 
 import torch_imgeom
-from torch_imgeom import _reference as ref
 from torch_imgeom import jacobians
 
 F64 = torch.float64
 
 
 def _jacrev_deparameterize(v):
-    return torch.func.jacrev(ref.deparameterize_homogeneous)(v)
+    return torch.func.jacrev(REF.deparameterize_homogeneous)(v)
 
 
 def test_erratum_row_major_matrix_layout(backend):
@@ -23,7 +23,7 @@ def test_erratum_row_major_matrix_layout(backend):
     t = torch.randn(2, dtype=F64)
     v = torch.randn(3, dtype=F64)
     _, jac_A, _, _ = jacobians.affine_transform(A, t, v)
-    expected = torch.func.jacrev(ref.affine_transform)(A, t, v).reshape(2, 6)  # row-major flatten of A
+    expected = torch.func.jacrev(REF.affine_transform)(A, t, v).reshape(2, 6)  # row-major flatten of A
     torch.testing.assert_close(jac_A, expected, rtol=0, atol=1e-15)
     torch.testing.assert_close(jac_A, torch.kron(torch.eye(2, dtype=F64), v.unsqueeze(0)), rtol=0, atol=0)
 
@@ -74,8 +74,8 @@ def test_erratum_rotation_first_order_branch_is_inaccurate(backend, theta):
     by O(theta), far above rounding, at any threshold where the closed form is still usable."""
     omega = torch.nn.functional.normalize(torch.randn(3, dtype=F64), dim=0) * theta
     v = torch.randn(3, dtype=F64)
-    expected = torch.func.jacrev(ref.rotate_angle_axis)(omega, v)
-    first_order = ref.skew(-v)
+    expected = torch.func.jacrev(REF.rotate_angle_axis)(omega, v)
+    first_order = REF.skew(-v)
     scale = v.norm().item()
     assert (first_order - expected).abs().max().item() > 0.1 * theta * scale
     _, jac_omega, _ = jacobians.rotate_angle_axis(omega, v)
@@ -100,7 +100,7 @@ def test_erratum_parameterization_acos_is_singular_at_a_one(backend):
     and it needs |v_bar| = 1 and a >= 0, which the text leaves implicit."""
     v_bar = torch.tensor([1.0, 0.0, 0.0], dtype=F64, requires_grad=True)
     a, b = v_bar[0], v_bar[1:]
-    printed = 2.0 / ref.sinc(torch.acos(a)) * b
+    printed = 2.0 / REF.sinc(torch.acos(a)) * b
     (grad,) = torch.autograd.grad(printed.sum(), v_bar)
     assert not torch.isfinite(grad).all()
     _, jac = jacobians.parameterize_homogeneous(v_bar.detach())

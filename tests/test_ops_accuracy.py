@@ -17,11 +17,11 @@ import math
 import mpmath
 import pytest
 import torch
-from ops_cases import F64, assert_close_scaled, eps
+from op_data import F64, REF, assert_close_scaled, eps
 from torch.func import jacrev, vmap
 
 import torch_imgeom
-from torch_imgeom import _reference, jacobians
+from torch_imgeom import jacobians
 
 F32 = torch.float32
 #: float32 results stay within K32 * eps32 * condition * (1 + |float64 result|).
@@ -79,15 +79,15 @@ def test_rotation_values_and_jacobians_at_edge_angles(backend):
     v = _vectors(omega.shape[0])
     theta = torch.linalg.vector_norm(omega, dim=-1)
     cond = 1.0 + theta
-    R_ref = _reference.rotation_matrix(omega)
+    R_ref = REF.rotation_matrix(omega)
     R, J = jacobians.angle_axis_to_rotation_matrix(omega)
     _record("rotation_matrix float64", assert_close_scaled(R, R_ref, 16 * eps(F64) * cond[:, None, None], "R"))
-    J_ref = vmap(jacrev(_reference.rotation_matrix))(omega).reshape(-1, 9, 3)
+    J_ref = vmap(jacrev(REF.rotation_matrix))(omega).reshape(-1, 9, 3)
     _record("rotation_matrix J float64", assert_close_scaled(J, J_ref, 64 * eps(F64) * cond[:, None, None], "J_R"))
     rv, J_omega, J_v = jacobians.rotate_angle_axis(omega, v)
-    ref_rv = _reference.rotate_angle_axis(omega, v)
+    ref_rv = REF.rotate_angle_axis(omega, v)
     _record("rotate float64", assert_close_scaled(rv, ref_rv, 16 * eps(F64) * cond[:, None], "rotate"))
-    Jo_ref, Jv_ref = vmap(jacrev(_reference.rotate_angle_axis, argnums=(0, 1)))(omega, v)
+    Jo_ref, Jv_ref = vmap(jacrev(REF.rotate_angle_axis, argnums=(0, 1)))(omega, v)
     _record("rotate J_omega float64", assert_close_scaled(J_omega, Jo_ref, 64 * eps(F64) * cond[:, None, None], "Jo"))
     assert_close_scaled(J_v, Jv_ref, 16 * eps(F64) * cond[:, None, None], "J_v")
     torch.testing.assert_close(torch_imgeom.rotate_angle_axis(omega, v), rv, rtol=0, atol=0)
@@ -110,7 +110,7 @@ def test_rotation_is_exact_at_zero_and_tiny_angles(backend, dtype):
     R = torch_imgeom.angle_axis_to_rotation_matrix(torch.zeros(3, dtype=dtype))
     assert torch.equal(R, torch.eye(3, dtype=dtype))
     _, J_omega, _ = jacobians.rotate_angle_axis(torch.zeros(3, dtype=dtype), v)
-    assert torch.equal(J_omega, _reference.skew(-v))
+    assert torch.equal(J_omega, REF.skew(-v))
     w = torch.tensor([1e-12, 0.0, 0.0], dtype=dtype)
     out = torch_imgeom.rotate_angle_axis(w, v)
     expected = v.to(F64) + torch.linalg.cross(w.to(F64), v.to(F64))
@@ -199,7 +199,7 @@ def _param_reference_jacobian(v_bar: torch.Tensor) -> torch.Tensor:
     s = torch.where(v_bar[..., :1] < 0, -1.0, 1.0)
     rho = torch.linalg.vector_norm(v_bar, dim=-1, keepdim=True)
     v = _param_reference_value(v_bar)
-    J_dep = vmap(jacrev(_reference.deparameterize_homogeneous))(v)
+    J_dep = vmap(jacrev(REF.deparameterize_homogeneous))(v)
     return (s / rho).unsqueeze(-1) * torch.linalg.pinv(J_dep)
 
 
@@ -217,7 +217,7 @@ def test_parameterize_at_edge_inputs(n, backend):
     # to a = 1 that acos loses its accuracy)
     b_norm = torch.linalg.vector_norm(v_bar[:, 1:], dim=-1) / torch.linalg.vector_norm(v_bar, dim=-1)
     ok = b_norm > 1e-3
-    J_acos = vmap(jacrev(_reference.parameterize_homogeneous))(v_bar[ok])
+    J_acos = vmap(jacrev(REF.parameterize_homogeneous))(v_bar[ok])
     assert_close_scaled(rho[ok] * J[ok], rho[ok] * J_acos, 1e4 * eps(F64), "J vs acos reference")
 
     # float32 against float64 on the same inputs
@@ -279,9 +279,9 @@ def test_deparameterize_at_edge_inputs(backend):
     v = _deparam_edge_inputs()
     cond = 1.0 + torch.linalg.vector_norm(v, dim=-1)
     value, J = jacobians.deparameterize_homogeneous(v)
-    ref = _reference.deparameterize_homogeneous(v)
+    ref = REF.deparameterize_homogeneous(v)
     _record("deparameterize float64", assert_close_scaled(value, ref, 16 * eps(F64) * cond[:, None], "value"))
-    J_ref = vmap(jacrev(_reference.deparameterize_homogeneous))(v)
+    J_ref = vmap(jacrev(REF.deparameterize_homogeneous))(v)
     _record("deparameterize J float64", assert_close_scaled(J, J_ref, 64 * eps(F64) * cond[:, None, None], "J"))
     torch.testing.assert_close(torch.linalg.vector_norm(value, dim=-1), torch.ones(v.shape[0], dtype=F64))
     _f32_vs_f64("deparameterize_homogeneous", jacobians.deparameterize_homogeneous, (v.to(F32),), cond)
@@ -304,10 +304,10 @@ def test_normalize_at_edge_inputs(backend):
     v = (norms[:, None, None] * _axes()[None]).reshape(-1, 3)
     cond = 1.0 + torch.linalg.vector_norm(v, dim=-1)
     value, J = jacobians.normalize_homogeneous_parameter(v)
-    ref = _reference.normalize_homogeneous_parameter(v)
+    ref = REF.normalize_homogeneous_parameter(v)
     _record("normalize float64", assert_close_scaled(value, ref, 8 * eps(F64) * cond[:, None], "value"))
     nonzero = torch.linalg.vector_norm(v, dim=-1) > 0  # the reference's gradient is nan at 0
-    J_ref = vmap(jacrev(_reference.normalize_homogeneous_parameter))(v[nonzero])
+    J_ref = vmap(jacrev(REF.normalize_homogeneous_parameter))(v[nonzero])
     ratio = assert_close_scaled(J[nonzero], J_ref, 16 * eps(F64) * cond[nonzero, None, None], "J")
     _record("normalize J float64", ratio)
     assert torch.equal(J[~nonzero], torch.eye(3, dtype=F64).expand_as(J[~nonzero]))
@@ -323,10 +323,10 @@ def test_projection_with_small_w(w, backend, dtype):
     P = torch.tensor([[1.0, 0.0, 0.0, 0.5], [0.0, 2.0, 0.0, -0.5], [0.0, 0.0, 1.0, 0.0]], dtype=dtype)
     X = torch.tensor([[0.3, -0.7, w, 1.0], [1.5, 0.2, 2 * w, 1.0]], dtype=dtype)
     value, J_P, J_X = jacobians.project_points(P, X)
-    ref = _reference.project_points(P.to(F64), X.to(F64))
+    ref = REF.project_points(P.to(F64), X.to(F64))
     # relative accuracy: the value is x / w, exact division
     _record(f"project_points small w {dtype}", assert_close_scaled(value, ref, 4 * eps(dtype), "value"))
-    Jr_P, Jr_X = jacrev(_reference.project_points, argnums=(0, 1))(P.to(F64), X.to(F64))
+    Jr_P, Jr_X = jacrev(REF.project_points, argnums=(0, 1))(P.to(F64), X.to(F64))
     idx = torch.arange(2)
     Jr_P = Jr_P.reshape(2, 2, 12)  # P is shared by both points
     Jr_X = Jr_X[idx, :, idx]
@@ -335,5 +335,5 @@ def test_projection_with_small_w(w, backend, dtype):
     H = torch.tensor([[1.0, 0.2, 0.0], [0.0, 1.0, 0.3], [0.0, 0.0, 1.0]], dtype=dtype)
     x = torch.tensor([0.4, -0.2, w], dtype=dtype)
     assert_close_scaled(
-        torch_imgeom.apply_homography(H, x), _reference.apply_homography(H.to(F64), x.to(F64)), 4 * eps(dtype), "H"
+        torch_imgeom.apply_homography(H, x), REF.apply_homography(H.to(F64), x.to(F64)), 4 * eps(dtype), "H"
     )

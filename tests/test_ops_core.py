@@ -14,8 +14,9 @@ import itertools
 
 import pytest
 import torch
-from ops_cases import (
+from op_data import (
     CASES,
+    CASES_BY_NAME,
     F64,
     MULTI_INPUT,
     OpCase,
@@ -157,14 +158,14 @@ def test_broadcasting_shapes_and_gradient_reduction(case, batches, backend, dtyp
 def test_broadcasting_one_camera_many_points(backend, dtype):
     """One camera (B, 1, 3, 4) with points (B, N, 4); one rotation with many points."""
     B, N = 3, 8
-    P, X = sample(CASES[4], [(B, 1), (B, N)], dtype, seed=8)
+    P, X = sample(CASES_BY_NAME["project_points"], [(B, 1), (B, N)], dtype, seed=8)
     assert P.shape == (B, 1, 3, 4) and X.shape == (B, N, 4)
     P.requires_grad_(True)
-    out = CASES[4].fn(P, X)
+    out = CASES_BY_NAME["project_points"].fn(P, X)
     assert out.shape == (B, N, 2)
     (gP,) = torch.autograd.grad(out.sum(), P)
     assert gP.shape == P.shape
-    (eP,) = torch.autograd.grad(CASES[4].ref(P.to(F64), X.to(F64)).sum(), P)
+    (eP,) = torch.autograd.grad(CASES_BY_NAME["project_points"].ref(P.to(F64), X.to(F64)).sum(), P)
     assert_close_scaled(gP, eP, 64 * eps(dtype), "grad P")
     case = next(c for c in CASES if c.name == "rotate_angle_axis")
     omega, v = sample(case, [(), (N,)], dtype, seed=9)
@@ -175,7 +176,9 @@ def test_broadcasting_one_camera_many_points(backend, dtype):
 
 
 def _skew64(w):
-    from torch_imgeom._reference import skew
+    from op_data import REF
+
+    skew = REF.skew
 
     return skew(w.to(F64))
 
@@ -216,10 +219,10 @@ def _fill(inputs, subset, wanted):
     return xs
 
 
-def test_no_input_requires_grad(backend):
-    for case in CASES:
-        out = case.fn(*sample(case, (2,), F64))
-        assert not out.requires_grad, case.name
+@pytest.mark.parametrize("case", CASES, ids=ids)
+def test_no_input_requires_grad(case, backend):
+    out = case.fn(*sample(case, (2,), F64))
+    assert not out.requires_grad, case.name
 
 
 @pytest.mark.parametrize("case", CASES, ids=ids)

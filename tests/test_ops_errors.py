@@ -11,9 +11,7 @@ import re
 
 import pytest
 import torch
-from ops_cases import CASES, CASES_BY_NAME, MULTI_INPUT, sample
-
-from torch_imgeom._registry import OPS
+from op_data import CASES, CASES_BY_NAME, MULTI_INPUT, sample
 
 F64 = torch.float64
 
@@ -30,9 +28,10 @@ def _entry_points(case):
 def _wrong_shape_params():
     out = []
     for case in CASES:
-        names = [a for a, _ in OPS[case.name].args]
-        for i, (_, tail) in enumerate(OPS[case.name].args):
-            if not tail or None in tail:
+        names = case.arg_names
+        for i, arg in enumerate(case.op.args):
+            tail = arg.tail
+            if not tail or any(isinstance(d, str) for d in tail):
                 continue  # sinc takes any shape; variable sizes: see the test below
             bad = [(*tail[:-1],), (*tail[:-1], tail[-1] + 1)]
             if len(tail) == 2 and tail[0] != tail[1]:
@@ -64,9 +63,9 @@ def test_wrong_rank_or_trailing_size(case, index, arg, bad_shape, entry, backend
     [
         ("parameterize_homogeneous", "v_bar", None, (5, 1), "n >= 2"),
         ("parameterize_homogeneous", "v_bar", None, (), "(*, n)"),
-        ("deparameterize_homogeneous", "v", None, (5, 0), "n >= 1"),
+        ("deparameterize_homogeneous", "v", None, (5, 0), "n-1 >= 1"),
         ("deparameterize_homogeneous", "v", None, (), "(*, n-1)"),
-        ("normalize_homogeneous_parameter", "v", None, (5, 0), "n >= 1"),
+        ("normalize_homogeneous_parameter", "v", None, (5, 0), "m >= 1"),
         ("normalize_homogeneous_parameter", "v", None, (), "(*, m)"),
         ("vector_norm", "v", None, (), "(*, n)"),
         ("affine_transform", "t", 1, (5, 3), "(*, 2) to match A (*, 2, 3)"),
@@ -88,7 +87,7 @@ def test_wrong_shape_of_variable_size_arguments(name, arg, good, bad, expected, 
 
 @pytest.mark.parametrize("case", MULTI_INPUT, ids=lambda c: c.name)
 def test_batch_shapes_that_do_not_broadcast(case, backend):
-    names = [a for a, _ in OPS[case.name].args]
+    names = case.arg_names
     for i in range(case.arity):
         batches = [(4,)] * case.arity
         batches[i] = (3,)
@@ -105,7 +104,7 @@ def test_batch_shapes_that_do_not_broadcast(case, backend):
 @pytest.mark.parametrize("bad_dtype", [torch.int64, torch.int32, torch.bool, torch.complex128])
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
 def test_non_floating_dtype_is_a_type_error(case, bad_dtype, backend):
-    names = [a for a, _ in OPS[case.name].args]
+    names = case.arg_names
     for i in range(case.arity):
         inputs = list(sample(case, (2,), F64))
         inputs[i] = inputs[i].to(bad_dtype)
@@ -124,7 +123,7 @@ def test_non_tensor_is_a_type_error(case, backend):
 
 @pytest.mark.parametrize("case", MULTI_INPUT, ids=lambda c: c.name)
 def test_mixed_floating_dtypes_are_a_type_error(case, backend):
-    names = [a for a, _ in OPS[case.name].args]
+    names = case.arg_names
     for i in range(1, case.arity):
         for other in (torch.float32, torch.float16):
             inputs = list(sample(case, (2,), F64))
@@ -138,7 +137,7 @@ def test_mixed_floating_dtypes_are_a_type_error(case, backend):
 
 @pytest.mark.parametrize("case", MULTI_INPUT, ids=lambda c: c.name)
 def test_mixed_devices_are_an_error(case, backend):
-    names = [a for a, _ in OPS[case.name].args]
+    names = case.arg_names
     for i in range(case.arity):
         inputs = list(sample(case, (2,), F64))
         inputs[i] = inputs[i].to("meta")

@@ -10,7 +10,7 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, convert_points_from_homogeneous
 from kornia.geometry.linalg import transform_points
-from ops_cases import CASES_BY_NAME, F64, assert_close_scaled, eps, sample
+from op_data import CASES_BY_NAME, F64, assert_close_scaled, eps, sample
 
 import torch_imgeom
 

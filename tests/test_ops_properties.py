@@ -8,7 +8,7 @@ import math
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from ops_cases import F64, assert_close_scaled, eps
+from op_data import F64, assert_close_scaled, eps
 
 import torch_imgeom
 

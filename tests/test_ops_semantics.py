@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
-from ops_cases import CASES_BY_NAME, F64, assert_close_scaled, eps, sample
+from op_data import CASES_BY_NAME, F64, assert_close_scaled, eps, sample
 
 import torch_imgeom
 from torch_imgeom import jacobians

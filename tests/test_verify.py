@@ -1,7 +1,7 @@
 """`python -m torch_imgeom.verify` (what `make demo` starts with) passes on every backend."""
 
 from torch_imgeom import verify
-from torch_imgeom._registry import OPS
+from torch_imgeom._op import registry
 
 
 def test_verify_table_has_a_passing_row_per_op_and_backend(capsys):
@@ -9,8 +9,8 @@ def test_verify_table_has_a_passing_row_per_op_and_backend(capsys):
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.endswith(" yes") or line.endswith(" NO")]
     assert rows and all(line.endswith(" yes") for line in rows)
-    for name in OPS:
-        assert any(f" {name} " in line for line in rows), name
+    for op in registry():
+        assert any(f" {op.name} " in line for line in rows), op.name
     assert "all rows pass" in out
 
 

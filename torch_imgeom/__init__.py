@@ -5,8 +5,8 @@ and forward mode included); ``torch_imgeom.jacobians`` gives the explicit batche
 Jacobians of the same ops.
 """
 
-from . import _cpp, bal, jacobians, refine  # noqa: F401  (_cpp: registers the C++ ops with torch.library)
-from ._dispatch import cpp_extension_error, current_backend, has_cpp_extension, use_backend
+from . import bal, jacobians, refine
+from ._backend import cpp_extension_error, current_backend, has_cpp_extension, use_backend
 from .affine import affine_transform
 from .homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
 from .norm import vector_norm
@@ -14,7 +14,7 @@ from .projection import apply_homography, project_points, project_points_normali
 from .rotation import angle_axis_to_rotation_matrix, rotate_angle_axis
 from .scalar import sinc
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "affine_transform",

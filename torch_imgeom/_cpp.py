@@ -1,87 +1,111 @@
-"""The C++ extension ``torch_imgeom._C``: loading it and teaching PyTorch about its ops.
+"""The C++ kernels of an op: teaching PyTorch about them, and the Function that runs them.
 
-Every op ``name`` of ``_registry.OPS`` has three dispatcher ops in the ``torch_imgeom``
-namespace (declared in ``csrc/imgeom_kernels.cpp``):
+Every op with a kernel has three dispatcher ops in the ``torch_imgeom`` namespace, declared
+and implemented in ``csrc/`` (``IMGEOM_OP`` in ``imgeom_kernels.cpp``):
 
-- ``name(*inputs) -> value``
+- ``name(*inputs) -> value``;
 - ``name_backward(grad, *inputs) -> grads``: one gradient per input, with its shape;
 - ``name_jacobians(*inputs) -> (value, J_1, ..., J_k)`` over the broadcast batch.
 
-Here each gets a fake (meta) kernel for ``torch.compile``, a vmap rule for ``torch.func``
-and an autograd formula: ``name`` differentiates through ``name_backward``; ``name_backward``
-and ``name_jacobians`` differentiate the torch-path formulas of the same op (the same
-math, written in differentiable torch ops), which gives double backward.
+``register`` gives each a fake (meta) kernel for ``torch.compile``, a vmap rule and an
+autograd formula (used by ``torch.compile`` and by direct calls of the raw ops): the value
+differentiates through ``name_backward``; ``name_backward`` and ``name_jacobians``
+differentiate the torch-path formulas of the same op, which gives double backward.
+
+``cpp_function`` is the Function eager calls use. The kernels compute values, first
+derivatives and Jacobians of plain tensors; every derivative of those (double backward,
+``torch.func`` transforms, forward mode) is taken of the torch-path twin of the same
+formula, so that nothing a kernel computes ever has to be differentiated by autograd.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-# The topic modules fill OPS; import them here so that registration never depends on the
-# order of imports in __init__.py.
-from . import affine, homogeneous, norm, projection, rotation, scalar  # noqa: F401
-from ._function import analytic_function
+from ._function import fold_vmap, functorch_jvp, in_functorch_transform
 from ._linalg import sum_to
-from ._registry import OPS, Op
 
-LOAD_ERROR: str | None = None
-try:
-    from . import _C  # noqa: F401  (loading it registers the ops with the dispatcher)
-except ImportError as error:  # not built, or built against another torch
-    LOAD_ERROR = f"{type(error).__name__}: {error}"
-
-LOADED = LOAD_ERROR is None
-
-# --- output shapes, for the fake kernels ---------------------------------------------------
-
-Shapes = Callable[..., list[tuple[int, ...]]]
-
-# Per op: the trailing shapes of (value, J_1, ..., J_k) given the inputs.
-_TAILS: dict[str, Shapes] = {
-    "sinc": lambda x: [(), ()],
-    "parameterize_homogeneous": lambda v: [(v.shape[-1] - 1,), (v.shape[-1] - 1, v.shape[-1])],
-    "deparameterize_homogeneous": lambda v: [(v.shape[-1] + 1,), (v.shape[-1] + 1, v.shape[-1])],
-    "normalize_homogeneous_parameter": lambda v: [(v.shape[-1],), (v.shape[-1], v.shape[-1])],
-    "vector_norm": lambda v: [(), (1, v.shape[-1])],
-    "project_points": lambda P, X: [(2,), (2, 12), (2, 4)],
-    "apply_homography": lambda H, x: [(2,), (2, 9), (2, 3)],
-    "affine_transform": lambda A, t, v: [
-        (A.shape[-2],),
-        (A.shape[-2], A.shape[-2] * A.shape[-1]),
-        (A.shape[-2], A.shape[-2]),
-        (A.shape[-2], A.shape[-1]),
-    ],
-    "rotate_angle_axis": lambda omega, v: [(3,), (3, 3), (3, 3)],
-    "angle_axis_to_rotation_matrix": lambda omega: [(3, 3), (9, 3)],
-    "project_points_normalized": lambda omega, t, X: [(2,), (2, 3), (2, 3), (2, 3)],
-}
+if TYPE_CHECKING:
+    from ._op import Op
 
 
-def _tail_dims(op: Op) -> list[int]:
-    return [len(tail) for _, tail in op.args]
+def raw(name: str) -> Any:
+    """``torch.ops.torch_imgeom.<name>``."""
+    return getattr(torch.ops.torch_imgeom, name)
 
 
-def _batch_shape(op: Op, inputs: Sequence[torch.Tensor]) -> torch.Size:
-    dims = _tail_dims(op)
-    return torch.broadcast_shapes(*(x.shape[: x.dim() - d] for x, d in zip(inputs, dims, strict=True)))
+def _as_tuple(x: torch.Tensor | Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    return (x,) if isinstance(x, torch.Tensor) else tuple(x)
 
 
-def _new(like: torch.Tensor, shape: Sequence[int]) -> torch.Tensor:
-    return like.new_empty(tuple(shape))  # contiguous, as the kernels return
+def needs_torch_formula(tensors: Sequence[torch.Tensor]) -> bool:
+    """Whether a result must stay differentiable: a transform, a graph or a dual number is live."""
+    if in_functorch_transform():
+        return True
+    if torch.is_grad_enabled() and any(x.requires_grad for x in tensors):
+        return True
+    if torch.autograd.forward_ad._current_level >= 0:
+        return any(torch.autograd.forward_ad.unpack_dual(x).tangent is not None for x in tensors)
+    return False
+
+
+def cpp_function(op: Op) -> type[torch.autograd.Function]:
+    """The Function of eager calls on the C++ path: forward and first backward in C++."""
+    kernel = raw(op.name)
+    backward_kernel = raw(f"{op.name}_backward")
+
+    def forward(*inputs: torch.Tensor) -> torch.Tensor:
+        return kernel(*inputs)
+
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+        ctx.save_for_backward(*inputs)
+        ctx.save_for_forward(*inputs)
+
+    def backward(ctx: Any, grad_output: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        inputs = ctx.saved_tensors
+        needs = tuple(ctx.needs_input_grad)
+        if needs_torch_formula((grad_output, *inputs)):  # create_graph, or a transform above
+            grads = op.vjp(grad_output, needs, *inputs)
+            return tuple(sum_to(g, x) if n else None for g, x, n in zip(grads, inputs, needs, strict=True))
+        grads = _as_tuple(backward_kernel(grad_output.contiguous(), *inputs))
+        return tuple(g if n else None for g, n in zip(grads, needs, strict=True))
+
+    def forward_ad(ctx: Any, *tangents: torch.Tensor | None) -> torch.Tensor:
+        return functorch_jvp(op.jvp, tangents, ctx.saved_tensors)
+
+    class_name = "".join(part.title() for part in op.name.split("_")) + "CppFunction"
+    cls = type(
+        class_name,
+        (torch.autograd.Function,),
+        {
+            "forward": staticmethod(forward),
+            "setup_context": staticmethod(setup_context),
+            "backward": staticmethod(backward),
+            "jvp": staticmethod(forward_ad),
+        },
+    )
+    cls.vmap = staticmethod(fold_vmap(cls.apply, op.tail_dims))  # type: ignore[attr-defined]
+    return cls
+
+
+# --- registration with torch.library -------------------------------------------------------
 
 
 def _fake_value(op: Op) -> Callable[..., torch.Tensor]:
     def fake(*inputs: torch.Tensor) -> torch.Tensor:
-        return _new(inputs[-1], (*_batch_shape(op, inputs), *_TAILS[op.name](*inputs)[0]))
+        batch, sizes = op.validate(inputs)
+        return inputs[-1].new_empty((*batch, *op.out_tail(sizes)))
 
     return fake
 
 
 def _fake_backward(op: Op) -> Callable[..., torch.Tensor | tuple[torch.Tensor, ...]]:
     def fake(grad: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
-        grads = tuple(_new(x, x.shape) for x in inputs)
+        op.validate(inputs)
+        grads = tuple(x.new_empty(x.shape) for x in inputs)
         return grads[0] if len(grads) == 1 else grads
 
     return fake
@@ -89,38 +113,19 @@ def _fake_backward(op: Op) -> Callable[..., torch.Tensor | tuple[torch.Tensor, .
 
 def _fake_jacobians(op: Op) -> Callable[..., tuple[torch.Tensor, ...]]:
     def fake(*inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        batch = _batch_shape(op, inputs)
-        return tuple(_new(inputs[-1], (*batch, *tail)) for tail in _TAILS[op.name](*inputs))
+        batch, sizes = op.validate(inputs)
+        return tuple(inputs[-1].new_empty((*batch, *tail)) for tail in op.result_tails(sizes))
 
     return fake
 
 
-# --- the torch-path formulas, for the autograd of backward and Jacobian ops -----------------
+def _differentiate(fn: Callable[..., tuple[torch.Tensor, ...]]) -> tuple[Callable, Callable]:
+    """(setup_context, backward) that differentiate ``fn``, the torch-path twin of a kernel."""
 
-
-def torch_path_vjp(op: Op, grad: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The torch-path VJP of ``op``, each gradient reduced to its input's shape."""
-    grads = op.vjp(grad, (True,) * len(inputs), *inputs)
-    return tuple(sum_to(g, x) for g, x in zip(grads, inputs, strict=True))
-
-
-def torch_path_jacobians(op: Op, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The torch-path ``(value, J_1, ..., J_k)``, expanded over the broadcast batch as the kernels return."""
-    value, *jacs = op.jacobians(*inputs)
-    if op.elementwise:
-        return (value, *jacs)
-    batch = _batch_shape(op, inputs)
-    value = value.expand((*batch, *value.shape[value.dim() - op.value_dims :]))
-    return (value, *(j.expand(*batch, *j.shape[-2:]) for j in jacs))
-
-
-def _differentiate(fn: Callable[..., tuple[torch.Tensor, ...]], n_outputs: int) -> tuple[Callable, Callable]:
-    """(setup_context, backward) that differentiate ``fn`` (the torch-path twin of a kernel)."""
-
-    def setup_context(ctx, inputs, output) -> None:  # noqa: ANN001
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: Any) -> None:
         ctx.save_for_backward(*inputs)
 
-    def backward(ctx, *cotangents: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:  # noqa: ANN001
+    def backward(ctx: Any, *cotangents: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:
         inputs = ctx.saved_tensors
         outputs, pullback = torch.func.vjp(fn, *inputs)
         filled = tuple(torch.zeros_like(o) if c is None else c for o, c in zip(outputs, cotangents, strict=True))
@@ -130,48 +135,48 @@ def _differentiate(fn: Callable[..., tuple[torch.Tensor, ...]], n_outputs: int) 
     return setup_context, backward
 
 
-def _as_tuple(x: torch.Tensor | Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
-    return (x,) if isinstance(x, torch.Tensor) else tuple(x)
+def register(op: Op) -> None:
+    """Fake kernels, autograd formulas and vmap rules of ``op``'s three dispatcher ops."""
+    qualified = f"torch_imgeom::{op.name}"
+    torch.library.register_fake(qualified, _fake_value(op))
+    torch.library.register_fake(f"{qualified}_backward", _fake_backward(op))
+    torch.library.register_fake(f"{qualified}_jacobians", _fake_jacobians(op))
 
+    backward_op = raw(f"{op.name}_backward")
 
-def _register_autograd(op: Op) -> None:
-    ops = torch.ops.torch_imgeom
-    backward_op = getattr(ops, f"{op.name}_backward")
-
-    def setup_value(ctx, inputs, output) -> None:  # noqa: ANN001
+    def setup_value(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
         ctx.save_for_backward(*inputs)
 
-    def backward_value(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # noqa: ANN001
-        grads = _as_tuple(backward_op(grad, *ctx.saved_tensors))
+    def backward_value(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        grads = _as_tuple(backward_op(grad.contiguous(), *ctx.saved_tensors))
         return tuple(g if need else None for g, need in zip(grads, ctx.needs_input_grad, strict=True))
 
-    torch.library.register_autograd(f"torch_imgeom::{op.name}", backward_value, setup_context=setup_value)
+    torch.library.register_autograd(qualified, backward_value, setup_context=setup_value)
 
     def vjp_twin(grad: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return torch_path_vjp(op, grad, *inputs)
+        grads = op.vjp(grad, (True,) * len(inputs), *inputs)
+        return tuple(sum_to(g, x) for g, x in zip(grads, inputs, strict=True))  # type: ignore[misc]
 
-    setup, backward = _differentiate(vjp_twin, len(op.args))
-    torch.library.register_autograd(f"torch_imgeom::{op.name}_backward", backward, setup_context=setup)
+    setup, backward = _differentiate(vjp_twin)
+    torch.library.register_autograd(f"{qualified}_backward", backward, setup_context=setup)
+    setup, backward = _differentiate(op.torch_jacobians)
+    torch.library.register_autograd(f"{qualified}_jacobians", backward, setup_context=setup)
 
-    def jacobians_twin(*inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return torch_path_jacobians(op, *inputs)
-
-    setup, backward = _differentiate(jacobians_twin, len(op.args) + 1)
-    torch.library.register_autograd(f"torch_imgeom::{op.name}_jacobians", backward, setup_context=setup)
-
-
-# --- vmap rules ------------------------------------------------------------------------------
+    tails = op.tail_dims
+    value_dims = len(op.out_tail_symbols)
+    torch.library.register_vmap(qualified, _vmap_rule(raw(op.name), tails, backward=False))
+    torch.library.register_vmap(f"{qualified}_jacobians", _vmap_rule(raw(f"{op.name}_jacobians"), tails, False))
+    torch.library.register_vmap(f"{qualified}_backward", _vmap_rule(backward_op, [value_dims, *tails], True))
 
 
 def _vmap_rule(kernel: Callable, tail_dims: Sequence[int], backward: bool) -> Callable:
     """Fold the vmapped dim into the leading batch dim the kernels broadcast over.
 
-    Each vmapped input gets its vmapped dim first and is padded with size-1 dims up to the
-    largest batch rank, so it broadcasts as ``(B, *batch)``. A backward kernel returns one
-    gradient per input with the input's shape, so there every input must carry ``B``.
+    A backward kernel returns one gradient per input with the input's shape, so there every
+    input must carry the vmapped dim.
     """
 
-    def rule(info, in_dims: Sequence[int | None], *args: torch.Tensor) -> tuple:  # noqa: ANN001
+    def rule(info: Any, in_dims: Sequence[int | None], *args: torch.Tensor) -> tuple:
         size = info.batch_size
         ranks = [x.dim() - (d is not None) - t for x, d, t in zip(args, in_dims, tail_dims, strict=True)]
         top = max(ranks)
@@ -190,7 +195,6 @@ def _vmap_rule(kernel: Callable, tail_dims: Sequence[int], backward: bool) -> Ca
             if isinstance(out, torch.Tensor):
                 return out, 0
             return tuple(out), (0,) * len(out)
-        # Gradients of the inputs (args[1:], after grad): back to (B, *per-sample shape).
         grads = []
         for g, x, d in zip(_as_tuple(out), args[1:], in_dims[1:], strict=True):
             per_sample = tuple(x.shape) if d is None else tuple(s for k, s in enumerate(x.shape) if k != d)
@@ -200,67 +204,3 @@ def _vmap_rule(kernel: Callable, tail_dims: Sequence[int], backward: bool) -> Ca
         return tuple(grads), (0,) * len(grads)
 
     return rule
-
-
-def _register_vmap(op: Op) -> None:
-    ops = torch.ops.torch_imgeom
-    tails = _tail_dims(op)
-    value_dims = op.value_dims if not op.elementwise else 0
-    torch.library.register_vmap(f"torch_imgeom::{op.name}", _vmap_rule(getattr(ops, op.name), tails, False))
-    torch.library.register_vmap(
-        f"torch_imgeom::{op.name}_jacobians", _vmap_rule(getattr(ops, f"{op.name}_jacobians"), tails, False)
-    )
-    torch.library.register_vmap(
-        f"torch_imgeom::{op.name}_backward",
-        _vmap_rule(getattr(ops, f"{op.name}_backward"), [value_dims, *tails], True),
-    )
-
-
-# --- eager entry points ------------------------------------------------------------------------
-
-#: Per op, an autograd.Function over the kernels for eager calls: its backward is the C++
-#: backward kernel, its forward-mode (jvp) the torch-path formula, so forward AD and
-#: ``torch.func.jvp`` work on this path too. Under ``torch.compile`` the ops are called
-#: directly instead (Dynamo traces them through the dispatcher; it cannot trace a custom jvp).
-FUNCTIONS: dict[str, type[torch.autograd.Function]] = {}
-
-
-def _eager_function(op: Op) -> type[torch.autograd.Function]:
-    kernel = getattr(torch.ops.torch_imgeom, op.name)
-    backward_op = getattr(torch.ops.torch_imgeom, f"{op.name}_backward")
-
-    def vjp(grad: torch.Tensor, needs: tuple[bool, ...], *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return _as_tuple(backward_op(grad, *inputs))
-
-    class_name = "".join(part.title() for part in op.name.split("_")) + "CppFunction"
-    return analytic_function(class_name, kernel, vjp, op.jvp)
-
-
-def apply(name: str, *inputs: torch.Tensor) -> torch.Tensor:
-    """Evaluate op ``name`` on the C++ kernels (inputs already validated)."""
-    if torch.compiler.is_compiling():
-        return getattr(torch.ops.torch_imgeom, name)(*inputs)
-    return FUNCTIONS[name].apply(*inputs)
-
-
-def jacobians(name: str, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """``(value, J_1, ..., J_k)`` from the C++ Jacobian kernel."""
-    return tuple(getattr(torch.ops.torch_imgeom, f"{name}_jacobians")(*inputs))
-
-
-def _register_all() -> None:
-    missing = set(_TAILS) - set(OPS)
-    if missing:
-        raise RuntimeError(f"torch_imgeom._cpp imported before the ops {sorted(missing)} were registered")
-    for name in _TAILS:
-        op = OPS[name]
-        torch.library.register_fake(f"torch_imgeom::{op.name}", _fake_value(op))
-        torch.library.register_fake(f"torch_imgeom::{op.name}_backward", _fake_backward(op))
-        torch.library.register_fake(f"torch_imgeom::{op.name}_jacobians", _fake_jacobians(op))
-        _register_autograd(op)
-        _register_vmap(op)
-        FUNCTIONS[op.name] = _eager_function(op)
-
-
-if LOADED:
-    _register_all()

@@ -1,68 +1,144 @@
-"""One factory for the autograd Functions of every op.
+"""The autograd Functions of every op, and what makes them compose with ``torch.func``.
 
-Each op supplies three pieces of math: its value, its vector-Jacobian product (reverse
-mode) and its Jacobian-vector product (forward mode), all written with the analytic
-Jacobians in plain differentiable torch ops. Double backward then differentiates the
-analytic VJP itself, and ``generate_vmap_rule`` lets ``torch.func`` batch through it.
+Each op supplies its value, its vector-Jacobian product (reverse mode) and its
+Jacobian-vector product (forward mode), written with the analytic Jacobians in plain
+differentiable torch ops. From those, ``autograd_function`` builds one
+``torch.autograd.Function`` with
+
+- ``backward``: the analytic VJP; double backward differentiates the VJP itself;
+- ``jvp``: the analytic JVP, run by ``functorch_jvp`` (below) so that it composes with an
+  outer forward-mode level (``jacfwd(jacfwd(f))``);
+- ``vmap``: the op batches natively (it broadcasts over leading dims), so a vmapped call
+  folds the vmapped dim into the batch and applies the Function again one level down.
+
+Why ``functorch_jvp``: PyTorch runs a custom ``jvp`` with forward-mode AD switched off, for
+every level at once, so a forward-mode level *outside* the one being computed loses the
+derivative of the tangent and ``jacfwd(jacfwd(f))`` comes out zero (pytorch/pytorch#197867,
+open in 2.13). ``functorch_jvp`` does for the jvp what functorch's own machinery does for
+the forward: unwrap the tensors of the current level, switch forward mode back on, run the
+formula one level down, and wrap its result for the current level. The generated vmap rule
+(``generate_vmap_rule``) would put a vmap level between the jvp and its Jvp level, which
+``functorch_jvp`` cannot see through; hence the explicit ``vmap`` rule.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
+from torch._C._functorch import TransformType, _unwrap_for_grad, _wrap_for_grad, peek_interpreter_stack
+from torch._functorch.pyfunctorch import retrieve_current_functorch_interpreter
+from torch.autograd import forward_ad
 
 from ._linalg import sum_to
 
 ValueFn = Callable[..., torch.Tensor]
+#: ``vjp(grad_output, needs, *inputs) -> grads``: one gradient per input at the broadcast
+#: batch shape (None where ``needs[i]`` is false); ``sum_to`` reduces it.
 VjpFn = Callable[..., Sequence[torch.Tensor | None]]
+#: ``jvp(tangents, *inputs) -> tangent_output``; tangents hold None for inputs without one.
 JvpFn = Callable[..., torch.Tensor]
 
 
-def analytic_function(
-    name: str, value: ValueFn, vjp: VjpFn, jvp: JvpFn | None
-) -> type[torch.autograd.Function]:
-    """Make a ``torch.autograd.Function`` from an op's value, VJP and JVP.
+def in_functorch_transform() -> bool:
+    """Whether a ``torch.func`` transform (grad, jvp, vmap, ...) is active."""
+    return peek_interpreter_stack() is not None
 
-    With ``jvp=None`` the Function has no forward-mode rule: Dynamo cannot trace a Function
-    with a custom ``jvp``, so ``torch.compile`` gets this variant (see ``_dispatch``).
+
+def functorch_jvp(jvp: JvpFn, tangents: Sequence[torch.Tensor | None], saved: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``jvp(tangents, *saved)``, differentiable by the forward-mode levels below the current one."""
+    if not in_functorch_transform():
+        return jvp(tuple(tangents), *saved)  # core forward AD (forward_ad.dual_level): one level only
+    interpreter = retrieve_current_functorch_interpreter()
+    if interpreter.key() != TransformType.Jvp:
+        # Core forward AD underneath a functorch transform: the tangent is of the lowest level.
+        return jvp(tuple(tangents), *saved)
+    level = interpreter.level()
+
+    def unwrap(x: torch.Tensor | None) -> torch.Tensor | None:
+        return None if x is None else _unwrap_for_grad(x, level)
+
+    with forward_ad._set_fwd_grad_enabled(True), interpreter.lower():
+        out = jvp(tuple(unwrap(t) for t in tangents), *(unwrap(x) for x in saved))
+    return _wrap_for_grad(out, level)
+
+
+def fold_vmap(apply: Callable[..., torch.Tensor], tail_dims: Sequence[int]) -> Callable[..., Any]:
+    """A ``vmap`` staticmethod for an op that broadcasts over its leading (batch) dims.
+
+    Each vmapped input gets its vmapped dim first and is padded with size-1 dims up to the
+    largest batch rank, so that it broadcasts as ``(B, *batch)``; the output's dim 0 is B.
+    """
+
+    def vmap(info: Any, in_dims: Sequence[int | None], *inputs: torch.Tensor) -> tuple[torch.Tensor, int]:
+        size = info.batch_size
+        ranks = [x.dim() - (d is not None) - t for x, d, t in zip(inputs, in_dims, tail_dims, strict=True)]
+        top = max(ranks)
+        moved = []
+        for x, d, rank in zip(inputs, in_dims, ranks, strict=True):
+            if d is None:
+                moved.append(x)
+                continue
+            x = x.movedim(d, 0)
+            moved.append(x.reshape((size,) + (1,) * (top - rank) + tuple(x.shape[1:])))
+        return apply(*moved), 0
+
+    return vmap
+
+
+def autograd_function(
+    name: str,
+    value: ValueFn,
+    vjp: VjpFn,
+    jvp: JvpFn | None,
+    tail_dims: Sequence[int],
+) -> type[torch.autograd.Function]:
+    """The ``torch.autograd.Function`` of an op on the torch path.
+
+    With ``jvp=None`` it has no forward mode and no vmap rule: that variant is for
+    ``torch.compile``, whose Dynamo cannot trace a custom ``jvp``.
 
     Args:
         name: class name, shown in ``grad_fn``.
         value: ``value(*inputs) -> output``.
-        vjp: ``vjp(grad_output, needs, *inputs) -> grads``: one gradient per input at the
-            broadcast batch shape (``None`` where ``needs[i]`` is false).
-        jvp: ``jvp(tangents, *inputs) -> tangent_output``: tangents hold ``None`` for
-            inputs without one; or None.
+        vjp: the analytic VJP (see ``VjpFn``).
+        jvp: the analytic JVP (see ``JvpFn``), or None.
+        tail_dims: the number of trailing (non-batch) dims of each input.
     """
 
     def forward(*inputs: torch.Tensor) -> torch.Tensor:
         return value(*inputs)
 
-    def setup_context(ctx, inputs, output) -> None:  # noqa: ANN001
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
         ctx.save_for_backward(*inputs)
         if jvp is not None:
             ctx.save_for_forward(*inputs)
 
-    def backward(ctx, grad_output: torch.Tensor):  # noqa: ANN001, ANN202
+    def backward(ctx: Any, grad_output: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         inputs = ctx.saved_tensors
-        grads = vjp(grad_output, tuple(ctx.needs_input_grad), *inputs)
-        return tuple(
-            sum_to(g, x) if need else None for g, x, need in zip(grads, inputs, ctx.needs_input_grad, strict=True)
-        )
+        needs = tuple(ctx.needs_input_grad)
+        grads = vjp(grad_output, needs, *inputs)
+        return tuple(sum_to(g, x) if need else None for g, x, need in zip(grads, inputs, needs, strict=True))
 
-    def forward_ad(ctx, *tangents: torch.Tensor | None) -> torch.Tensor:  # noqa: ANN001
-        return jvp(tangents, *ctx.saved_tensors)
-
-    members = {
-        "generate_vmap_rule": True,
+    members: dict[str, Any] = {
         "forward": staticmethod(forward),
         "setup_context": staticmethod(setup_context),
         "backward": staticmethod(backward),
     }
     if jvp is not None:
+
+        def forward_ad(ctx: Any, *tangents: torch.Tensor | None) -> torch.Tensor:
+            return functorch_jvp(jvp, tangents, ctx.saved_tensors)
+
         members["jvp"] = staticmethod(forward_ad)
-    return type(name, (torch.autograd.Function,), members)
+    cls = type(name, (torch.autograd.Function,), members)
+    if jvp is not None:
+        cls.vmap = staticmethod(fold_vmap(cls.apply, tail_dims))  # type: ignore[attr-defined]
+    return cls
+
+
+# --- helpers for writing an op's JVP from its Jacobians ------------------------------------
 
 
 def contract(jacobian: torch.Tensor, tangent: torch.Tensor, in_dims: int) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Small batched 3-vector helpers used by the analytic formulas."""
+"""Small batched helpers used by the analytic formulas."""
 
 from __future__ import annotations
 
@@ -49,9 +49,19 @@ def outer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a.unsqueeze(-1) * b.unsqueeze(-2)
 
 
-def eye_like(x: torch.Tensor, n: int, batch: torch.Size) -> torch.Tensor:
+def eye_like(x: torch.Tensor, n: int, batch: torch.Size | tuple[int, ...]) -> torch.Tensor:
     """An (batch, n, n) identity with x's dtype and device."""
     return torch.eye(n, dtype=x.dtype, device=x.device).expand(*batch, n, n)
+
+
+def kron_identity(v: torch.Tensor, m: int) -> torch.Tensor:
+    """``I_m (x) v^T``, shape ``(*, m, m*k)`` for ``v`` of shape ``(*, k)``.
+
+    Row i holds ``v`` in columns i*k .. i*k+k-1. The zeros are written, never computed as
+    0 * v, so they stay exactly 0 where ``v`` is not finite (structural zeros).
+    """
+    zeros = torch.zeros_like(v)
+    return torch.stack([torch.cat([zeros] * i + [v] + [zeros] * (m - 1 - i), dim=-1) for i in range(m)], dim=-2)
 
 
 def sum_to(grad: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor | None:

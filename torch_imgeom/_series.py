@@ -1,30 +1,35 @@
-"""Scalar functions of an angle that cancel catastrophically near zero.
+"""Scalar functions of an angle that cancel catastrophically near zero: the one table.
 
-Every function here takes the *square* of its argument (``theta_sq``): they are all even,
-so a Taylor series in ``theta_sq`` is a polynomial, smooth at 0 for autograd (double
-backward) with no ``sqrt`` at the origin.
+Every function here is even, so it is a function of the *square* of its argument
+(``theta_sq``); its Taylor series in ``theta_sq`` is a polynomial, smooth at 0 to every
+order, with no ``sqrt`` at the origin. Below ``SERIES_BELOW`` (on the angle) the truncated
+series is used, above it the closed form. Both are accurate to a few ulps at the switch:
+the closed forms lose about ``3 eps / theta^2`` to cancellation (a few ulps at theta = 1),
+and the series are cut where the first omitted term is below ``eps / 10`` at theta = 1.
 
-Below ``SERIES_BELOW`` (on the angle) the truncated Taylor series is used; above it the
-closed form. Both branches are accurate to a few ulps of the dtype at the switch: the
-closed forms of ``sinc_deriv_over_x`` and friends lose about ``3 eps / theta^2``
-relative to cancellation, i.e. a few ulps at theta = 1, and the series are cut where the
-first omitted term is below ``eps / 10`` at theta = 1. This table is the one place that
-decides it; the C++ kernels read the same numbers from ``csrc/imgeom_math.h``.
+This table is the single source of the thresholds, term counts and coefficients:
+
+- the Python functions below are *generated* from it with the coefficients as literals
+  (Dynamo treats global Python floats as graph inputs under ``dynamic=True`` and then fails
+  inside autograd.Function subgraphs; literals are constants);
+- ``python -m torch_imgeom._series`` prints ``csrc/imgeom_series.h``, the C++ twin, which
+  ``setup.py`` regenerates before compiling and ``tests/test_series.py`` checks for drift.
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from fractions import Fraction
 from math import factorial
 
 import torch
 
-#: Angle below which the Taylor branch is taken (same for every dtype: it is where the
-#: closed forms lose at most ~3 ulps).
+#: Angle below which the Taylor branch is taken, for every dtype.
 SERIES_BELOW = 1.0
 
-#: Number of Taylor terms per dtype: the first omitted term at theta = 1 is < eps / 10.
+#: Taylor terms per dtype: the first omitted term at theta = 1 is below eps / 10.
 SERIES_TERMS: dict[torch.dtype, int] = {
     torch.float64: 9,
     torch.float32: 6,
@@ -32,92 +37,185 @@ SERIES_TERMS: dict[torch.dtype, int] = {
     torch.bfloat16: 4,
 }
 
-
-def _coefficients(term: Callable[[int], Fraction]) -> list[float]:
-    return [float(term(j)) for j in range(max(SERIES_TERMS.values()))]
-
-
-# Coefficients c_j of sum_j c_j * theta_sq**j, derived exactly from the sin/cos series.
-_SINC = _coefficients(lambda j: Fraction((-1) ** j, factorial(2 * j + 1)))
-# sinc'(x) / x = (x cos x - sin x) / x^3
-_SINC_DERIV_OVER_X = _coefficients(lambda j: Fraction((-1) ** (j + 1) * 2 * (j + 1), factorial(2 * j + 3)))
-# (1 - cos x) / x^2
-_ONE_MINUS_COS_OVER_SQ = _coefficients(lambda j: Fraction((-1) ** j, factorial(2 * j + 2)))
-# d/dx [(1 - cos x) / x^2] / x = (x sin x - 2 (1 - cos x)) / x^4
-_ONE_MINUS_COS_DERIV_OVER_X = _coefficients(lambda j: Fraction((-1) ** (j + 1) * 2 * (j + 1), factorial(2 * j + 4)))
-# (x - sin x) / x^3
-_X_MINUS_SIN_OVER_CUBE = _coefficients(lambda j: Fraction((-1) ** j, factorial(2 * j + 3)))
+#: atan(sqrt(t)) / sqrt(t): its closed form has no cancellation, only its smoothness at
+#: t = 0 needs the series, so the switch is far lower (first omitted term t^5 / 11).
+ATAN_SERIES_BELOW = 1e-4
+ATAN_TERMS = 5
 
 
-ClosedForm = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+@dataclass(frozen=True)
+class EvenFunction:
+    """An even function f(x) = sum_j c_j x^(2j), written as a function of s = x^2.
 
-
-def _terms(dtype: torch.dtype) -> int:
-    return SERIES_TERMS.get(dtype, SERIES_TERMS[torch.float64])
-
-
-def _horner(s: torch.Tensor, coefficients: list[float]) -> torch.Tensor:
-    out = torch.full_like(s, coefficients[-1])
-    for c in reversed(coefficients[:-1]):
-        out = out * s + c
-    return out
-
-
-def _even_function(
-    theta_sq: torch.Tensor, coefficients: list[float], closed_form: ClosedForm, theta: torch.Tensor | None = None
-) -> torch.Tensor:
-    """Series below the switch, closed form above; the unused branch never sees 0.
-
-    ``theta`` may be given where the caller has the angle itself (so that huge angles
-    whose square overflows still get the closed form right).
+    Attributes:
+        name: Python and C++ name of ``f`` as a function of ``s`` (``*_sq_arg`` style).
+        coefficient: exact ``c_j``.
+        closed: the closed form as a Python expression in ``s`` (= x^2 >= 1) and ``x``.
+        doc: one line.
     """
-    small = theta_sq < SERIES_BELOW * SERIES_BELOW
+
+    name: str
+    coefficient: Callable[[int], Fraction]
+    closed: str
+    doc: str
+
+    def coefficients(self, terms: int) -> list[float]:
+        return [float(self.coefficient(j)) for j in range(terms)]
+
+
+FUNCTIONS: tuple[EvenFunction, ...] = (
+    EvenFunction(
+        "cos_sq_arg",
+        lambda j: Fraction((-1) ** j, factorial(2 * j)),
+        "torch.cos(x)",
+        "cos(x) as a function of s = x^2, smooth at 0 (no sqrt there); 1 at 0.",
+    ),
+    EvenFunction(
+        "sinc_sq_arg",
+        lambda j: Fraction((-1) ** j, factorial(2 * j + 1)),
+        "torch.sin(x) / x",
+        "sin(x) / x as a function of s = x^2; 1 at 0.",
+    ),
+    EvenFunction(
+        "sinc_deriv_over_x",
+        lambda j: Fraction((-1) ** (j + 1) * 2 * (j + 1), factorial(2 * j + 3)),
+        "(torch.cos(x) - torch.sin(x) / x) / s",
+        "sinc'(x) / x = (x cos x - sin x) / x^3 as a function of s = x^2; -1/3 at 0.",
+    ),
+    EvenFunction(
+        "one_minus_cos_deriv_over_x",
+        lambda j: Fraction((-1) ** (j + 1) * 2 * (j + 1), factorial(2 * j + 4)),
+        "(torch.sin(x) / x - 4.0 * torch.sin(0.5 * x) ** 2 / s) / s",
+        "d/dx[(1 - cos x) / x^2] / x = (x sin x - 2 (1 - cos x)) / x^4 of s = x^2; -1/12 at 0.",
+    ),
+    EvenFunction(
+        "x_minus_sin_over_cube",
+        lambda j: Fraction((-1) ** j, factorial(2 * j + 3)),
+        "(1.0 - torch.sin(x) / x) / s",
+        "(x - sin x) / x^3 as a function of s = x^2; 1/6 at 0.",
+    ),
+)
+
+_ATAN_RATIO = EvenFunction("atan_sqrt_ratio", lambda j: Fraction((-1) ** j, 2 * j + 1), "", "")
+
+
+def _horner_source(coefficients: list[float], var: str = "s") -> str:
+    """``((c_n s + c_{n-1}) s + ...) s + c_0`` with the coefficients as exact literals."""
+    expr = repr(coefficients[-1])
+    for c in reversed(coefficients[:-1]):
+        expr = f"({expr}) * {var} + {c!r}"
+    return expr
+
+
+def _series_by_dtype_source(fn: EvenFunction, var: str, indent: str) -> str:
+    """``if dtype ...: series = <horner>`` for each term count of SERIES_TERMS."""
+    by_terms: dict[int, list[torch.dtype]] = {}
+    for dtype, terms in SERIES_TERMS.items():
+        by_terms.setdefault(terms, []).append(dtype)
+    lines = []
+    default = SERIES_TERMS[torch.float64]
+    for terms, dtypes in sorted(by_terms.items()):
+        if terms == default:
+            continue
+        names = ", ".join(f"torch.{str(d).removeprefix('torch.')}" for d in dtypes)
+        keyword = "if" if not lines else "elif"
+        lines.append(f"{indent}{keyword} {var}.dtype in ({names},):")
+        lines.append(f"{indent}    series = {_horner_source(fn.coefficients(terms), var)}")
+    body = f"series = {_horner_source(fn.coefficients(default), var)}"
+    if lines:
+        lines.append(f"{indent}else:")
+        lines.append(f"{indent}    {body}")
+    else:
+        lines.append(f"{indent}{body}")
+    return "\n".join(lines)
+
+
+def _python_source() -> str:
+    below_sq = SERIES_BELOW * SERIES_BELOW
+    out = []
+    for fn in FUNCTIONS:
+        out.append(
+            f'''
+def {fn.name}(theta_sq: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+    """{fn.doc} ``theta``: the angle itself, where the caller has it."""
+    small = theta_sq < {below_sq!r}
     one = torch.ones_like(theta_sq)
-    safe_sq = torch.where(small, one, theta_sq)
-    safe = torch.sqrt(safe_sq) if theta is None else torch.where(small, one, theta)
-    series = _horner(theta_sq, coefficients[: _terms(theta_sq.dtype)])
-    return torch.where(small, series, closed_form(safe_sq, safe))
+    s = torch.where(small, one, theta_sq)  # the closed form never sees the series' inputs
+    x = torch.sqrt(s) if theta is None else torch.where(small, one, theta)
+{_series_by_dtype_source(fn, "theta_sq", "    ")}
+    return torch.where(small, series, {fn.closed})
+'''
+        )
+    atan = _horner_source(_ATAN_RATIO.coefficients(ATAN_TERMS), "t")
+    out.append(
+        f'''
+def atan_sqrt_ratio(t: torch.Tensor) -> torch.Tensor:
+    """atan(sqrt(t)) / sqrt(t) for t >= 0; 1 at 0, smooth in t."""
+    small = t < {ATAN_SERIES_BELOW!r}
+    r = torch.sqrt(torch.where(small, torch.ones_like(t), t))
+    return torch.where(small, {atan}, torch.atan(r) / r)
+'''
+    )
+    return "".join(out)
 
 
-def sinc_sq_arg(theta_sq: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
-    """sin(x) / x as a function of x**2 (``theta`` = x where the caller has it)."""
-    return _even_function(theta_sq, _SINC, lambda s, x: torch.sin(x) / x, theta)
-
-
-def sinc_deriv_over_x(theta_sq: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
-    """sinc'(x) / x = (x cos x - sin x) / x**3, as a function of x**2; -1/3 at 0."""
-    return _even_function(theta_sq, _SINC_DERIV_OVER_X, lambda s, x: (torch.cos(x) - torch.sin(x) / x) / (x * x), theta)
+# The generated functions: cos_sq_arg, sinc_sq_arg, sinc_deriv_over_x, one_minus_cos_deriv_over_x,
+# x_minus_sin_over_cube, atan_sqrt_ratio (see _python_source for their text).
+_namespace: dict[str, object] = {"torch": torch}
+exec(compile(_python_source(), "<torch_imgeom._series generated>", "exec"), _namespace)
+cos_sq_arg: Callable[..., torch.Tensor] = _namespace["cos_sq_arg"]  # type: ignore[assignment]
+sinc_sq_arg: Callable[..., torch.Tensor] = _namespace["sinc_sq_arg"]  # type: ignore[assignment]
+sinc_deriv_over_x: Callable[..., torch.Tensor] = _namespace["sinc_deriv_over_x"]  # type: ignore[assignment]
+one_minus_cos_deriv_over_x: Callable[..., torch.Tensor] = _namespace["one_minus_cos_deriv_over_x"]  # type: ignore[assignment]
+x_minus_sin_over_cube: Callable[..., torch.Tensor] = _namespace["x_minus_sin_over_cube"]  # type: ignore[assignment]
+atan_sqrt_ratio: Callable[[torch.Tensor], torch.Tensor] = _namespace["atan_sqrt_ratio"]  # type: ignore[assignment]
 
 
 def one_minus_cos_over_sq(theta_sq: torch.Tensor) -> torch.Tensor:
-    """(1 - cos x) / x**2 = sinc(x/2)**2 / 2, exact and cancellation-free for every x."""
+    """(1 - cos x) / x^2 = sinc(x/2)^2 / 2, exact and cancellation-free for every x."""
     half_sinc = sinc_sq_arg(theta_sq * 0.25)
     return 0.5 * half_sinc * half_sinc
 
 
-def one_minus_cos_deriv_over_x(theta_sq: torch.Tensor) -> torch.Tensor:
-    """d/dx[(1 - cos x) / x**2] / x = (x sin x - 2 (1 - cos x)) / x**4; -1/12 at 0."""
-
-    def closed(s: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        half = torch.sin(0.5 * x)
-        return (torch.sin(x) / x - 4.0 * half * half / s) / s
-
-    return _even_function(theta_sq, _ONE_MINUS_COS_DERIV_OVER_X, closed)
+# --- the C++ twin ---------------------------------------------------------------------
 
 
-def x_minus_sin_over_cube(theta_sq: torch.Tensor) -> torch.Tensor:
-    """(x - sin x) / x**3 as a function of x**2; 1/6 at 0."""
-    return _even_function(theta_sq, _X_MINUS_SIN_OVER_CUBE, lambda s, x: (1.0 - torch.sin(x) / x) / s)
+def _cpp_array(name: str, values: list[float]) -> str:
+    body = ",\n    ".join(repr(v) for v in values)
+    return f"constexpr double {name}[{len(values)}] = {{\n    {body}}};\n"
 
 
-# atan(sqrt(t)) / sqrt(t): the closed form has no cancellation; only its smoothness at
-# t = 0 needs the series, so the switch is far lower (first omitted term t^5 / 11).
-ATAN_SERIES_BELOW = 1e-4
-_ATAN_RATIO = [1.0, -1.0 / 3.0, 1.0 / 5.0, -1.0 / 7.0, 1.0 / 9.0]
+def _cpp_name(fn: EvenFunction) -> str:
+    return "k" + "".join(part.title() for part in fn.name.split("_"))
 
 
-def atan_sqrt_ratio(t: torch.Tensor) -> torch.Tensor:
-    """atan(sqrt(t)) / sqrt(t) for t >= 0; 1 at 0, smooth in t."""
-    small = t < ATAN_SERIES_BELOW
-    safe = torch.sqrt(torch.where(small, torch.ones_like(t), t))
-    return torch.where(small, _horner(t, _ATAN_RATIO), torch.atan(safe) / safe)
+def cpp_header() -> str:
+    """The text of ``csrc/imgeom_series.h``: the thresholds, term counts and coefficients."""
+    terms = max(SERIES_TERMS.values())
+    arrays = "".join(_cpp_array(_cpp_name(fn), fn.coefficients(terms)) for fn in FUNCTIONS)
+    arrays += _cpp_array("kAtanSqrtRatio", _ATAN_RATIO.coefficients(ATAN_TERMS))
+    return f"""// GENERATED by `python -m torch_imgeom._series` from torch_imgeom/_series.py: do not edit.
+// setup.py regenerates it before compiling; tests/test_series.py fails when it drifts.
+#pragma once
+
+namespace imgeom {{
+namespace series {{
+
+constexpr double kBelow = {SERIES_BELOW!r};  // on the angle: series below, closed form above
+constexpr double kBelowSq = {SERIES_BELOW * SERIES_BELOW!r};
+constexpr double kAtanBelow = {ATAN_SERIES_BELOW!r};  // on t, for atan(sqrt t) / sqrt t
+constexpr int kAtanTerms = {ATAN_TERMS};
+
+template <typename T> struct Terms;
+template <> struct Terms<double> {{ static constexpr int value = {SERIES_TERMS[torch.float64]}; }};
+template <> struct Terms<float> {{ static constexpr int value = {SERIES_TERMS[torch.float32]}; }};
+
+// Coefficients c_j of sum_j c_j s^j, s = x^2, the doubles of the exact fractions.
+{arrays}
+}}  // namespace series
+}}  // namespace imgeom
+"""
+
+
+if __name__ == "__main__":
+    sys.stdout.write(cpp_header())

@@ -21,8 +21,10 @@ from dataclasses import dataclass
 import torch
 
 from . import jacobians
-from ._checks import validate
+from ._checks import Arg, Signature, validate
 from .projection import project_points_normalized
+
+_CAMERA_AND_POINT = (Arg("camera", (9,)), Arg("X", (3,)))
 
 
 @dataclass(frozen=True)
@@ -214,7 +216,7 @@ def bal_project(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
         >>> bal_project(camera, torch.tensor([1.0, 2.0, -4.0]))
         tensor([25., 50.])
     """
-    validate("bal_project", {"camera": (camera, (9,)), "X": (X, (3,))})
+    validate(Signature("bal_project", _CAMERA_AND_POINT), (camera, X))
     p = -project_points_normalized(camera[..., :3], camera[..., 3:6], X)
     return _distort(p, camera[..., 6:9])[0]
 
@@ -238,7 +240,7 @@ def bal_project_jacobians(camera: torch.Tensor, X: torch.Tensor) -> tuple[torch.
         tensor([[25.,  0.,  0.],
                 [ 0., 25.,  0.]])
     """
-    validate("bal_project_jacobians", {"camera": (camera, (9,)), "X": (X, (3,))})
+    validate(Signature("bal_project_jacobians", _CAMERA_AND_POINT), (camera, X))
     x_n, J_w, J_t, _ = jacobians.project_points_normalized(camera[..., :3], camera[..., 3:6], X)
     predicted, J_p = _distort(-x_n, camera[..., 6:9])
     # p = -x_n, so dp/d(pose) = -dx_n/d(pose).

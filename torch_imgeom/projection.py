@@ -13,11 +13,11 @@ from collections.abc import Sequence
 
 import torch
 
-from . import _dispatch
-from ._function import jvp_from_jacobians
+from . import _reference
+from ._checks import Arg
 from ._linalg import matvec, outer, rmatvec
-from ._registry import Op, register
-from .rotation import rotate_jacobians, rotate_value, rotate_vjp
+from ._op import Edge, Op
+from .rotation import edge_axis_angles, rotate_jacobians, rotate_value, rotate_vjp
 
 
 def dehomogenize(h: torch.Tensor) -> torch.Tensor:
@@ -26,11 +26,17 @@ def dehomogenize(h: torch.Tensor) -> torch.Tensor:
 
 
 def dehomogenize_jacobian(h: torch.Tensor) -> torch.Tensor:
-    """d(x/w, y/w)/d(x, y, w) = [[1/w, 0, -x~/w], [0, 1/w, -y~/w]], shape ``(*, 2, 3)``."""
-    inv_w = 1.0 / h[..., 2:]
+    """D = d(x/w, y/w)/d(x, y, w) = [[1/w, 0, -x~/w], [0, 1/w, -y~/w]], shape ``(*, 2, 3)``.
+
+    The two zeros are structural: written, so they stay 0 at w = 0.
+    """
+    # Slices, not h[..., 2]: a 0-dim intermediate times a Python float comes out float64 under
+    # nested forward AD (jacfwd(jacfwd(f)) of a single point), a PyTorch type-promotion slip.
+    inv_w = torch.reciprocal(h[..., 2:])
     p = h[..., :2] * inv_w
-    eye = torch.eye(2, dtype=h.dtype, device=h.device)
-    return torch.cat([eye * inv_w.unsqueeze(-1), (-p * inv_w).unsqueeze(-1)], dim=-1)
+    zero = torch.zeros_like(inv_w)
+    rows = [torch.cat([inv_w, zero, -p[..., :1] * inv_w], -1), torch.cat([zero, inv_w, -p[..., 1:] * inv_w], -1)]
+    return torch.stack(rows, -2)
 
 
 def dehomogenize_vjp(grad: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
@@ -44,65 +50,173 @@ def dehomogenize_vjp(grad: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
 # --- x~ = dehom(M x), M (*, 3, k), x (*, k) -------------------------------------------
 
 
-def _projective_value(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+def projective_value(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """dehom(M x)."""
     return dehomogenize(matvec(M, x))
 
 
 def _projective_jacobians(M: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     h = matvec(M, x)
     dehom = dehomogenize_jacobian(h)
-    k = x.shape[-1]
-    # dx~/dm = D (x) x^T with m = vec(M^T) (eqs. 8 and 26).
-    jac_m = (dehom.unsqueeze(-1) * x.unsqueeze(-2).unsqueeze(-2)).flatten(-2)
-    jac_x = dehom @ M  # eqs. 9 and 27
     batch = h.shape[:-1]
-    return dehomogenize(h), jac_m.expand(*batch, 2, 3 * k), jac_x.expand(*batch, 2, k)
+    xb = x.expand(*batch, x.shape[-1])
+    zeros = torch.zeros_like(xb)
+    # dx~/dm = D (x) x^T with m = vec(M^T) (eqs. 8 and 26); D's zeros give structural zero blocks.
+    inv_w = dehom[..., 0, 0:1]
+    jac_m = torch.stack(
+        [
+            torch.cat([inv_w * xb, zeros, dehom[..., 0, 2:3] * xb], dim=-1),
+            torch.cat([zeros, inv_w * xb, dehom[..., 1, 2:3] * xb], dim=-1),
+        ],
+        dim=-2,
+    )
+    return dehomogenize(h), jac_m, dehom @ M  # eqs. 9 and 27: J_x = D M
 
 
 def _projective_vjp(
-    grad: torch.Tensor, needs: tuple[bool, ...], M: torch.Tensor, x: torch.Tensor
+    grad: torch.Tensor, needs: Sequence[bool], M: torch.Tensor, x: torch.Tensor
 ) -> tuple[torch.Tensor | None, ...]:
     q = dehomogenize_vjp(grad, matvec(M, x))
     return (outer(q, x) if needs[0] else None, rmatvec(M, q) if needs[1] else None)
 
 
-def _projective_jvp(tangents: tuple[torch.Tensor | None, ...], M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+def _projective_jvp(tangents: Sequence[torch.Tensor | None], M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     tM, tx = tangents
-    h = matvec(M, x)
     th = None
     if tM is not None:
         th = matvec(tM, x)
     if tx is not None:
         th = matvec(M, tx) if th is None else th + matvec(M, tx)
-    return matvec(dehomogenize_jacobian(h), th)
+    if th is None:
+        raise RuntimeError("jvp called without any tangent")
+    return matvec(dehomogenize_jacobian(matvec(M, x)), th)
 
 
-register(
-    Op(
-        name="project_points",
-        args=(("P", (3, 4)), ("X", (4,))),
-        value=_projective_value,
-        vjp=_projective_vjp,
-        jvp=_projective_jvp,
-        jacobians=_projective_jacobians,
+def _reference_projective(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    return _reference.dehomogenize(_reference.matvec(M, x))
+
+
+def _normal(gen: torch.Generator, *shape: int) -> torch.Tensor:
+    return torch.randn(shape, generator=gen, dtype=torch.float64)
+
+
+def _uniform(gen: torch.Generator, shape: Sequence[int], lo: float, hi: float) -> torch.Tensor:
+    return lo + (hi - lo) * torch.rand(tuple(shape), generator=gen, dtype=torch.float64)
+
+
+def _sample_project_points(gen: torch.Generator, b: Sequence[tuple[int, ...]]) -> tuple[torch.Tensor, ...]:
+    P = torch.eye(3, 4, dtype=torch.float64) + 0.1 * _normal(gen, *b[0], 3, 4)
+    X = torch.cat(
+        [_normal(gen, *b[1], 2), _uniform(gen, (*b[1], 1), 2.5, 4.0), _uniform(gen, (*b[1], 1), 0.8, 1.2)], dim=-1
     )
+    return P, X
+
+
+def _sample_apply_homography(gen: torch.Generator, b: Sequence[tuple[int, ...]]) -> tuple[torch.Tensor, ...]:
+    H = torch.eye(3, dtype=torch.float64) + 0.05 * _normal(gen, *b[0], 3, 3)
+    x = torch.cat([_uniform(gen, (*b[1], 2), -1.0, 1.0), _uniform(gen, (*b[1], 1), 0.8, 1.2)], dim=-1)
+    return H, x
+
+
+def _edges_projective(k: int, seed: int) -> tuple[Edge, ...]:
+    gen = torch.Generator().manual_seed(seed)
+    M = _normal(gen, 5, 3, k)
+    x = _normal(gen, 5, k)
+    x[:, 2] = x[:, 2].abs() + 2.0
+    M[:, 2] = torch.nn.functional.one_hot(torch.tensor(2), k).double()  # w = x_2 exactly
+    tiny_w, small_w = x.clone(), x.clone()
+    tiny_w[:, 2] = torch.tensor([1e-3, -1e-3, 2e-3, 3e-3, -5e-3], dtype=torch.float64)
+    small_w[:, 2] = 10 * tiny_w[:, 2]
+    f32 = lambda t: t.float().double()  # noqa: E731
+    return (
+        Edge("random", (f32(_normal(gen, 5, 3, k)), f32(_normal(gen, 5, k)))),
+        # gradgradcheck's finite differences of the 1/w^3 terms are too coarse at w = 1e-3; the
+        # exact second-order comparisons still cover it.
+        Edge("w ~ 1e-3", (f32(M), f32(tiny_w)), second_order=False, fd_step=1e-8),
+        Edge("w ~ 1e-2", (f32(M), f32(small_w))),
+    )
+
+
+def _kornia_projective(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    import kornia.geometry as kg
+
+    return kg.conversions.convert_points_from_homogeneous(_reference.matvec(M, x), eps=0.0)
+
+
+PROJECT_POINTS = Op(
+    name="project_points",
+    args=(Arg("P", (3, 4)), Arg("X", (4,))),
+    out=(2,),
+    value=projective_value,
+    vjp=_projective_vjp,
+    jvp=_projective_jvp,
+    jacobians=_projective_jacobians,
+    reference=_reference_projective,
+    sample=_sample_project_points,
+    edges=_edges_projective(4, 30),
+    kornia=_kornia_projective,
+    cpp=True,
+    jacobians_doc="""Projection ``dehom(P X)`` and its Jacobians (eqs. 8 and 9).
+
+    Args:
+        P: cameras, shape ``(*, 3, 4)``.
+        X: homogeneous points, shape ``(*, 4)``.
+
+    Returns:
+        ``(x, J_P, J_X)``: ``x`` of shape ``(*, 2)``, ``J_P`` of shape ``(*, 2, 12)`` against
+        ``P`` row by row, ``J_X`` of shape ``(*, 2, 4)``.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom import jacobians
+        >>> x, J_P, J_X = jacobians.project_points(torch.eye(3, 4), torch.tensor([1.0, 2.0, 2.0, 1.0]))
+        >>> J_P.shape
+        torch.Size([2, 12])
+        >>> J_X
+        tensor([[ 0.5000,  0.0000, -0.2500,  0.0000],
+                [ 0.0000,  0.5000, -0.5000,  0.0000]])
+    """,
 )
-register(
-    Op(
-        name="apply_homography",
-        args=(("H", (3, 3)), ("x", (3,))),
-        value=_projective_value,
-        vjp=_projective_vjp,
-        jvp=_projective_jvp,
-        jacobians=_projective_jacobians,
-    )
+
+APPLY_HOMOGRAPHY = Op(
+    name="apply_homography",
+    args=(Arg("H", (3, 3)), Arg("x", (3,))),
+    out=(2,),
+    value=projective_value,
+    vjp=_projective_vjp,
+    jvp=_projective_jvp,
+    jacobians=_projective_jacobians,
+    reference=_reference_projective,
+    sample=_sample_apply_homography,
+    edges=_edges_projective(3, 80),
+    kornia=_kornia_projective,
+    cpp=True,
+    jacobians_doc="""Homography transfer ``dehom(H x)`` and its Jacobians (eqs. 26 and 27).
+
+    Args:
+        H: homographies, shape ``(*, 3, 3)``.
+        x: homogeneous points, shape ``(*, 3)``.
+
+    Returns:
+        ``(x', J_H, J_x)``: ``x'`` of shape ``(*, 2)``, ``J_H`` of shape ``(*, 2, 9)`` against
+        ``H`` row by row, ``J_x`` of shape ``(*, 2, 3)``.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom import jacobians
+        >>> _, J_H, _ = jacobians.apply_homography(torch.eye(3), torch.tensor([2.0, 3.0, 1.0]))
+        >>> J_H
+        tensor([[ 2.,  3.,  1.,  0.,  0.,  0., -4., -6., -2.],
+                [ 0.,  0.,  0.,  2.,  3.,  1., -6., -9., -3.]])
+    """,
 )
 
 
 # --- x~ = dehom(R(omega) X + t) ------------------------------------------------------
 
 
-def _normalized_value(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+def normalized_value(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """dehom(R(omega) X + t)."""
     return dehomogenize(rotate_value(omega, X) + t)
 
 
@@ -110,34 +224,84 @@ def _normalized_jacobians(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor)
     rotated, jac_rot_omega, rot = rotate_jacobians(omega, X)
     h = rotated + t
     dehom = dehomogenize_jacobian(h)  # eq. 24 is this matrix
-    batch = h.shape[:-1]
-    return dehomogenize(h), dehom @ jac_rot_omega, dehom, (dehom @ rot).expand(*batch, 2, 3)
+    return dehomogenize(h), dehom @ jac_rot_omega, dehom, dehom @ rot
 
 
 def _normalized_vjp(
-    grad: torch.Tensor, needs: tuple[bool, ...], omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor
+    grad: torch.Tensor, needs: Sequence[bool], omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor
 ) -> Sequence[torch.Tensor | None]:
     q = dehomogenize_vjp(grad, rotate_value(omega, X) + t)
     grad_omega, grad_X = rotate_vjp(q, (needs[0], needs[2]), omega, X)
     return grad_omega, q, grad_X
 
 
-def _normalized_jvp(
-    tangents: tuple[torch.Tensor | None, ...], omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor
-) -> torch.Tensor:
-    _, *jacs = _normalized_jacobians(omega, t, X)
-    return jvp_from_jacobians(jacs, tangents, [1, 1, 1])
+def _reference_normalized(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    return _reference.dehomogenize(_reference.matvec(_reference.rotation_matrix(omega), X) + t)
 
 
-register(
-    Op(
-        name="project_points_normalized",
-        args=(("omega", (3,)), ("t", (3,)), ("X", (3,))),
-        value=_normalized_value,
-        vjp=_normalized_vjp,
-        jvp=_normalized_jvp,
-        jacobians=_normalized_jacobians,
+def _sample_normalized(gen: torch.Generator, b: Sequence[tuple[int, ...]]) -> tuple[torch.Tensor, ...]:
+    omega = 0.7 * _normal(gen, *b[0], 3)
+    t = torch.cat([0.1 * _normal(gen, *b[1], 2), _uniform(gen, (*b[1], 1), 3.5, 4.5)], dim=-1)
+    X = _uniform(gen, (*b[2], 3), -1.0, 1.0)
+    return omega, t, X
+
+
+def _edges_normalized() -> tuple[Edge, ...]:
+    gen = torch.Generator().manual_seed(70)
+    omega = edge_axis_angles(71)
+    n = omega.shape[0]
+    t = (torch.tensor([0.0, 0.0, 4.0], dtype=torch.float64) + 0.1 * _normal(gen, n, 3)).float().double()
+    X = _normal(gen, n, 3).float().double()
+    return (
+        Edge("angles 0..1e3", (omega, t, X)),
+        Edge("random", ((0.5 * _normal(gen, 5, 3)).float().double(), t[:5], _normal(gen, 5, 3).float().double())),
     )
+
+
+def _kornia_normalized(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    import kornia.geometry as kg
+
+    batch = torch.broadcast_shapes(omega.shape[:-1], t.shape[:-1], X.shape[:-1])
+    pose = torch.eye(4, dtype=X.dtype).repeat(*batch, 1, 1)
+    pose[..., :3, :3] = kg.conversions.axis_angle_to_rotation_matrix(omega.expand(*batch, 3).reshape(-1, 3)).reshape(
+        *batch, 3, 3
+    )
+    pose[..., :3, 3] = t.expand(*batch, 3)
+    cam = kg.linalg.transform_points(pose.reshape(-1, 4, 4), X.expand(*batch, 3).reshape(-1, 1, 3)).reshape(*batch, 3)
+    return kg.conversions.convert_points_from_homogeneous(cam, eps=0.0)
+
+
+PROJECT_POINTS_NORMALIZED = Op(
+    name="project_points_normalized",
+    args=(Arg("omega", (3,)), Arg("t", (3,)), Arg("X", (3,))),
+    out=(2,),
+    value=normalized_value,
+    vjp=_normalized_vjp,
+    jacobians=_normalized_jacobians,
+    reference=_reference_normalized,
+    sample=_sample_normalized,
+    edges=_edges_normalized(),
+    kornia=_kornia_normalized,
+    cpp=True,
+    jacobians_doc="""Projection by ``[R(omega) | t]`` and its Jacobians (eqs. 22-24).
+
+    Args:
+        omega: angle-axis rotations (radians), shape ``(*, 3)``.
+        t: translations, shape ``(*, 3)``.
+        X: inhomogeneous points, shape ``(*, 3)``.
+
+    Returns:
+        ``(x, J_omega, J_t, J_X)``: ``x`` of shape ``(*, 2)``, each Jacobian ``(*, 2, 3)``.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom import jacobians
+        >>> x, J_omega, J_t, J_X = jacobians.project_points_normalized(
+        ...     torch.zeros(3), torch.zeros(3), torch.tensor([0.0, 0.0, 2.0]))
+        >>> J_t
+        tensor([[0.5000, 0.0000, -0.0000],
+                [0.0000, 0.5000, -0.0000]])
+    """,
 )
 
 
@@ -165,7 +329,7 @@ def project_points(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
         >>> torch_imgeom.project_points(P, torch.tensor([2.0, 4.0, 2.0, 1.0]))
         tensor([1., 2.])
     """
-    return _dispatch.apply("project_points", P, X)
+    return PROJECT_POINTS(P, X)
 
 
 def apply_homography(H: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -192,7 +356,7 @@ def apply_homography(H: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         >>> torch_imgeom.apply_homography(H, torch.tensor([1.0, 1.0, 1.0]))
         tensor([3., 2.])
     """
-    return _dispatch.apply("apply_homography", H, x)
+    return APPLY_HOMOGRAPHY(H, x)
 
 
 def project_points_normalized(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
@@ -219,4 +383,4 @@ def project_points_normalized(omega: torch.Tensor, t: torch.Tensor, X: torch.Ten
         >>> torch_imgeom.project_points_normalized(omega, t, torch.tensor([1.0, 2.0, 1.0]))
         tensor([0.5000, 1.0000])
     """
-    return _dispatch.apply("project_points_normalized", omega, t, X)
+    return PROJECT_POINTS_NORMALIZED(omega, t, X)

@@ -13,13 +13,18 @@ the series live inside A..D), and eq. 17 becomes, with u = omega x v, w = omega 
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import torch
 
-from . import _dispatch
-from ._function import jvp_from_jacobians
+from . import _reference
+from ._checks import Arg
 from ._linalg import cross, dot, outer, skew, vee_antisymmetric
-from ._registry import Op, register
+from ._op import Edge, Op
 from ._series import one_minus_cos_deriv_over_x, one_minus_cos_over_sq, sinc_deriv_over_x, sinc_sq_arg
+
+# --- the math ------------------------------------------------------------------------
 
 
 def rodrigues_coefficients(omega: torch.Tensor, derivatives: bool = True) -> tuple[torch.Tensor, ...]:
@@ -59,12 +64,11 @@ def rotate_jacobians(omega: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor
         + outer(w, d * omega)
         + b.unsqueeze(-1) * (skew(omega) @ minus_v - skew(u))
     )
-    jac_v = rotation_matrix_value(omega).expand(*value.shape[:-1], 3, 3)
-    return value, jac_omega, jac_v
+    return value, jac_omega, rotation_matrix_value(omega)
 
 
 def rotate_vjp(
-    grad: torch.Tensor, needs: tuple[bool, ...], omega: torch.Tensor, v: torch.Tensor
+    grad: torch.Tensor, needs: Sequence[bool], omega: torch.Tensor, v: torch.Tensor
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """(J_omega^T g, R^T g) without forming either Jacobian."""
     grad_omega = grad_v = None
@@ -80,11 +84,6 @@ def rotate_vjp(
     if needs[1]:
         grad_v = rotate_value(-omega, grad)  # R(omega)^T = R(-omega)
     return grad_omega, grad_v
-
-
-def _rotate_jvp(tangents: tuple[torch.Tensor | None, ...], omega: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    _, jac_omega, jac_v = rotate_jacobians(omega, v)
-    return jvp_from_jacobians([jac_omega, jac_v], tangents, [1, 1])
 
 
 def _skew_basis(like: torch.Tensor) -> torch.Tensor:
@@ -109,7 +108,7 @@ def rotation_matrix_jacobians(omega: torch.Tensor) -> tuple[torch.Tensor, torch.
     return value, d_r.flatten(-2).transpose(-1, -2)
 
 
-def rotation_matrix_vjp(grad: torch.Tensor, needs: tuple[bool, ...], omega: torch.Tensor) -> tuple[torch.Tensor]:
+def rotation_matrix_vjp(grad: torch.Tensor, needs: Sequence[bool], omega: torch.Tensor) -> tuple[torch.Tensor]:
     """sum_ij G_ij dR_ij/domega, using <G, [u]_x> = vee(G) . u."""
     a, b, c, d = rodrigues_coefficients(omega)
     k = skew(omega)
@@ -121,33 +120,125 @@ def rotation_matrix_vjp(grad: torch.Tensor, needs: tuple[bool, ...], omega: torc
     return ((c * g_k + d * g_k2) * omega + a * vee_antisymmetric(grad) + b * vee_antisymmetric(sym),)
 
 
-def _rotation_matrix_jvp(tangents: tuple[torch.Tensor | None, ...], omega: torch.Tensor) -> torch.Tensor:
-    _, jac = rotation_matrix_jacobians(omega)
-    flat = jvp_from_jacobians([jac], tangents, [1])
-    # reshape, not unflatten: the legacy vmap of batched forward grads has no unflatten rule
-    return flat.reshape(*flat.shape[:-1], 3, 3)
+# --- verification data ------------------------------------------------------------------
+
+#: Angles where rotations are hard: 0, tiny, the series switch, pi, 2 pi, huge.
+EDGE_ANGLES = (0.0, 1e-12, 1e-8, 1e-4, 0.1, 1.0, math.pi - 1e-6, math.pi, 2 * math.pi, 1e3)
 
 
-register(
-    Op(
-        name="rotate_angle_axis",
-        args=(("omega", (3,)), ("v", (3,))),
-        value=rotate_value,
-        vjp=rotate_vjp,
-        jvp=_rotate_jvp,
-        jacobians=rotate_jacobians,
+def edge_axis_angles(seed: int) -> torch.Tensor:
+    """One angle-axis vector per ``EDGE_ANGLES`` entry, random axes, float32-representable."""
+    gen = torch.Generator().manual_seed(seed)
+    axes = torch.nn.functional.normalize(torch.randn(len(EDGE_ANGLES), 3, generator=gen, dtype=torch.float64), dim=-1)
+    return (axes * torch.tensor(EDGE_ANGLES, dtype=torch.float64).unsqueeze(-1)).float().double()
+
+
+def _f32(x: torch.Tensor) -> torch.Tensor:
+    return x.float().double()
+
+
+def _normal(gen: torch.Generator, *shape: int) -> torch.Tensor:
+    return torch.randn(shape, generator=gen, dtype=torch.float64)
+
+
+def _reference_rotate(omega: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return _reference.matvec(_reference.rotation_matrix(omega), v)
+
+
+def _kornia_rotation_matrix(omega: torch.Tensor) -> torch.Tensor:
+    import kornia.geometry as kg
+
+    return kg.conversions.axis_angle_to_rotation_matrix(omega)
+
+
+def _kornia_rotate(omega: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return _reference.matvec(_kornia_rotation_matrix(omega), v)
+
+
+def _sample_rotate(gen: torch.Generator, b: Sequence[tuple[int, ...]]) -> tuple[torch.Tensor, ...]:
+    return _normal(gen, *b[0], 3), _normal(gen, *b[1], 3)
+
+
+def _sample_rotation_matrix(gen: torch.Generator, b: Sequence[tuple[int, ...]]) -> tuple[torch.Tensor, ...]:
+    return (_normal(gen, *b[0], 3),)
+
+
+def _edges_rotate() -> tuple[Edge, ...]:
+    gen = torch.Generator().manual_seed(60)
+    omega = edge_axis_angles(6)
+    return (
+        Edge("angles 0..1e3", (omega, _f32(_normal(gen, omega.shape[0], 3)))),
+        Edge("random", (_f32(_normal(gen, 5, 3)), _f32(_normal(gen, 5, 3)))),
     )
+
+
+def _edges_rotation_matrix() -> tuple[Edge, ...]:
+    gen = torch.Generator().manual_seed(61)
+    return (Edge("angles 0..1e3", (edge_axis_angles(7),)), Edge("random", (_f32(_normal(gen, 5, 3)),)))
+
+
+# --- the ops ----------------------------------------------------------------------------
+
+ROTATE_ANGLE_AXIS = Op(
+    name="rotate_angle_axis",
+    args=(Arg("omega", (3,)), Arg("v", (3,))),
+    out=(3,),
+    value=rotate_value,
+    vjp=rotate_vjp,
+    jacobians=rotate_jacobians,
+    reference=_reference_rotate,
+    sample=_sample_rotate,
+    edges=_edges_rotate(),
+    kornia=_kornia_rotate,
+    cpp=True,
+    jacobians_doc="""Rotation ``exp([omega]_x) v`` and its Jacobians (eqs. 17 and 18).
+
+    Args:
+        omega: angle-axis vectors (radians), shape ``(*, 3)``.
+        v: shape ``(*, 3)``.
+
+    Returns:
+        ``(v', J_omega, J_v)``, the Jacobians ``(*, 3, 3)``; ``J_v = R(omega)``.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom import jacobians
+        >>> _, J_omega, _ = jacobians.rotate_angle_axis(torch.zeros(3), torch.tensor([1.0, 0.0, 0.0]))
+        >>> J_omega  # [-v]_x at omega = 0
+        tensor([[ 0.,  0.,  0.],
+                [ 0.,  0.,  1.],
+                [ 0., -1.,  0.]])
+    """,
 )
-register(
-    Op(
-        name="angle_axis_to_rotation_matrix",
-        args=(("omega", (3,)),),
-        value=rotation_matrix_value,
-        vjp=rotation_matrix_vjp,
-        jvp=_rotation_matrix_jvp,
-        jacobians=rotation_matrix_jacobians,
-        value_dims=2,
-    )
+
+ANGLE_AXIS_TO_ROTATION_MATRIX = Op(
+    name="angle_axis_to_rotation_matrix",
+    args=(Arg("omega", (3,)),),
+    out=(3, 3),
+    value=rotation_matrix_value,
+    vjp=rotation_matrix_vjp,
+    jacobians=rotation_matrix_jacobians,
+    reference=_reference.rotation_matrix,
+    sample=_sample_rotation_matrix,
+    edges=_edges_rotation_matrix(),
+    kornia=_kornia_rotation_matrix,
+    cpp=True,
+    jacobians_doc="""Rotation matrix and its Jacobian.
+
+    Args:
+        omega: angle-axis vectors (radians), shape ``(*, 3)``.
+
+    Returns:
+        ``(R, J)``: ``R`` of shape ``(*, 3, 3)``, ``J`` of shape ``(*, 9, 3)`` against
+        ``omega``, ``R`` flattened row by row.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom import jacobians
+        >>> R, J = jacobians.angle_axis_to_rotation_matrix(torch.zeros(3))
+        >>> J[:, 2]  # d vec(R^T) / d omega_z at 0: [e_z]_x row by row
+        tensor([ 0., -1.,  0.,  1.,  0.,  0.,  0.,  0.,  0.])
+    """,
 )
 
 
@@ -175,7 +266,7 @@ def rotate_angle_axis(omega: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         >>> torch_imgeom.rotate_angle_axis(omega, torch.tensor([1.0, 2.0, 3.0]))
         tensor([-2.0000,  1.0000,  3.0000])
     """
-    return _dispatch.apply("rotate_angle_axis", omega, v)
+    return ROTATE_ANGLE_AXIS(omega, v)
 
 
 def angle_axis_to_rotation_matrix(omega: torch.Tensor) -> torch.Tensor:
@@ -199,4 +290,4 @@ def angle_axis_to_rotation_matrix(omega: torch.Tensor) -> torch.Tensor:
                 [0., 1., 0.],
                 [0., 0., 1.]])
     """
-    return _dispatch.apply("angle_axis_to_rotation_matrix", omega)
+    return ANGLE_AXIS_TO_ROTATION_MATRIX(omega)

@@ -2,45 +2,91 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Sequence
+
 import torch
 
-from . import _dispatch
-from ._registry import Op, register
+from . import _reference
+from ._checks import Arg
+from ._op import Edge, Op
 from ._series import sinc_deriv_over_x, sinc_sq_arg
 
 
-def _sinc_value(x: torch.Tensor) -> torch.Tensor:
+def _at_least_1d(fn: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Evaluate ``fn`` on a 1-dim view of a 0-dim input: under nested forward AD a 0-dim tensor
+    times a Python float comes out float64 (a PyTorch type-promotion slip)."""
+
+    def wrapped(x: torch.Tensor) -> torch.Tensor:
+        return fn(x.reshape(1)).reshape(()) if x.dim() == 0 else fn(x)
+
+    return wrapped
+
+
+@_at_least_1d
+def sinc_value(x: torch.Tensor) -> torch.Tensor:
+    """sin(x) / x, 1 at 0."""
     return sinc_sq_arg(x * x, x)
 
 
-def _sinc_derivative(x: torch.Tensor) -> torch.Tensor:
-    # sinc'(x) = x * (x cos x - sin x) / x^3: the ratio has a series at 0, so no 0/0.
+@_at_least_1d
+def sinc_derivative(x: torch.Tensor) -> torch.Tensor:
+    """sinc'(x) = x (x cos x - sin x) / x^3: the ratio has a series at 0, so no 0/0."""
     return x * sinc_deriv_over_x(x * x, x)
 
 
 def _sinc_jacobians(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return _sinc_value(x), _sinc_derivative(x)
+    return sinc_value(x), sinc_derivative(x)
 
 
-def _sinc_vjp(grad: torch.Tensor, needs: tuple[bool, ...], x: torch.Tensor) -> tuple[torch.Tensor]:
-    return (grad * _sinc_derivative(x),)
+def _sinc_vjp(grad: torch.Tensor, needs: Sequence[bool], x: torch.Tensor) -> tuple[torch.Tensor]:
+    return (grad * sinc_derivative(x),)
 
 
-def _sinc_jvp(tangents: tuple[torch.Tensor | None, ...], x: torch.Tensor) -> torch.Tensor:
-    return tangents[0] * _sinc_derivative(x)
+def _sinc_jvp(tangents: Sequence[torch.Tensor | None], x: torch.Tensor) -> torch.Tensor:
+    return tangents[0] * sinc_derivative(x)  # type: ignore[operator]
 
 
-register(
-    Op(
-        name="sinc",
-        args=(("x", ()),),
-        value=_sinc_value,
-        vjp=_sinc_vjp,
-        jvp=_sinc_jvp,
-        jacobians=_sinc_jacobians,
-        value_dims=0,
-        elementwise=True,
+def _sample_sinc(gen: torch.Generator, b: Sequence[tuple[int, ...]]) -> tuple[torch.Tensor, ...]:
+    return (-6.0 + 12.0 * torch.rand(b[0], generator=gen, dtype=torch.float64),)
+
+
+def _edges_sinc() -> tuple[Edge, ...]:
+    x = torch.tensor([0.0, 1e-12, -1e-8, 1e-4, 0.1, 0.999, 1.0, 1.001, math.pi, 2 * math.pi, 1e3])
+    gen = torch.Generator().manual_seed(1)
+    return (
+        Edge("edges", (x.double(),)),
+        Edge("random", ((3 * torch.randn(6, generator=gen, dtype=torch.float64)).float().double(),)),
     )
+
+
+SINC = Op(
+    name="sinc",
+    args=(Arg("x", ()),),
+    out=(),
+    value=sinc_value,
+    vjp=_sinc_vjp,
+    jvp=_sinc_jvp,
+    jacobians=_sinc_jacobians,
+    reference=_reference.sinc,
+    sample=_sample_sinc,
+    edges=_edges_sinc(),
+    cpp=True,
+    elementwise=True,
+    jacobians_doc="""Sinc and its derivative ``cos(x)/x - sin(x)/x^2`` (seed eq. 2).
+
+    Args:
+        x: radians, shape ``(*)``.
+
+    Returns:
+        ``(sinc(x), dsinc/dx)``, both of shape ``(*)``.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom import jacobians
+        >>> jacobians.sinc(torch.tensor([1.0]))
+        (tensor([0.8415]), tensor([-0.3012]))
+    """,
 )
 
 
@@ -67,4 +113,4 @@ def sinc(x: torch.Tensor) -> torch.Tensor:
         >>> torch_imgeom.sinc(torch.tensor([0.0, torch.pi / 2]))
         tensor([1.0000, 0.6366])
     """
-    return _dispatch.apply("sinc", x)
+    return SINC(x)

@@ -1,0 +1,398 @@
+// An op declared once (a struct of imgeom_math.h) becomes three dispatcher ops here:
+//
+//   name(*inputs) -> value
+//   name_backward(grad, *inputs) -> one gradient per input, with the input's shape
+//   name_jacobians(*inputs) -> (value, J_1, ..., J_k) over the broadcast batch
+//
+// The templates below validate a call (with the words of torch_imgeom/_checks.py: raw ops
+// are public, torch.ops.torch_imgeom.*), flatten the broadcast batch without copies
+// (imgeom_loops.h) and run the op's per-element functions over it in parallel.
+#pragma once
+
+#include <map>
+#include <sstream>
+#include <string>
+#include <tuple>
+#include <utility>
+#include <vector>
+
+#include "imgeom_loops.h"
+#include "imgeom_math.h"
+
+namespace imgeom {
+
+// --- signatures ---------------------------------------------------------------------------
+
+struct Dim {
+  int64_t size = -1;   // a fixed size, or -1 for a symbol
+  std::string symbol;  // e.g. "n"
+};
+
+struct ArgSpec {
+  std::string name;
+  std::vector<Dim> tail;
+};
+
+struct Signature {
+  std::string fn;
+  std::vector<ArgSpec> args;
+  std::map<std::string, int64_t> min_sizes;
+  std::vector<std::string> symbols;  // in the order they first appear
+};
+
+inline std::vector<std::string> split(const std::string& text, char sep) {
+  std::vector<std::string> parts;
+  std::string part;
+  std::istringstream in(text);
+  while (std::getline(in, part, sep)) parts.push_back(part);
+  return parts;
+}
+
+// "omega:3;v:3", "A:m,n;t:m;v:n", "x:" and min sizes "n:2".
+inline Signature parse_signature(const std::string& fn, const std::string& args, const std::string& mins) {
+  Signature sig;
+  sig.fn = fn;
+  for (const std::string& item : split(args, ';')) {
+    const size_t colon = item.find(':');
+    ArgSpec arg;
+    arg.name = item.substr(0, colon);
+    const std::string dims = item.substr(colon + 1);
+    if (!dims.empty()) {
+      for (const std::string& d : split(dims, ',')) {
+        Dim dim;
+        if (!d.empty() && std::isdigit(static_cast<unsigned char>(d[0]))) {
+          dim.size = std::stoll(d);
+        } else {
+          dim.symbol = d;
+          if (std::find(sig.symbols.begin(), sig.symbols.end(), d) == sig.symbols.end()) sig.symbols.push_back(d);
+        }
+        arg.tail.push_back(dim);
+      }
+    }
+    sig.args.push_back(arg);
+  }
+  for (const std::string& item : split(mins, ',')) {
+    if (item.empty()) continue;
+    const size_t colon = item.find(':');
+    sig.min_sizes[item.substr(0, colon)] = std::stoll(item.substr(colon + 1));
+  }
+  return sig;
+}
+
+// --- messages: the same words as torch_imgeom/_checks.py ----------------------------------
+
+inline std::string fmt_shape(at::IntArrayRef shape) {
+  std::ostringstream out;
+  out << "(";
+  for (size_t i = 0; i < shape.size(); ++i) out << (i ? ", " : "") << shape[i];
+  out << (shape.size() == 1 ? ",)" : ")");
+  return out.str();
+}
+
+inline std::string fmt_expected(const std::vector<std::string>& tail) {
+  std::string out = "(*";
+  for (const std::string& t : tail) out += ", " + t;
+  return out + ")";
+}
+
+inline std::string dtype_name(at::ScalarType t) {
+  switch (t) {
+    case at::kFloat: return "torch.float32";
+    case at::kDouble: return "torch.float64";
+    case at::kHalf: return "torch.float16";
+    case at::kBFloat16: return "torch.bfloat16";
+    case at::kLong: return "torch.int64";
+    case at::kInt: return "torch.int32";
+    case at::kShort: return "torch.int16";
+    case at::kChar: return "torch.int8";
+    case at::kByte: return "torch.uint8";
+    case at::kBool: return "torch.bool";
+    case at::kComplexHalf: return "torch.complex32";
+    case at::kComplexFloat: return "torch.complex64";
+    case at::kComplexDouble: return "torch.complex128";
+    default: return std::string("torch.") + c10::toString(t);
+  }
+}
+
+inline bool is_real_floating(at::ScalarType t) {
+  return t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16;
+}
+
+// The expected shape of an argument, symbols bound so far replaced by their sizes.
+inline std::string expected_shape(const Signature& sig, const ArgSpec& arg, const std::map<std::string, int64_t>& sizes) {
+  std::vector<std::string> shown;
+  std::vector<std::string> minimums;
+  bool all_known = true;
+  for (const Dim& d : arg.tail) {
+    if (d.size >= 0) {
+      shown.push_back(std::to_string(d.size));
+      continue;
+    }
+    auto it = sizes.find(d.symbol);
+    shown.push_back(it != sizes.end() ? std::to_string(it->second) : d.symbol);
+    all_known = all_known && it != sizes.end();
+    auto m = sig.min_sizes.find(d.symbol);
+    if (m != sig.min_sizes.end()) minimums.push_back(d.symbol + " >= " + std::to_string(m->second));
+  }
+  std::string text = fmt_expected(shown);
+  if (!minimums.empty() && !all_known) {
+    text += " with ";
+    for (size_t i = 0; i < minimums.size(); ++i) text += (i ? ", " : "") + minimums[i];
+  }
+  return text;
+}
+
+struct Checked {
+  std::vector<int64_t> batch;
+  std::vector<int64_t> dims;  // the symbols' sizes, in Signature::symbols order
+};
+
+// Validate a raw-op call as torch_imgeom._checks.validate does, then what only C++ needs
+// (CPU tensors of float32 or float64). TypeError for dtypes, ValueError for shapes/devices.
+inline Checked check_call(const Signature& sig, const std::vector<at::Tensor>& xs, const std::string& fn) {
+  for (size_t j = 0; j < xs.size(); ++j) {
+    TORCH_CHECK_TYPE(is_real_floating(xs[j].scalar_type()), fn, ": argument '", sig.args[j].name,
+                     "' must have a real floating dtype (float16, bfloat16, float32, float64), got ",
+                     dtype_name(xs[j].scalar_type()));
+  }
+  std::map<std::string, int64_t> sizes;
+  std::map<std::string, size_t> bound_by;
+  for (size_t j = 0; j < xs.size(); ++j) {
+    const ArgSpec& arg = sig.args[j];
+    const at::Tensor& x = xs[j];
+    const int64_t rank = static_cast<int64_t>(arg.tail.size());
+    TORCH_CHECK_VALUE(x.dim() >= rank, fn, ": argument '", arg.name, "' must have shape ",
+                      expected_shape(sig, arg, sizes), ", got ", fmt_shape(x.sizes()));
+    for (int64_t d = 0; d < rank; ++d) {
+      const Dim& dim = arg.tail[d];
+      const int64_t size = x.size(x.dim() - rank + d);
+      if (dim.size >= 0) {
+        TORCH_CHECK_VALUE(size == dim.size, fn, ": argument '", arg.name, "' must have shape ",
+                          expected_shape(sig, arg, sizes), ", got ", fmt_shape(x.sizes()));
+      } else if (sizes.count(dim.symbol)) {
+        if (size != sizes[dim.symbol]) {
+          const size_t first = bound_by[dim.symbol];
+          const at::Tensor& fx = xs[first];
+          const int64_t frank = static_cast<int64_t>(sig.args[first].tail.size());
+          std::vector<std::string> ftail;
+          for (int64_t k = fx.dim() - frank; k < fx.dim(); ++k) ftail.push_back(std::to_string(fx.size(k)));
+          TORCH_CHECK_VALUE(false, fn, ": argument '", arg.name, "' must have shape ", expected_shape(sig, arg, sizes),
+                            " to match ", sig.args[first].name, " ", fmt_expected(ftail), ", got ",
+                            fmt_shape(x.sizes()));
+        }
+      } else {
+        auto m = sig.min_sizes.find(dim.symbol);
+        const int64_t least = m == sig.min_sizes.end() ? 0 : m->second;
+        if (size < least) {
+          std::vector<std::string> tail;
+          for (const Dim& t : arg.tail) tail.push_back(t.size >= 0 ? std::to_string(t.size) : t.symbol);
+          TORCH_CHECK_VALUE(false, fn, ": argument '", arg.name, "' must have shape ", fmt_expected(tail), " with ",
+                            dim.symbol, " >= ", least, ", got ", fmt_shape(x.sizes()));
+        }
+        sizes[dim.symbol] = size;
+        bound_by[dim.symbol] = j;
+      }
+    }
+  }
+  for (size_t j = 1; j < xs.size(); ++j) {
+    TORCH_CHECK_TYPE(xs[j].scalar_type() == xs[0].scalar_type(), fn, ": arguments must share one dtype, got '",
+                     sig.args[0].name, "' ", dtype_name(xs[0].scalar_type()), " and '", sig.args[j].name, "' ",
+                     dtype_name(xs[j].scalar_type()));
+    TORCH_CHECK_VALUE(xs[j].device() == xs[0].device(), fn, ": arguments must be on one device, got '",
+                      sig.args[0].name, "' on ", xs[0].device().str(), " and '", sig.args[j].name, "' on ",
+                      xs[j].device().str());
+  }
+  Checked c;
+  bool broadcast = true;
+  for (size_t j = 0; j < xs.size() && broadcast; ++j) {
+    auto batch_j = xs[j].sizes().slice(0, xs[j].dim() - sig.args[j].tail.size());
+    const int64_t ndim = std::max<int64_t>(c.batch.size(), batch_j.size());
+    std::vector<int64_t> out(ndim, 1);
+    for (int64_t i = 0; i < ndim; ++i) {
+      const int64_t a_i = i - (ndim - static_cast<int64_t>(c.batch.size()));
+      const int64_t b_i = i - (ndim - static_cast<int64_t>(batch_j.size()));
+      const int64_t a = a_i >= 0 ? c.batch[a_i] : 1, b = b_i >= 0 ? batch_j[b_i] : 1;
+      if (a != b && a != 1 && b != 1) broadcast = false;
+      out[i] = a == 1 ? b : a;
+    }
+    c.batch = out;
+  }
+  if (!broadcast) {
+    std::string shown;
+    for (size_t j = 0; j < xs.size(); ++j) {
+      auto batch_j = xs[j].sizes().slice(0, xs[j].dim() - sig.args[j].tail.size());
+      shown += (j ? ", '" : "'") + sig.args[j].name + "' " + fmt_shape(batch_j);
+    }
+    TORCH_CHECK_VALUE(false, fn, ": batch shapes do not broadcast: ", shown);
+  }
+  for (size_t j = 0; j < xs.size(); ++j) {
+    TORCH_CHECK_VALUE(xs[j].device().is_cpu(), fn, ": the C++ kernel takes CPU tensors, got '", sig.args[j].name,
+                      "' on ", xs[j].device().str());
+    TORCH_CHECK_TYPE(xs[j].scalar_type() == at::kFloat || xs[j].scalar_type() == at::kDouble, fn,
+                     ": the C++ kernel takes float32 or float64, got '", sig.args[j].name, "' ",
+                     dtype_name(xs[j].scalar_type()));
+  }
+  for (const std::string& s : sig.symbols) c.dims.push_back(sizes[s]);
+  return c;
+}
+
+// --- the kernels of an op -------------------------------------------------------------------
+
+template <size_t>
+using TensorRef = const at::Tensor&;
+template <size_t>
+using TensorOut = at::Tensor;
+
+// body(i, k) per element, k the Rodrigues coefficients of omega (element i at omega + i *
+// stride) when the op needs them; one computation when omega is shared by the batch.
+template <class Op, typename T, typename F>
+inline void for_each_with_rodrigues(int64_t n, const T* omega, int64_t stride, bool derivatives, const F& body) {
+  if constexpr (Op::kRodrigues) {
+    if (stride == 0 && n > 0) {
+      const Rodrigues<T> k = rodrigues(omega, derivatives);
+      for_each_element(n, [&](int64_t i) { body(i, k); });
+    } else {
+      for_each_rodrigues(n, omega, stride, derivatives, body);
+    }
+  } else {
+    const Rodrigues<T> none{};
+    for_each_element(n, [&](int64_t i) { body(i, none); });
+  }
+}
+
+template <class Op, class Seq = std::make_index_sequence<Op::kArity>>
+struct Kernels;
+
+template <class Op, size_t... I>
+struct Kernels<Op, std::index_sequence<I...>> {
+  static constexpr size_t N = sizeof...(I);
+  using GradTuple = std::conditional_t<N == 1, at::Tensor, std::tuple<TensorOut<I>...>>;
+  using JacTuple = std::tuple<at::Tensor, TensorOut<I>...>;
+
+  static const Signature& signature() {
+    static const Signature sig = parse_signature(Op::kName, Op::kArgs, Op::kMinSizes);
+    return sig;
+  }
+  static std::vector<int64_t> tail_dims() { return {static_cast<int64_t>(signature().args[I].tail.size())...}; }
+  static std::vector<int64_t> in_tail(const at::Tensor& x, size_t j) {
+    const int64_t rank = static_cast<int64_t>(signature().args[j].tail.size());
+    return x.sizes().slice(x.dim() - rank).vec();
+  }
+
+  template <typename T>
+  static Elem<T, N> element(const Batch& b, const Checked& c, int64_t i, const Rodrigues<T>& k) {
+    return Elem<T, N>{{(b.template ptr<T>(I) + i * b.inputs[I].stride)...}, c.dims.data(), k};
+  }
+
+  static at::Tensor forward(TensorRef<I>... xs) {
+    const std::vector<at::Tensor> in{xs...};
+    const Checked c = check_call(signature(), in, Op::kName);
+    const Batch b = flatten_batch(in, tail_dims());
+    const std::vector<int64_t> out_tail = Op::out_tail(c.dims.data());
+    const int64_t row = product(out_tail);
+    at::Tensor out = empty_rows(b, out_tail, in[0]);
+    AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
+      scalar_t* o = out.mutable_data_ptr<scalar_t>();
+      for_each_with_rodrigues<Op>(b.numel, b.template ptr<scalar_t>(0), b.inputs[0].stride, false,
+                                  [&](int64_t i, const Rodrigues<scalar_t>& k) {
+                                    Op::value(element<scalar_t>(b, c, i, k), o + i * row);
+                                  });
+    });
+    return out;
+  }
+
+  static GradTuple backward(const at::Tensor& grad, TensorRef<I>... xs) {
+    const std::string fn = std::string(Op::kName) + "_backward";
+    const std::vector<at::Tensor> in{xs...};
+    const Checked c = check_call(signature(), in, fn);
+    std::vector<int64_t> expected = c.batch;
+    for (int64_t d : Op::out_tail(c.dims.data())) expected.push_back(d);
+    TORCH_CHECK_TYPE(grad.scalar_type() == in[0].scalar_type(), fn, ": arguments must share one dtype, got '",
+                     signature().args[0].name, "' ", dtype_name(in[0].scalar_type()), " and 'grad' ",
+                     dtype_name(grad.scalar_type()));
+    TORCH_CHECK_VALUE(grad.device() == in[0].device(), fn, ": arguments must be on one device, got '",
+                      signature().args[0].name, "' on ", in[0].device().str(), " and 'grad' on ", grad.device().str());
+    TORCH_CHECK_VALUE(grad.sizes().vec() == expected, fn, ": argument 'grad' must have shape ", fmt_shape(expected),
+                      " (the value's), got ", fmt_shape(grad.sizes()));
+    std::vector<at::Tensor> all{xs..., grad};
+    std::vector<int64_t> dims = tail_dims();
+    dims.push_back(static_cast<int64_t>(Op::out_tail(c.dims.data()).size()));
+    const Batch b = flatten_batch(all, dims);
+    std::vector<at::Tensor> result;
+    AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
+      const scalar_t* g = b.template ptr<scalar_t>(N);
+      const int64_t gs = b.inputs[N].stride;
+      GradientSink<scalar_t, N> sink(b, in[0]);
+      sink.run_rodrigues(Op::kRodrigues ? b.template ptr<scalar_t>(0) : nullptr, b.inputs[0].stride, true,
+                         [&](int64_t i, const std::array<scalar_t*, N>& out, const Rodrigues<scalar_t>& k) {
+                           Op::vjp(element<scalar_t>(b, c, i, k), g + i * gs, out.data());
+                         });
+      result = sink.finish();
+    });
+    if constexpr (N == 1) {
+      return result[0];
+    } else {
+      return GradTuple{result[I]...};
+    }
+  }
+
+  static JacTuple jacobians(TensorRef<I>... xs) {
+    const std::vector<at::Tensor> in{xs...};
+    const Checked c = check_call(signature(), in, std::string(Op::kName) + "_jacobians");
+    const Batch b = flatten_batch(in, tail_dims());
+    const std::vector<int64_t> out_tail = Op::out_tail(c.dims.data());
+    const int64_t row = product(out_tail);
+    at::Tensor value = empty_rows(b, out_tail, in[0]);
+    std::array<at::Tensor, N> jacs;
+    std::array<int64_t, N> jac_row{};
+    for (size_t j = 0; j < N; ++j) {
+      const std::vector<int64_t> tail = in_tail(in[j], j);
+      jac_row[j] = row * product(tail);
+      jacs[j] = Op::kElementwise ? empty_rows(b, tail, in[0]) : empty_rows(b, {row, product(tail)}, in[0]);
+    }
+    AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
+      scalar_t* o = value.mutable_data_ptr<scalar_t>();
+      std::array<scalar_t*, N> base{jacs[I].template mutable_data_ptr<scalar_t>()...};
+      for_each_with_rodrigues<Op>(b.numel, b.template ptr<scalar_t>(0), b.inputs[0].stride, true,
+                                  [&](int64_t i, const Rodrigues<scalar_t>& k) {
+                                    std::array<scalar_t*, N> out{(base[I] + i * jac_row[I])...};
+                                    Op::jacobians(element<scalar_t>(b, c, i, k), o + i * row, out.data());
+                                  });
+    });
+    return JacTuple{value, jacs[I]...};
+  }
+
+  // "name(Tensor omega, Tensor v) -> Tensor" and the other two schemas.
+  static std::string schema(const std::string& suffix) {
+    std::string args;
+    for (const ArgSpec& a : signature().args) args += (args.empty() ? "Tensor " : ", Tensor ") + a.name;
+    std::string name = std::string(Op::kName) + suffix;
+    auto tensors = [](size_t k) {
+      std::string out = "(";
+      for (size_t j = 0; j < k; ++j) out += j ? ", Tensor" : "Tensor";
+      return out + ")";
+    };
+    if (suffix.empty()) return name + "(" + args + ") -> Tensor";
+    if (suffix == "_backward") return name + "(Tensor grad, " + args + ") -> " + (N == 1 ? "Tensor" : tensors(N));
+    return name + "(" + args + ") -> " + tensors(N + 1);
+  }
+};
+
+// The Jacobian kernel of an op; imgeom_kernels.cpp specializes it where an op has a faster
+// loop than the generic one (same schema, same results).
+template <class Op>
+struct JacobiansKernel {
+  static constexpr auto value = &Kernels<Op>::jacobians;
+};
+
+}  // namespace imgeom
+
+// One line per op in imgeom_kernels.cpp: declares its three schemas and registers its kernels.
+#define IMGEOM_DEFINE(Op)                                            \
+  m.def(::imgeom::Kernels<Op>::schema("").c_str());                  \
+  m.def(::imgeom::Kernels<Op>::schema("_backward").c_str());         \
+  m.def(::imgeom::Kernels<Op>::schema("_jacobians").c_str());
+#define IMGEOM_IMPL(Op)                                                                  \
+  m.impl(Op::kName, &::imgeom::Kernels<Op>::forward);                                    \
+  m.impl((std::string(Op::kName) + "_backward").c_str(), &::imgeom::Kernels<Op>::backward); \
+  m.impl((std::string(Op::kName) + "_jacobians").c_str(), ::imgeom::JacobiansKernel<Op>::value);

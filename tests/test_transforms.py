@@ -1,0 +1,115 @@
+"""The transform matrix, generated from the op registry: every op x backend x dtype x
+composition of ``torch_imgeom._compositions.COMPOSITIONS`` (grad, vjp, jvp, jacrev, jacfwd,
+forward-AD dual numbers, hessian, the four second orders, autograd.grad(create_graph=True)
+twice, vmap of grad/jacrev/jacfwd, jvp/jacfwd/jacrev/grad of the explicit Jacobians, and three
+third orders) against the same composition of the op's plain-autograd reference.
+
+float64 must agree to 1e-10 normwise (largest error over largest magnitude of the result);
+float32 is compared with the float64 reference on the same (rounded) inputs, within
+``F32_EPS`` float32 epsilons (measured worst: 7). Then ``torch.compile(fullgraph=True)``:
+static and dynamic shapes, with and without inputs that require grad, every op in one graph,
+forward and backward, against eager.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import BACKENDS, DTYPES
+from op_data import CASES, CPP_CASES
+
+import torch_imgeom
+from torch_imgeom import _compositions as compositions
+from torch_imgeom._op import sample_inputs
+
+F64_TOLERANCE = 1e-10
+F32_EPS = 64.0  # in float32 epsilons; the worst measured is 7 (verify's columns print it)
+
+MATRIX = [
+    pytest.param(case, backend, dtype, comp, id=f"{case.name}-{backend}-{str(dtype)[6:]}-{comp.name}")
+    for case in CASES
+    for backend in (BACKENDS if case.op.cpp else ["auto"])
+    for dtype in DTYPES
+    for comp in compositions.COMPOSITIONS
+]
+
+_REFERENCES: dict[tuple[str, torch.dtype, str], tuple] = {}
+
+
+def _reference(op, comp, dtype, inputs, probes):
+    key = (op.name, dtype, comp.name)
+    if key not in _REFERENCES:
+        _REFERENCES[key] = compositions.apply_to_reference(op, comp, inputs, probes)
+    return _REFERENCES[key]
+
+
+@pytest.mark.parametrize(("case", "backend", "dtype", "comp"), MATRIX)
+def test_composition_matches_the_reference(case, backend, dtype, comp):
+    op = case.op
+    inputs = sample_inputs(op, (3,), dtype, seed=0)
+    probes = compositions.probes_for(op, inputs, seed=1)
+    expected = _reference(op, comp, dtype, inputs, probes)
+    with torch_imgeom.use_backend(backend):
+        got = compositions.apply_to_op(op, comp, inputs, probes)
+    assert [g.dtype for g in got] == [dtype] * len(got), f"{comp.name} changed the dtype"
+    error = compositions.relative_error(got, expected)
+    bound = F64_TOLERANCE if dtype == torch.float64 else F32_EPS * torch.finfo(torch.float32).eps
+    assert error <= bound, f"{op.name} {comp.name} on {backend}: relative error {error:.3g} > {bound:.3g}"
+
+
+def test_the_matrix_covers_every_op_backend_dtype_and_composition(request):
+    """The matrix is the full product, including the torch-only op that conftest declares."""
+    collected = {item.name for item in request.session.items if item.name.startswith("test_composition_matches")}
+    for case in CASES:
+        for backend in BACKENDS if case.op.cpp else ["auto"]:
+            for dtype in DTYPES:
+                for comp in compositions.COMPOSITIONS:
+                    name = f"test_composition_matches_the_reference[{case.name}-{backend}-{str(dtype)[6:]}-{comp.name}]"
+                    assert name in collected or not request.session.items[0].name.startswith("test_"), name
+    assert "weighted_cube" in {c.name for c in CASES}
+
+
+def test_an_op_without_kernel_runs_under_auto_and_refuses_cpp():
+    op = next(c.op for c in CASES if c.name == "weighted_cube")
+    w, x = sample_inputs(op, (4,), torch.float64)
+    with torch_imgeom.use_backend("auto"):
+        torch.testing.assert_close(op(w, x), w * x**3, rtol=1e-15, atol=0)
+    if torch_imgeom.has_cpp_extension():
+        with torch_imgeom.use_backend("cpp"), pytest.raises(RuntimeError, match=r"weighted_cube: backend 'cpp'.*no C"):
+            op(w, x)
+
+
+# --- torch.compile --------------------------------------------------------------------------
+
+
+def _loss(ops, inputs):
+    total = 0
+    for op in ops:
+        out = op(*inputs[op.name])
+        total = total + (out * out).sum()
+    return total
+
+
+@pytest.mark.parametrize("requires_grad", [True, False], ids=["grad", "no_grad"])
+@pytest.mark.parametrize("dynamic", [False, True], ids=["static", "dynamic"])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_compile_fullgraph_matches_eager(backend, dynamic, requires_grad):
+    """Every op with a kernel in one compiled graph, at two batch sizes: values and gradients."""
+    ops = [c.op for c in CPP_CASES] if backend == "cpp" else [c.op for c in CASES]
+    if backend == "torch" and (dynamic or not requires_grad):
+        # The torch path compiles slowly: the full graph runs static with grad, four ops (two of
+        # them the rotation and sinc that once broke dynamic shapes together) the rest.
+        few = ("rotate_angle_axis", "sinc", "project_points_normalized", "parameterize_homogeneous")
+        ops = [op for op in ops if op.name in few]
+    torch._dynamo.reset()
+    compiled = torch.compile(_loss, fullgraph=True, dynamic=dynamic)
+    with torch_imgeom.use_backend(backend):
+        for batch, seed in (((5,), 3), ((7,), 4)):
+            inputs = {op.name: sample_inputs(op, batch, torch.float64, seed=seed) for op in ops}
+            leaves = [x.requires_grad_(requires_grad) for v in inputs.values() for x in v]
+            eager = _loss(ops, inputs)
+            got = compiled(ops, inputs)
+            torch.testing.assert_close(got, eager, rtol=1e-12, atol=0)
+            if requires_grad:
+                for a, b in zip(torch.autograd.grad(got, leaves), torch.autograd.grad(eager, leaves), strict=True):
+                    torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)

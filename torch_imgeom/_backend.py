@@ -1,0 +1,154 @@
+"""Which implementation runs: the C++ extension or the pure-torch path.
+
+The backend asked for is the innermost ``use_backend(...)`` *of the calling thread* (like
+``torch.no_grad``), else ``TORCH_IMGEOM_BACKEND`` (the process default, read at each call),
+else ``auto``:
+
+- ``auto``: C++ when the extension loaded and every tensor is on the CPU in float32 or
+  float64; the torch path otherwise (other devices, other dtypes, no extension).
+- ``torch``: always the torch path.
+- ``cpp``: always C++; an error when the extension is missing or the inputs cannot run
+  there (never a silent fallback).
+
+``Op.runs_on_cpp`` (``_op.py``) is the one place that applies this rule to a call.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import pathlib
+import threading
+from collections.abc import Iterator, Sequence
+
+import torch
+
+BACKENDS = ("auto", "torch", "cpp")
+CPP_DTYPES = (torch.float32, torch.float64)
+
+
+def _load_extension() -> str | None:
+    """Import ``torch_imgeom._C`` (which registers its ops); the reason it failed, or None."""
+    package = pathlib.Path(__file__).resolve().parent
+    if not list(package.glob("_C.*")) and not list(package.glob("_C*.so")):
+        return (
+            f"the extension file torch_imgeom/_C*.so is missing from {package} "
+            "(installed with TORCH_IMGEOM_NO_EXT=1, or its build failed)"
+        )
+    try:
+        importlib.import_module("torch_imgeom._C")
+    except (ImportError, OSError) as error:
+        text = str(error)
+        if "undefined symbol" in text or "version" in text.lower():
+            return f"torch_imgeom._C was built against another torch than {torch.__version__} ({text})"
+        return f"torch_imgeom._C failed to load: {type(error).__name__}: {text}"
+    return None
+
+
+LOAD_ERROR: str | None = _load_extension()
+LOADED: bool = LOAD_ERROR is None
+
+
+class _ThreadState(threading.local):
+    def __init__(self) -> None:
+        self.stack: list[str] = []
+
+
+_state = _ThreadState()
+
+
+def has_cpp_extension() -> bool:
+    """Whether the C++ extension ``torch_imgeom._C`` is loaded.
+
+    Example:
+        >>> import torch_imgeom
+        >>> isinstance(torch_imgeom.has_cpp_extension(), bool)
+        True
+    """
+    return LOADED
+
+
+def cpp_extension_error() -> str | None:
+    """Why ``torch_imgeom._C`` did not load, or None when it did.
+
+    The text says whether the extension file is missing (installed without it, or its build
+    failed), was built against another torch, or failed to load for another reason.
+
+    Example:
+        >>> import torch_imgeom
+        >>> torch_imgeom.cpp_extension_error() is None or not torch_imgeom.has_cpp_extension()
+        True
+    """
+    return LOAD_ERROR
+
+
+def missing_extension(what: str) -> RuntimeError:
+    """The error for asking for C++ without the extension."""
+    return RuntimeError(
+        f"{what}: the C++ extension torch_imgeom._C is not available ({LOAD_ERROR}); "
+        "rebuild with `pip install --no-build-isolation -e .` (TORCH_IMGEOM_FORCE_EXT=1 shows the compiler error)"
+    )
+
+
+def current_backend() -> str:
+    """The backend asked for in this thread: innermost ``use_backend``, else ``TORCH_IMGEOM_BACKEND``, else auto.
+
+    Example:
+        >>> import torch_imgeom
+        >>> with torch_imgeom.use_backend("torch"):
+        ...     torch_imgeom.current_backend()
+        'torch'
+    """
+    name = _state.stack[-1] if _state.stack else os.environ.get("TORCH_IMGEOM_BACKEND", "auto")
+    if name not in BACKENDS:
+        raise ValueError(f"TORCH_IMGEOM_BACKEND must be one of {BACKENDS}, got {name!r}")
+    if name == "cpp" and not LOADED:
+        raise missing_extension("backend 'cpp'")
+    return name
+
+
+@contextlib.contextmanager
+def use_backend(name: str) -> Iterator[None]:
+    """Run the enclosed calls of this thread on backend ``name`` ('auto', 'torch' or 'cpp').
+
+    Thread-local, like ``torch.no_grad``: other threads keep their own choice.
+
+    Example:
+        >>> import torch, torch_imgeom
+        >>> with torch_imgeom.use_backend("torch"):
+        ...     torch_imgeom.sinc(torch.zeros(1))
+        tensor([1.])
+    """
+    if name not in BACKENDS:
+        raise ValueError(f"use_backend: name must be one of {BACKENDS}, got {name!r}")
+    if name == "cpp" and not LOADED:
+        raise missing_extension("use_backend('cpp')")
+    _state.stack.append(name)
+    try:
+        yield
+    finally:
+        _state.stack.pop()
+
+
+def cpp_can_run(inputs: Sequence[torch.Tensor]) -> bool:
+    """The C++ kernels take CPU tensors of float32 or float64."""
+    return all(x.device.type == "cpu" and x.dtype in CPP_DTYPES for x in inputs)
+
+
+def runs_on_cpp(fn: str, inputs: Sequence[torch.Tensor], has_kernel: bool) -> bool:
+    """The decision, for validated inputs of op ``fn``: C++ kernel (True) or torch path (False)."""
+    backend = current_backend()
+    if backend == "torch":
+        return False
+    if backend == "auto":
+        return LOADED and has_kernel and cpp_can_run(inputs)
+    if not has_kernel:  # 'cpp' asked for explicitly
+        raise RuntimeError(f"{fn}: backend 'cpp' was asked for, but this op has no C++ kernel; use 'auto' or 'torch'")
+    if not cpp_can_run(inputs):
+        got = ", ".join(f"{x.dtype} on {x.device}" for x in inputs)
+        raise TypeError(
+            f"{fn}: backend 'cpp' runs CPU tensors of dtype float32 or float64, got {got}; "
+            "use backend 'auto' or 'torch' for other devices and dtypes"
+        )
+    return True

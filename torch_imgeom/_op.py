@@ -1,0 +1,260 @@
+"""An op, declared once: ``Op`` carries everything the library and its tests know about it.
+
+A topic module (``rotation.py``, ...) writes an op's math and declares it::
+
+    ROTATE_ANGLE_AXIS = Op(
+        name="rotate_angle_axis",
+        args=(Arg("omega", (3,)), Arg("v", (3,))),
+        out=(3,),
+        value=rotate_value, vjp=rotate_vjp, jacobians=rotate_jacobians,
+        reference=reference_rotate, sample=sample_rotate, edges=(...),
+        cpp=True,
+        jacobians_doc="...",
+    )
+
+    def rotate_angle_axis(omega, v):
+        return ROTATE_ANGLE_AXIS(omega, v)
+
+Everything else is derived from the record: input validation (``validate``), the choice of
+implementation (``__call__`` and ``jacobians``, through ``_backend.runs_on_cpp``), the
+autograd Functions (``_function``), the fake kernels and autograd registrations of the C++
+ops (``_cpp``), the ``torch_imgeom.jacobians`` functions, the rows of ``verify``, and every
+generated test (``tests/test_ops_generated.py``) and benchmark input.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from . import _backend, _cpp
+from ._checks import Arg, Dim, Signature
+from ._checks import validate as validate_signature
+from ._function import JvpFn, ValueFn, VjpFn, autograd_function, jvp_from_jacobians
+
+JacobiansFn = Callable[..., tuple[torch.Tensor, ...]]
+#: ``sample(generator, batches) -> inputs``: well-conditioned float64 inputs, one batch
+#: shape per argument.
+SampleFn = Callable[[torch.Generator, Sequence[tuple[int, ...]]], tuple[torch.Tensor, ...]]
+OutFn = Callable[[Mapping[str, int]], tuple[int, ...]]
+
+
+@dataclass(frozen=True)
+class Edge:
+    """Edge-case inputs of an op, for ``verify`` and the accuracy tests.
+
+    Attributes:
+        label: what edge it probes.
+        inputs: float64 tensors (float32-representable, so float32 sees the same numbers).
+        second_order: gradgradcheck is meaningful here (twice differentiable, FD usable).
+        fd_step: central-difference step, smaller where the op varies on a smaller scale.
+        differentiable: the op is differentiable here (not the norm at 0), so every
+            composition of ``torch_imgeom._compositions`` can be compared with the reference.
+    """
+
+    label: str
+    inputs: tuple[torch.Tensor, ...]
+    second_order: bool = True
+    fd_step: float = 1e-6
+    differentiable: bool = True
+
+
+#: Every declared op, by name, in declaration order.
+REGISTRY: dict[str, Op] = {}
+
+
+@dataclass(eq=False)
+class Op:
+    """One operation of the library: its declaration, and its entry points.
+
+    Attributes:
+        name: public name, the same in ``torch_imgeom`` and ``torch_imgeom.jacobians``.
+        args: the tensor arguments with their trailing shapes (symbols bind sizes).
+        out: trailing shape of the value: a tuple of ints and symbols, or a function of the
+            symbols' sizes.
+        value: the value on the torch path, plain differentiable torch ops.
+        vjp: the analytic vector-Jacobian product (``_function.VjpFn``).
+        jacobians: ``(value, J_1, ..., J_k)`` on the torch path, J_i ``(*, out, in_i)`` at
+            the inputs' own batch shapes (broadcast by ``jacobians``); for an elementwise
+            op the derivative with the input's shape.
+        reference: an independent plain-autograd implementation (different math where
+            possible: matrix exponentials, quadrature), for verification only.
+        sample: well-conditioned random inputs (``SampleFn``).
+        jvp: the analytic Jacobian-vector product; default ``J_i t_i`` from ``jacobians``.
+        edges: edge-case inputs (``Edge``), for ``verify`` and the tests.
+        kornia: kornia's equivalent of ``value`` where it has one (imports kornia lazily).
+        cpp: the C++ extension has kernels for this op (``IMGEOM_OP`` in ``csrc/``).
+        min_sizes: the least size of each symbol (``{"n": 2}``).
+        elementwise: the op maps each entry alone; its Jacobian is the derivative, with the
+            input's shape.
+        k32: float32 results stay within ``k32 * eps32 * (1 + |ref|)`` of float64 on
+            ``sample`` inputs (a measured condition factor, see the accuracy tests).
+        jacobians_doc: the docstring of ``torch_imgeom.jacobians.<name>``.
+    """
+
+    name: str
+    args: tuple[Arg, ...]
+    out: tuple[Dim, ...] | OutFn
+    value: ValueFn
+    vjp: VjpFn
+    jacobians: JacobiansFn
+    reference: Callable[..., torch.Tensor]
+    sample: SampleFn
+    jvp: JvpFn | None = None
+    edges: tuple[Edge, ...] = ()
+    kornia: Callable[..., torch.Tensor] | None = None
+    cpp: bool = False
+    min_sizes: Mapping[str, int] = field(default_factory=dict)
+    elementwise: bool = False
+    k32: float = 16.0
+    jacobians_doc: str = ""
+
+    def __post_init__(self) -> None:
+        if self.name in REGISTRY:
+            raise ValueError(f"an op named {self.name!r} is already declared")
+        self.signature = Signature(self.name, self.args, self.min_sizes)
+        self.tail_dims = tuple(len(a.tail) for a in self.args)
+        if self.jvp is None:
+            self.jvp = self._jvp_from_jacobians
+        class_name = "".join(part.title() for part in self.name.split("_")) + "Function"
+        self.function = autograd_function(class_name, self.value, self.vjp, self.jvp, self.tail_dims)
+        # Without forward mode, for torch.compile: Dynamo cannot trace a custom jvp.
+        self.traceable_function = autograd_function(class_name + "Traceable", self.value, self.vjp, None, ())
+        self.cpp_function: type[torch.autograd.Function] | None = None
+        if self.cpp and _backend.LOADED:
+            if not hasattr(torch.ops.torch_imgeom, self.name):
+                raise RuntimeError(f"op {self.name!r} is declared with cpp=True but torch_imgeom._C has no kernel")
+            _cpp.register(self)
+            self.cpp_function = _cpp.cpp_function(self)
+        REGISTRY[self.name] = self
+
+    # --- shapes ------------------------------------------------------------------------
+
+    @property
+    def out_tail_symbols(self) -> tuple[Dim, ...]:
+        """The value's trailing shape as declared (ops with a computed shape: its rank only)."""
+        if callable(self.out):
+            return tuple("?" for _ in self.out(_AnySizes()))
+        return self.out
+
+    def out_tail(self, sizes: Mapping[str, int]) -> tuple[int, ...]:
+        """The value's trailing shape for the symbols' sizes of a call."""
+        if callable(self.out):
+            return tuple(self.out(sizes))
+        return tuple(d if isinstance(d, int) else sizes[d] for d in self.out)
+
+    def in_tail(self, i: int, sizes: Mapping[str, int]) -> tuple[int, ...]:
+        """Trailing shape of input ``i``."""
+        return tuple(d if isinstance(d, int) else sizes[d] for d in self.args[i].tail)
+
+    def result_tails(self, sizes: Mapping[str, int]) -> list[tuple[int, ...]]:
+        """Trailing shapes of ``(value, J_1, ..., J_k)``."""
+        out = self.out_tail(sizes)
+        if self.elementwise:
+            return [out] + [self.in_tail(i, sizes) for i in range(len(self.args))]
+        rows = math.prod(out)
+        return [out] + [(rows, math.prod(self.in_tail(i, sizes))) for i in range(len(self.args))]
+
+    # --- entry points ------------------------------------------------------------------
+
+    def validate(self, inputs: Sequence[object]) -> tuple[torch.Size, dict[str, int]]:
+        """Check the arguments (ValueError / TypeError naming them); batch shape and sizes."""
+        return validate_signature(self.signature, inputs)
+
+    def runs_on_cpp(self, inputs: Sequence[torch.Tensor]) -> bool:
+        """C++ kernel or torch path, for validated inputs (see ``_backend``)."""
+        return _backend.runs_on_cpp(self.name, inputs, self.cpp)
+
+    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """Validate and evaluate, differentiable by the analytic backward and forward rules."""
+        self.validate(inputs)
+        compiling = torch.compiler.is_compiling()
+        if self.runs_on_cpp(inputs):
+            if compiling:  # Dynamo traces the dispatcher op (fake kernel, registered autograd)
+                return _cpp.raw(self.name)(*inputs)
+            return self.cpp_function.apply(*inputs)  # type: ignore[union-attr]
+        if compiling:
+            if torch.is_grad_enabled() and any(x.requires_grad for x in inputs):
+                return self.traceable_function.apply(*inputs)
+            return self.value(*inputs)  # nothing to differentiate: the plain formula, for Inductor
+        return self.function.apply(*inputs)
+
+    def explicit_jacobians(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Validate and return ``(value, J_1, ..., J_k)``, fresh and contiguous, over the batch."""
+        batch, sizes = self.validate(inputs)
+        if self.runs_on_cpp(inputs) and (torch.compiler.is_compiling() or not _cpp.needs_torch_formula(inputs)):
+            return tuple(_cpp.raw(f"{self.name}_jacobians")(*inputs))
+        return self._shaped(self.jacobians(*inputs), batch, sizes)
+
+    def torch_jacobians(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The torch-path ``(value, J_1, ..., J_k)``, shaped as the C++ kernel returns them."""
+        batch, sizes = self.validate(inputs)
+        return self._shaped(self.jacobians(*inputs), batch, sizes)
+
+    def _shaped(
+        self, results: tuple[torch.Tensor, ...], batch: torch.Size, sizes: Mapping[str, int]
+    ) -> tuple[torch.Tensor, ...]:
+        out = []
+        for result, tail in zip(results, self.result_tails(sizes), strict=True):
+            full = result.expand((*batch, *tail))
+            out.append(full if full.is_contiguous() else full.contiguous())
+        return tuple(out)
+
+    def _jvp_from_jacobians(self, tangents: Sequence[torch.Tensor | None], *inputs: torch.Tensor) -> torch.Tensor:
+        _, *jacs = self.jacobians(*inputs)
+        if self.elementwise:
+            terms = [j * t for j, t in zip(jacs, tangents, strict=True) if t is not None]
+            return sum(terms[1:], terms[0])
+        flat = jvp_from_jacobians(jacs, tangents, self.tail_dims)
+        return flat.reshape(*flat.shape[:-1], *self.out_tail(_sizes_of(self, inputs)))
+
+    def __repr__(self) -> str:
+        return f"Op({self.name!r})"
+
+
+class _AnySizes(dict):
+    """Sizes for probing the rank of a computed output shape: every symbol has size 2."""
+
+    def __missing__(self, key: str) -> int:
+        return 2
+
+
+def _sizes_of(op: Op, inputs: Sequence[torch.Tensor]) -> dict[str, int]:
+    sizes: dict[str, int] = {}
+    for arg, x in zip(op.args, inputs, strict=True):
+        for d, s in zip(arg.tail, x.shape[x.dim() - len(arg.tail) :], strict=True):
+            if isinstance(d, str):
+                sizes[d] = s
+    return sizes
+
+
+def registry() -> tuple[Op, ...]:
+    """Every declared op, in declaration order."""
+    return tuple(REGISTRY.values())
+
+
+def unregister(name: str) -> None:
+    """Forget op ``name`` (tests that declare a temporary op)."""
+    REGISTRY.pop(name, None)
+
+
+def sample_inputs(
+    op: Op, batches: tuple[int, ...] | Sequence[tuple[int, ...]], dtype: torch.dtype, seed: int = 0
+) -> tuple[torch.Tensor, ...]:
+    """``op.sample`` inputs in ``dtype``: one batch shape for every argument, or one per argument.
+
+    Drawn in float64 and then cast, so a float32 and a float64 call of one seed see the same
+    numbers up to the cast.
+    """
+    if not batches or isinstance(batches[0], int):
+        per_arg = [tuple(batches)] * len(op.args)  # type: ignore[arg-type]
+    else:
+        per_arg = [tuple(b) for b in batches]  # type: ignore[union-attr]
+    gen = torch.Generator().manual_seed(seed)
+    return tuple(x.to(dtype) for x in op.sample(gen, per_arg))
+
+
+__all__ = ["REGISTRY", "Arg", "Edge", "Op", "registry", "sample_inputs", "unregister"]
