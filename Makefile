@@ -6,7 +6,7 @@ PIP := $(PY) -m pip
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
 TORCH_SPEC := torch==2.13.0
 
-.PHONY: venv ext demo test bench lint clean ceres
+.PHONY: venv ext demo test bench lint typecheck cxx-warnings clean ceres
 
 # The C++ extension torch_imgeom._C is built by the editable install (setup.py). Built
 # with --no-build-isolation against the torch above, never a freshly resolved one.
@@ -40,9 +40,15 @@ demo: venv
 
 # CI and `make test` always build and test the C++ path (both backends run in pytest).
 test: export TORCH_IMGEOM_FORCE_EXT = 1
-test: ext
-	$(VENV)/bin/ruff check .
+test: ext lint typecheck cxx-warnings
 	$(PY) -m pytest
+
+# csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers).
+cxx-warnings: venv
+	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))") csrc/imgeom_kernels.cpp
+
+typecheck: venv
+	$(VENV)/bin/mypy torch_imgeom
 
 # Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
 # benchmarks/bench_refine.py when present; writes benchmarks/results.md and the plots.
@@ -71,6 +77,7 @@ ceres:
 	$(MAKE) benchmarks/ceres_bal
 
 lint: venv
+	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/ruff check .
 
 clean:

@@ -61,6 +61,12 @@ def _extension_setup() -> dict:
 
     _write_series_header()
     cxx = ["-O3", "-fno-math-errno", "-Wall", "-Wextra"]
+    # torch's headers as system headers: -Wall -Wextra then speak about csrc/ only (GCC ignores
+    # the -I of a directory that is also given with -isystem).
+    from torch.utils.cpp_extension import include_paths
+
+    for path in include_paths():
+        cxx += ["-isystem", path]
     link = []
     # at::parallel_for is a header template: with torch's OpenMP backend its
     # `#pragma omp parallel` only takes effect when this code is compiled with -fopenmp.
@@ -109,7 +115,7 @@ setup(
     python_requires=">=3.10",
     install_requires=["torch>=2.4"],
     extras_require={
-        "test": ["pytest", "hypothesis", "numpy", "kornia", "ruff"],
+        "test": ["pytest", "hypothesis", "numpy", "mpmath", "kornia", "ruff", "mypy"],
         # make bench: plots, scipy's and COLMAP's solvers (pycolmap pulls only numpy, no torch)
         "bench": ["matplotlib", "scipy", "pycolmap==4.2.1"],
     },

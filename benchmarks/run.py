@@ -7,7 +7,7 @@ runs ``benchmarks/bench_refine.py`` when it exists and links its section.
 
 Setups (N = batch size): per-element inputs everywhere, except a camera / homography /
 affine map shared by all N points (its gradient is then reduced over the batch).
-``torch.compile`` compiles the plain torch-path math (``OPS[name].value``, autograd by
+``torch.compile`` compiles the plain torch-path math (``REGISTRY[name].value``, autograd by
 AOTAutograd; the public torch path cannot be traced fullgraph: Dynamo rejects the custom
 jvp of its autograd.Function); it is timed for the four target ops in float32.
 """
@@ -24,10 +24,10 @@ import time
 from pathlib import Path
 
 import torch
-from torch_imgeom._registry import OPS
 
 import torch_imgeom
 from torch_imgeom import jacobians as explicit_jacobians
+from torch_imgeom._op import REGISTRY, sample_inputs
 
 HERE = Path(__file__).resolve().parent
 SIZES = [100, 10_000, 1_000_000]
@@ -45,40 +45,11 @@ except ImportError:  # kornia columns are left empty
 
 
 def make_inputs(name: str, n: int, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
-    g = torch.Generator().manual_seed(0)
-
-    def randn(*shape: int) -> torch.Tensor:
-        return torch.randn(shape, generator=g, dtype=torch.float64).to(dtype)
-
-    if name == "sinc":
-        return (3 * randn(n),)
-    if name == "parameterize_homogeneous":
-        return (randn(n, 4),)
-    if name in ("deparameterize_homogeneous", "vector_norm"):
-        return (randn(n, 3),)
-    if name == "normalize_homogeneous_parameter":
-        return (4 * randn(n, 3),)
-    if name == "project_points":
-        P = torch.eye(3, 4, dtype=dtype) + 0.1 * randn(3, 4)
-        P[2, 3] += 5
-        X = torch.cat([randn(n, 3), torch.ones(n, 1, dtype=dtype)], dim=1)
-        return P, X
-    if name == "apply_homography":
-        H = torch.eye(3, dtype=dtype) + 0.1 * randn(3, 3)
-        H[2, 2] += 3
-        x = torch.cat([randn(n, 2), torch.ones(n, 1, dtype=dtype)], dim=1)
-        return H, x
-    if name == "affine_transform":
-        return randn(3, 3), randn(3), randn(n, 3)
-    if name in ("rotate_angle_axis",):
-        return randn(n, 3), randn(n, 3)
-    if name == "angle_axis_to_rotation_matrix":
-        return (randn(n, 3),)
-    if name == "project_points_normalized":
-        t = 0.3 * randn(n, 3)
-        t[:, 2] += 5
-        return 0.5 * randn(n, 3), t, randn(n, 3)
-    raise KeyError(name)
+    """The op's own sample inputs (its declaration): n per-element rows, matrix arguments
+    (P, H, A: one camera, homography or map for all points) shared by the batch."""
+    op = REGISTRY[name]
+    batches = [() if len(arg.tail) == 2 else (n,) for arg in op.args]
+    return sample_inputs(op, batches, dtype, seed=0)
 
 
 def per_element(x: torch.Tensor, n: int) -> bool:
@@ -143,10 +114,10 @@ def backward_task(fn, inputs):
 
 
 def vmap_jacrev_task(name, inputs, n):
-    value = OPS[name].value
+    value = REGISTRY[name].value
     in_dims = tuple(0 if per_element(x, n) else None for x in inputs)
     jac = torch.func.vmap(torch.func.jacrev(value, argnums=tuple(range(len(inputs)))), in_dims=in_dims)
-    if OPS[name].elementwise:  # sinc: elementwise, vmap over scalars
+    if REGISTRY[name].elementwise:  # sinc: elementwise, vmap over scalars
         jac = torch.func.vmap(torch.func.grad(value), in_dims=in_dims)
 
     def run():
@@ -170,7 +141,7 @@ def copy_bandwidth() -> float:
 def forward_bytes_per_element(name: str, inputs, n: int) -> int:
     """Bytes read (per-element inputs) plus written (the value) per element."""
     with torch.no_grad():
-        out = OPS[name].value(*inputs)
+        out = REGISTRY[name].value(*inputs)
     read = sum(x[0].numel() * x.element_size() for x in inputs if per_element(x, n))
     return read + out[0].numel() * out.element_size() if out.dim() > 1 else read + out.element_size()
 
@@ -183,11 +154,11 @@ def measure(quick: bool) -> tuple[list[dict], float]:
     bandwidth = copy_bandwidth()
     rows: list[dict] = []
     sizes = [100, 10_000] if quick else SIZES
-    for name in OPS:
+    for name in REGISTRY:
         for dtype in DTYPES:
             compiled = {}
             if name in TARGET_OPS and dtype == torch.float32:
-                compiled["forward"] = torch.compile(OPS[name].value, dynamic=True)
+                compiled["forward"] = torch.compile(REGISTRY[name].value, dynamic=True)
                 compiled["forward+backward"] = compiled["forward"]
             for n in sizes:
                 inputs = make_inputs(name, n, dtype)

@@ -84,7 +84,8 @@ struct JacobiansKernel<ProjectPointsNormalizedOp> {
   X(::imgeom::AffineTransformOp)               \
   X(::imgeom::RotateAngleAxisOp)               \
   X(::imgeom::AngleAxisToRotationMatrixOp)     \
-  X(::imgeom::ProjectPointsNormalizedOp)
+  X(::imgeom::ProjectPointsNormalizedOp)      \
+  X(::imgeom::ProjectPointsBalOp)
 // clang-format on
 
 TORCH_LIBRARY(torch_imgeom, m) {

@@ -408,6 +408,68 @@ inline void normalized_jacobians_with(const Rodrigues<T>& k, const T* omega, con
   normalized_jacobians_with_R(k, omega, R, t, X, out, J_omega, J_t, J_X);
 }
 
+// --- the BAL camera (projection.py): camera = (w, t, f, k1, k2) --------------------------------
+
+// p = -dehom(R(w) X + t), r2 = |p|^2, d = 1 + k1 r2 + k2 r2^2 and Jp = f (d I + 2 (k1 + 2 k2 r2) p p^T).
+template <typename T>
+struct BalPoint {
+  T h[3], p[2], r2, d, Jp[4];
+};
+template <typename T>
+inline BalPoint<T> bal_point(const Rodrigues<T>& k, const T* camera, const T* X) {
+  BalPoint<T> b;
+  rotate_with(k, camera, X, b.h);
+  for (int i = 0; i < 3; ++i) b.h[i] += camera[3 + i];
+  b.p[0] = -(b.h[0] / b.h[2]);
+  b.p[1] = -(b.h[1] / b.h[2]);
+  const T f = camera[6], k1 = camera[7], k2 = camera[8];
+  b.r2 = b.p[0] * b.p[0] + b.p[1] * b.p[1];
+  b.d = T(1) + b.r2 * (k1 + k2 * b.r2);
+  const T slope = T(2) * (k1 + T(2) * k2 * b.r2);
+  for (int r = 0; r < 2; ++r)
+    for (int c = 0; c < 2; ++c) b.Jp[r * 2 + c] = f * ((r == c ? b.d : T(0)) + slope * (b.p[r] * b.p[c]));
+  return b;
+}
+template <typename T>
+inline void bal_value_with(const Rodrigues<T>& k, const T* camera, const T* X, T* out) {
+  const BalPoint<T> b = bal_point(k, camera, X);
+  out[0] = camera[6] * b.d * b.p[0];
+  out[1] = camera[6] * b.d * b.p[1];
+}
+// J_camera (2 x 9) = [-Jp J_w(x_n), -Jp J_t(x_n), d p, f r2 p, f r2^2 p]; J_X = -Jp J_X(x_n).
+template <typename T>
+inline void bal_jacobians_with(const Rodrigues<T>& k, const T* camera, const T* X, T* out, T* J_camera, T* J_X) {
+  const BalPoint<T> b = bal_point(k, camera, X);
+  T xn[2], Jw[6], Jt[6], Jx[6];
+  normalized_jacobians_with(k, camera, camera + 3, X, xn, Jw, Jt, Jx);
+  const T f = camera[6];
+  for (int r = 0; r < 2; ++r) {
+    out[r] = f * b.d * b.p[r];
+    for (int c = 0; c < 3; ++c) {
+      J_camera[r * 9 + c] = -(b.Jp[r * 2] * Jw[c] + b.Jp[r * 2 + 1] * Jw[3 + c]);
+      J_camera[r * 9 + 3 + c] = -(b.Jp[r * 2] * Jt[c] + b.Jp[r * 2 + 1] * Jt[3 + c]);
+      J_X[r * 3 + c] = -(b.Jp[r * 2] * Jx[c] + b.Jp[r * 2 + 1] * Jx[3 + c]);
+    }
+    J_camera[r * 9 + 6] = b.d * b.p[r];
+    J_camera[r * 9 + 7] = f * b.r2 * b.p[r];
+    J_camera[r * 9 + 8] = f * b.r2 * b.r2 * b.p[r];
+  }
+}
+template <typename T>
+inline void bal_vjp_with(const Rodrigues<T>& k, const T* camera, const T* X, const T* g, T* g_camera, T* g_X) {
+  const BalPoint<T> b = bal_point(k, camera, X);
+  // (dpred/dx_n)^T g with x_n = -p; Jp is symmetric.
+  const T q[2] = {-(b.Jp[0] * g[0] + b.Jp[1] * g[1]), -(b.Jp[2] * g[0] + b.Jp[3] * g[1])};
+  T q_h[3];
+  dehomogenize_vjp(b.h, q, q_h);
+  rotate_vjp_with(k, camera, X, q_h, g_camera, g_X);
+  for (int i = 0; i < 3; ++i) g_camera[3 + i] = q_h[i];
+  const T f = camera[6], g_dot_p = g[0] * b.p[0] + g[1] * b.p[1];
+  g_camera[6] = b.d * g_dot_p;
+  g_camera[7] = f * b.r2 * g_dot_p;
+  g_camera[8] = f * b.r2 * b.r2 * g_dot_p;
+}
+
 // --- affine (affine.py): v' = A v + t, A (m x n) ------------------------------------------------
 
 template <typename T>
@@ -795,6 +857,21 @@ struct ProjectPointsNormalizedOp : OpTraits {
   }
   template <typename T> static void jacobians(const Elem<T, 3>& e, T* out, T* const* jacs) {
     normalized_jacobians_with(e.k, e.in[0], e.in[1], e.in[2], out, jacs[0], jacs[1], jacs[2]);
+  }
+};
+
+struct ProjectPointsBalOp : OpTraits {
+  static constexpr const char* kName = "project_points_bal";
+  static constexpr const char* kArgs = "camera:9;X:3";
+  static constexpr size_t kArity = 2;
+  static constexpr bool kRodrigues = true;  // of camera[0:3]
+  static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
+  template <typename T> static void value(const Elem<T, 2>& e, T* out) { bal_value_with(e.k, e.in[0], e.in[1], out); }
+  template <typename T> static void vjp(const Elem<T, 2>& e, const T* g, T* const* grads) {
+    bal_vjp_with(e.k, e.in[0], e.in[1], g, grads[0], grads[1]);
+  }
+  template <typename T> static void jacobians(const Elem<T, 2>& e, T* out, T* const* jacs) {
+    bal_jacobians_with(e.k, e.in[0], e.in[1], out, jacs[0], jacs[1]);
   }
 };
 

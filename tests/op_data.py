@@ -75,6 +75,10 @@ class OpCase:
         return self.op.k32
 
     @property
+    def k64(self) -> float:
+        return self.op.k64
+
+    @property
     def elementwise(self) -> bool:
         return self.op.elementwise
 

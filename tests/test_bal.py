@@ -131,5 +131,7 @@ def test_camera_model_and_jacobians_match_autograd():
 
 
 def test_bal_project_validates():
-    with pytest.raises(ValueError, match=r"bal_project: argument 'camera' must have shape \(\*, 9\), got \(8,\)"):
+    with pytest.raises(
+        ValueError, match=r"project_points_bal: argument 'camera' must have shape \(\*, 9\), got \(8,\)"
+    ):
         bal_project(torch.zeros(8), torch.zeros(3))

@@ -17,7 +17,8 @@ def _jacrev_deparameterize(v):
     return torch.func.jacrev(REF.deparameterize_homogeneous)(v)
 
 
-def test_erratum_row_major_matrix_layout(backend):
+@pytest.mark.usefixtures("backend")
+def test_erratum_row_major_matrix_layout():
     """Notation: a = vec(A^T), A's rows stacked (the printed LaTeX is damaged)."""
     A = torch.randn(2, 3, dtype=F64)
     t = torch.randn(2, dtype=F64)
@@ -28,8 +29,9 @@ def test_erratum_row_major_matrix_layout(backend):
     torch.testing.assert_close(jac_A, torch.kron(torch.eye(2, dtype=F64), v.unsqueeze(0)), rtol=0, atol=0)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("norm", [0.5, 1.0, 3.0, 5.0])  # not 2: sin(1) = sinc(1)
-def test_erratum_deparameterization_jacobian_sinc_not_sin(backend, norm):
+def test_erratum_deparameterization_jacobian_sinc_not_sin(norm):
     """Eq. 6: db/dv = sinc(|v|/2)/2 I + ..., the seed prints sin(|v|/2)/2 I."""
     v = torch.nn.functional.normalize(torch.randn(3, dtype=F64), dim=0) * norm
     theta = v.norm()
@@ -45,7 +47,8 @@ def test_erratum_deparameterization_jacobian_sinc_not_sin(backend, norm):
     torch.testing.assert_close(jac[1:], expected, rtol=0, atol=1e-14)
 
 
-def test_erratum_deparameterization_a_is_nonnegative_only_within_pi(backend):
+@pytest.mark.usefixtures("backend")
+def test_erratum_deparameterization_a_is_nonnegative_only_within_pi():
     """Eq. 5 says a is nonnegative; a = cos(|v|/2) < 0 once |v| > pi, until eq. 4 wraps v."""
     v = torch.tensor([0.0, 4.0, 0.0], dtype=F64)
     v_bar = torch_imgeom.deparameterize_homogeneous(v)
@@ -56,8 +59,9 @@ def test_erratum_deparameterization_a_is_nonnegative_only_within_pi(backend):
     torch.testing.assert_close(w_bar, -v_bar, rtol=0, atol=1e-15)  # the same point, up to sign
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("x", [1e-4, 1e-6, 1e-8])
-def test_erratum_sinc_derivative_cancels_near_zero(backend, x):
+def test_erratum_sinc_derivative_cancels_near_zero(x):
     """Eq. 2 is exact but, evaluated as printed, loses ~log10(1/x^2) digits near 0."""
     xt = torch.tensor(x, dtype=F64)
     exact = -x / 3 + x**3 / 30 - x**5 / 840  # series; the next term is below 1e-30 here
@@ -68,8 +72,9 @@ def test_erratum_sinc_derivative_cancels_near_zero(backend, x):
     assert abs(ours - exact) / abs(exact) <= 2 * eps
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("theta", [1e-6, 1e-4, 1e-2])
-def test_erratum_rotation_first_order_branch_is_inaccurate(backend, theta):
+def test_erratum_rotation_first_order_branch_is_inaccurate(theta):
     """Eqs. 16-17 switch to v + w x v, J = [-v]_x 'if theta is nearly 0': that Jacobian is off
     by O(theta), far above rounding, at any threshold where the closed form is still usable."""
     omega = torch.nn.functional.normalize(torch.randn(3, dtype=F64), dim=0) * theta
@@ -82,7 +87,8 @@ def test_erratum_rotation_first_order_branch_is_inaccurate(backend, theta):
     assert (jac_omega - expected).abs().max().item() <= 8 * torch.finfo(F64).eps * scale
 
 
-def test_erratum_rotation_closed_form_cancels_in_float32(backend):
+@pytest.mark.usefixtures("backend")
+def test_erratum_rotation_closed_form_cancels_in_float32():
     """The 'otherwise' branch's s = (1 - cos t)/t^2 cancels: float32 gives s = 0 at t = 1e-4.
     Written as sinc(t/2)^2 / 2 it is exact; the rotation Jacobian stays within ulps."""
     theta = torch.tensor(1e-4, dtype=torch.float32)
@@ -95,7 +101,8 @@ def test_erratum_rotation_closed_form_cancels_in_float32(backend):
     assert err <= 4 * torch.finfo(torch.float32).eps * j64.abs().max().item()
 
 
-def test_erratum_parameterization_acos_is_singular_at_a_one(backend):
+@pytest.mark.usefixtures("backend")
+def test_erratum_parameterization_acos_is_singular_at_a_one():
     """Eq. 3 through acos has an infinite derivative at a = 1 (b = 0), where the map is smooth;
     and it needs |v_bar| = 1 and a >= 0, which the text leaves implicit."""
     v_bar = torch.tensor([1.0, 0.0, 0.0], dtype=F64, requires_grad=True)
@@ -125,7 +132,8 @@ def test_erratum_parameterization_acos_is_singular_at_a_one(backend):
     assert torch_imgeom.parameterize_homogeneous(w).norm() <= math.pi
 
 
-def test_erratum_norm_jacobian_at_zero(backend):
+@pytest.mark.usefixtures("backend")
+def test_erratum_norm_jacobian_at_zero():
     """Eq. 14 divides by |v|; at v = 0 this library returns the zero subgradient, which is
     also what central differences give there."""
     v = torch.zeros(3, dtype=F64)

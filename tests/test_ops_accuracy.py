@@ -74,7 +74,8 @@ def _f32_vs_f64(name: str, fn, inputs32, cond: torch.Tensor | float = 1.0) -> No
 # --- rotations -----------------------------------------------------------------------
 
 
-def test_rotation_values_and_jacobians_at_edge_angles(backend):
+@pytest.mark.usefixtures("backend")
+def test_rotation_values_and_jacobians_at_edge_angles():
     omega = _angle_axis()
     v = _vectors(omega.shape[0])
     theta = torch.linalg.vector_norm(omega, dim=-1)
@@ -93,7 +94,8 @@ def test_rotation_values_and_jacobians_at_edge_angles(backend):
     torch.testing.assert_close(torch_imgeom.rotate_angle_axis(omega, v), rv, rtol=0, atol=0)
 
 
-def test_rotation_float32_against_float64_at_edge_angles(backend):
+@pytest.mark.usefixtures("backend")
+def test_rotation_float32_against_float64_at_edge_angles():
     omega32 = _angle_axis().to(F32)
     v32 = _vectors(omega32.shape[0]).to(F32)
     cond = 1.0 + torch.linalg.vector_norm(omega32.to(F64), dim=-1)
@@ -104,7 +106,8 @@ def test_rotation_float32_against_float64_at_edge_angles(backend):
     _f32_vs_f64("project_points_normalized", jacobians.project_points_normalized, (omega32, t, X), cond)
 
 
-def test_rotation_is_exact_at_zero_and_tiny_angles(backend, dtype):
+@pytest.mark.usefixtures("backend")
+def test_rotation_is_exact_at_zero_and_tiny_angles(dtype):
     # R(0) = I exactly, J_omega(0) = [-v]_x exactly; at 1e-12 first order is exact in float.
     v = torch.tensor([1.0, -2.0, 0.5], dtype=dtype)
     R = torch_imgeom.angle_axis_to_rotation_matrix(torch.zeros(3, dtype=dtype))
@@ -118,8 +121,9 @@ def test_rotation_is_exact_at_zero_and_tiny_angles(backend, dtype):
     assert out[2] != v[2] or dtype == torch.float32  # the 1e-12 * -2 change is representable in float64
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("angle", [0.0, 1e-8, 1e-4, 1.0, math.pi, 2 * math.pi, 1e3])
-def test_rotation_gradcheck_at_edge_angles(angle, backend):
+def test_rotation_gradcheck_at_edge_angles(angle):
     axis = torch.tensor([[0.6, -0.48, 0.64], [0.0, 0.0, 1.0]], dtype=F64)
     omega = (angle * axis).requires_grad_(True)
     v = torch.tensor([[1.0, 2.0, -0.5], [0.3, -1.0, 2.0]], dtype=F64, requires_grad=True)
@@ -143,7 +147,8 @@ def _mp_sinc(x: float) -> tuple[float, float]:
         return float(mpmath.sin(y) / y), float((y * mpmath.cos(y) - mpmath.sin(y)) / (y * y))
 
 
-def test_sinc_at_edge_inputs(backend):
+@pytest.mark.usefixtures("backend")
+def test_sinc_at_edge_inputs():
     x = torch.tensor(SINC_X, dtype=F64)
     value, deriv = jacobians.sinc(x)
     # Independent float64 reference: mpmath at 50 digits. (torch.sinc's own autograd
@@ -160,7 +165,8 @@ def test_sinc_at_edge_inputs(backend):
     _f32_vs_f64("sinc", jacobians.sinc, (x.to(F32),), 1.0 + x.abs())
 
 
-def test_sinc_gradcheck_across_the_series_switch(backend):
+@pytest.mark.usefixtures("backend")
+def test_sinc_gradcheck_across_the_series_switch():
     x = torch.tensor([0.0, 1e-8, 0.99999, 1.0, 1.00001, 3.0], dtype=F64, requires_grad=True)
     assert torch.autograd.gradcheck(torch_imgeom.sinc, (x,), fast_mode=False)
     assert torch.autograd.gradgradcheck(torch_imgeom.sinc, (x,), fast_mode=False)
@@ -203,8 +209,9 @@ def _param_reference_jacobian(v_bar: torch.Tensor) -> torch.Tensor:
     return (s / rho).unsqueeze(-1) * torch.linalg.pinv(J_dep)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("n", [2, 3, 4])
-def test_parameterize_at_edge_inputs(n, backend):
+def test_parameterize_at_edge_inputs(n):
     v_bar = _param_edge_inputs(n)
     value, J = jacobians.parameterize_homogeneous(v_bar)
     _record("parameterize float64", assert_close_scaled(value, _param_reference_value(v_bar), 8 * eps(F64), "value"))
@@ -229,7 +236,8 @@ def test_parameterize_at_edge_inputs(n, backend):
     _f32_vs_f64("parameterize_homogeneous", scale_free, (v_bar.to(F32),))
 
 
-def test_parameterize_at_b_zero_against_central_differences(backend):
+@pytest.mark.usefixtures("backend")
+def test_parameterize_at_b_zero_against_central_differences():
     for n in (2, 4):
         v_bar = torch.zeros(n, dtype=F64)
         v_bar[0] = 1.0
@@ -253,8 +261,9 @@ def test_parameterize_at_b_zero_against_central_differences(backend):
             torch.testing.assert_close(J, expected, rtol=0, atol=4 * eps(F64))
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("b_norm", [0.0, 1e-8, 1e-4, 1.0])
-def test_parameterize_gradcheck_near_a_one(b_norm, backend):
+def test_parameterize_gradcheck_near_a_one(b_norm):
     d = torch.tensor([0.6, 0.0, -0.8], dtype=F64)
     v_bar = torch.stack(
         [
@@ -275,7 +284,8 @@ def _deparam_edge_inputs() -> torch.Tensor:
     return (norms[:, None, None] * _axes()[None]).reshape(-1, 3)
 
 
-def test_deparameterize_at_edge_inputs(backend):
+@pytest.mark.usefixtures("backend")
+def test_deparameterize_at_edge_inputs():
     v = _deparam_edge_inputs()
     cond = 1.0 + torch.linalg.vector_norm(v, dim=-1)
     value, J = jacobians.deparameterize_homogeneous(v)
@@ -287,7 +297,8 @@ def test_deparameterize_at_edge_inputs(backend):
     _f32_vs_f64("deparameterize_homogeneous", jacobians.deparameterize_homogeneous, (v.to(F32),), cond)
 
 
-def test_deparameterize_gradcheck_at_edges(backend):
+@pytest.mark.usefixtures("backend")
+def test_deparameterize_gradcheck_at_edges():
     v = torch.tensor(
         [[0.0, 0.0, 0.0], [1e-8, 0.0, -1e-8], [0.0, math.pi, 0.0], [2.0, 0.0, 0.0], [0.0, 0.0, 7.0]], dtype=F64
     )
@@ -299,7 +310,8 @@ def test_deparameterize_gradcheck_at_edges(backend):
 WRAP_NORMS = [0.0, 1e-8, 1.0, math.pi - 1e-6, math.pi + 1e-6, 4.0, 2 * math.pi, 3 * math.pi + 0.5, 10.0, 100.0, 1e3]
 
 
-def test_normalize_at_edge_inputs(backend):
+@pytest.mark.usefixtures("backend")
+def test_normalize_at_edge_inputs():
     norms = torch.tensor(WRAP_NORMS, dtype=F64)
     v = (norms[:, None, None] * _axes()[None]).reshape(-1, 3)
     cond = 1.0 + torch.linalg.vector_norm(v, dim=-1)
@@ -318,8 +330,9 @@ def test_normalize_at_edge_inputs(backend):
 # --- projective maps with w near 0 -----------------------------------------------------
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("w", [1e-3, -1e-6, 1e-12])
-def test_projection_with_small_w(w, backend, dtype):
+def test_projection_with_small_w(w, dtype):
     P = torch.tensor([[1.0, 0.0, 0.0, 0.5], [0.0, 2.0, 0.0, -0.5], [0.0, 0.0, 1.0, 0.0]], dtype=dtype)
     X = torch.tensor([[0.3, -0.7, w, 1.0], [1.5, 0.2, 2 * w, 1.0]], dtype=dtype)
     value, J_P, J_X = jacobians.project_points(P, X)

@@ -34,7 +34,7 @@ ids = [c.name for c in CASES]
 
 def tol(case: OpCase, dtype: torch.dtype) -> float:
     # float64: the reference (matrix_exp, acos, ...) has its own few-ulp error.
-    return (case.k32 if dtype == torch.float32 else 64.0) * eps(dtype)
+    return (case.k32 if dtype == torch.float32 else case.k64) * eps(dtype)
 
 
 def jt_g(case: OpCase, jacs: tuple[torch.Tensor, ...], g: torch.Tensor, inputs) -> tuple[torch.Tensor, ...]:
@@ -50,8 +50,9 @@ def jt_g(case: OpCase, jacs: tuple[torch.Tensor, ...], g: torch.Tensor, inputs) 
     return tuple(out)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=ids)
-def test_value_matches_reference(case, backend, dtype, batch):
+def test_value_matches_reference(case, dtype, batch):
     inputs = sample(case, batch, dtype)
     out = case.fn(*inputs)
     assert out.dtype == dtype
@@ -60,8 +61,9 @@ def test_value_matches_reference(case, backend, dtype, batch):
     assert_close_scaled(out, expected, tol(case, dtype), case.name)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=ids)
-def test_jacobians_match_jacrev_of_reference(case, backend, dtype, batch):
+def test_jacobians_match_jacrev_of_reference(case, dtype, batch):
     inputs = sample(case, batch, dtype, seed=1)
     value, *jacs = case.jac(*inputs)
     ref_value, *ref_jacs = reference_jacobians(case, inputs)
@@ -77,8 +79,9 @@ def test_jacobians_match_jacrev_of_reference(case, backend, dtype, batch):
         assert_close_scaled(J, R, 4 * tol(case, dtype), f"{case.name} J_{i}")
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=ids)
-def test_backward_matches_reference_and_jacobian_transpose(case, backend, dtype, batch):
+def test_backward_matches_reference_and_jacobian_transpose(case, dtype, batch):
     inputs = tuple(x.requires_grad_(True) for x in sample(case, batch, dtype, seed=2))
     out = case.fn(*inputs)
     g = torch.randn(out.shape, generator=torch.Generator().manual_seed(3), dtype=F64).to(dtype)
@@ -92,8 +95,9 @@ def test_backward_matches_reference_and_jacobian_transpose(case, backend, dtype,
         assert_close_scaled(gr, j, 4 * tol(case, dtype), f"{case.name} grad {i} vs J^T g")
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=ids)
-def test_gradcheck_and_gradgradcheck(case, backend):
+def test_gradcheck_and_gradgradcheck(case):
     inputs = tuple(x.requires_grad_(True) for x in sample(case, (2,), F64, seed=4))
     assert torch.autograd.gradcheck(
         case.fn,
@@ -106,8 +110,9 @@ def test_gradcheck_and_gradgradcheck(case, backend):
     assert torch.autograd.gradgradcheck(case.fn, inputs, fast_mode=False, check_batched_grad=True)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=ids)
-def test_torch_func_vmap_jacrev_jacfwd(case, backend):
+def test_torch_func_vmap_jacrev_jacfwd(case):
     inputs = sample(case, (4,), F64, seed=5)
     argnums = tuple(range(case.arity))
     # vmap through the op equals the batched call
@@ -134,8 +139,9 @@ def _broadcast_params():
     ]
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize(("case", "batches"), _broadcast_params())
-def test_broadcasting_shapes_and_gradient_reduction(case, batches, backend, dtype):
+def test_broadcasting_shapes_and_gradient_reduction(case, batches, dtype):
     inputs = tuple(x.requires_grad_(True) for x in sample(case, batches, dtype, seed=6))
     batch = torch.broadcast_shapes(*batches)
     out = case.fn(*inputs)
@@ -155,7 +161,8 @@ def test_broadcasting_shapes_and_gradient_reduction(case, batches, backend, dtyp
         assert_close_scaled(J, R, 4 * tol(case, dtype), f"J_{i}")
 
 
-def test_broadcasting_one_camera_many_points(backend, dtype):
+@pytest.mark.usefixtures("backend")
+def test_broadcasting_one_camera_many_points(dtype):
     """One camera (B, 1, 3, 4) with points (B, N, 4); one rotation with many points."""
     B, N = 3, 8
     P, X = sample(CASES_BY_NAME["project_points"], [(B, 1), (B, N)], dtype, seed=8)
@@ -192,8 +199,9 @@ def _subset_params():
     return out
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize(("case", "subset"), _subset_params())
-def test_needs_input_grad_subsets(case, subset, backend):
+def test_needs_input_grad_subsets(case, subset):
     inputs = sample(case, (3,), F64, seed=10)
     inputs = tuple(x.requires_grad_(i in subset) for i, x in enumerate(inputs))
     out = case.fn(*inputs)
@@ -219,14 +227,16 @@ def _fill(inputs, subset, wanted):
     return xs
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=ids)
-def test_no_input_requires_grad(case, backend):
+def test_no_input_requires_grad(case):
     out = case.fn(*sample(case, (2,), F64))
     assert not out.requires_grad, case.name
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=ids)
-def test_empty_batch(case, backend, dtype):
+def test_empty_batch(case, dtype):
     inputs = tuple(x.requires_grad_(True) for x in sample(case, (0,), dtype))
     out = case.fn(*inputs)
     assert out.shape == (0, *case.out_tail)

@@ -43,9 +43,10 @@ def _wrong_shape_params():
     return out
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("entry", ["op", "jacobians"])
 @pytest.mark.parametrize(("case", "index", "arg", "bad_shape"), _wrong_shape_params())
-def test_wrong_rank_or_trailing_size(case, index, arg, bad_shape, entry, backend):
+def test_wrong_rank_or_trailing_size(case, index, arg, bad_shape, entry):
     inputs = list(sample(case, (5,), F64))
     inputs[index] = torch.ones(bad_shape, dtype=F64)
     fn = case.fn if entry == "op" else case.jac
@@ -58,6 +59,7 @@ def test_wrong_rank_or_trailing_size(case, index, arg, bad_shape, entry, backend
     assert "must have shape (*," in msg, msg
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize(
     ("name", "arg", "good", "bad", "expected"),
     [
@@ -73,7 +75,7 @@ def test_wrong_rank_or_trailing_size(case, index, arg, bad_shape, entry, backend
         ("affine_transform", "A", 0, (6,), "(*, m, n)"),
     ],
 )
-def test_wrong_shape_of_variable_size_arguments(name, arg, good, bad, expected, backend):
+def test_wrong_shape_of_variable_size_arguments(name, arg, good, bad, expected):
     case = CASES_BY_NAME[name]
     inputs = list(sample(case, (5,), F64))
     inputs[good or 0] = torch.ones(bad, dtype=F64)
@@ -85,8 +87,9 @@ def test_wrong_shape_of_variable_size_arguments(name, arg, good, bad, expected, 
         assert _shape_str(bad) in msg or str(tuple(bad)) in msg, msg
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", MULTI_INPUT, ids=lambda c: c.name)
-def test_batch_shapes_that_do_not_broadcast(case, backend):
+def test_batch_shapes_that_do_not_broadcast(case):
     names = case.arg_names
     for i in range(case.arity):
         batches = [(4,)] * case.arity
@@ -101,9 +104,10 @@ def test_batch_shapes_that_do_not_broadcast(case, backend):
             assert all(f"'{n}' (4,)" in msg for j, n in enumerate(names) if j != i), msg
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("bad_dtype", [torch.int64, torch.int32, torch.bool, torch.complex128])
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
-def test_non_floating_dtype_is_a_type_error(case, bad_dtype, backend):
+def test_non_floating_dtype_is_a_type_error(case, bad_dtype):
     names = case.arg_names
     for i in range(case.arity):
         inputs = list(sample(case, (2,), F64))
@@ -113,16 +117,18 @@ def test_non_floating_dtype_is_a_type_error(case, bad_dtype, backend):
                 fn(*inputs)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
-def test_non_tensor_is_a_type_error(case, backend):
+def test_non_tensor_is_a_type_error(case):
     inputs = list(sample(case, (), F64))
     inputs[0] = inputs[0].tolist()
     with pytest.raises(TypeError, match=r"must be a torch\.Tensor"):
         case.fn(*inputs)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", MULTI_INPUT, ids=lambda c: c.name)
-def test_mixed_floating_dtypes_are_a_type_error(case, backend):
+def test_mixed_floating_dtypes_are_a_type_error(case):
     names = case.arg_names
     for i in range(1, case.arity):
         for other in (torch.float32, torch.float16):
@@ -135,8 +141,9 @@ def test_mixed_floating_dtypes_are_a_type_error(case, backend):
                 assert f"'{names[i]}' {other}" in msg and "torch.float64" in msg, msg
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("case", MULTI_INPUT, ids=lambda c: c.name)
-def test_mixed_devices_are_an_error(case, backend):
+def test_mixed_devices_are_an_error(case):
     names = case.arg_names
     for i in range(case.arity):
         inputs = list(sample(case, (2,), F64))

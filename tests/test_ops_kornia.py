@@ -21,8 +21,9 @@ def tol(dtype):
     return 32 * eps(dtype)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("batch", KORNIA_BATCHES, ids=lambda b: "batch" + "x".join(map(str, b)))
-def test_rotation_matrix_and_rotate_match_kornia(backend, dtype, batch):
+def test_rotation_matrix_and_rotate_match_kornia(dtype, batch):
     omega, v = sample(CASES_BY_NAME["rotate_angle_axis"], batch, dtype, seed=40)
     # include small angles on kornia's Taylor branch and its switch (theta^2 = 1e-6)
     omega = omega.clone()
@@ -35,8 +36,9 @@ def test_rotation_matrix_and_rotate_match_kornia(backend, dtype, batch):
     assert_close_scaled(rotated, (R_k @ v.to(F64).unsqueeze(-1)).squeeze(-1), tol(dtype), "rotate vs kornia")
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("batch", KORNIA_BATCHES, ids=lambda b: "batch" + "x".join(map(str, b)))
-def test_dehomogenization_matches_convert_points_from_homogeneous(backend, dtype, batch):
+def test_dehomogenization_matches_convert_points_from_homogeneous(dtype, batch):
     P, X = sample(CASES_BY_NAME["project_points"], batch, dtype, seed=41)
     expected = convert_points_from_homogeneous((P.to(F64) @ X.to(F64).unsqueeze(-1)).squeeze(-1))
     assert_close_scaled(torch_imgeom.project_points(P, X), expected, tol(dtype), "project_points")
@@ -54,8 +56,9 @@ def test_dehomogenization_matches_convert_points_from_homogeneous(backend, dtype
     )
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize(("B", "N"), [(1, 1), (4, 9), (2, 0)])
-def test_homography_and_affine_match_transform_points(backend, dtype, B, N):
+def test_homography_and_affine_match_transform_points(dtype, B, N):
     gen = torch.Generator().manual_seed(43)
     H = torch.eye(3, dtype=F64) + 0.05 * torch.randn(B, 3, 3, generator=gen, dtype=F64)
     pts = torch.rand(B, N, 2, generator=gen, dtype=F64) * 2 - 1
@@ -76,7 +79,8 @@ def test_homography_and_affine_match_transform_points(backend, dtype, B, N):
     assert_close_scaled(out, transform_points(T, v.to(dtype).to(F64)), tol(dtype) * float(scale), "affine")
 
 
-def test_normalized_projection_matches_kornia_pipeline(backend, dtype):
+@pytest.mark.usefixtures("backend")
+def test_normalized_projection_matches_kornia_pipeline(dtype):
     omega, t, X = sample(CASES_BY_NAME["project_points_normalized"], [(3, 1), (3, 1), (3, 6)], dtype, seed=44)
     R = axis_angle_to_rotation_matrix(omega.to(F64).squeeze(1))  # (3, 3, 3)
     T = torch.eye(4, dtype=F64).repeat(3, 1, 1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -26,9 +27,10 @@ def vectors(n: int, max_norm: float = 1e3):
     return st.tuples(direction, norm).map(lambda p: [x * p[1] / math.sqrt(sum(y * y for y in p[0])) for x in p[0]])
 
 
+@pytest.mark.usefixtures("backend")
 @SETTINGS
 @given(omega=vectors(3), v=vectors(3, 10.0), dtype=DTYPES)
-def test_rotation_is_orthonormal_with_det_one(backend, omega, v, dtype):
+def test_rotation_is_orthonormal_with_det_one(omega, v, dtype):
     w = torch.tensor(omega, dtype=dtype)
     R = torch_imgeom.angle_axis_to_rotation_matrix(w).to(F64)
     assert_close_scaled(R.T @ R, torch.eye(3, dtype=F64), 16 * eps(dtype), "R^T R")
@@ -41,9 +43,10 @@ def test_rotation_is_orthonormal_with_det_one(backend, omega, v, dtype):
     assert_close_scaled(torch_imgeom.rotate_angle_axis(-w, y), x.to(F64), scale.item(), "R(-w) R(w) v")
 
 
+@pytest.mark.usefixtures("backend")
 @SETTINGS
 @given(v_bar=vectors(4, 1e6).filter(lambda u: any(u)), dtype=DTYPES)
-def test_deparameterize_after_parameterize_gives_the_unit_vector_up_to_sign(backend, v_bar, dtype):
+def test_deparameterize_after_parameterize_gives_the_unit_vector_up_to_sign(v_bar, dtype):
     x = torch.tensor(v_bar, dtype=dtype)
     if not torch.linalg.vector_norm(x) > 0:
         return  # underflowed to zero in float32: the zero vector has no parameters
@@ -56,9 +59,10 @@ def test_deparameterize_after_parameterize_gives_the_unit_vector_up_to_sign(back
     assert_close_scaled(back, sign * u, 16 * eps(dtype), "deparam(param(v_bar))")
 
 
+@pytest.mark.usefixtures("backend")
 @SETTINGS
 @given(v=vectors(3, 1e3), dtype=DTYPES)
-def test_wrap_round_trips(backend, v, dtype):
+def test_wrap_round_trips(v, dtype):
     x = torch.tensor(v, dtype=dtype)
     wrapped = torch_imgeom.normalize_homogeneous_parameter(x)
     cond = 1.0 + torch.linalg.vector_norm(x.to(F64)).item()

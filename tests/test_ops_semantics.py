@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from op_data import CASES_BY_NAME, F64, assert_close_scaled, eps, sample
 
@@ -17,7 +18,8 @@ def _unit(x):
     return x / torch.linalg.vector_norm(x, dim=-1, keepdim=True)
 
 
-def test_parameterize_is_scale_and_sign_invariant(backend, dtype, batch):
+@pytest.mark.usefixtures("backend")
+def test_parameterize_is_scale_and_sign_invariant(dtype, batch):
     (v_bar,) = sample(PARAM, batch, dtype, seed=30)
     v = torch_imgeom.parameterize_homogeneous(v_bar)
     assert (torch.linalg.vector_norm(v.to(F64), dim=-1) <= math.pi * (1 + 2 * eps(dtype))).all()
@@ -29,7 +31,8 @@ def test_parameterize_is_scale_and_sign_invariant(backend, dtype, batch):
     assert_close_scaled(torch_imgeom.deparameterize_homogeneous(v), u, 16 * eps(dtype), "deparam(param)")
 
 
-def test_parameterize_jacobian_annihilates_v_bar_and_inverts_deparameterize(backend, dtype, batch):
+@pytest.mark.usefixtures("backend")
+def test_parameterize_jacobian_annihilates_v_bar_and_inverts_deparameterize(dtype, batch):
     (v_bar,) = sample(PARAM, batch, dtype, seed=31)
     _, J = jacobians.parameterize_homogeneous(v_bar)
     Jv = (J.to(F64) @ v_bar.to(F64).unsqueeze(-1)).squeeze(-1)
@@ -43,7 +46,8 @@ def test_parameterize_jacobian_annihilates_v_bar_and_inverts_deparameterize(back
     assert_close_scaled(J_u.to(F64) @ J_dep.to(F64), eye, 32 * eps(dtype), "J_param(u) J_deparam(v)")
 
 
-def test_parameterize_at_a_zero_is_pi_and_antipodes_agree(backend, dtype):
+@pytest.mark.usefixtures("backend")
+def test_parameterize_at_a_zero_is_pi_and_antipodes_agree(dtype):
     b = torch.tensor([0.6, -0.8], dtype=dtype)
     for a in (0.0, 1e-30):
         v = torch_imgeom.parameterize_homogeneous(torch.cat([torch.tensor([a], dtype=dtype), b]))
@@ -53,7 +57,8 @@ def test_parameterize_at_a_zero_is_pi_and_antipodes_agree(backend, dtype):
     assert_close_scaled(v_neg, -math.pi * b.to(F64), 4e-6, "a=-1e-6")
 
 
-def test_deparameterize_is_eq5_and_unit(backend, dtype, batch):
+@pytest.mark.usefixtures("backend")
+def test_deparameterize_is_eq5_and_unit(dtype, batch):
     (v,) = sample(CASES_BY_NAME["deparameterize_homogeneous"], batch, dtype, seed=32)
     v = 2.0 * v  # norms up to ~10: well beyond pi
     out = torch_imgeom.deparameterize_homogeneous(v)
@@ -65,7 +70,8 @@ def test_deparameterize_is_eq5_and_unit(backend, dtype, batch):
     assert_close_scaled(norm, torch.ones_like(norm), 8 * eps(dtype), "unit norm")
 
 
-def test_normalize_leaves_small_and_wraps_large(backend, dtype, batch):
+@pytest.mark.usefixtures("backend")
+def test_normalize_leaves_small_and_wraps_large(dtype, batch):
     gen = torch.Generator().manual_seed(33)
     direction = _unit(torch.randn((*batch, 3), generator=gen, dtype=F64))
     small = (torch.rand((*batch, 1), generator=gen, dtype=F64) * (math.pi - 1e-3) * direction).to(dtype)
@@ -85,7 +91,8 @@ def test_normalize_leaves_small_and_wraps_large(backend, dtype, batch):
         torch.testing.assert_close(torch_imgeom.normalize_homogeneous_parameter(wrapped), wrapped)
 
 
-def test_dehomogenization_is_exact_division(backend, dtype):
+@pytest.mark.usefixtures("backend")
+def test_dehomogenization_is_exact_division(dtype):
     P = torch.eye(3, 4, dtype=dtype)
     X = torch.tensor([[1.0, 0.0, 0.0, 1.0], [0.0, -2.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]], dtype=dtype)  # w = 0
     out = torch_imgeom.project_points(P, X)
@@ -108,7 +115,8 @@ def test_dehomogenization_is_exact_division(backend, dtype):
     assert torch.equal(torch_imgeom.project_points(P, Xw), Xw[:2] / Xw[2])
 
 
-def test_vector_norm_zero_has_zero_subgradient(backend, dtype):
+@pytest.mark.usefixtures("backend")
+def test_vector_norm_zero_has_zero_subgradient(dtype):
     v = torch.zeros(2, 4, dtype=dtype, requires_grad=True)
     out = torch_imgeom.vector_norm(v)
     assert torch.equal(out, torch.zeros(2, dtype=dtype))

@@ -17,7 +17,7 @@ def test_verify_table_has_a_passing_row_per_op_and_backend(capsys):
 def test_verify_fails_rows_that_break_their_bounds(monkeypatch, capsys):
     # The table must be able to say NO: with an impossible bound every row fails.
     monkeypatch.setattr(verify, "FD_BOUND", -1.0)
-    assert verify.main(["--backend", "torch"]) == 1
+    assert verify.main(["--backend", "torch", "--op", "sinc"]) == 1
     assert "rows FAIL" in capsys.readouterr().out
 
 

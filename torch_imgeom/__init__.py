@@ -10,7 +10,7 @@ from ._backend import cpp_extension_error, current_backend, has_cpp_extension, u
 from .affine import affine_transform
 from .homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
 from .norm import vector_norm
-from .projection import apply_homography, project_points, project_points_normalized
+from .projection import apply_homography, project_points, project_points_bal, project_points_normalized
 from .rotation import angle_axis_to_rotation_matrix, rotate_angle_axis
 from .scalar import sinc
 
@@ -29,6 +29,7 @@ __all__ = [
     "normalize_homogeneous_parameter",
     "parameterize_homogeneous",
     "project_points",
+    "project_points_bal",
     "project_points_normalized",
     "refine",
     "rotate_angle_axis",

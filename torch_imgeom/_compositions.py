@@ -44,35 +44,35 @@ def _scalar(f: Fn, W: torch.Tensor) -> Fn:
     return lambda *xs: (f(*xs) * W).sum()
 
 
-def _grad(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _grad(f: Fn, _jac_f: Fn, xs: Tensors, p: Probes) -> Any:
     return grad(_scalar(f, p.W), argnums=_all(len(xs)))(*xs)
 
 
-def _vjp(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
-    out, pullback = vjp(f, *xs)
+def _vjp(f: Fn, _jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+    out, pullback = vjp(f, *xs)[:2]
     return (out, *pullback(p.W))
 
 
-def _jvp(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _jvp(f: Fn, _jac_f: Fn, xs: Tensors, p: Probes) -> Any:
     return jvp(f, xs, p.T)
 
 
-def _jacrev(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _jacrev(f: Fn, _jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
     return jacrev(f, argnums=_all(len(xs)))(*xs)
 
 
-def _jacfwd(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _jacfwd(f: Fn, _jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
     return jacfwd(f, argnums=_all(len(xs)))(*xs)
 
 
-def _hessian(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _hessian(f: Fn, _jac_f: Fn, xs: Tensors, p: Probes) -> Any:
     return hessian(_scalar(f, p.W), argnums=_all(len(xs)))(*xs)
 
 
 def _nested(*transforms: Callable[..., Fn]) -> Compose:
     """transforms[0](transforms[1](...(f))) over every argument."""
 
-    def compose(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+    def compose(f: Fn, _jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
         g = f
         for transform in reversed(transforms):
             g = transform(g, argnums=_all(len(xs)))
@@ -88,37 +88,37 @@ def _vmap_of(inner: Compose) -> Compose:
     return compose
 
 
-def _autograd_twice(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _autograd_twice(f: Fn, _jac_f: Fn, xs: Tensors, p: Probes) -> Any:
     leaves = [x.detach().clone().requires_grad_(True) for x in xs]
     out = f(*leaves)
     first = torch.autograd.grad((out * p.W).sum(), leaves, create_graph=True)
-    probe = sum((g * u).sum() for g, u in zip(first, p.U, strict=True))
+    probe = torch.stack([(g * u).sum() for g, u in zip(first, p.U, strict=True)]).sum()
     second = torch.autograd.grad(probe, leaves, allow_unused=True)
     return (*first, *(torch.zeros_like(x) if s is None else s for s, x in zip(second, leaves, strict=True)))
 
 
-def _dual(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _dual(f: Fn, _jac_f: Fn, xs: Tensors, p: Probes) -> Any:
     with forward_ad.dual_level():
         duals = [forward_ad.make_dual(x, t) for x, t in zip(xs, p.T, strict=True)]
         out = forward_ad.unpack_dual(f(*duals))
         return out.primal.clone(), out.tangent.clone()
 
 
-def _jvp_of_jacobians(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _jvp_of_jacobians(_f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
     return jvp(jac_f, xs, p.T)
 
 
-def _jacfwd_of_jacobians(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _jacfwd_of_jacobians(_f: Fn, jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
     return jacfwd(jac_f, argnums=_all(len(xs)))(*xs)
 
 
-def _jacrev_of_jacobians(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _jacrev_of_jacobians(_f: Fn, jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
     return jacrev(jac_f, argnums=_all(len(xs)))(*xs)
 
 
-def _grad_of_jacobians(f: Fn, jac_f: Fn, xs: Tensors, p: Probes) -> Any:
+def _grad_of_jacobians(_f: Fn, jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
     def scalar(*ys: torch.Tensor) -> torch.Tensor:
-        return sum((j * j).sum() for j in jac_f(*ys))  # type: ignore[return-value]
+        return sum((j * j).sum() for j in jac_f(*ys))
 
     return grad(scalar, argnums=_all(len(xs)))(*xs)
 

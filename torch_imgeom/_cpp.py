@@ -60,7 +60,7 @@ def cpp_function(op: Op) -> type[torch.autograd.Function]:
     def forward(*inputs: torch.Tensor) -> torch.Tensor:
         return kernel(*inputs)
 
-    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:  # noqa: ARG001 (called by keyword)
         ctx.save_for_backward(*inputs)
         ctx.save_for_forward(*inputs)
 
@@ -74,7 +74,7 @@ def cpp_function(op: Op) -> type[torch.autograd.Function]:
         return tuple(g if n else None for g, n in zip(grads, needs, strict=True))
 
     def forward_ad(ctx: Any, *tangents: torch.Tensor | None) -> torch.Tensor:
-        return functorch_jvp(op.jvp, tangents, ctx.saved_tensors)
+        return functorch_jvp(op.jvp_fn, tangents, ctx.saved_tensors)
 
     class_name = "".join(part.title() for part in op.name.split("_")) + "CppFunction"
     cls = type(
@@ -103,7 +103,7 @@ def _fake_value(op: Op) -> Callable[..., torch.Tensor]:
 
 
 def _fake_backward(op: Op) -> Callable[..., torch.Tensor | tuple[torch.Tensor, ...]]:
-    def fake(grad: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
+    def fake(grad: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:  # noqa: ARG001
         op.validate(inputs)
         grads = tuple(x.new_empty(x.shape) for x in inputs)
         return grads[0] if len(grads) == 1 else grads
@@ -122,12 +122,12 @@ def _fake_jacobians(op: Op) -> Callable[..., tuple[torch.Tensor, ...]]:
 def _differentiate(fn: Callable[..., tuple[torch.Tensor, ...]]) -> tuple[Callable, Callable]:
     """(setup_context, backward) that differentiate ``fn``, the torch-path twin of a kernel."""
 
-    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: Any) -> None:
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: Any) -> None:  # noqa: ARG001 (called by keyword)
         ctx.save_for_backward(*inputs)
 
     def backward(ctx: Any, *cotangents: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:
         inputs = ctx.saved_tensors
-        outputs, pullback = torch.func.vjp(fn, *inputs)
+        outputs, pullback = torch.func.vjp(fn, *inputs)[:2]
         filled = tuple(torch.zeros_like(o) if c is None else c for o, c in zip(outputs, cotangents, strict=True))
         grads = pullback(filled)
         return tuple(g if need else None for g, need in zip(grads, ctx.needs_input_grad, strict=True))
@@ -144,7 +144,7 @@ def register(op: Op) -> None:
 
     backward_op = raw(f"{op.name}_backward")
 
-    def setup_value(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+    def setup_value(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:  # noqa: ARG001 (called by keyword)
         ctx.save_for_backward(*inputs)
 
     def backward_value(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:

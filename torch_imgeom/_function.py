@@ -110,7 +110,7 @@ def autograd_function(
     def forward(*inputs: torch.Tensor) -> torch.Tensor:
         return value(*inputs)
 
-    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:  # noqa: ARG001 (called by keyword)
         ctx.save_for_backward(*inputs)
         if jvp is not None:
             ctx.save_for_forward(*inputs)

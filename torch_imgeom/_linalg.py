@@ -60,6 +60,8 @@ def kron_identity(v: torch.Tensor, m: int) -> torch.Tensor:
     Row i holds ``v`` in columns i*k .. i*k+k-1. The zeros are written, never computed as
     0 * v, so they stay exactly 0 where ``v`` is not finite (structural zeros).
     """
+    if m == 0:
+        return v.new_zeros((*v.shape[:-1], 0, 0))
     zeros = torch.zeros_like(v)
     return torch.stack([torch.cat([zeros] * i + [v] + [zeros] * (m - 1 - i), dim=-1) for i in range(m)], dim=-2)
 

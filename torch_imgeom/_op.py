@@ -92,6 +92,7 @@ class Op:
             input's shape.
         k32: float32 results stay within ``k32 * eps32 * (1 + |ref|)`` of float64 on
             ``sample`` inputs (a measured condition factor, see the accuracy tests).
+        k64: the same for float64 against the reference (which has its own few-ulp error).
         jacobians_doc: the docstring of ``torch_imgeom.jacobians.<name>``.
     """
 
@@ -105,11 +106,12 @@ class Op:
     sample: SampleFn
     jvp: JvpFn | None = None
     edges: tuple[Edge, ...] = ()
-    kornia: Callable[..., torch.Tensor] | None = None
+    kornia: Callable[..., torch.Tensor | None] | None = None
     cpp: bool = False
     min_sizes: Mapping[str, int] = field(default_factory=dict)
     elementwise: bool = False
     k32: float = 16.0
+    k64: float = 64.0
     jacobians_doc: str = ""
 
     def __post_init__(self) -> None:
@@ -117,10 +119,10 @@ class Op:
             raise ValueError(f"an op named {self.name!r} is already declared")
         self.signature = Signature(self.name, self.args, self.min_sizes)
         self.tail_dims = tuple(len(a.tail) for a in self.args)
-        if self.jvp is None:
-            self.jvp = self._jvp_from_jacobians
+        #: the JVP in use: the declared one, else J_i t_i from ``jacobians``.
+        self.jvp_fn: JvpFn = self.jvp if self.jvp is not None else self._jvp_from_jacobians
         class_name = "".join(part.title() for part in self.name.split("_")) + "Function"
-        self.function = autograd_function(class_name, self.value, self.vjp, self.jvp, self.tail_dims)
+        self.function = autograd_function(class_name, self.value, self.vjp, self.jvp_fn, self.tail_dims)
         # Without forward mode, for torch.compile: Dynamo cannot trace a custom jvp.
         self.traceable_function = autograd_function(class_name + "Traceable", self.value, self.vjp, None, ())
         self.cpp_function: type[torch.autograd.Function] | None = None
@@ -249,10 +251,11 @@ def sample_inputs(
     Drawn in float64 and then cast, so a float32 and a float64 call of one seed see the same
     numbers up to the cast.
     """
+    per_arg: list[tuple[int, ...]]
     if not batches or isinstance(batches[0], int):
         per_arg = [tuple(batches)] * len(op.args)  # type: ignore[arg-type]
     else:
-        per_arg = [tuple(b) for b in batches]  # type: ignore[union-attr]
+        per_arg = [tuple(b) for b in batches]  # type: ignore[arg-type]
     gen = torch.Generator().manual_seed(seed)
     return tuple(x.to(dtype) for x in op.sample(gen, per_arg))
 

@@ -112,7 +112,7 @@ def _series_by_dtype_source(fn: EvenFunction, var: str, indent: str) -> str:
     by_terms: dict[int, list[torch.dtype]] = {}
     for dtype, terms in SERIES_TERMS.items():
         by_terms.setdefault(terms, []).append(dtype)
-    lines = []
+    lines: list[str] = []
     default = SERIES_TERMS[torch.float64]
     for terms, dtypes in sorted(by_terms.items()):
         if terms == default:

@@ -28,7 +28,7 @@ def _affine_jacobians(A: torch.Tensor, t: torch.Tensor, v: torch.Tensor) -> tupl
 
 
 def _affine_vjp(
-    grad: torch.Tensor, needs: Sequence[bool], A: torch.Tensor, t: torch.Tensor, v: torch.Tensor
+    grad: torch.Tensor, needs: Sequence[bool], A: torch.Tensor, _t: torch.Tensor, v: torch.Tensor
 ) -> tuple[torch.Tensor | None, ...]:
     grad_A = outer(grad, v) if needs[0] else None
     grad_v = rmatvec(A, grad) if needs[2] else None
@@ -36,7 +36,7 @@ def _affine_vjp(
 
 
 def _affine_jvp(
-    tangents: Sequence[torch.Tensor | None], A: torch.Tensor, t: torch.Tensor, v: torch.Tensor
+    tangents: Sequence[torch.Tensor | None], A: torch.Tensor, _t: torch.Tensor, v: torch.Tensor
 ) -> torch.Tensor:
     tA, tt, tv = tangents
     out = None

@@ -7,9 +7,8 @@ translation ``t``, focal ``f``, radial ``k1``, ``k2``); 3 per point. The camera 
     P = R(w) X + t;  p = -P / P.z;  d = 1 + k1 |p|^2 + k2 |p|^4;  predicted = f d p,
 
 with residual ``predicted - observed`` (pixels) and cost ``0.5 * sum residual^2``, as in
-Ceres's BAL example. The projection and its Jacobians come from
-``jacobians.project_points_normalized`` (seed section 7); the sign flip, distortion and
-focal length are chained here by hand.
+Ceres's BAL example. The projection and its Jacobians are the op ``torch_imgeom.project_points_bal`` (seed
+section 7 chained with the sign flip, distortion and focal length).
 """
 
 from __future__ import annotations
@@ -21,10 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from . import jacobians
-from ._checks import Arg, Signature, validate
-from .projection import project_points_normalized
-
-_CAMERA_AND_POINT = (Arg("camera", (9,)), Arg("X", (3,)))
+from .projection import project_points_bal
 
 
 @dataclass(frozen=True)
@@ -103,7 +99,7 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
     tokens = text.split()
     if len(tokens) < 3:
         raise ValueError(f"{source}: truncated: expected a header 'num_cameras num_points num_observations'")
-    n_cam, n_pt, n_obs = _parse(tokens[:3], range(3), int, source, "the header counts")
+    n_cam, n_pt, n_obs = (int(v) for v in _parse(tokens[:3], range(3), int, source, "the header counts"))
     if n_cam < 1 or n_pt < 1 or n_obs < 1:
         raise ValueError(f"{source}: header counts must be positive, got {n_cam} {n_pt} {n_obs}")
     obs_end = 3 + 4 * n_obs
@@ -188,19 +184,8 @@ def load_bal(path: str | os.PathLike[str], *, dtype: torch.dtype = torch.float64
         return parse_bal(f.read(), source=os.fspath(path), dtype=dtype)
 
 
-def _distort(p: torch.Tensor, intrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``f d(p) p`` and its Jacobian ``f (d I + 2 (k1 + 2 k2 |p|^2) p p^T)`` against ``p``."""
-    f, k1, k2 = intrinsics[..., 0:1], intrinsics[..., 1:2], intrinsics[..., 2:3]
-    r2 = (p * p).sum(-1, keepdim=True)
-    d = 1.0 + r2 * (k1 + k2 * r2)
-    eye = torch.eye(2, dtype=p.dtype, device=p.device)
-    slope = (2.0 * (k1 + 2.0 * k2 * r2)).unsqueeze(-1)
-    jac = f.unsqueeze(-1) * (d.unsqueeze(-1) * eye + slope * p.unsqueeze(-1) * p.unsqueeze(-2))
-    return f * d * p, jac
-
-
 def bal_project(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
-    """Predicted BAL image points (differentiable by autograd).
+    """Predicted BAL image points: ``torch_imgeom.project_points_bal`` (differentiable).
 
     Args:
         camera: BAL cameras ``w, t, f, k1, k2``, shape ``(*, 9)`` (radians, world units, pixels).
@@ -216,20 +201,19 @@ def bal_project(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
         >>> bal_project(camera, torch.tensor([1.0, 2.0, -4.0]))
         tensor([25., 50.])
     """
-    validate(Signature("bal_project", _CAMERA_AND_POINT), (camera, X))
-    p = -project_points_normalized(camera[..., :3], camera[..., 3:6], X)
-    return _distort(p, camera[..., 6:9])[0]
+    return project_points_bal(camera, X)
 
 
 def bal_project_jacobians(camera: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Predicted BAL image points and their Jacobians against the pose.
+    """Predicted BAL image points and their Jacobians against the pose (``w``, ``t``).
 
     Args:
         camera: BAL cameras, shape ``(*, 9)``.
         X: world points, shape ``(*, 3)``.
 
     Returns:
-        ``(predicted (*, 2), J_w (*, 2, 3), J_t (*, 2, 3))``.
+        ``(predicted (*, 2), J_w (*, 2, 3), J_t (*, 2, 3))``: the first six columns of
+        ``torch_imgeom.jacobians.project_points_bal``'s ``J_camera``.
 
     Example:
         >>> import torch
@@ -240,11 +224,8 @@ def bal_project_jacobians(camera: torch.Tensor, X: torch.Tensor) -> tuple[torch.
         tensor([[25.,  0.,  0.],
                 [ 0., 25.,  0.]])
     """
-    validate(Signature("bal_project_jacobians", _CAMERA_AND_POINT), (camera, X))
-    x_n, J_w, J_t, _ = jacobians.project_points_normalized(camera[..., :3], camera[..., 3:6], X)
-    predicted, J_p = _distort(-x_n, camera[..., 6:9])
-    # p = -x_n, so dp/d(pose) = -dx_n/d(pose).
-    return predicted, -(J_p @ J_w), -(J_p @ J_t)
+    predicted, J_camera, _ = jacobians.project_points_bal(camera, X)
+    return predicted, J_camera[..., 0:3], J_camera[..., 3:6]
 
 
 def bal_cost(problem: BALProblem, cameras: torch.Tensor | None = None) -> torch.Tensor:

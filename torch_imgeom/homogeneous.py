@@ -92,7 +92,7 @@ def _parameterize_jacobians(v_bar: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return 2.0 * g * b, jac
 
 
-def _parameterize_vjp(grad: torch.Tensor, needs: Sequence[bool], v_bar: torch.Tensor) -> tuple[torch.Tensor]:
+def _parameterize_vjp(grad: torch.Tensor, _needs: Sequence[bool], v_bar: torch.Tensor) -> tuple[torch.Tensor]:
     parts = _parameterization_parts(v_bar)
     sign, b = parts["sign"], parts["b"]
     b_dot_g = dot(b, grad)
@@ -125,7 +125,7 @@ def _deparameterize_jacobians(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     return deparameterize_value(v), torch.cat([jac_a, jac_b], dim=-2)
 
 
-def _deparameterize_vjp(grad: torch.Tensor, needs: Sequence[bool], v: torch.Tensor) -> tuple[torch.Tensor]:
+def _deparameterize_vjp(grad: torch.Tensor, _needs: Sequence[bool], v: torch.Tensor) -> tuple[torch.Tensor]:
     theta_sq = dot(v, v)
     half_sinc = sinc_sq_arg(0.25 * theta_sq)
     grad_a, grad_b = grad[..., :1], grad[..., 1:]
@@ -161,7 +161,7 @@ def _normalize_jacobians(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return factor * v, jac
 
 
-def _normalize_vjp(grad: torch.Tensor, needs: Sequence[bool], v: torch.Tensor) -> tuple[torch.Tensor]:
+def _normalize_vjp(grad: torch.Tensor, _needs: Sequence[bool], v: torch.Tensor) -> tuple[torch.Tensor]:
     factor, slope = _wrap_scalars(v)
     return (factor * grad + slope * dot(v, grad) * v,)
 

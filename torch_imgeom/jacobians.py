@@ -43,6 +43,12 @@ def _entry(op: Op) -> Callable[..., tuple[torch.Tensor, ...]]:
     return jacobians
 
 
+def __getattr__(name: str) -> Callable[..., tuple[torch.Tensor, ...]]:
+    # Only for type checkers (every function is in this module's namespace): they see each
+    # ``jacobians.<op>`` as a function of tensors returning a tuple of tensors.
+    raise AttributeError(f"module 'torch_imgeom.jacobians' has no attribute {name!r}")
+
+
 __all__: list[str] = []
 for _topic in TOPICS:
     for _value in vars(_topic).values():

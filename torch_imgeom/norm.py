@@ -22,7 +22,7 @@ def _power_of_two_scale(v: torch.Tensor) -> torch.Tensor:
     Dividing by it is exact, and the squares of the scaled entries neither overflow nor
     underflow: ``torch.linalg.vector_norm`` of (3e30, 4e30) in float32 is inf, this is 5e30.
     """
-    largest = v.detach().abs().amax(dim=-1, keepdim=True) if v.shape[-1] else torch.zeros_like(v[..., :1])
+    largest = v.detach().abs().amax(dim=-1, keepdim=True) if v.shape[-1] else v.new_zeros((*v.shape[:-1], 1))
     scale = torch.exp2(torch.floor(torch.log2(largest)))
     return torch.where((largest > 0) & torch.isfinite(largest), scale, torch.ones_like(scale))
 
@@ -38,7 +38,7 @@ def _norm_jacobians(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return norm, _unit_or_zero(v, norm.unsqueeze(-1)).unsqueeze(-2)
 
 
-def _norm_vjp(grad: torch.Tensor, needs: Sequence[bool], v: torch.Tensor) -> tuple[torch.Tensor]:
+def _norm_vjp(grad: torch.Tensor, _needs: Sequence[bool], v: torch.Tensor) -> tuple[torch.Tensor]:
     norm = norm_value(v).unsqueeze(-1)
     return (grad.unsqueeze(-1) * _unit_or_zero(v, norm),)
 

@@ -305,6 +305,123 @@ PROJECT_POINTS_NORMALIZED = Op(
 )
 
 
+# --- the BAL (Snavely / Bundler) camera: dehom, radial distortion, focal length ----------
+#
+# camera = (w, t, f, k1, k2): P = R(w) X + t, p = -P[:2] / P[2] (the camera looks down -z),
+# r2 = |p|^2, d = 1 + k1 r2 + k2 r2^2, predicted = f d p. With x_n = dehom(R X + t) (section 7,
+# p = -x_n) and the distortion Jacobian Jp = d(f d p)/dp = f (d I + 2 (k1 + 2 k2 r2) p p^T):
+#   d/d(w, t, X) = -Jp J_(w, t, X)(x_n),  d/df = d p,  d/dk1 = f r2 p,  d/dk2 = f r2^2 p.
+
+
+def _bal_distortion(p: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """(predicted, d, r2, Jp) of p (*, 2) for the intrinsics f, k1, k2 of camera (*, 9)."""
+    f, k1, k2 = camera[..., 6:7], camera[..., 7:8], camera[..., 8:9]
+    r2 = (p * p).sum(-1, keepdim=True)
+    d = 1.0 + r2 * (k1 + k2 * r2)
+    eye = torch.eye(2, dtype=p.dtype, device=p.device)
+    slope = 2.0 * (k1 + 2.0 * k2 * r2)
+    jp = f.unsqueeze(-1) * (d.unsqueeze(-1) * eye + slope.unsqueeze(-1) * outer(p, p))
+    return f * d * p, d, r2, jp
+
+
+def bal_value(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """f d(p) p with p = -dehom(R(w) X + t)."""
+    p = -normalized_value(camera[..., 0:3], camera[..., 3:6], X)
+    return _bal_distortion(p, camera)[0]
+
+
+def _bal_jacobians(camera: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    x_n, j_w, j_t, j_x = _normalized_jacobians(camera[..., 0:3], camera[..., 3:6], X)
+    p = -x_n
+    predicted, d, r2, jp = _bal_distortion(p, camera)
+    f = camera[..., 6:7]
+    j_pose = -(jp @ torch.cat([j_w, j_t], dim=-1))
+    j_intrinsics = torch.stack([d * p, f * r2 * p, f * r2 * r2 * p], dim=-1)
+    return predicted, torch.cat([j_pose, j_intrinsics], dim=-1), -(jp @ j_x)
+
+
+def _bal_vjp(
+    grad: torch.Tensor, needs: Sequence[bool], camera: torch.Tensor, X: torch.Tensor
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    omega, t = camera[..., 0:3], camera[..., 3:6]
+    h = rotate_value(omega, X) + t
+    p = -dehomogenize(h)
+    _, d, r2, jp = _bal_distortion(p, camera)
+    f = camera[..., 6:7]
+    q = -(grad.unsqueeze(-2) @ jp).squeeze(-2)  # (dpred/dx_n)^T g, x_n = -p; Jp is symmetric
+    q_h = dehomogenize_vjp(q, h)
+    grad_omega, grad_X = rotate_vjp(q_h, (needs[0], needs[1]), omega, X)
+    grad_camera = None
+    if needs[0]:
+        g_dot_p = (grad * p).sum(-1, keepdim=True)
+        grad_camera = torch.cat([grad_omega, q_h, d * g_dot_p, f * r2 * g_dot_p, f * r2 * r2 * g_dot_p], dim=-1)  # type: ignore[list-item]
+    return grad_camera, grad_X
+
+
+def _reference_bal(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    P = _reference.matvec(_reference.rotation_matrix(camera[..., 0:3]), X) + camera[..., 3:6]
+    p = -P[..., :2] / P[..., 2:]
+    r2 = (p * p).sum(-1, keepdim=True)
+    return camera[..., 6:7] * (1.0 + camera[..., 7:8] * r2 + camera[..., 8:9] * r2 * r2) * p
+
+
+def _sample_bal(gen: torch.Generator, b: Sequence[tuple[int, ...]]) -> tuple[torch.Tensor, ...]:
+    """BAL-like cameras (small rotations, points in front: P.z < 0) and points."""
+    w = 0.3 * _normal(gen, *b[0], 3)
+    t = torch.cat([0.2 * _normal(gen, *b[0], 2), _uniform(gen, (*b[0], 1), -5.0, -4.0)], dim=-1)
+    f = _uniform(gen, (*b[0], 1), 400.0, 600.0)
+    k = torch.cat([0.1 * _normal(gen, *b[0], 1), 0.01 * _normal(gen, *b[0], 1)], dim=-1)
+    X = _uniform(gen, (*b[1], 3), -1.0, 1.0)
+    return torch.cat([w, t, f, k], dim=-1), X
+
+
+def _edges_bal() -> tuple[Edge, ...]:
+    gen = torch.Generator().manual_seed(90)
+    omega = edge_axis_angles(91)
+    n = omega.shape[0]
+    camera, X = _sample_bal(gen, [(n,), (n,)])
+    camera[:, 0:3] = omega
+    camera[:, 3:6] = torch.tensor([0.0, 0.0, -4.0], dtype=torch.float64) + 0.1 * _normal(gen, n, 3)
+    return (Edge("angles 0..1e3", (camera.float().double(), X.float().double())),)
+
+
+PROJECT_POINTS_BAL = Op(
+    name="project_points_bal",
+    args=(Arg("camera", (9,)), Arg("X", (3,))),
+    out=(2,),
+    value=bal_value,
+    vjp=_bal_vjp,
+    jacobians=_bal_jacobians,
+    reference=_reference_bal,
+    sample=_sample_bal,
+    edges=_edges_bal(),
+    cpp=True,
+    # Pixels: f ~ 500 times normalized coordinates, so entries carry f's rounding. Measured worst
+    # on the samples: 22 eps32 and 196 eps64 in units of (1 + |ref|).
+    k32=32.0,
+    k64=256.0,
+    jacobians_doc="""BAL camera projection and its Jacobians (section 7 chained with distortion).
+
+    Args:
+        camera: BAL cameras ``(w (3), t (3), f, k1, k2)``, shape ``(*, 9)``.
+        X: world points, shape ``(*, 3)``.
+
+    Returns:
+        ``(x, J_camera, J_X)``: ``x`` of shape ``(*, 2)`` (pixels), ``J_camera`` of shape
+        ``(*, 2, 9)`` in the camera's parameter order, ``J_X`` of shape ``(*, 2, 3)``.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom import jacobians
+        >>> camera = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 100.0, 0.0, 0.0])
+        >>> x, J_camera, J_X = jacobians.project_points_bal(camera, torch.tensor([0.0, 0.0, -4.0]))
+        >>> J_camera[:, 3:6] + 0.0  # -f / P.z along x and y (+ 0.0 turns -0. into 0.)
+        tensor([[25.,  0.,  0.],
+                [ 0., 25.,  0.]])
+    """,
+)
+
+
 def project_points(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
     """Project homogeneous 3D points by 3x4 cameras and dehomogenize (seed section 3).
 
@@ -384,3 +501,30 @@ def project_points_normalized(omega: torch.Tensor, t: torch.Tensor, X: torch.Ten
         tensor([0.5000, 1.0000])
     """
     return PROJECT_POINTS_NORMALIZED(omega, t, X)
+
+
+def project_points_bal(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """Project world points by BAL ("Bundle Adjustment in the Large") cameras, in pixels.
+
+    The camera model of Bundler and of Ceres's BAL example: ``P = R(w) X + t``,
+    ``p = -P[:2] / P[2]`` (the camera looks down its -z axis), ``r2 = |p|^2``,
+    ``d = 1 + k1 r2 + k2 r2^2``, ``x = f d p``. Division by ``P[2]`` is exact (IEEE at 0).
+
+    Args:
+        camera: cameras ``(w (3, angle-axis, radians), t (3), f, k1, k2)``, shape ``(*, 9)``.
+        X: world points, shape ``(*, 3)``.
+
+    Returns:
+        Image points, shape ``(*, 2)`` over the broadcast batch shape.
+
+    Jacobian:
+        ``torch_imgeom.jacobians.project_points_bal(camera, X)`` returns ``(x, J_camera, J_X)``,
+        ``J_camera`` of shape ``(*, 2, 9)`` and ``J_X`` of shape ``(*, 2, 3)``.
+
+    Example:
+        >>> import torch, torch_imgeom
+        >>> camera = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 100.0, 0.0, 0.0])
+        >>> torch_imgeom.project_points_bal(camera, torch.tensor([1.0, 2.0, -4.0]))
+        tensor([25., 50.])
+    """
+    return PROJECT_POINTS_BAL(camera, X)

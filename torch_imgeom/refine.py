@@ -14,6 +14,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -242,7 +243,8 @@ def levenberg_marquardt(
             return evaluate_chunk(x, index)
         starts = range(0, index.numel(), chunk_size)
         parts = [evaluate_chunk(x[i : i + chunk_size], index[i : i + chunk_size]) for i in starts]
-        return tuple(torch.cat(items) for items in zip(*parts, strict=True))
+        cost, JtJ, Jtr = (torch.cat(items) for items in zip(*parts, strict=True))
+        return cost, JtJ, Jtr
 
     def evaluate_chunk(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if indexed:
@@ -267,7 +269,9 @@ def levenberg_marquardt(
         else:
             squares = r * r
             # Strided slices: much faster than a sum over a trailing dim of size 2.
-            block_sq = sum(squares[:, j::residual_block_size] for j in range(residual_block_size))
+            block_sq = squares[:, 0::residual_block_size]
+            for j in range(1, residual_block_size):
+                block_sq = block_sq + squares[:, j::residual_block_size]
             rho, drho = _robust(loss, loss_scale, block_sq)
             cost = 0.5 * rho.sum(-1)
             root = torch.sqrt(drho).unsqueeze(-1).expand(-1, -1, residual_block_size).reshape(r.shape)
@@ -408,7 +412,8 @@ def _check_correspondences(
     fn: str, named: dict[str, tuple[torch.Tensor, int]], mask: torch.Tensor | None
 ) -> tuple[int, int]:
     """Each tensor has shape (B, N, k) for its k, with one B and N; mask is bool (B, N)."""
-    B = N = None
+    B: int | None = None
+    N: int | None = None
     for name, (value, k) in named.items():
         check_tensor(fn, name, value)
         if value.dim() != 3 or value.shape[-1] != k or (B is not None and value.shape[:2] != (B, N)):
@@ -421,6 +426,7 @@ def _check_correspondences(
         raise TypeError(f"{fn}: argument 'mask' must be a torch.bool tensor, got {got}")
     if mask is not None and tuple(mask.shape) != (B, N):
         raise ValueError(f"{fn}: argument 'mask' must have shape ({B}, {N}), got {tuple(mask.shape)}")
+    assert B is not None and N is not None  # at least one tensor was checked
     return B, N
 
 
@@ -434,7 +440,7 @@ def refine_pose(
     weights: torch.Tensor | None = None,
     loss: str = "trivial",
     loss_scale: float = 1.0,
-    **options: float,
+    **options: Any,
 ) -> PoseResult:
     """Refine B camera poses ``[R(omega) | t]`` from 3D-2D correspondences (motion only).
 
@@ -597,7 +603,7 @@ def refine_homography(
     weights: torch.Tensor | None = None,
     loss: str = "trivial",
     loss_scale: float = 1.0,
-    **options: float,
+    **options: Any,
 ) -> HomographyResult:
     """Refine B homographies by the transfer error ``|dehom(H x1_i) - x2_i|^2``.
 

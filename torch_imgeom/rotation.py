@@ -108,7 +108,7 @@ def rotation_matrix_jacobians(omega: torch.Tensor) -> tuple[torch.Tensor, torch.
     return value, d_r.flatten(-2).transpose(-1, -2)
 
 
-def rotation_matrix_vjp(grad: torch.Tensor, needs: Sequence[bool], omega: torch.Tensor) -> tuple[torch.Tensor]:
+def rotation_matrix_vjp(grad: torch.Tensor, _needs: Sequence[bool], omega: torch.Tensor) -> tuple[torch.Tensor]:
     """sum_ij G_ij dR_ij/domega, using <G, [u]_x> = vee(G) . u."""
     a, b, c, d = rodrigues_coefficients(omega)
     k = skew(omega)

@@ -39,7 +39,7 @@ def _sinc_jacobians(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return sinc_value(x), sinc_derivative(x)
 
 
-def _sinc_vjp(grad: torch.Tensor, needs: Sequence[bool], x: torch.Tensor) -> tuple[torch.Tensor]:
+def _sinc_vjp(grad: torch.Tensor, _needs: Sequence[bool], x: torch.Tensor) -> tuple[torch.Tensor]:
     return (grad * sinc_derivative(x),)
 
 

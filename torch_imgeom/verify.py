@@ -17,8 +17,9 @@ one table row:
 - one column per composition family of ``torch_imgeom._compositions`` (``first``: grad, vjp,
   jvp, jacrev, jacfwd, dual numbers; ``second``: hessian, the four second orders, autograd
   twice; ``vmap``: vmap of grad/jacrev/jacfwd; ``jacs'``: jvp/jacfwd/jacrev/grad of the
-  explicit Jacobians; ``third``: three third orders): the worst normwise relative error of the
-  family against the same composition of the reference, float64. Entries where the reference
+  explicit Jacobians): the worst normwise relative error of the family against the same
+  composition of the reference, float64. (The third orders run in ``tests/test_transforms.py``
+  only: through a matrix exponential, the reference's third derivatives take ~30 s a row.) Entries where the reference
   itself is not finite (eq. 3's acos at a = 1) are not compared; "-" where the op is not
   differentiable at the inputs (the norm at 0).
 
@@ -174,7 +175,7 @@ def _second_order_error(op: Op, inputs: Inputs) -> float:
         g = torch.randn(out.shape, generator=_generator(5), dtype=out.dtype)
         grads = torch.autograd.grad(out, leaves, g, create_graph=True)
         gen.manual_seed(13)
-        probe = sum((gr * torch.randn(gr.shape, generator=gen, dtype=gr.dtype)).sum() for gr in grads)
+        probe = torch.stack([(gr * torch.randn(gr.shape, generator=gen, dtype=gr.dtype)).sum() for gr in grads]).sum()
         results.append(torch.autograd.grad(probe, leaves, allow_unused=True))
     worst = 0.0
     for ours, ref in zip(*results, strict=True):
@@ -207,6 +208,8 @@ def _composition_errors(op: Op, edge: Edge) -> dict[str, float]:
     probes = _compositions.probes_for(op, tuple(expanded), seed=17)
     worst: dict[str, float] = {}
     for composition in _compositions.COMPOSITIONS:
+        if composition.family not in FAMILY_HEADERS:
+            continue
         ours = _compositions.apply_to_op(op, composition, tuple(expanded), probes)
         ref = _compositions.apply_to_reference(op, composition, tuple(expanded), probes)
         # Where the reference itself is singular (acos at a = 1) there is nothing to compare.
@@ -300,7 +303,7 @@ def _fmt(x: float | bool | None) -> str:
     return f"{x:.1e}"
 
 
-FAMILY_HEADERS = {"first": "first", "second": "second", "vmap": "vmap", "jacobians": "jacs'", "third": "third"}
+FAMILY_HEADERS = {"first": "first", "second": "second", "vmap": "vmap", "jacobians": "jacs'"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,441 @@
+"""The promises that are not about derivatives, each generated from the op registry where it can
+be: raw ops validate like the public functions, empty inputs are safe, Jacobians are fresh,
+structural zeros hold, backends are thread-local, huge and tiny scales are exact, the C++
+declarations and series agree with Python, and the package imports no module in a circle."""
+
+from __future__ import annotations
+
+import ast
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import textwrap
+import threading
+
+import pytest
+import torch
+from op_data import CASES, CPP_CASES, F64, sample
+
+import torch_imgeom
+from torch_imgeom import _series, jacobians
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "torch_imgeom"
+needs_cpp = pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+
+
+# --- raw ops validate with the words of the public functions --------------------------------
+
+
+def _bad_inputs(case):
+    """(label, inputs) of every kind of bad call, built from the op's declared arguments."""
+    good = list(sample(case, (5,), F64))
+    out = []
+    for i, arg in enumerate(case.op.args):
+        x = good[i]
+        tail = x.shape[x.dim() - len(arg.tail) :]
+        if arg.tail:
+            out.append((f"{arg.name} rank", [*good[:i], torch.ones(tail[:-1], dtype=F64), *good[i + 1 :]]))
+            last = arg.tail[-1]
+            shared = isinstance(last, str) and any(last in a.tail for a in case.op.args if a is not arg)
+            if isinstance(last, int) or shared:  # a lone symbol takes any size
+                bigger = (*x.shape[:-1], x.shape[-1] + 1)
+                out.append((f"{arg.name} size", [*good[:i], torch.ones(bigger, dtype=F64), *good[i + 1 :]]))
+        for symbol in arg.tail:
+            least = case.op.min_sizes.get(symbol, 0) if isinstance(symbol, str) else 0
+            if least > 0:
+                small = (*x.shape[:-1], least - 1)
+                out.append((f"{arg.name} min", [*good[:i], torch.ones(small, dtype=F64), *good[i + 1 :]]))
+        out.append((f"{arg.name} int", [*good[:i], x.to(torch.int64), *good[i + 1 :]]))
+        if i > 0:
+            out.append((f"{arg.name} dtype", [*good[:i], x.float(), *good[i + 1 :]]))
+            other = sample(case, [(3,) if j == i else (5,) for j in range(case.arity)], F64)
+            out.append((f"{arg.name} batch", list(other)))
+    return out
+
+
+def _raise(fn, inputs):
+    with pytest.raises((ValueError, TypeError)) as info:
+        fn(*inputs)
+    return info.type, str(info.value)
+
+
+@needs_cpp
+@pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
+def test_raw_ops_reject_bad_inputs_with_the_words_of_the_public_function(case):
+    raw = getattr(torch.ops.torch_imgeom, case.name)
+    raw_jacobians = getattr(torch.ops.torch_imgeom, f"{case.name}_jacobians")
+    for label, inputs in _bad_inputs(case):
+        kind, message = _raise(case.fn, inputs)
+        assert _raise(raw, inputs) == (kind, message), label
+        raw_kind, raw_message = _raise(raw_jacobians, inputs)
+        assert (raw_kind, raw_message.replace(f"{case.name}_jacobians:", f"{case.name}:")) == (kind, message), label
+
+
+@needs_cpp
+@pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
+def test_raw_backward_checks_the_gradient_shape_and_the_inputs(case):
+    inputs = sample(case, (5,), F64)
+    value = case.fn(*inputs)
+    backward = getattr(torch.ops.torch_imgeom, f"{case.name}_backward")
+    with pytest.raises(ValueError, match=r"_backward: argument 'grad' must have shape"):
+        backward(torch.ones(4, *value.shape[1:], dtype=F64), *inputs)
+    with pytest.raises(TypeError, match="share one dtype"):
+        backward(value.float(), *inputs)
+    bad = [torch.ones((), dtype=F64), *list(inputs[1:])]
+    if case.op.args[0].tail:
+        with pytest.raises(ValueError, match=rf"{case.name}_backward: argument '{case.op.args[0].name}'"):
+            backward(value, *bad)
+
+
+@needs_cpp
+def test_raw_ops_reject_what_the_kernels_cannot_run():
+    omega = torch.randn(4, 3, dtype=torch.float16)
+    with pytest.raises(TypeError, match=r"rotate_angle_axis: the C\+\+ kernel takes float32 or float64, got 'omega'"):
+        torch.ops.torch_imgeom.rotate_angle_axis(omega, omega)
+
+
+_EMPTY = """
+import torch, torch_imgeom
+from torch_imgeom._op import REGISTRY, sample_inputs
+op = REGISTRY[{name!r}]
+ops = torch.ops.torch_imgeom
+for batches in {patterns!r}:
+    inputs = sample_inputs(op, batches, torch.float64)
+    value = getattr(ops, op.name)(*inputs)
+    grads = getattr(ops, op.name + "_backward")(torch.ones_like(value), *inputs)
+    results = getattr(ops, op.name + "_jacobians")(*inputs)
+    with torch_imgeom.use_backend("torch"):
+        expected = op.explicit_jacobians(*inputs)
+    assert value.shape == expected[0].shape, (value.shape, expected[0].shape)
+    for a, b in zip(results, expected):
+        assert a.shape == b.shape, (a.shape, b.shape)
+print("ok")
+"""
+
+
+@needs_cpp
+@pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
+def test_empty_inputs_never_crash_the_raw_ops(case):
+    """Empty batches (once a segfault), in a subprocess so that a crash fails one test only."""
+    k = case.arity
+    patterns = [[(0,)] * k, [(5, 0)] * k, [()] * (k - 1) + [(0,)]]
+    code = _EMPTY.format(name=case.name, patterns=patterns)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]
+
+
+@needs_cpp
+@pytest.mark.parametrize(
+    ("name", "inputs"),
+    [
+        ("vector_norm", (torch.empty(5, 0, dtype=F64),)),
+        (
+            "affine_transform",
+            (torch.empty(5, 0, 3, dtype=F64), torch.empty(5, 0, dtype=F64), torch.ones(5, 3, dtype=F64)),
+        ),
+        (
+            "affine_transform",
+            (torch.empty(5, 2, 0, dtype=F64), torch.ones(5, 2, dtype=F64), torch.empty(5, 0, dtype=F64)),
+        ),
+    ],
+    ids=["norm-n0", "affine-m0", "affine-n0"],
+)
+def test_zero_sized_vectors_agree_on_both_backends(name, inputs):
+    inputs = tuple(x.double() for x in inputs)
+    fn = getattr(jacobians, name)
+    with torch_imgeom.use_backend("cpp"):
+        cpp = fn(*inputs)
+    with torch_imgeom.use_backend("torch"):
+        ref = fn(*inputs)
+    for a, b in zip(cpp, ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+# --- explicit Jacobians are fresh, contiguous, writable; and respect grad modes ----------------
+
+
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_jacobians_are_fresh_contiguous_and_writable(case):
+    inputs = sample(case, [(4,)] + [()] * (case.arity - 1), F64)  # broadcast: the torch path used to expand
+    before = [x.clone() for x in inputs]
+    results = case.jac(*inputs)
+    for r in results:
+        assert r.is_contiguous() and all(s != 0 for s in r.stride() if r.numel() > 1), r.stride()
+        r.mul_(10.0)  # writable, and no view of an input
+    for x, b in zip(inputs, before, strict=True):
+        assert torch.equal(x, b), "writing into a Jacobian changed an input"
+    again = case.jac(*inputs)
+    for r, a in zip(results, again, strict=True):
+        torch.testing.assert_close(r, 10.0 * a, rtol=1e-15, atol=0)
+
+
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_jacobians_under_no_grad_and_inference_mode(case):
+    inputs = tuple(x.requires_grad_(True) for x in sample(case, (3,), F64))
+    with torch.no_grad():
+        assert not any(r.requires_grad for r in case.jac(*inputs))
+        assert not case.fn(*inputs).requires_grad
+    with torch.inference_mode():
+        plain = tuple(x.detach() for x in inputs)
+        results = case.jac(*plain)
+        assert all(r.is_inference() for r in results)
+        assert case.fn(*plain).is_inference()
+    assert any(r.requires_grad for r in case.jac(*inputs)[1:])  # some are constant (J_t = I)
+
+
+# --- structural zeros: 0 whatever the input, the same on both backends -----------------------
+
+
+def _structural_zeros(case):
+    """Entries of each Jacobian that are exactly 0 at every one of several random inputs."""
+    masks = None
+    for seed in range(4):
+        _, *jacs = case.jac(*sample(case, (), F64, seed=seed))
+        zero = [j == 0 for j in jacs]
+        masks = zero if masks is None else [m & z for m, z in zip(masks, zero, strict=True)]
+    return masks
+
+
+@pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")], ids=["nan", "inf"])
+def test_structural_zeros_are_zero_for_non_finite_inputs_on_both_backends(case, bad):
+    with torch_imgeom.use_backend("torch"):
+        masks = _structural_zeros(case)
+    for i in range(case.arity):
+        inputs = list(sample(case, (), F64, seed=9))
+        flat = inputs[i].reshape(-1).clone()
+        flat[0] = bad
+        inputs[i] = flat.reshape(inputs[i].shape)
+        results = {}
+        for backend in ["torch", "cpp"] if torch_imgeom.has_cpp_extension() else ["torch"]:
+            with torch_imgeom.use_backend(backend):
+                _, *jacs = case.jac(*inputs)
+            for mask, j in zip(masks, jacs, strict=True):
+                assert torch.all(j[mask] == 0), f"{backend}: a structural zero is {j[mask]}"
+            results[backend] = jacs
+        if len(results) == 2:
+            for a, b in zip(results["torch"], results["cpp"], strict=True):
+                torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-300, equal_nan=True)
+
+
+def test_the_projective_jacobians_have_their_structural_zeros():
+    """Not an empty check: J_P couples each image coordinate to one row of P only."""
+    case = next(c for c in CASES if c.name == "project_points")
+    masks = _structural_zeros(case)
+    assert int(masks[0].sum()) == 8  # (2, 12): the 4 entries of the other row, per image coordinate
+
+
+# --- backends are thread-local -----------------------------------------------------------------
+
+
+@needs_cpp
+def test_use_backend_is_thread_local():
+    omega = torch.randn(4, 3, dtype=F64, requires_grad=True)
+    v = torch.randn(4, 3, dtype=F64)
+    inside, outside = threading.Event(), threading.Event()
+    seen = {}
+
+    def pinned_to_torch():
+        with torch_imgeom.use_backend("torch"):
+            inside.set()
+            outside.wait(10)
+            seen["torch thread"] = type(torch_imgeom.rotate_angle_axis(omega, v).grad_fn).__name__
+
+    worker = threading.Thread(target=pinned_to_torch)
+    worker.start()
+    inside.wait(10)
+    seen["main"] = (torch_imgeom.current_backend(), type(torch_imgeom.rotate_angle_axis(omega, v).grad_fn).__name__)
+    outside.set()
+    worker.join(10)
+    assert seen["main"] == ("auto", "RotateAngleAxisCppFunctionBackward")
+    assert seen["torch thread"] == "RotateAngleAxisFunctionBackward"
+
+
+@needs_cpp
+def test_ops_from_many_threads_agree():
+    omega, v = (torch.randn(2000, 3, dtype=F64) for _ in range(2))
+    expected = torch_imgeom.rotate_angle_axis(omega, v)
+    results = [None] * 8
+
+    def work(k):
+        with torch_imgeom.use_backend("cpp" if k % 2 else "torch"):
+            results[k] = torch_imgeom.rotate_angle_axis(omega, v)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for r in results:
+        torch.testing.assert_close(r, expected, rtol=1e-14, atol=1e-15)
+
+
+# --- every finite nonzero scale ------------------------------------------------------------------
+
+
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize(
+    ("dtype", "scales"),
+    [
+        (torch.float64, [1e-300, 1e-170, 1e-160, 1e-20, 1e20, 1e160, 1e300]),
+        (torch.float32, [2.0**-100, 1e-23, 1e20, 2.0**100]),
+    ],
+    ids=["float64", "float32"],
+)
+def test_parameterize_takes_every_finite_nonzero_scale(dtype, scales):
+    v_bar = torch.tensor([[0.6, 0.3, -0.7, 0.2], [-0.1, 0.9, 0.4, 0.05], [1.0, 1e-3, 0.0, 0.0]], dtype=F64)
+    base = torch_imgeom.parameterize_homogeneous(v_bar.to(dtype))
+    _, J = jacobians.parameterize_homogeneous(v_bar.to(dtype))
+    for s in scales:
+        scaled = (v_bar * s).to(dtype)
+        got = torch_imgeom.parameterize_homogeneous(scaled)
+        torch.testing.assert_close(got, base, rtol=4 * torch.finfo(dtype).eps, atol=0)
+        _, Js = jacobians.parameterize_homogeneous(scaled)
+        # v does not depend on the scale, so J scales as 1 / s
+        torch.testing.assert_close(Js.double() * s, J.double(), rtol=8 * torch.finfo(dtype).eps, atol=0)
+
+
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize(("dtype", "big", "small"), [(torch.float64, 1e200, 1e-200), (torch.float32, 3e30, 3e-30)])
+def test_vector_norm_neither_overflows_nor_underflows(dtype, big, small):
+    for s in (big, small):
+        v = torch.tensor([3.0 * s, 4.0 * s], dtype=dtype)
+        torch.testing.assert_close(torch_imgeom.vector_norm(v), torch.tensor(5.0 * s, dtype=dtype), rtol=1e-6, atol=0)
+        _, J = jacobians.vector_norm(v)
+        torch.testing.assert_close(J, torch.tensor([[0.6, 0.8]], dtype=dtype), rtol=1e-6, atol=0)
+
+
+# --- C++ and Python declare the same ops, with the same series ---------------------------------
+
+
+@needs_cpp
+def test_cpp_declarations_agree_with_the_python_ops():
+    declared = {}
+    for line in torch.ops.torch_imgeom._signatures():
+        name, args, mins = line.split("|")
+        declared[name] = (args, mins)
+    python = {}
+    for case in CPP_CASES:
+        op = case.op
+        args = ";".join(f"{a.name}:" + ",".join(str(d) for d in a.tail) for a in op.args)
+        mins = ",".join(f"{k}:{v}" for k, v in op.min_sizes.items())
+        python[op.name] = (args, mins)
+    assert declared == python
+
+
+def test_the_cpp_series_header_is_generated_from_the_python_table():
+    assert (ROOT / "csrc" / "imgeom_series.h").read_text() == _series.cpp_header()
+
+
+def test_the_python_series_are_the_table_s():
+    """The generated functions use the table's coefficients: the series value at s = 0.25."""
+    s = torch.tensor([0.25], dtype=F64)
+    for fn in _series.FUNCTIONS:
+        expected = sum(c * 0.25**j for j, c in enumerate(fn.coefficients(_series.SERIES_TERMS[F64])))
+        assert getattr(_series, fn.name)(s).item() == pytest.approx(expected, rel=1e-15), fn.name
+
+
+# --- the package: imports without a circle, the extension's error, torch alone ----------------
+
+
+def _imports(path: pathlib.Path) -> set[str]:
+    """The torch_imgeom modules a module imports at run time (relative or absolute).
+
+    Imports under ``if TYPE_CHECKING:`` are for annotations only and never run.
+    """
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
+            node.body = []
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level == 1:
+                base = node.module or ""
+                if base:
+                    out.add(base.split(".")[0])
+                else:
+                    out.update(alias.name for alias in node.names)
+            elif node.module and node.module.startswith("torch_imgeom"):
+                parts = node.module.split(".")
+                out.add(parts[1] if len(parts) > 1 else "")
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("torch_imgeom."):
+                    out.add(alias.name.split(".")[1])
+    return {m for m in out if (PACKAGE / f"{m}.py").exists()}
+
+
+def test_the_package_import_graph_has_no_cycle():
+    graph = {p.stem: _imports(p) for p in PACKAGE.glob("*.py") if p.stem != "__init__"}
+    state: dict[str, int] = {}
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in graph.get(node, ()):
+            if state.get(nxt) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*path, node, nxt]))
+            if nxt not in state:
+                visit(nxt, [*path, node])
+        state[node] = 2
+
+    for node in graph:
+        if node not in state:
+            visit(node, [])
+
+
+def test_no_module_imports_another_only_for_its_side_effects():
+    for path in PACKAGE.glob("*.py"):
+        text = path.read_text()
+        assert "noqa: F401" not in text, f"{path.name} imports something it does not use"
+
+
+def test_cpp_extension_error_says_the_file_is_missing(tmp_path):
+    copy = tmp_path / "torch_imgeom"
+    shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("_C*.so", "__pycache__"))
+    code = "import torch_imgeom as t; print(t.has_cpp_extension()); print(t.cpp_extension_error())"
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    loaded, error = run.stdout.strip().splitlines()
+    assert loaded == "False"
+    assert "extension file torch_imgeom/_C*.so is missing" in error and "circular" not in error
+
+
+def test_verify_runs_with_torch_alone(tmp_path):
+    """No numpy, no kornia: the table still runs, kornia's column shows '-'."""
+    blocker = tmp_path / "sitecustomize.py"
+    blocker.write_text(
+        textwrap.dedent(
+            """
+            import sys
+            sys.modules["numpy"] = None
+            sys.modules["kornia"] = None
+            """
+        )
+    )
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
+    args = [sys.executable, "-m", "torch_imgeom.verify", "--backend", "torch", "--op", "rotate_angle_axis"]
+    run = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    rows = [line for line in run.stdout.splitlines() if line.startswith("torch ")]
+    from torch_imgeom.verify import FAMILY_HEADERS
+
+    kornia_column = -(len(FAMILY_HEADERS) + 2)  # counted from the end: the families, then "ok"
+    assert rows and all(line.split()[kornia_column] == "-" for line in rows), rows
+
+
+def test_docs_point_inside_the_repository():
+    for doc in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]:
+        text = doc.read_text()
+        assert "../shared" not in text, doc.name
+        for target in __import__("re").findall(r"\]\(([^)#]+)\)", text):
+            if "://" in target:
+                continue
+            assert (doc.parent / target).resolve().is_relative_to(ROOT), f"{doc.name}: {target}"
+            assert (doc.parent / target).exists(), f"{doc.name}: {target} does not exist"
