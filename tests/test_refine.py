@@ -439,3 +439,70 @@ def test_underdetermined_problems_are_flagged_without_a_mask():
     result = refine_homography(H, x1, x2)
     assert result.status_names() == ["TOO_FEW_RESIDUALS"] * 2
     torch.testing.assert_close(result.H, H / torch.linalg.matrix_norm(H, keepdim=True) * torch.sign(H[:, :1, :1]))
+
+
+# --- numerical failures are never convergence ------------------------------------------------
+
+
+def test_non_finite_jacobian_at_the_start_is_a_numerical_failure():
+    targets = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64)
+
+    def residual_fn(x):
+        J = torch.diag_embed(2.0 * x)
+        J[0, 0, 1] = float("nan")  # problem 0 only
+        return x * x - targets, J
+
+    result = levenberg_marquardt(residual_fn, torch.ones(2, 2, dtype=torch.float64))
+    assert result.status_names() == ["NUMERICAL_FAILURE", "GRADIENT_TOLERANCE"]
+    assert torch.equal(result.x[0], torch.ones(2, dtype=torch.float64))  # left at x0
+
+
+def test_non_finite_jacobian_later_rejects_the_step_and_is_never_a_convergence():
+    """Past x = 1.5 the Jacobian is nan: the solver must not report converging there."""
+
+    def residual_fn(x):
+        J = torch.diag_embed(2.0 * x)
+        J = torch.where((x > 1.5).unsqueeze(-1), float("nan"), J)
+        return x * x - 4.0, J  # the root x = 2 lies where J is nan
+
+    result = levenberg_marquardt(residual_fn, torch.ones(1, 1, dtype=torch.float64), max_iterations=200)
+    assert result.status_names() == ["NUMERICAL_FAILURE"]
+    assert float(result.x[0, 0]) <= 1.5  # never moved to a point it cannot linearize at
+
+
+def test_residuals_non_finite_at_every_trial_step_are_a_numerical_failure():
+    calls = {"n": 0}
+
+    def residual_fn(x):
+        calls["n"] += 1
+        r = x * x - 2.0
+        if calls["n"] > 1:  # every candidate: nan
+            r = torch.full_like(r, float("nan"))
+        return r, torch.diag_embed(2.0 * x)
+
+    result = levenberg_marquardt(residual_fn, torch.ones(1, 1, dtype=torch.float64), max_iterations=2000)
+    assert result.status_names() == ["NUMERICAL_FAILURE"]
+    assert torch.equal(result.x, torch.ones(1, 1, dtype=torch.float64))
+    assert float(result.final_cost[0]) == pytest.approx(0.5)
+
+
+def test_refine_pose_checks_the_mask_device():
+    omega, t = torch.zeros(2, 3), torch.zeros(2, 3)
+    X = torch.randn(2, 5, 3) + torch.tensor([0.0, 0.0, 5.0])
+    x = torch.zeros(2, 5, 2)
+    with pytest.raises(ValueError, match=r"refine_pose: argument 'mask' must be on cpu like 'X', got meta"):
+        refine_pose(omega, t, X, x, mask=torch.ones(2, 5, dtype=torch.bool, device="meta"))
+
+
+@pytest.mark.parametrize("n", [0, 1, 3])
+def test_homography_dlt_needs_four_correspondences(n):
+    x1 = torch.rand(2, n, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match=rf"homography_dlt: a homography needs at least 4 correspondences.*got {n}"):
+        homography_dlt(x1, x1)
+
+
+def test_homography_dlt_counts_the_kept_correspondences():
+    x1 = torch.rand(1, 6, 2, dtype=torch.float64)
+    mask = torch.tensor([[True, True, True, False, False, False]])
+    with pytest.raises(ValueError, match=r"at least 4 correspondences per problem, got 3"):
+        homography_dlt(x1, x1, mask=mask)

@@ -1,0 +1,67 @@
+"""The tolerances and trust-region settings of both solvers, with Ceres's defaults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Ceres's ``Solver::Options`` that matter here, with its defaults.
+
+    Attributes:
+        max_iterations: iterations, accepted or not (Ceres's ``max_num_iterations``).
+        function_tolerance: stop when ``|cost - new_cost| <= function_tolerance * cost``.
+        gradient_tolerance: stop when ``max |x - Plus(x, -g)| <= gradient_tolerance``.
+        parameter_tolerance: stop when ``|dx| <= parameter_tolerance * (|x| + parameter_tolerance)``.
+        initial_trust_region_radius, max_trust_region_radius, min_trust_region_radius: the radius
+            starts at the first, never exceeds the second; stop when it falls to the third.
+        min_relative_decrease: a step is taken when (actual / model decrease) exceeds it.
+        min_diagonal, max_diagonal: bounds of the Levenberg-Marquardt diagonal ``diag(J^T J)``.
+        jacobi_scaling: scale the Jacobian's columns by ``1 / (1 + |column|)`` at the start
+            (bundle adjustment; Ceres's default).
+        max_linear_solver_iterations: PCG iterations per step (iterative Schur).
+        eta: the forcing parameter of the PCG's quadratic-model stopping rule.
+        residual_reset_period: PCG recomputes its residual from scratch this often.
+        max_consecutive_invalid_steps: steps whose linear solve fails or whose model decrease
+            is not positive, in a row, before NUMERICAL_FAILURE.
+    """
+
+    max_iterations: int = 50
+    function_tolerance: float = 1e-6
+    gradient_tolerance: float = 1e-10
+    parameter_tolerance: float = 1e-8
+    initial_trust_region_radius: float = 1e4
+    max_trust_region_radius: float = 1e16
+    min_trust_region_radius: float = 1e-32
+    min_relative_decrease: float = 1e-3
+    min_diagonal: float = 1e-6
+    max_diagonal: float = 1e32
+    jacobi_scaling: bool = True
+    max_linear_solver_iterations: int = 500
+    eta: float = 0.1
+    residual_reset_period: int = 10
+    max_consecutive_invalid_steps: int = 5
+
+    def check(self, fn: str) -> SolverOptions:
+        """Raise a ValueError naming ``fn`` and the option for any bad value; return self."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type in ("bool", bool):
+                if not isinstance(value, bool):
+                    raise ValueError(f"{fn}: '{f.name}' must be a bool, got {value!r}")
+            elif f.type in ("int", int):
+                least = 0 if f.name == "max_iterations" else 1
+                if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                    kind = "nonnegative" if least == 0 else "positive"
+                    raise ValueError(f"{fn}: '{f.name}' must be a {kind} int, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+                raise ValueError(f"{fn}: '{f.name}' must be a positive number, got {value!r}")
+        if self.min_diagonal > self.max_diagonal:
+            raise ValueError(f"{fn}: 'min_diagonal' {self.min_diagonal} exceeds 'max_diagonal' {self.max_diagonal}")
+        return self
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        """The option names, for keyword arguments."""
+        return tuple(f.name for f in fields(cls))

@@ -1,0 +1,435 @@
+"""The batched small-problem solver: B independent dense least-squares problems at once.
+
+``levenberg_marquardt`` is Ceres Solver's ``TrustRegionMinimizer`` with its
+``LevenbergMarquardtStrategy`` (``torch_imgeom.lm``), run on a batch: every problem has its
+own trust region, its own convergence tests and its own status, and a problem that has
+stopped is no longer touched. Its loop reads as the named steps of Ceres's minimizer:
+compute the step, evaluate the candidate, judge it, update the trust region, move, test
+for convergence. See ``docs/refine.md`` for the exact algorithm.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from .._checks import check_same_dtype_device, check_tensor, check_trailing
+from ..lm import CONVERGED, LevenbergMarquardtStrategy, Loss, SolverOptions, Status
+
+ResidualFn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
+UpdateFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class LMResult:
+    """Per-problem outcome of ``levenberg_marquardt``.
+
+    Attributes:
+        x: solutions, shape ``(B, P)``.
+        initial_cost: ``0.5 * sum rho(|w r|^2)`` at ``x0``, shape ``(B,)`` (Ceres's cost).
+        final_cost: the same at ``x``, shape ``(B,)``.
+        iterations: iterations taken (accepted and rejected steps), shape ``(B,)``, int64.
+        status: ``Status`` codes, shape ``(B,)``, int64.
+    """
+
+    x: torch.Tensor
+    initial_cost: torch.Tensor
+    final_cost: torch.Tensor
+    iterations: torch.Tensor
+    status: torch.Tensor
+
+    @property
+    def converged(self) -> torch.Tensor:
+        """Boolean ``(B,)``: the problem stopped on a convergence test."""
+        return torch.isin(self.status, torch.tensor([int(s) for s in CONVERGED], device=self.status.device))
+
+    def status_names(self) -> list[str]:
+        """The status of each problem as a name, e.g. ``'FUNCTION_TOLERANCE'``."""
+        return [Status(int(s)).name for s in self.status.tolist()]
+
+
+@dataclass
+class Linearization:
+    """Cost, ``J^T J`` and ``J^T r`` of the (weighted, reweighted) problems at a point."""
+
+    cost: torch.Tensor  # (K,)
+    JtJ: torch.Tensor  # (K, P, P)
+    gradient: torch.Tensor  # (K, P)
+
+    @property
+    def finite(self) -> torch.Tensor:
+        """Where cost, J^T J and gradient are all finite: a point the solver can linearize at."""
+        return (
+            torch.isfinite(self.cost)
+            & torch.isfinite(self.gradient).all(-1)
+            & torch.isfinite(self.JtJ).flatten(1).all(-1)
+        )
+
+
+def levenberg_marquardt(
+    residual_fn: ResidualFn,
+    x0: torch.Tensor,
+    *,
+    weights: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    loss: str = "trivial",
+    loss_scale: float = 1.0,
+    residual_block_size: int = 1,
+    update_fn: UpdateFn | None = None,
+    indexed: bool = False,
+    chunk_size: int | None = 512,
+    skip: torch.Tensor | None = None,
+    max_iterations: int = 50,
+    function_tolerance: float = 1e-6,
+    gradient_tolerance: float = 1e-10,
+    parameter_tolerance: float = 1e-8,
+    initial_trust_region_radius: float = 1e4,
+    max_trust_region_radius: float = 1e16,
+    min_trust_region_radius: float = 1e-32,
+    min_relative_decrease: float = 1e-3,
+    min_diagonal: float = 1e-6,
+    max_diagonal: float = 1e32,
+) -> LMResult:
+    """Solve B independent dense least-squares problems ``min_x 0.5 sum rho(|w r(x)|^2)`` at once.
+
+    Per problem, and with Ceres's defaults and definitions: the step solves
+    ``(J^T J + D^2) dx = -J^T r`` with ``D^2 = clamp(diag(J^T J), min_diagonal, max_diagonal) /
+    radius``; ``q = (cost - new_cost) / model_decrease``; the step is taken if
+    ``q > min_relative_decrease``, and then ``radius /= max(1/3, 1 - (2q - 1)^3)`` (Nielsen),
+    else ``radius /= decrease_factor; decrease_factor *= 2``. A problem stops on:
+    ``|cost - new_cost| <= function_tolerance * cost``; ``max|J^T r| <= gradient_tolerance``;
+    ``|dx| <= parameter_tolerance * (|x| + parameter_tolerance)``; ``radius <= min_trust_region_radius``;
+    or ``max_iterations``. On the first and third the candidate is kept unless it raises the cost.
+
+    A point where the cost, ``J`` or the gradient is not finite cannot be linearized: at ``x0``
+    that is ``NUMERICAL_FAILURE`` at once; a candidate there is a rejected step, and a trust
+    region that shrinks to nothing on such candidates is ``NUMERICAL_FAILURE``, never a
+    convergence.
+
+    Robust losses (``"huber"``, ``"cauchy"``, Ceres's ``rho`` with ``loss_scale`` as ``a``)
+    apply to the squared norm of each block of ``residual_block_size`` consecutive residuals
+    and are solved by iteratively reweighted least squares: rows scaled by ``sqrt(rho')``
+    (Ceres's corrector, exactly, for these losses).
+
+    Args:
+        residual_fn: ``residual_fn(x) -> (r, J)`` with ``x (K, P)``, residuals ``r (K, M)`` and
+            Jacobian ``J = dr/dx (K, M, P)``; with ``indexed=True`` it is called as
+            ``residual_fn(x, index)`` with only the problems still running, ``index`` the
+            int64 ``(K,)`` positions of those rows in the batch. Non-finite residuals (where
+            not masked) reject a step.
+        x0: starting points, shape ``(B, P)``, float32 or float64; any device.
+        weights: per-residual weights multiplying ``r``, shape ``(B, M)``; zero drops a residual.
+        mask: boolean ``(B, M)``, false drops a residual (padding of ragged problems).
+        loss: ``"trivial"``, ``"huber"`` or ``"cauchy"``.
+        loss_scale: the loss's scale ``a`` in units of the weighted residual.
+        residual_block_size: residuals per loss block (2 for image points); divides ``M``.
+        update_fn: ``update_fn(x, dx) -> x_new`` for manifolds, ``x + dx`` by default.
+        indexed: call ``residual_fn(x, index)`` on the running problems only.
+        chunk_size: with ``indexed``, evaluate at most this many problems per call (``None``:
+            all at once). Bounds the memory of ``J`` and keeps it in cache; the result is the same.
+        skip: boolean ``(B,)``, problems to leave at ``x0`` with status ``SKIPPED``.
+        max_iterations: iterations per problem, accepted or not.
+        function_tolerance, gradient_tolerance, parameter_tolerance: the tests above.
+        initial_trust_region_radius, max_trust_region_radius, min_trust_region_radius,
+            min_relative_decrease, min_diagonal, max_diagonal: as in Ceres (``SolverOptions``).
+
+    Returns:
+        ``LMResult`` with ``x (B, P)``, ``initial_cost (B,)``, ``final_cost (B,)``,
+        ``iterations (B,)`` and ``status (B,)``. Problems with fewer kept residuals than
+        parameters get ``TOO_FEW_RESIDUALS``, a non-finite cost, Jacobian or gradient at ``x0``
+        ``NUMERICAL_FAILURE``; neither is changed.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom.refine import levenberg_marquardt
+        >>> targets = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64)
+        >>> def residual_fn(x):  # r = x^2 - targets, J = diag(2x)
+        ...     return x * x - targets, torch.diag_embed(2.0 * x)
+        >>> result = levenberg_marquardt(residual_fn, torch.ones(2, 2, dtype=torch.float64))
+        >>> torch.allclose(result.x, targets.sqrt()), result.status_names()
+        (True, ['GRADIENT_TOLERANCE', 'GRADIENT_TOLERANCE'])
+    """
+    fn = "levenberg_marquardt"
+    check_tensor(fn, "x0", x0)
+    check_trailing(fn, "x0", x0, (None,), ("P",))
+    if x0.dim() != 2:
+        raise ValueError(f"{fn}: argument 'x0' must have shape (B, P), got {tuple(x0.shape)}")
+    robust = Loss(loss, loss_scale).check(fn)
+    options = SolverOptions(
+        max_iterations=max_iterations,
+        function_tolerance=function_tolerance,
+        gradient_tolerance=gradient_tolerance,
+        parameter_tolerance=parameter_tolerance,
+        initial_trust_region_radius=initial_trust_region_radius,
+        max_trust_region_radius=max_trust_region_radius,
+        min_trust_region_radius=min_trust_region_radius,
+        min_relative_decrease=min_relative_decrease,
+        min_diagonal=min_diagonal,
+        max_diagonal=max_diagonal,
+        jacobi_scaling=False,
+    ).check(fn)
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"{fn}: 'chunk_size' must be a positive int or None, got {chunk_size!r}")
+    if not isinstance(residual_block_size, int) or residual_block_size < 1:
+        raise ValueError(f"{fn}: 'residual_block_size' must be a positive int, got {residual_block_size!r}")
+    B = x0.shape[0]
+    if skip is not None and (
+        not isinstance(skip, torch.Tensor) or skip.dtype != torch.bool or tuple(skip.shape) != (B,)
+    ):
+        got = f"{tuple(skip.shape)} {skip.dtype}" if isinstance(skip, torch.Tensor) else type(skip).__name__
+        raise ValueError(f"{fn}: argument 'skip' must be a bool tensor of shape ({B},), got {got}")
+    problems = _Problems(
+        fn, residual_fn, x0, _keep_weights(fn, B, weights, mask, x0), robust, residual_block_size, indexed, chunk_size
+    )
+    update = update_fn if update_fn is not None else torch.add
+    with torch.no_grad():
+        return _Minimizer(problems, update, options, skip).run()
+
+
+class _Problems:
+    """The B problems: evaluation of the weighted, reweighted cost and normal equations."""
+
+    def __init__(
+        self,
+        fn: str,
+        residual_fn: ResidualFn,
+        x0: torch.Tensor,
+        keep: torch.Tensor | None,
+        loss: Loss,
+        block: int,
+        indexed: bool,
+        chunk_size: int | None,
+    ) -> None:
+        self.fn, self.residual_fn, self.x0, self.keep, self.loss = fn, residual_fn, x0, keep, loss
+        self.block, self.indexed, self.chunk_size = block, indexed, chunk_size
+        self.B, self.P = x0.shape
+        self.has_dropped = keep is not None and bool((keep == 0).any())
+        self.shapes: dict[str, int] = {}
+
+    def kept_residuals(self) -> torch.Tensor:
+        """Residuals per problem that count, ``(B,)`` (after the first evaluation)."""
+        if self.keep is not None:
+            return (self.keep != 0).sum(-1)
+        return torch.full((self.B,), self.shapes["M"], device=self.x0.device)
+
+    def evaluate(self, x: torch.Tensor, index: torch.Tensor) -> Linearization:
+        """The problems ``index`` at ``x``, chunk by chunk."""
+        if not self.indexed or self.chunk_size is None or index.numel() <= self.chunk_size:
+            return self._evaluate_chunk(x, index)
+        size = self.chunk_size
+        parts = [self._evaluate_chunk(x[i : i + size], index[i : i + size]) for i in range(0, index.numel(), size)]
+        return Linearization(
+            *(torch.cat(items) for items in zip(*((p.cost, p.JtJ, p.gradient) for p in parts), strict=True))
+        )
+
+    def _evaluate_chunk(self, x: torch.Tensor, index: torch.Tensor) -> Linearization:
+        if self.indexed:
+            r, J = self.residual_fn(x, index)
+        else:
+            full = self.x0.detach().clone()
+            full[index] = x
+            r, J = self.residual_fn(full)
+            r, J = r[index], J[index]
+        _check_residuals(self.fn, r, J, x.shape[0], self.P, self.shapes, self.block)
+        # Each row of J is scaled once, by its weight times sqrt(rho') (IRLS).
+        row_scale = None
+        w = None
+        if self.keep is not None:
+            w = _take(self.keep, index, self.B)
+            if self.has_dropped:
+                # Dropped residuals may be nan (padding): zero them, do not multiply.
+                r = torch.where(w == 0, 0.0, r)
+            r = r * w
+            row_scale = w
+        if self.loss.trivial:
+            cost = 0.5 * (r * r).sum(-1)
+        else:
+            squares = r * r
+            # Strided slices: much faster than a sum over a trailing dim of size 2.
+            block_sq = squares[:, 0 :: self.block]
+            for j in range(1, self.block):
+                block_sq = block_sq + squares[:, j :: self.block]
+            rho, drho = self.loss.rho(block_sq)
+            cost = 0.5 * rho.sum(-1)
+            root = torch.sqrt(drho).unsqueeze(-1).expand(-1, -1, self.block).reshape(r.shape)
+            r = r * root
+            row_scale = root if row_scale is None else row_scale * root
+        if row_scale is not None:
+            J = J * row_scale.unsqueeze(-1)
+            if self.has_dropped and w is not None:
+                J = torch.where((w == 0).unsqueeze(-1), 0.0, J)
+        Jt = J.transpose(-1, -2)
+        return Linearization(cost, Jt @ J, (Jt @ r.unsqueeze(-1)).squeeze(-1))
+
+
+class _Minimizer:
+    """The trust-region loop over the batch, in Ceres's named steps."""
+
+    def __init__(
+        self, problems: _Problems, update: UpdateFn, options: SolverOptions, skip: torch.Tensor | None
+    ) -> None:
+        self.problems, self.update, self.options = problems, update, options
+        x0 = problems.x0
+        B = problems.B
+        self.x = x0.detach().clone()
+        self.status = torch.zeros(B, dtype=torch.int64, device=x0.device)
+        self.iterations = torch.zeros(B, dtype=torch.int64, device=x0.device)
+        self.strategy = LevenbergMarquardtStrategy((B,), options, x0.dtype, x0.device)
+        self.skip = skip
+
+    def run(self) -> LMResult:
+        self.iteration_zero()
+        for _ in range(self.options.max_iterations):
+            index = (self.status == Status.RUNNING).nonzero().squeeze(-1)
+            if index.numel() == 0:
+                break
+            self.iterate(index)
+        self.status[self.status == Status.RUNNING] = Status.MAX_ITERATIONS
+        return LMResult(self.x, self.initial_cost, self.here.cost, self.iterations, self.status)
+
+    def iteration_zero(self) -> None:
+        """Evaluate at x0; set the statuses that stop a problem before its first step."""
+        B = self.problems.B
+        self.here = self.problems.evaluate(self.x, torch.arange(B, device=self.x.device))
+        self.initial_cost = self.here.cost.clone()
+        status = self.status
+        status[self.problems.kept_residuals() < self.problems.P] = Status.TOO_FEW_RESIDUALS
+        status[(status == Status.RUNNING) & ~self.here.finite] = Status.NUMERICAL_FAILURE
+        if self.skip is not None:
+            status[self.skip] = Status.SKIPPED
+        running = status == Status.RUNNING
+        status[running & (self.here.gradient.abs().amax(-1) <= self.options.gradient_tolerance)] = (
+            Status.GRADIENT_TOLERANCE
+        )
+
+    def iterate(self, index: torch.Tensor) -> None:
+        here = Linearization(self.here.cost[index], self.here.JtJ[index], self.here.gradient[index])
+        x = self.x[index]
+        step, valid = self.compute_step(here, index)
+        candidate = self.update(x, step)
+        trial = self.problems.evaluate(candidate, index)
+        trial_cost = torch.where(valid & torch.isfinite(trial.cost), trial.cost, torch.inf)
+        success, quality, small_step, small_change = self.judge_step(here, x, step, valid, trial_cost)
+        accept = success | ((small_step | small_change) & (trial_cost <= here.cost))
+        # As in Ceres: a point the step should move to, but whose Jacobian or gradient is not
+        # finite, ends the problem (NUMERICAL_FAILURE) where it was.
+        broken = accept & ~trial.finite
+        accept = accept & ~broken
+        self.strategy.update(success & ~broken, quality, index)
+        self.move(index, accept, candidate, trial)
+        self.iterations[index] += 1
+        self.check_termination(index, accept, small_step & ~broken, small_change & ~broken, trial_cost, broken)
+
+    def compute_step(self, here: Linearization, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The damped Gauss-Newton step ``(J^T J + D^2) dx = -g``; where it is valid."""
+        damping = self.strategy.damping(here.JtJ.diagonal(dim1=-2, dim2=-1), index)
+        chol, info = torch.linalg.cholesky_ex(here.JtJ + torch.diag_embed(damping))
+        step = torch.cholesky_solve(-here.gradient.unsqueeze(-1), chol).squeeze(-1)
+        valid = (info == 0) & torch.isfinite(step).all(-1)
+        return torch.where(valid.unsqueeze(-1), step, 0.0), valid
+
+    def judge_step(
+        self, here: Linearization, x: torch.Tensor, step: torch.Tensor, valid: torch.Tensor, trial_cost: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(successful, relative decrease, parameter test, function test) of each candidate."""
+        o = self.options
+        g, A = here.gradient, here.JtJ
+        model_decrease = -((g * step).sum(-1) + 0.5 * (step * (A @ step.unsqueeze(-1)).squeeze(-1)).sum(-1))
+        decrease = here.cost - trial_cost
+        quality = decrease / model_decrease
+        success = valid & (model_decrease > 0) & (quality > o.min_relative_decrease)
+        finite = torch.isfinite(trial_cost)
+        step_norm = torch.linalg.vector_norm(step, dim=-1)
+        small_step = (
+            valid
+            & finite
+            & (step_norm <= o.parameter_tolerance * (torch.linalg.vector_norm(x, dim=-1) + o.parameter_tolerance))
+        )
+        small_change = finite & (decrease.abs() <= o.function_tolerance * here.cost)
+        return success, quality, small_step, small_change
+
+    def move(self, index: torch.Tensor, accept: torch.Tensor, candidate: torch.Tensor, trial: Linearization) -> None:
+        """Take the accepted candidates (and their linearization); keep the rest."""
+        a = accept.unsqueeze(-1)
+        self.x[index] = torch.where(a, candidate, self.x[index])
+        self.here.cost[index] = torch.where(accept, trial.cost, self.here.cost[index])
+        self.here.JtJ[index] = torch.where(a.unsqueeze(-1), trial.JtJ, self.here.JtJ[index])
+        self.here.gradient[index] = torch.where(a, trial.gradient, self.here.gradient[index])
+
+    def check_termination(
+        self,
+        index: torch.Tensor,
+        accept: torch.Tensor,
+        small_step: torch.Tensor,
+        small_change: torch.Tensor,
+        trial_cost: torch.Tensor,
+        broken: torch.Tensor,
+    ) -> None:
+        """The earliest of Ceres's tests that holds wins; a numerical failure before all."""
+        o = self.options
+        small_grad = accept & (self.here.gradient[index].abs().amax(-1) <= o.gradient_tolerance)
+        shrunk = self.strategy.radius_too_small(index)
+        new_status = torch.zeros_like(index)
+        for hit, code in (  # last rule first: the earliest that holds overwrites the others
+            (self.iterations[index] >= o.max_iterations, Status.MAX_ITERATIONS),
+            (shrunk, Status.MIN_TRUST_REGION_RADIUS),
+            # shrunk to nothing on candidates whose cost is not finite: not a convergence
+            (shrunk & ~torch.isfinite(trial_cost), Status.NUMERICAL_FAILURE),
+            (small_grad, Status.GRADIENT_TOLERANCE),
+            (small_change, Status.FUNCTION_TOLERANCE),
+            (small_step, Status.PARAMETER_TOLERANCE),
+            (broken, Status.NUMERICAL_FAILURE),
+        ):
+            new_status = torch.where(hit, int(code), new_status)
+        self.status[index] = new_status
+
+
+def _take(values: torch.Tensor, index: torch.Tensor, B: int) -> torch.Tensor:
+    """``values[index]`` for sorted unique ``index``; a view, not a copy, when it is a range."""
+    n = index.numel()
+    if n == B:
+        return values
+    first = int(index[0]) if n else 0
+    if n and int(index[-1]) - first + 1 == n:
+        return values[first : first + n]
+    return values[index]
+
+
+def _keep_weights(
+    fn: str, B: int, weights: torch.Tensor | None, mask: torch.Tensor | None, like: torch.Tensor
+) -> torch.Tensor | None:
+    """One ``(B, M)`` weight tensor from ``weights`` and ``mask`` (None when neither is given)."""
+    keep = None
+    if weights is not None:
+        check_tensor(fn, "weights", weights)
+        check_same_dtype_device(fn, {"x0": like, "weights": weights})
+        if weights.dim() != 2 or weights.shape[0] != B:
+            raise ValueError(f"{fn}: argument 'weights' must have shape ({B}, M), got {tuple(weights.shape)}")
+        keep = weights
+    if mask is not None:
+        if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
+            got = mask.dtype if isinstance(mask, torch.Tensor) else type(mask).__name__
+            raise TypeError(f"{fn}: argument 'mask' must be a torch.bool tensor, got {got}")
+        if mask.dim() != 2 or mask.shape[0] != B or (keep is not None and mask.shape != keep.shape):
+            want = f"({B}, M)" if keep is None else str(tuple(keep.shape))
+            raise ValueError(f"{fn}: argument 'mask' must have shape {want}, got {tuple(mask.shape)}")
+        mask_w = mask.to(device=like.device, dtype=like.dtype)
+        keep = mask_w if keep is None else keep * mask_w
+    return keep
+
+
+def _check_residuals(
+    fn: str, r: torch.Tensor, J: torch.Tensor, K: int, P: int, shapes: dict[str, int], block: int
+) -> None:
+    """The residual function returned (K, M) and (K, M, P), with one M throughout."""
+    if not (isinstance(r, torch.Tensor) and isinstance(J, torch.Tensor)):
+        raise TypeError(f"{fn}: residual_fn must return two tensors (r, J), got {type(r).__name__}, {type(J).__name__}")
+    M = shapes.setdefault("M", r.shape[-1] if r.dim() == 2 else -1)
+    if r.dim() != 2 or r.shape != (K, M):
+        raise ValueError(f"{fn}: residual_fn returned residuals of shape {tuple(r.shape)}, expected ({K}, {M})")
+    if J.shape != (K, M, P):
+        raise ValueError(f"{fn}: residual_fn returned a Jacobian of shape {tuple(J.shape)}, expected ({K}, {M}, {P})")
+    if M % block:
+        raise ValueError(f"{fn}: residual_block_size {block} does not divide the number of residuals {M}")
