@@ -1,7 +1,10 @@
 """The BAL loader, camera model, and poses-only refinement against Ceres's reference costs."""
 
+import bz2
+import gzip
 import hashlib
 import pathlib
+import re
 import sys
 
 import pytest
@@ -135,3 +138,232 @@ def test_bal_project_validates():
         ValueError, match=r"project_points_bal: argument 'camera' must have shape \(\*, 9\), got \(8,\)"
     ):
         bal_project(torch.zeros(8), torch.zeros(3))
+
+
+# --- Compressed files, undecodable bytes, dtypes, number syntax ---------------------------------------------------
+
+LADYBUG = "bal-ladybug-problem-49-7776-pre-shrink-1800.txt"
+FIELDS = ("cameras", "points", "camera_index", "point_index", "observations")
+COMPRESS = {"bzip2": bz2.compress, "gzip": gzip.compress}
+
+
+def assert_same_problem(a, b):
+    for field in FIELDS:
+        x, y = getattr(a, field), getattr(b, field)
+        assert x.dtype == y.dtype and torch.equal(x, y), field
+
+
+@pytest.mark.parametrize(
+    ("compression", "name"),
+    [
+        ("bzip2", LADYBUG + ".bz2"),
+        ("gzip", LADYBUG + ".gz"),
+        # Told by the magic bytes, not the name.
+        ("bzip2", "ladybug.txt"),
+        ("gzip", "ladybug.bz2"),
+    ],
+)
+def test_compressed_file_loads_like_the_plain_one(tmp_path, compression, name):
+    plain = DATA / LADYBUG
+    path = tmp_path / name
+    path.write_bytes(COMPRESS[compression](plain.read_bytes()))
+    assert_same_problem(load_bal(path), load_bal(plain))
+    assert_same_problem(load_bal(path, dtype=torch.float32), load_bal(plain, dtype=torch.float32))
+
+
+def test_plain_file_named_like_a_compressed_one_loads_as_text(tmp_path):
+    path = tmp_path / "tiny.txt.bz2"
+    path.write_text(TINY)
+    assert_same_problem(load_bal(path), parse_bal(TINY))
+
+
+@pytest.mark.parametrize("compression", sorted(COMPRESS))
+@pytest.mark.parametrize("damage", ["truncated", "flipped", "magic only"])
+def test_corrupt_compressed_file_is_a_value_error_naming_it(tmp_path, compression, damage):
+    data = COMPRESS[compression](TINY.encode() * 50)
+    if damage == "truncated":
+        data = data[: len(data) // 2]
+    elif damage == "flipped":
+        data = data[:20] + bytes(b ^ 0xFF for b in data[20:40]) + data[40:]
+    else:
+        data = data[:3] if compression == "bzip2" else data[:2]
+    path = tmp_path / "broken.txt.bz2"
+    path.write_bytes(data)
+    with pytest.raises(ValueError, match=rf"broken\.txt\.bz2: corrupt {compression} file: ") as info:
+        load_bal(path)
+    assert not isinstance(info.value, OSError | EOFError)
+
+
+@pytest.mark.parametrize("compression", [None, *sorted(COMPRESS)])
+def test_undecodable_byte_names_the_file_and_offset(tmp_path, compression):
+    offset = TINY.index("3.0 4.0") + 2  # in the third line
+    data = TINY.encode()[:offset] + b"\xe9" + TINY.encode()[offset:]
+    path = tmp_path / "latin1.txt"
+    path.write_bytes(data if compression is None else COMPRESS[compression](data))
+    where = f"offset {offset}" + ("" if compression is None else f" of the decompressed \\({compression}\\) text")
+    with pytest.raises(ValueError, match=rf"latin1\.txt: byte 0xe9 at {where}, line 3, is not ASCII"):
+        load_bal(path)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_floating_dtypes_are_accepted(tmp_path, dtype):
+    path = tmp_path / "tiny.txt"
+    path.write_text(TINY)
+    for problem in (parse_bal(TINY, dtype=dtype), load_bal(path, dtype=dtype)):
+        assert problem.cameras.dtype == problem.points.dtype == problem.observations.dtype == dtype
+        assert problem.camera_index.dtype == problem.point_index.dtype == torch.int64
+
+
+@pytest.mark.parametrize(
+    ("dtype", "got"),
+    [
+        (torch.int64, "torch.int64"),
+        (torch.int32, "torch.int32"),
+        (torch.bool, "torch.bool"),
+        (torch.complex128, "torch.complex128"),
+        (torch.float8_e4m3fn, "torch.float8_e4m3fn"),
+        ("float64", "'float64' (str)"),
+        (float, "<class 'float'> (type)"),
+        (None, "None (NoneType)"),
+    ],
+)
+def test_non_floating_dtype_is_a_type_error(tmp_path, dtype, got):
+    expected = r"argument 'dtype' must be a real floating torch\.dtype \(.*\), got " + re.escape(got) + "$"
+    with pytest.raises(TypeError, match="parse_bal: " + expected):
+        parse_bal(TINY, dtype=dtype)
+    # Checked before the file is opened: no FileNotFoundError.
+    with pytest.raises(TypeError, match="load_bal: " + expected):
+        load_bal(tmp_path / "missing.txt", dtype=dtype)
+
+
+# Token positions in TINY, by what the token is, and the name the messages give it.
+SLOTS = {
+    0: "the header counts",
+    7: "camera indices",
+    8: "point indices",
+    10: "observations",
+    15: "camera parameters",
+    38: "point coordinates",
+}
+
+
+def with_token(position, token):
+    tokens = TINY.split()
+    tokens[position] = token
+    return "\n".join(tokens) + "\n"
+
+
+@pytest.mark.parametrize(
+    "token",
+    [
+        # Python's int() or float() take all of these; C's strtol/strtod, and the BAL format, do not.
+        "1_000.5",
+        "0_0",
+        "+1_0",
+        "1e1_0",
+        "nan",
+        "-nan",
+        "NaN",
+        "inf",
+        "+inf",
+        "infinity",
+        "-Infinity",
+        "\u0661\u0662",  # Arabic-Indic digits 12
+        "\uff11\uff12",  # fullwidth digits 12
+        "1\u0662.5",
+        # Rejected by Python too (strtod takes the hex float): no quiet acceptance either way.
+        "0x10",
+        "0x1p3",
+        "1.5j",
+        "--1",
+        "1..5",
+        "1e",
+        ".",
+        "e5",
+        "1.5.2",
+    ],
+)
+@pytest.mark.parametrize("position", sorted(SLOTS))
+def test_python_only_number_syntax_is_rejected(position, token):
+    if position in (0, 7, 8):
+        problem = "must be integers"
+    elif token.lstrip("+-").lower() in ("nan", "inf", "infinity"):
+        problem = "contain non-finite values"  # as before this syntax check
+    else:
+        problem = "must be numbers"
+    message = rf"bad\.txt: {SLOTS[position]} {problem}, got {re.escape(repr(token))} at token {position}\b"
+    with pytest.raises(ValueError, match=message):
+        parse_bal(with_token(position, token), source="bad.txt")
+
+
+def test_load_names_the_file_and_the_bad_token(tmp_path):
+    path = tmp_path / "underscore.txt"
+    path.write_text(with_token(10, "4_0"))
+    with pytest.raises(
+        ValueError, match=r"underscore\.txt: observations must be numbers, got '4_0' at token 10 \(BAL numbers are"
+    ):
+        load_bal(path)
+
+
+@pytest.mark.parametrize(
+    ("token", "value"),
+    [
+        ("-3.326500e+02", -332.65),
+        ("1.", 1.0),
+        (".5", 0.5),
+        ("+2E-3", 0.002),
+        ("7", 7.0),
+        ("-0", 0.0),
+        ("1.e2", 100.0),
+        ("-.25E+1", -2.5),
+        ("0005.50", 5.5),
+    ],
+)
+def test_valid_float_forms_parse(token, value):
+    problem = parse_bal(with_token(38, token))
+    assert problem.points[1, 2].item() == value
+    assert parse_bal(with_token(10, token)).observations[1, 1].item() == value
+    assert parse_bal(with_token(15, token)).cameras[0, 0].item() == value
+
+
+@pytest.mark.parametrize(("token", "value"), [("1", 1), ("+1", 1), ("01", 1), ("-0", 0)])
+def test_valid_integer_forms_parse(token, value):
+    assert parse_bal(with_token(7, token)).camera_index[1].item() == value
+
+
+def test_c_whitespace_separates_and_other_whitespace_does_not():
+    for space in (" ", "\t", "\n", "\r\n", "\v", "\f", " \t\r\n\v\f "):
+        assert_same_problem(parse_bal(space.join(TINY.split()) + space), parse_bal(TINY))
+    # str.split() also splits at these; C's isspace() does not, so they stay in (and spoil) a token.
+    for char in ("\x1c", "\x1f", "\u00a0", "\u2003", "\u3000"):
+        with pytest.raises(ValueError, match=rf"point coordinates must be numbers, got {re.escape(repr('-6' + char))}"):
+            parse_bal(TINY.rstrip("\n") + char)
+
+
+@pytest.mark.parametrize(
+    ("position", "token", "dtype", "match"),
+    [
+        (
+            7,
+            "99999999999999999999",
+            torch.float64,
+            r"camera indices must fit in int64, got '99999999999999999999' at token 7",
+        ),
+        (
+            10,
+            "1e999",
+            torch.float64,
+            r"observations contain non-finite values, got '1e999' at token 10 \(overflows float64\)",
+        ),
+        (38, "-1e400", torch.float64, r"point coordinates contain non-finite values, got '-1e400' at token 38"),
+        (
+            20,
+            "70000",
+            torch.float16,
+            r"camera parameters do not fit in torch.float16, got '70000' at token 20 \(largest finite 65504\)",
+        ),
+    ],
+)
+def test_out_of_range_numbers_are_named(position, token, dtype, match):
+    with pytest.raises(ValueError, match=match):
+        parse_bal(with_token(position, token), dtype=dtype)

@@ -13,9 +13,14 @@ section 7 chained with the sign flip, distortion and focal length).
 
 from __future__ import annotations
 
+import bz2
+import gzip
 import os
-from collections.abc import Sequence
+import re
+import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -57,34 +62,121 @@ class BALProblem:
         return self.observations.shape[0]
 
 
-def _parse(tokens: list[str], positions: Sequence[int], kind: type, source: str, what: str) -> list[int] | list[float]:
+#: Floating dtypes ``parse_bal`` and ``load_bal`` return.
+_FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+#: One token of each kind, as C reads it (``strtol``, and ``strtod`` without hex floats, nan or inf). ASCII
+#: ``[0-9]`` on purpose: ``int()``/``float()`` also take ``1_000``, ``nan``, ``inf`` and non-ASCII digits.
+_INT = r"[+-]?+[0-9]++"
+_FLOAT = r"[+-]?+(?:[0-9]++(?:\.[0-9]*+)?+|\.[0-9]++)(?:[eE][+-]?+[0-9]++)?+"
+#: Whole token lists joined by single spaces (tokens hold no whitespace), checked in one C-level match.
+_INTS = re.compile(rf"{_INT}(?: {_INT})*+")
+_FLOATS = re.compile(rf"{_FLOAT}(?: {_FLOAT})*+")
+_TOKEN = {int: re.compile(_INT), float: re.compile(_FLOAT)}
+
+#: ASCII characters ``str.split`` takes for whitespace and C's ``isspace`` does not.
+_NOT_C_SPACE = "\x1c\x1d\x1e\x1f"
+#: A token as C reads it: a run of anything but C's whitespace.
+_C_TOKEN = re.compile(r"[^ \t\n\r\v\f]+")
+
+#: Compressed formats, by their magic bytes.
+_COMPRESSIONS = ((b"BZh", "bzip2", bz2.decompress), (b"\x1f\x8b", "gzip", gzip.decompress))
+
+
+def _check_dtype(fn: str, dtype: object) -> torch.dtype:
+    """``dtype`` if it is one of ``_FLOAT_DTYPES``, else a TypeError naming ``fn`` and what it got."""
+    if isinstance(dtype, torch.dtype) and dtype in _FLOAT_DTYPES:
+        return dtype
+    got = str(dtype) if isinstance(dtype, torch.dtype) else f"{dtype!r} ({type(dtype).__name__})"
+    raise TypeError(
+        f"{fn}: argument 'dtype' must be a real floating torch.dtype "
+        f"(torch.float16, torch.bfloat16, torch.float32, torch.float64), got {got}"
+    )
+
+
+def _tokenize(text: str) -> list[str]:
+    """The whitespace-separated tokens, whitespace as in C (so a stray character stays in a token)."""
+    if text.isascii() and not any(c in text for c in _NOT_C_SPACE):
+        return text.split()  # the same tokens, ~5x faster
+    return _C_TOKEN.findall(text)
+
+
+#: Where token ``i`` of a list sits in the file (counted from 0), for the messages.
+Positions = Callable[[int], int]
+
+
+def _numbers(tokens: list[str], position: Positions, kind: type, source: str, what: str) -> list[Any]:
     """``kind`` (int or float) of each token; the error names the first bad one and its position."""
+    if not tokens or (_INTS if kind is int else _FLOATS).fullmatch(" ".join(tokens)) is not None:
+        return list(map(kind, tokens))
+    token = _TOKEN[kind]
+    for i, tok in enumerate(tokens):
+        if token.fullmatch(tok) is None:
+            at = position(i)
+            if kind is float and tok.lstrip("+-").lower() in ("nan", "inf", "infinity"):
+                raise ValueError(f"{source}: {what} contain non-finite values, got {tok!r} at token {at}")
+            expected = "integers" if kind is int else "numbers"
+            raise ValueError(
+                f"{source}: {what} must be {expected}, got {tok!r} at token {at} (BAL {expected} are ASCII decimal)"
+            )
+    raise AssertionError("unreachable: the joined tokens did not match but every token does")
+
+
+def _indices(tokens: list[str], position: Positions, source: str, what: str) -> torch.Tensor:
+    """The int64 tensor of ``tokens``; a ValueError names the first token out of int64's range."""
+    values = _numbers(tokens, position, int, source, what)
     try:
-        return [kind(tok) for tok in tokens]
-    except ValueError:
-        for tok, position in zip(tokens, positions, strict=True):
-            try:
-                kind(tok)
-            except ValueError:
-                expected = "integers" if kind is int else "numbers"
-                raise ValueError(f"{source}: {what} must be {expected}, got {tok!r} at token {position}") from None
-        raise
+        return torch.tensor(values, dtype=torch.int64)
+    except (ValueError, OverflowError, RuntimeError):  # torch: "Overflow when unpacking long long"
+        i = next((i for i, v in enumerate(values) if not -(2**63) <= v < 2**63), None)
+        if i is None:
+            raise
+        raise ValueError(f"{source}: {what} must fit in int64, got {tokens[i]!r} at token {position(i)}") from None
+
+
+def _floats(tokens: list[str], position: Positions, source: str, what: str, dtype: torch.dtype) -> torch.Tensor:
+    """The ``dtype`` tensor of ``tokens`` (parsed in float64); a ValueError names a value it cannot hold."""
+    values = torch.tensor(_numbers(tokens, position, float, source, what), dtype=torch.float64)
+    bad = (~torch.isfinite(values)).nonzero()
+    if bad.numel():  # a syntactically fine number beyond float64, such as 1e999
+        i = int(bad[0])
+        raise ValueError(
+            f"{source}: {what} contain non-finite values, got {tokens[i]!r} at token {position(i)} (overflows float64)"
+        )
+    converted = values.to(dtype)
+    bad = (~torch.isfinite(converted)).nonzero()
+    if bad.numel():
+        i = int(bad[0])
+        raise ValueError(
+            f"{source}: {what} do not fit in {dtype}, got {tokens[i]!r} at token {position(i)} "
+            f"(largest finite {torch.finfo(dtype).max:g})"
+        )
+    return converted
 
 
 def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch.float64) -> BALProblem:
     """Parse the text of a BAL file.
 
+    Counts and indices are ASCII decimal integers (``[+-]?[0-9]+``), the other values decimal
+    numbers as C's ``strtod`` reads them (``-3.3265e+02``, ``1.``, ``.5``, ``7``); whitespace is C's
+    (space, ``\\t \\n \\v \\f \\r``). Python-only spellings (``1_000``, ``nan``, ``inf``, ``0x10``,
+    non-ASCII digits) are errors.
+
     Args:
         text: the whole file.
         source: name used in error messages.
-        dtype: floating dtype of the returned tensors.
+        dtype: floating dtype of the returned tensors: ``torch.float16``, ``torch.bfloat16``,
+            ``torch.float32`` or ``torch.float64``. Values are parsed in float64, then converted.
 
     Returns:
         The ``BALProblem``.
 
     Raises:
-        ValueError: on a malformed file: bad header, a truncated file or trailing data,
-            non-numeric tokens, indices out of range, non-finite values.
+        TypeError: ``dtype`` is not one of the four floating dtypes (an integer dtype, a string).
+        ValueError: on a malformed file, naming ``source``: bad header, a truncated file or trailing
+            data, a token that is not an ASCII decimal number (naming the token and its position,
+            counted from 0), indices out of range, non-finite values (``nan``, ``inf``, or values that
+            overflow float64 or ``dtype``).
 
     Example:
         >>> from torch_imgeom.bal import parse_bal
@@ -95,11 +187,16 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
         Traceback (most recent call last):
         ...
         ValueError: <string>: truncated: header 1 1 2 needs 23 tokens, got 7 (ends in observation 1 of 2)
+        >>> parse_bal("1 1 1\\n0 0 1_000.5 2\\n0 0 0 0 0 0 1 0 0\\n0 0 -1\\n")
+        Traceback (most recent call last):
+        ...
+        ValueError: <string>: observations must be numbers, got '1_000.5' at token 5 (BAL numbers are ASCII decimal)
     """
-    tokens = text.split()
+    dtype = _check_dtype("parse_bal", dtype)
+    tokens = _tokenize(text)
     if len(tokens) < 3:
         raise ValueError(f"{source}: truncated: expected a header 'num_cameras num_points num_observations'")
-    n_cam, n_pt, n_obs = (int(v) for v in _parse(tokens[:3], range(3), int, source, "the header counts"))
+    n_cam, n_pt, n_obs = _numbers(tokens[:3], range(3).__getitem__, int, source, "the header counts")
     if n_cam < 1 or n_pt < 1 or n_obs < 1:
         raise ValueError(f"{source}: header counts must be positive, got {n_cam} {n_pt} {n_obs}")
     obs_end = 3 + 4 * n_obs
@@ -122,25 +219,15 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
             f"{n_cam} {n_pt} {n_obs} needs (wrong counts?)"
         )
     obs = tokens[3:obs_end]
-    cam_idx = torch.tensor(_parse(obs[0::4], range(3, obs_end, 4), int, source, "camera indices"), dtype=torch.int64)
-    pt_idx = torch.tensor(_parse(obs[1::4], range(4, obs_end, 4), int, source, "point indices"), dtype=torch.int64)
-    xy = torch.tensor(
-        _parse(
-            [tok for i, tok in enumerate(obs) if i % 4 >= 2],
-            [i + 3 for i in range(4 * n_obs) if i % 4 >= 2],
-            float,
-            source,
-            "observations",
-        ),
-        dtype=torch.float64,
-    ).reshape(n_obs, 2)
-    cameras = torch.tensor(
-        _parse(tokens[obs_end:cam_end], range(obs_end, cam_end), float, source, "camera parameters"),
-        dtype=torch.float64,
-    ).reshape(n_cam, 9)
-    points = torch.tensor(
-        _parse(tokens[cam_end:], range(cam_end, expected), float, source, "point coordinates"), dtype=torch.float64
-    ).reshape(n_pt, 3)
+    cam_idx = _indices(obs[0::4], range(3, obs_end, 4).__getitem__, source, "camera indices")
+    pt_idx = _indices(obs[1::4], range(4, obs_end, 4).__getitem__, source, "point indices")
+    # Observation rows are "camera point x y": keep x and y, interleaved in file order (the first error is named).
+    xy_tokens = obs[:]
+    del xy_tokens[0::4]  # the camera indices
+    del xy_tokens[0::3]  # the point indices
+    xy = _floats(xy_tokens, lambda i: 5 + 4 * (i // 2) + i % 2, source, "observations", dtype)
+    cameras = _floats(tokens[obs_end:cam_end], range(obs_end, cam_end).__getitem__, source, "camera parameters", dtype)
+    points = _floats(tokens[cam_end:], range(cam_end, expected).__getitem__, source, "point coordinates", dtype)
     for name, idx, count in (("camera", cam_idx, n_cam), ("point", pt_idx, n_pt)):
         bad = ((idx < 0) | (idx >= count)).nonzero().flatten()
         if bad.numel():
@@ -149,39 +236,76 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
                 f"{source}: observation {i} has {name} index {int(idx[i])}, expected 0..{count - 1} "
                 f"({bad.numel()} such observations)"
             )
-    for name, values in (("observations", xy), ("camera parameters", cameras), ("point coordinates", points)):
-        if not torch.isfinite(values).all():
-            raise ValueError(f"{source}: {name} contain non-finite values")
     return BALProblem(
-        cameras=cameras.to(dtype),
-        points=points.to(dtype),
+        cameras=cameras.reshape(n_cam, 9),
+        points=points.reshape(n_pt, 3),
         camera_index=cam_idx,
         point_index=pt_idx,
-        observations=xy.to(dtype),
+        observations=xy.reshape(n_obs, 2),
     )
 
 
+def _decompress(data: bytes, source: str) -> tuple[bytes, str | None]:
+    """``data`` decompressed if its magic bytes say bzip2 or gzip, and the format's name (``None``: plain)."""
+    for magic, name, decompress in _COMPRESSIONS:
+        if data.startswith(magic):
+            try:
+                return decompress(data), name
+            except (OSError, EOFError, ValueError, zlib.error) as exc:  # bad data, truncated, bad CRC
+                raise ValueError(f"{source}: corrupt {name} file: {str(exc) or type(exc).__name__}") from exc
+    return data, None
+
+
+def _decode(data: bytes, source: str, compression: str | None) -> str:
+    """``data`` as ASCII text; a ValueError names the offset (and line) of the first other byte."""
+    try:
+        return data.decode("ascii")
+    except UnicodeDecodeError as exc:
+        at = exc.start
+        where = f"offset {at}" + (f" of the decompressed ({compression}) text" if compression else "")
+        line = data.count(b"\n", 0, at) + 1
+        raise ValueError(
+            f"{source}: byte 0x{data[at]:02x} at {where}, line {line}, is not ASCII (BAL files are ASCII text)"
+        ) from None
+
+
 def load_bal(path: str | os.PathLike[str], *, dtype: torch.dtype = torch.float64) -> BALProblem:
-    """Read a BAL file (see ``parse_bal`` for the checks).
+    """Read a BAL file, plain or compressed with bzip2 or gzip (see ``parse_bal`` for the checks).
+
+    The compression is told by the file's first bytes (``BZh``: bzip2, ``1f 8b``: gzip), whatever
+    its name: the BAL site's ``problem-*.txt.bz2`` load as they are downloaded.
 
     Args:
         path: the file.
-        dtype: floating dtype of the returned tensors.
+        dtype: floating dtype of the returned tensors: ``torch.float16``, ``torch.bfloat16``,
+            ``torch.float32`` or ``torch.float64``.
 
     Returns:
         The ``BALProblem``.
 
+    Raises:
+        TypeError: ``dtype`` is not one of the four floating dtypes.
+        OSError: the file cannot be read (missing, a directory, no permission).
+        ValueError: naming the file: corrupt or truncated compressed data; a byte that is not
+            ASCII (naming its offset, in the decompressed text for a compressed file); and every
+            ``ValueError`` of ``parse_bal``.
+
     Example:
-        >>> import pathlib, tempfile
+        >>> import bz2, pathlib, tempfile
         >>> from torch_imgeom.bal import load_bal
+        >>> text = "1 1 1\\n0 0 0.5 0.5\\n0 0 0 0 0 0 1 0 0\\n0 0 -1"
         >>> with tempfile.TemporaryDirectory() as d:
         ...     path = pathlib.Path(d, "tiny.txt")
-        ...     _ = path.write_text("1 1 1\\n0 0 0.5 0.5\\n0 0 0 0 0 0 1 0 0\\n0 0 -1")
-        ...     load_bal(path).num_observations
-        1
+        ...     _ = path.write_text(text)
+        ...     _ = pathlib.Path(d, "tiny.txt.bz2").write_bytes(bz2.compress(text.encode()))
+        ...     load_bal(path).num_observations, load_bal(pathlib.Path(d, "tiny.txt.bz2")).num_observations
+        (1, 1)
     """
-    with open(path, encoding="ascii") as f:
-        return parse_bal(f.read(), source=os.fspath(path), dtype=dtype)
+    dtype = _check_dtype("load_bal", dtype)
+    source = os.fspath(path)
+    with open(path, "rb") as f:
+        data, compression = _decompress(f.read(), source)
+    return parse_bal(_decode(data, source, compression), source=source, dtype=dtype)
 
 
 def bal_project(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
