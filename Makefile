@@ -45,7 +45,7 @@ test: ext lint typecheck cxx-warnings
 
 # csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers).
 cxx-warnings: venv
-	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))") csrc/imgeom_kernels.cpp
+	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))") csrc/imgeom_kernels.cpp csrc/ba_kernels.cpp
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom

@@ -99,8 +99,8 @@ def _extension_setup() -> dict:
 
     extension = CppExtension(
         name="torch_imgeom._C",
-        sources=["csrc/imgeom_kernels.cpp"],
-        depends=["csrc/imgeom_math.h", "csrc/imgeom_loops.h", "csrc/imgeom_ops.h", "csrc/imgeom_series.h"],
+        sources=["csrc/imgeom_kernels.cpp", "csrc/ba_kernels.cpp"],
+        depends=["csrc/imgeom_math.h", "csrc/imgeom_loops.h", "csrc/imgeom_ops.h", "csrc/imgeom_series.h", "csrc/ba_loops.h"],
         extra_compile_args={"cxx": cxx},
         extra_link_args=link,
     )

@@ -1,0 +1,316 @@
+"""``bundle_adjust``: cameras and points refined together, as Ceres does it on the BAL problems."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from .._checks import check_same_dtype_device, check_tensor
+from ..lm import CONVERGED, Loss, SolverOptions, Status
+from .cameras import CAMERA_MODELS, CameraModel
+from .comm import Communicator, DistributedCommunicator
+from .minimizer import Evaluator, IterationSummary, TrustRegionMinimizer
+from .problem import build_structure
+
+SOLVERS = ("dense_schur", "iterative_schur")
+
+
+@dataclass
+class BundleAdjustmentResult:
+    """What ``bundle_adjust`` found.
+
+    Attributes:
+        cameras: ``(C, num_params)`` refined cameras (fixed ones and fixed intrinsics unchanged).
+        points: ``(N, 3)`` refined points.
+        initial_cost, final_cost: ``0.5 * sum rho(|r|^2)`` over all observations (Ceres's cost).
+        iterations: Ceres's "minimizer iterations": accepted plus rejected steps, iteration 0
+            counted (the rows of ``history``); 0 when the problem was not solved.
+        status: the ``torch_imgeom.lm.Status`` it stopped with; ``message`` says why.
+        history: one ``IterationSummary`` per iteration (cost, cost change, gradient max norm,
+            step norm, trust-region ratio and radius, linear solver iterations, time).
+        num_parameters, num_residuals: of the problem solved (free parameters, active residuals).
+        unobserved_cameras, unobserved_points: free-declared blocks no observation sees (unchanged).
+        points_seen_once: free points with a single observation (2 residuals, 3 unknowns: kept,
+            as Ceres, held by the damping).
+        behind_camera: observations whose point is behind its camera at the start (not masked,
+            as Ceres).
+        solver: the linear solver used. time: seconds of the solve (structure to result).
+    """
+
+    cameras: torch.Tensor
+    points: torch.Tensor
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    status: Status
+    message: str
+    history: list[IterationSummary] = field(default_factory=list)
+    num_parameters: int = 0
+    num_residuals: int = 0
+    unobserved_cameras: int = 0
+    unobserved_points: int = 0
+    points_seen_once: int = 0
+    behind_camera: int = 0
+    solver: str = "dense_schur"
+    time: float = 0.0
+
+    @property
+    def converged(self) -> bool:
+        """The solve stopped on a convergence test."""
+        return self.status in CONVERGED
+
+    @property
+    def status_name(self) -> str:
+        return Status(self.status).name
+
+
+def _index_mask(
+    fn: str, name: str, value: Iterable[int] | torch.Tensor | None, size: int, device: torch.device
+) -> torch.Tensor:
+    """A bool mask ``(size,)`` from None, a bool tensor or an iterable of indices."""
+    mask = torch.zeros(size, dtype=torch.bool, device=device)
+    if value is None:
+        return mask
+    if isinstance(value, torch.Tensor) and value.dtype == torch.bool:
+        if tuple(value.shape) != (size,):
+            raise ValueError(f"{fn}: argument '{name}' as a mask must have shape ({size},), got {tuple(value.shape)}")
+        return value.to(device)
+    indices = torch.as_tensor(list(value) if not isinstance(value, torch.Tensor) else value, dtype=torch.int64)
+    if indices.numel() and (int(indices.min()) < 0 or int(indices.max()) >= size):
+        raise ValueError(f"{fn}: argument '{name}' has indices outside 0..{size - 1}: {indices.tolist()[:10]}")
+    mask[indices.to(device)] = True
+    return mask
+
+
+def _check_problem(
+    fn: str,
+    model: CameraModel,
+    cameras: torch.Tensor,
+    points: torch.Tensor,
+    camera_index: torch.Tensor,
+    point_index: torch.Tensor,
+    observations: torch.Tensor,
+) -> None:
+    for name, value, cols in (
+        ("cameras", cameras, model.num_params),
+        ("points", points, 3),
+        ("observations", observations, 2),
+    ):
+        check_tensor(fn, name, value)
+        if value.dim() != 2 or value.shape[-1] != cols:
+            raise ValueError(f"{fn}: argument '{name}' must have shape (*, {cols}), got {tuple(value.shape)}")
+    check_same_dtype_device(fn, {"cameras": cameras, "points": points, "observations": observations})
+    num_obs = observations.shape[0]
+    for name, idx, count in (
+        ("camera_index", camera_index, cameras.shape[0]),
+        ("point_index", point_index, points.shape[0]),
+    ):
+        if not isinstance(idx, torch.Tensor) or idx.dtype != torch.int64:
+            got = idx.dtype if isinstance(idx, torch.Tensor) else type(idx).__name__
+            raise TypeError(f"{fn}: argument '{name}' must be an int64 tensor, got {got}")
+        if tuple(idx.shape) != (num_obs,):
+            raise ValueError(
+                f"{fn}: argument '{name}' must have shape ({num_obs},) like 'observations', got {tuple(idx.shape)}"
+            )
+        if idx.device != observations.device:
+            raise ValueError(f"{fn}: argument '{name}' must be on {observations.device}, got {idx.device}")
+        bad = ((idx < 0) | (idx >= count)).nonzero().flatten()
+        if bad.numel():
+            i = int(bad[0])
+            raise ValueError(f"{fn}: observation {i} has {name} {int(idx[i])}, expected 0..{count - 1}")
+    for name, value in (("observations", observations), ("cameras", cameras), ("points", points)):
+        bad = (~torch.isfinite(value)).any(-1).nonzero().flatten()
+        if bad.numel():
+            raise ValueError(f"{fn}: {name} row {int(bad[0])} is not finite ({bad.numel()} such rows)")
+
+
+def bundle_adjust(
+    cameras: torch.Tensor,
+    points: torch.Tensor,
+    camera_index: torch.Tensor,
+    point_index: torch.Tensor,
+    observations: torch.Tensor,
+    *,
+    camera_model: str | CameraModel = "bal",
+    fix_intrinsics: bool = False,
+    fixed_cameras: Iterable[int] | torch.Tensor | None = None,
+    fixed_points: Iterable[int] | torch.Tensor | None = None,
+    solver: str = "dense_schur",
+    loss: str = "trivial",
+    loss_scale: float = 1.0,
+    distributed: bool = False,
+    process_group: object | None = None,
+    callback: Callable[[IterationSummary], None] | None = None,
+    **options: Any,
+) -> BundleAdjustmentResult:
+    """Refine C cameras and N points from O observations together (bundle adjustment).
+
+    Minimizes ``0.5 * sum_o rho(|project(camera[c_o], point[p_o]) - observation_o|^2)`` with
+    Ceres Solver's algorithm and defaults: Levenberg-Marquardt (``TrustRegionMinimizer`` +
+    ``LevenbergMarquardtStrategy``) with Jacobi column scaling, the points eliminated by the
+    Schur complement, and the reduced camera system solved by dense Cholesky
+    (``dense_schur``, up to a few hundred cameras) or by conjugate gradients on the implicit
+    Schur complement with the Schur-Jacobi preconditioner and Ceres's stopping rule
+    (``iterative_schur``). Jacobians are the analytic ones of this library's ops; the
+    elimination, back substitution and Schur mat-vec run in C++ kernels (the torch path on
+    other devices). See ``docs/bundle_adjustment.md``.
+
+    Args:
+        cameras: ``(C, P)`` cameras, P the camera model's parameters (BAL: ``w, t, f, k1, k2``).
+        points: ``(N, 3)`` world points.
+        camera_index: ``(O,)`` int64 camera of each observation.
+        point_index: ``(O,)`` int64 point of each observation.
+        observations: ``(O, 2)`` observed image points (pixels for BAL, normalized coordinates
+            for the normalized camera).
+        camera_model: ``"bal"``, ``"normalized"`` or a ``CameraModel`` instance.
+        fix_intrinsics: hold every camera's intrinsics constant (BAL: ``f, k1, k2``).
+        fixed_cameras: cameras held constant (indices or a bool mask), e.g. ``[0]`` for the gauge.
+        fixed_points: points held constant (indices or a bool mask).
+        solver: ``"dense_schur"`` or ``"iterative_schur"``.
+        loss: ``"trivial"``, ``"huber"`` or ``"cauchy"`` on each observation's squared error.
+        loss_scale: the loss's scale, in the units of the observations.
+        distributed: partition the points over the ranks of ``torch.distributed`` (every rank
+            calls with the whole problem; cameras are replicated, one all-reduce of the camera
+            vector per PCG iteration); the result is the whole problem's on every rank.
+        process_group: the group for ``distributed`` (default: the world).
+        callback: called with each iteration's ``IterationSummary``.
+        **options: ``torch_imgeom.lm.SolverOptions`` fields (``max_iterations``,
+            ``function_tolerance``, ``jacobi_scaling``, ``max_linear_solver_iterations``, ...).
+
+    Returns:
+        ``BundleAdjustmentResult``. A problem with fewer residuals than free parameters is not
+        solved: status ``TOO_FEW_RESIDUALS``, cameras and points unchanged.
+
+    Raises:
+        ValueError: bad shapes, indices out of range, non-finite observations or parameters,
+            unknown solver, loss or camera model.
+        TypeError: non-floating parameters, non-int64 indices, unknown options.
+
+    Example:
+        >>> import torch
+        >>> from torch_imgeom.ba import bundle_adjust, synthetic_problem
+        >>> problem, truth = synthetic_problem(num_cameras=4, num_points=30, seed=0, noise=0.0)
+        >>> result = bundle_adjust(problem.cameras, problem.points, problem.camera_index,
+        ...                        problem.point_index, problem.observations, fixed_cameras=[0])
+        >>> result.status_name, result.final_cost < 1e-12
+        ('GRADIENT_TOLERANCE', True)
+    """
+    fn = "bundle_adjust"
+    model = (
+        CAMERA_MODELS[camera_model]()
+        if isinstance(camera_model, str) and camera_model in CAMERA_MODELS
+        else camera_model
+    )
+    if isinstance(model, str):
+        raise ValueError(f"{fn}: 'camera_model' must be one of {tuple(CAMERA_MODELS)} or a CameraModel, got {model!r}")
+    if solver not in SOLVERS:
+        raise ValueError(f"{fn}: 'solver' must be one of {SOLVERS}, got {solver!r}")
+    unknown = set(options) - set(SolverOptions.names())
+    if unknown:
+        raise TypeError(f"{fn}: unknown options {sorted(unknown)}; the options are {SolverOptions.names()}")
+    opts = SolverOptions(**options).check(fn)
+    robust = Loss(loss, loss_scale).check(fn)
+    _check_problem(fn, model, cameras, points, camera_index, point_index, observations)
+    if fix_intrinsics and model.num_intrinsics == 0:
+        raise ValueError(f"{fn}: fix_intrinsics=True, but the {model.name} has no intrinsics")
+    device = cameras.device
+    C, N = cameras.shape[0], points.shape[0]
+    camera_fixed = _index_mask(fn, "fixed_cameras", fixed_cameras, C, device)
+    point_fixed = _index_mask(fn, "fixed_points", fixed_points, N, device)
+    tangent = model.num_params - (model.num_intrinsics if fix_intrinsics else 0)
+    comm: Communicator = DistributedCommunicator(process_group) if distributed else Communicator()
+
+    import time
+
+    start = time.perf_counter()
+    with torch.no_grad():
+        # Global facts first (every rank has the whole problem): what is observed at all.
+        whole = build_structure(C, N, camera_index, point_index, camera_fixed, point_fixed, tangent)
+        owned = torch.ones(N, dtype=torch.bool, device=device)
+        if comm.world_size > 1:  # contiguous blocks of points per rank, and their observations
+            owner = torch.arange(N, device=device) * comm.world_size // max(N, 1)
+            owned = owner == comm.rank
+        local = owned[point_index]
+        seen_cameras = torch.bincount(camera_index, minlength=C) > 0
+        structure = build_structure(
+            C,
+            N,
+            camera_index[local],
+            point_index[local],
+            camera_fixed | ~seen_cameras,
+            point_fixed | ~owned,
+            tangent,
+        )
+        evaluator = Evaluator(
+            model, structure, camera_index[local], point_index[local], observations[local], robust, comm
+        )
+        counts = torch.bincount(point_index, minlength=N)
+        result = BundleAdjustmentResult(
+            cameras=cameras.clone(),
+            points=points.clone(),
+            initial_cost=0.0,
+            final_cost=0.0,
+            iterations=0,
+            status=Status.RUNNING,
+            message="",
+            num_parameters=whole.num_parameters,
+            num_residuals=whole.num_residuals,
+            unobserved_cameras=whole.unobserved_cameras,
+            unobserved_points=whole.unobserved_points,
+            points_seen_once=int(((counts == 1) & ~point_fixed).sum()),
+            behind_camera=_behind(model, cameras, points, camera_index, point_index),
+            solver=solver,
+        )
+        if whole.num_residuals < whole.num_parameters:
+            cost = evaluator.cost(cameras, points)[1]
+            result.initial_cost = result.final_cost = cost
+            result.status = Status.TOO_FEW_RESIDUALS
+            result.message = (
+                f"underdetermined: {whole.num_parameters} free parameters, {whole.num_residuals} residuals; not solved"
+            )
+            result.time = time.perf_counter() - start
+            return result
+        outcome = TrustRegionMinimizer(evaluator, opts, solver, callback).minimize(cameras, points)
+        final_points = outcome.points
+        if comm.world_size > 1:  # every rank returns the whole problem
+            final_points = comm.sum(torch.where(owned.unsqueeze(-1), outcome.points, torch.zeros_like(points)))
+    result.cameras, result.points = outcome.cameras, final_points
+    result.initial_cost, result.final_cost = outcome.initial_cost, outcome.final_cost
+    result.status, result.message, result.history = outcome.status, outcome.message, outcome.history
+    result.iterations = len(outcome.history)
+    result.time = time.perf_counter() - start
+    return result
+
+
+def _behind(
+    model: CameraModel,
+    cameras: torch.Tensor,
+    points: torch.Tensor,
+    camera_index: torch.Tensor,
+    point_index: torch.Tensor,
+) -> int:
+    """Observations whose point is behind its camera (depth along the model's viewing axis)."""
+    from ..rotation import rotate_angle_axis
+
+    cam = cameras[camera_index]
+    depth = (rotate_angle_axis(cam[:, 0:3], points[point_index]) + cam[:, 3:6])[:, 2]
+    # The BAL camera looks down -z, the normalized one down +z.
+    return int((depth >= 0).sum()) if model.num_params == 9 else int((depth <= 0).sum())
+
+
+def bundle_adjust_bal(problem: Any, **kwargs: Any) -> BundleAdjustmentResult:
+    """``bundle_adjust`` of a ``torch_imgeom.bal.BALProblem`` (BAL camera model).
+
+    Args:
+        problem: the loaded problem (``torch_imgeom.bal.load_bal``).
+        **kwargs: as ``bundle_adjust``.
+
+    Returns:
+        The ``BundleAdjustmentResult``.
+    """
+    return bundle_adjust(
+        problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations, **kwargs
+    )

@@ -1,0 +1,86 @@
+"""Camera models for bundle adjustment: what a camera's parameters are and how it projects.
+
+A model is a small class: the number of parameters of a camera, which of them are
+intrinsics (that ``fix_intrinsics`` holds constant), and the projection of points by
+per-observation cameras with its analytic Jacobians, from the ops of this library. The
+bundle adjuster never differentiates a model by autograd.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+
+from .. import jacobians
+from ..projection import project_points_bal, project_points_normalized
+
+
+class CameraModel(Protocol):
+    """What the bundle adjuster needs of a camera model.
+
+    Attributes:
+        name: shown in messages.
+        num_params: parameters per camera (the columns of ``cameras``).
+        num_intrinsics: how many of the *last* parameters are intrinsics (0: none).
+    """
+
+    name: str
+    num_params: int
+    num_intrinsics: int
+
+    def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Predicted image points ``(O, 2)`` of points ``(O, 3)`` by cameras ``(O, num_params)``."""
+        ...
+
+    def project_jacobians(
+        self, cameras: torch.Tensor, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(predicted (O, 2), J_camera (O, 2, num_params), J_point (O, 2, 3))``."""
+        ...
+
+
+class BALCamera:
+    """The BAL (Bundler, Snavely) camera of Ceres's BAL example: ``w (3), t (3), f, k1, k2``.
+
+    ``P = R(w) X + t``, ``p = -P[:2] / P[2]``, ``x = f (1 + k1 |p|^2 + k2 |p|^4) p`` in pixels
+    (``torch_imgeom.project_points_bal``). ``f, k1, k2`` are the intrinsics.
+    """
+
+    name = "BAL camera"
+    num_params = 9
+    num_intrinsics = 3
+
+    def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return project_points_bal(cameras, points)
+
+    def project_jacobians(
+        self, cameras: torch.Tensor, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x, J_camera, J_X = jacobians.project_points_bal(cameras, points)
+        return x, J_camera, J_X
+
+
+class NormalizedCamera:
+    """A calibrated camera ``[R(omega) | t]``: ``omega (3), t (3)``, normalized image points.
+
+    ``x = dehom(R(omega) X + t)`` (seed section 7, ``torch_imgeom.project_points_normalized``),
+    as in ``refine_pose``: observations are in normalized coordinates (intrinsics applied
+    beforehand, hence fixed). No intrinsics to fix.
+    """
+
+    name = "normalized camera"
+    num_params = 6
+    num_intrinsics = 0
+
+    def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return project_points_normalized(cameras[..., 0:3], cameras[..., 3:6], points)
+
+    def project_jacobians(
+        self, cameras: torch.Tensor, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x, J_omega, J_t, J_X = jacobians.project_points_normalized(cameras[..., 0:3], cameras[..., 3:6], points)
+        return x, torch.cat([J_omega, J_t], dim=-1), J_X
+
+
+CAMERA_MODELS: dict[str, type] = {"bal": BALCamera, "normalized": NormalizedCamera}

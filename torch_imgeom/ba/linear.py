@@ -1,0 +1,252 @@
+"""The linear algebra of a bundle-adjustment step: the Schur complement over the point blocks.
+
+A Levenberg-Marquardt step solves ``(J^T J + D^2) y = J^T r`` with ``J = [F | E]`` (cameras,
+points). Points are eliminated one by one (Ceres's ``SchurEliminator``): with, per point p,
+``V_p = E_p^T E_p + D_p^2`` (3x3) and per observation ``W_o = F_o^T E_o``,
+
+    S = blockdiag(F^T F + D_F^2) - sum_p sum_{o, o' of p} W_o V_p^-1 W_o'^T      (reduced camera system)
+    b = F^T r - sum_p sum_{o of p} W_o V_p^-1 E_p^T r,
+    y_F = S^-1 b,   y_p = V_p^-1 (E_p^T r - sum_{o of p} W_o^T y_F[camera(o)]).
+
+``dense_schur`` forms S and factors it (Cholesky); ``iterative_schur`` never forms it: PCG
+with ``S x`` computed from J (``schur_matvec``) and the Schur-Jacobi preconditioner (the
+camera blocks of S, inverted). Each function here has a C++ kernel (``csrc/ba_kernels.cpp``,
+parallel over points) and a torch twin (any device); ``Normals.cpp`` says which runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .._backend import LOADED, current_backend
+from .problem import Structure
+
+
+def use_cpp(x: torch.Tensor) -> bool:
+    """The C++ kernels run CPU float32/float64 when built, unless the torch backend is asked for."""
+    backend = current_backend()
+    if backend == "torch" or not LOADED:
+        return False
+    return x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+
+
+@dataclass
+class Normals:
+    """The eliminated normal equations of one step (all sums over this process's points).
+
+    Attributes:
+        S: ``(Cf * nc, Cf * nc)`` reduced camera system (lower triangle and diagonal blocks
+            filled), or None (iterative).
+        rhs: ``(Cf * nc,)`` its right-hand side ``b``.
+        camera_blocks: ``(Cf, nc, nc)`` the diagonal blocks of S (Schur-Jacobi).
+        ftf: ``(Cf, nc, nc)`` ``F^T F + D_F^2`` per camera.
+        point_inverse: ``(Nf, 3, 3)`` ``V_p^-1``.
+        etr: ``(Nf, 3)`` ``E_p^T r``.
+    """
+
+    S: torch.Tensor | None
+    rhs: torch.Tensor
+    camera_blocks: torch.Tensor
+    ftf: torch.Tensor
+    point_inverse: torch.Tensor
+    etr: torch.Tensor
+
+
+def _kernels() -> object:
+    return torch.ops.torch_imgeom
+
+
+def eliminate(
+    Jc: torch.Tensor,
+    Jp: torch.Tensor,
+    r: torch.Tensor,
+    s: Structure,
+    camera_damping: torch.Tensor,
+    point_damping: torch.Tensor,
+    dense: bool,
+) -> Normals:
+    """Eliminate the points from the damped normal equations (``D^2`` given per column)."""
+    Cf = camera_damping.shape[0]
+    if use_cpp(Jc):
+        S, rhs, blocks, ftf, inv, etr = _kernels().ba_eliminate(  # type: ignore[attr-defined]
+            Jc, Jp, r, s.obs_camera, s.point_order, s.point_offsets, camera_damping, point_damping, Cf, dense
+        )
+        return Normals(S if dense else None, rhs, blocks, ftf, inv, etr)
+    return _eliminate_torch(Jc, Jp, r, s, camera_damping, point_damping, dense)
+
+
+def _eliminate_torch(
+    Jc: torch.Tensor,
+    Jp: torch.Tensor,
+    r: torch.Tensor,
+    s: Structure,
+    camera_damping: torch.Tensor,
+    point_damping: torch.Tensor,
+    dense: bool,
+) -> Normals:
+    Cf, nc = camera_damping.shape
+    Nf = point_damping.shape[0]
+    dtype, device = Jc.dtype, Jc.device
+    on_cam = s.obs_camera >= 0
+    on_pt = s.obs_point >= 0
+    cam_obs = on_cam.nonzero().squeeze(-1)
+    pt_obs = s.point_order
+    Jct = Jc.transpose(-1, -2)
+    Jpt = Jp.transpose(-1, -2)
+    ftf = torch.diag_embed(camera_damping).clone()
+    ftf.index_add_(0, s.obs_camera[cam_obs], Jct[cam_obs] @ Jc[cam_obs])
+    ftr = torch.zeros(Cf, nc, dtype=dtype, device=device)
+    ftr.index_add_(0, s.obs_camera[cam_obs], (Jct[cam_obs] @ r[cam_obs].unsqueeze(-1)).squeeze(-1))
+    V = torch.diag_embed(point_damping).clone()
+    V.index_add_(0, s.obs_point[pt_obs], Jpt[pt_obs] @ Jp[pt_obs])
+    etr = torch.zeros(Nf, 3, dtype=dtype, device=device)
+    etr.index_add_(0, s.obs_point[pt_obs], (Jpt[pt_obs] @ r[pt_obs].unsqueeze(-1)).squeeze(-1))
+    inv = torch.cholesky_inverse(torch.linalg.cholesky(V)) if Nf else V
+    if "pairs" not in s.cache:  # observations of free points by free cameras; their pairs per point
+        both = (on_cam & on_pt).nonzero().squeeze(-1)
+        s.cache["pairs"] = (both, *_pairs(s.obs_point[both]))
+    both, first, second = s.cache["pairs"]
+    W = Jct[both] @ Jp[both]  # (K, nc, 3)
+    T = W @ inv[s.obs_point[both]]
+    rhs = ftr.clone()
+    rhs.index_add_(0, s.obs_camera[both], -(T @ etr[s.obs_point[both]].unsqueeze(-1)).squeeze(-1))
+    cam_a, cam_b = s.obs_camera[both][first], s.obs_camera[both][second]
+    products = T[first] @ W[second].transpose(-1, -2)  # (pairs, nc, nc)
+    same = cam_a == cam_b
+    blocks = ftf.clone()
+    blocks.index_add_(0, cam_a[same], -products[same])
+    S = None
+    if dense:
+        S4 = torch.zeros(Cf * Cf, nc, nc, dtype=dtype, device=device)
+        S4.index_add_(0, cam_a * Cf + cam_b, -products)
+        S4 = S4.reshape(Cf, Cf, nc, nc)
+        S4[torch.arange(Cf), torch.arange(Cf)] += ftf
+        S = S4.permute(0, 2, 1, 3).reshape(Cf * nc, Cf * nc)
+    return Normals(S, rhs.reshape(-1), blocks, ftf, inv, etr)
+
+
+def _pairs(group: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """All ordered pairs (i, j) of positions with ``group[i] == group[j]``."""
+    order = torch.argsort(group, stable=True)
+    sorted_group = group[order]
+    counts = torch.unique_consecutive(sorted_group, return_counts=True)[1]
+    starts = torch.cumsum(counts, 0) - counts
+    sizes = counts * counts
+    pair_group = torch.repeat_interleave(torch.arange(counts.numel(), device=group.device), sizes)
+    within = torch.arange(int(sizes.sum()), device=group.device) - torch.repeat_interleave(
+        torch.cumsum(sizes, 0) - sizes, sizes
+    )
+    k = counts[pair_group]
+    base = starts[pair_group]
+    return order[base + within // k], order[base + within % k]
+
+
+def back_substitute(
+    Jc: torch.Tensor, Jp: torch.Tensor, r: torch.Tensor, s: Structure, normals: Normals, y_cameras: torch.Tensor
+) -> tuple[torch.Tensor, float]:
+    """``y_p = V_p^-1 (E_p^T r - sum_o W_o^T y_F)`` for every free point, ``(Nf, 3)``, and the model
+    cost change ``-(J step)^T (r + J step / 2)`` of the step ``-y`` (this process's part)."""
+    if use_cpp(Jc):
+        y, model = _kernels().ba_back_substitute(  # type: ignore[attr-defined]
+            Jc, Jp, r, s.obs_camera, s.point_order, s.point_offsets, normals.point_inverse, normals.etr, y_cameras
+        )
+        return y, float(model)
+    nc = Jc.shape[-1]
+    y = y_cameras.reshape(-1, nc)
+    both = ((s.obs_camera >= 0) & (s.obs_point >= 0)).nonzero().squeeze(-1)
+    z = (Jc[both] @ y[s.obs_camera[both]].unsqueeze(-1)).squeeze(-1)  # F_o y, (K, 2)
+    v = normals.etr.clone()
+    v.index_add_(0, s.obs_point[both], -(Jp[both].transpose(-1, -2) @ z.unsqueeze(-1)).squeeze(-1))
+    y_points = (normals.point_inverse @ v.unsqueeze(-1)).squeeze(-1)
+    step = -(Jc @ _gather(y, s.obs_camera).unsqueeze(-1)).squeeze(-1) - (
+        Jp @ _gather(y_points, s.obs_point).unsqueeze(-1)
+    ).squeeze(-1)
+    return y_points, -float((step * (r + 0.5 * step)).sum())
+
+
+def _gather(rows: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+    """``rows[slots]`` with zero rows where a slot is -1 (a fixed block)."""
+    padded = torch.cat([rows, rows.new_zeros(1, *rows.shape[1:])])
+    return padded[torch.where(slots >= 0, slots, rows.shape[0])]
+
+
+@dataclass
+class Scaled:
+    """A linearization with its Jacobian's columns scaled (Ceres's Jacobi scaling).
+
+    Attributes:
+        Jc, Jp: the scaled Jacobians (zero columns for fixed blocks).
+        camera_norms, point_norms: squared column norms of the scaled Jacobian (this process's).
+        camera_gradient, point_gradient: ``J^T r`` of the unscaled Jacobian (this process's).
+        finite: every residual and Jacobian entry is finite.
+    """
+
+    Jc: torch.Tensor
+    Jp: torch.Tensor
+    camera_norms: torch.Tensor
+    point_norms: torch.Tensor
+    camera_gradient: torch.Tensor
+    point_gradient: torch.Tensor
+    finite: bool
+
+
+def scale(
+    Jc: torch.Tensor,
+    Jp: torch.Tensor,
+    r: torch.Tensor,
+    s: Structure,
+    camera_scale: torch.Tensor,
+    point_scale: torch.Tensor,
+) -> Scaled:
+    """Scale the Jacobian's columns; their squared norms and the gradient, in one pass."""
+    if use_cpp(Jc):
+        return Scaled(
+            *_kernels().ba_scale(  # type: ignore[attr-defined]
+                Jc, Jp, r, s.obs_camera, s.point_order, s.point_offsets, camera_scale, point_scale
+            )
+        )
+    Cf = camera_scale.shape[0]
+    Nf = point_scale.shape[0]
+    finite = bool(torch.isfinite(r).all() & torch.isfinite(Jc).all() & torch.isfinite(Jp).all())
+    Jcs = Jc * _gather(camera_scale, s.obs_camera).unsqueeze(-2)
+    Jps = Jp * _gather(point_scale, s.obs_point).unsqueeze(-2)
+    cam = (s.obs_camera >= 0).nonzero().squeeze(-1)
+    pt = (s.obs_point >= 0).nonzero().squeeze(-1)
+
+    def sums(rows: torch.Tensor, slots: torch.Tensor, on: torch.Tensor, n: int) -> torch.Tensor:
+        out = rows.new_zeros(n, rows.shape[-1])
+        out.index_add_(0, slots[on], rows[on])
+        return out
+
+    g_cam = (Jc.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
+    g_pt = (Jp.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
+    return Scaled(
+        Jcs,
+        Jps,
+        sums((Jcs * Jcs).sum(-2), s.obs_camera, cam, Cf),
+        sums((Jps * Jps).sum(-2), s.obs_point, pt, Nf),
+        sums(g_cam, s.obs_camera, cam, Cf),
+        sums(g_pt, s.obs_point, pt, Nf),
+        finite,
+    )
+
+
+def schur_matvec(Jc: torch.Tensor, Jp: torch.Tensor, s: Structure, normals: Normals, x: torch.Tensor) -> torch.Tensor:
+    """``S x`` without forming S: ``(F^T F + D_F^2) x - F^T E V^-1 E^T F x``, ``(Cf * nc,)``."""
+    if use_cpp(Jc):
+        return _kernels().ba_schur_matvec(  # type: ignore[attr-defined]
+            Jc, Jp, s.obs_camera, s.point_order, s.point_offsets, normals.point_inverse, normals.ftf, x
+        )
+    Cf, nc = normals.ftf.shape[:2]
+    xc = x.reshape(Cf, nc)
+    out = (normals.ftf @ xc.unsqueeze(-1)).squeeze(-1)
+    both = ((s.obs_camera >= 0) & (s.obs_point >= 0)).nonzero().squeeze(-1)
+    z = (Jc[both] @ xc[s.obs_camera[both]].unsqueeze(-1)).squeeze(-1)
+    u = torch.zeros(normals.etr.shape, dtype=x.dtype, device=x.device)
+    u.index_add_(0, s.obs_point[both], (Jp[both].transpose(-1, -2) @ z.unsqueeze(-1)).squeeze(-1))
+    w = (normals.point_inverse @ u.unsqueeze(-1)).squeeze(-1)
+    back = (Jc[both].transpose(-1, -2) @ (Jp[both] @ w[s.obs_point[both]].unsqueeze(-1))).squeeze(-1)
+    out.index_add_(0, s.obs_camera[both], -back)
+    return out.reshape(-1)

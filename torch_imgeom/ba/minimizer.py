@@ -1,0 +1,412 @@
+"""Ceres's ``TrustRegionMinimizer`` for one coupled problem, step by named step.
+
+The loop is Ceres's (``trust_region_minimizer.cc``): iteration zero (evaluate, Jacobi scaling,
+gradient test), then until a test stops it: compute the trust-region step (the LM strategy's
+damping, the Schur solver), reject it as invalid if its model decrease is not positive,
+evaluate the candidate, stop on the parameter or the function tolerance, and accept (move,
+re-linearize, grow the radius) or reject (shrink the radius). Gradient, iteration and radius
+tests close each iteration. The strategy (radius, decrease factor), the options and the
+statuses are those of ``torch_imgeom.lm``, shared with the batched solver of ``refine``.
+
+Every sum over observations or points goes through ``comm``, so that the same loop runs on
+one process or on points partitioned over ``torch.distributed`` ranks.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+from ..lm import LevenbergMarquardtStrategy, Loss, SolverOptions, Status
+from . import linear
+from .cameras import CameraModel
+from .comm import Communicator
+from .problem import Structure
+
+
+@dataclass
+class IterationSummary:
+    """One row of the solver's trace, with Ceres's ``IterationSummary`` fields."""
+
+    iteration: int
+    cost: float
+    cost_change: float
+    gradient_max_norm: float
+    step_norm: float
+    relative_decrease: float
+    trust_region_radius: float
+    linear_solver_iterations: int
+    step_is_successful: bool
+    time: float  # seconds since the solve started
+
+
+@dataclass
+class MinimizerOutcome:
+    cameras: torch.Tensor
+    points: torch.Tensor
+    initial_cost: float
+    final_cost: float
+    status: Status
+    message: str
+    history: list[IterationSummary] = field(default_factory=list)
+
+
+@dataclass
+class _Linearization:
+    cost: float  # of the active observations, summed over ranks
+    r: torch.Tensor  # (O, 2), corrected by the loss
+    Jc: torch.Tensor  # (O, 2, nc)
+    Jp: torch.Tensor  # (O, 2, 3)
+
+
+class Evaluator:
+    """Residuals, cost and Jacobians of this process's observations; Plus of the parameters."""
+
+    def __init__(
+        self,
+        model: CameraModel,
+        structure: Structure,
+        camera_index: torch.Tensor,
+        point_index: torch.Tensor,
+        observations: torch.Tensor,
+        loss: Loss,
+        comm: Communicator,
+    ) -> None:
+        self.model, self.s, self.loss, self.comm = model, structure, loss, comm
+        self.camera_index, self.point_index, self.observations = camera_index, point_index, observations
+        self.tangent = structure.tangent
+        self.free_cameras = (structure.camera_slot >= 0).nonzero().squeeze(-1)
+        self.free_points = (structure.point_slot >= 0).nonzero().squeeze(-1)
+
+    def _residuals(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return self.model.project(cameras[self.camera_index], points[self.point_index]) - self.observations
+
+    def _cost(self, r: torch.Tensor) -> torch.Tensor:
+        s = (r * r).sum(-1)
+        if self.loss.trivial:
+            return 0.5 * s
+        return 0.5 * self.loss.rho(s)[0]
+
+    def cost(self, cameras: torch.Tensor, points: torch.Tensor) -> tuple[float, float]:
+        """(cost of the active observations, total cost), summed over ranks; inf if not finite."""
+        per_obs = self._cost(self._residuals(cameras, points))
+        both = self.comm.sum(torch.stack([per_obs[self.s.active].sum(), per_obs.sum()]))
+        active, total = float(both[0]), float(both[1])
+        return (active if math.isfinite(active) else math.inf), (total if math.isfinite(total) else math.inf)
+
+    def linearize(self, cameras: torch.Tensor, points: torch.Tensor) -> _Linearization:
+        """Corrected residuals and Jacobians (Ceres's loss corrector) and the cost."""
+        predicted, Jc, Jp = self.model.project_jacobians(cameras[self.camera_index], points[self.point_index])
+        Jc = Jc[..., : self.tangent]  # fixed intrinsics: the tangent space is the first columns
+        r = predicted - self.observations
+        s = (r * r).sum(-1)
+        if self.loss.trivial:
+            cost = 0.5 * s
+        else:
+            rho, drho = self.loss.rho(s)
+            cost = 0.5 * rho
+            root = torch.sqrt(drho)
+            r, Jc, Jp = r * root.unsqueeze(-1), Jc * root[:, None, None], Jp * root[:, None, None]
+        total = float(self.comm.sum(cost[self.s.active].sum().reshape(1)))
+        return _Linearization(total if math.isfinite(total) else math.inf, r, Jc.contiguous(), Jp.contiguous())
+
+    def scaled(
+        self, here: _Linearization, camera_scale: torch.Tensor, point_scale: torch.Tensor
+    ) -> linear.Scaled | None:
+        """The scaled linearization, its column norms and gradient summed over ranks; None if not finite."""
+        out = linear.scale(here.Jc, here.Jp, here.r, self.s, camera_scale, point_scale)
+        finite = self.comm.min(
+            torch.tensor([1.0 if out.finite and math.isfinite(here.cost) else 0.0], dtype=torch.float64)
+        )
+        if float(finite) <= 0:
+            return None
+        out.camera_norms = self.comm.sum(out.camera_norms)
+        out.camera_gradient = self.comm.sum(out.camera_gradient)
+        return out
+
+    def plus(
+        self, cameras: torch.Tensor, points: torch.Tensor, delta_cameras: torch.Tensor, delta_points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x + delta on the free parameters (fixed intrinsics and fixed blocks untouched)."""
+        new_cameras = cameras.clone()
+        new_cameras[self.free_cameras, : self.tangent] += delta_cameras
+        new_points = points.clone()
+        new_points[self.free_points] += delta_points
+        return new_cameras, new_points
+
+    def norm(self, cameras: torch.Tensor, points: torch.Tensor) -> float:
+        """|x| over the free parameter blocks (ambient: fixed intrinsics included), as Ceres."""
+        cam = (cameras[self.free_cameras] ** 2).sum()  # replicated on every rank
+        pts = self.comm.sum((points[self.free_points] ** 2).sum().reshape(1))
+        return math.sqrt(float(cam) + float(pts))
+
+
+class TrustRegionMinimizer:
+    """One coupled problem, Ceres's loop (see the module docstring)."""
+
+    def __init__(
+        self,
+        evaluator: Evaluator,
+        options: SolverOptions,
+        solver: str,
+        callback: Callable[[IterationSummary], None] | None = None,
+    ) -> None:
+        self.e, self.options, self.solver, self.callback = evaluator, options, solver, callback
+        self.history: list[IterationSummary] = []
+
+    # --- the loop --------------------------------------------------------------------------
+
+    def minimize(self, cameras: torch.Tensor, points: torch.Tensor) -> MinimizerOutcome:
+        self.start = time.perf_counter()
+        self.cameras, self.points = cameras.clone(), points.clone()
+        dtype, device = cameras.dtype, cameras.device
+        self.strategy = LevenbergMarquardtStrategy((), self.options, dtype, device)
+        self.invalid_in_a_row = 0
+        status = self.iteration_zero()
+        self.initial_cost = self.total_cost
+        while status is None:
+            status = self.iterate()
+        return MinimizerOutcome(
+            self.cameras, self.points, self.initial_cost, self.total_cost, status[0], status[1], self.history
+        )
+
+    def iteration_zero(self) -> tuple[Status, str] | None:
+        here = self.e.linearize(self.cameras, self.points)
+        self.cost, self.total_cost = self.e.cost(self.cameras, self.points)
+        ones_c = here.Jc.new_ones(self.e.free_cameras.numel(), self.e.tangent)
+        ones_p = here.Jp.new_ones(self.e.free_points.numel(), 3)
+        unscaled = self.e.scaled(here, ones_c, ones_p)
+        if unscaled is None:
+            return Status.NUMERICAL_FAILURE, "residuals or Jacobians are not finite at the start"
+        if self.options.jacobi_scaling:  # once, at the start: 1 / (1 + |column|), as Ceres
+            self.camera_scale = 1.0 / (1.0 + torch.sqrt(unscaled.camera_norms))
+            self.point_scale = 1.0 / (1.0 + torch.sqrt(unscaled.point_norms))
+            scaled = self.e.scaled(here, self.camera_scale, self.point_scale)
+            assert scaled is not None
+        else:
+            self.camera_scale, self.point_scale, scaled = ones_c, ones_p, unscaled
+        self.here, self.scaled = here, scaled
+        self.x_norm = self.e.norm(self.cameras, self.points)
+        self.gradient_max_norm = self.gradient_norm(scaled)
+        self.record(0, 0.0, 0.0, 0.0, 0, True)
+        return self.finalize_iteration(step_is_successful=True)
+
+    def iterate(self) -> tuple[Status, str] | None:
+        iteration = self.history[-1].iteration + 1
+        step = self.compute_trust_region_step()
+        if step is None:
+            return self.handle_invalid_step(iteration)
+        delta_cameras, delta_points, model_cost_change, linear_iterations = step
+        candidate = self.e.plus(self.cameras, self.points, delta_cameras, delta_points)
+        candidate_cost, candidate_total = self.e.cost(*candidate)
+        step_norm = math.sqrt(
+            float((delta_cameras**2).sum()) + float(self.e.comm.sum((delta_points**2).sum().reshape(1)))
+        )
+        o = self.options
+        if step_norm <= o.parameter_tolerance * (self.x_norm + o.parameter_tolerance):
+            return Status.PARAMETER_TOLERANCE, f"Parameter tolerance reached: |step| {step_norm:.3e}"
+        cost_change = self.cost - candidate_cost
+        if abs(cost_change) <= o.function_tolerance * self.cost:
+            return (
+                Status.FUNCTION_TOLERANCE,
+                f"Function tolerance reached: |cost_change|/cost {abs(cost_change) / self.cost:.3e}",
+            )
+        relative_decrease = cost_change / model_cost_change
+        if relative_decrease > o.min_relative_decrease:
+            failure = self.handle_successful_step(candidate, candidate_cost, candidate_total)
+            if failure is not None:
+                return failure
+            self.strategy.update(torch.tensor(True), torch.tensor(relative_decrease))
+            successful = True
+        else:
+            self.strategy.update(torch.tensor(False), torch.tensor(relative_decrease))
+            successful = False
+            self.candidate_finite = math.isfinite(candidate_cost)
+        self.record(
+            iteration,
+            cost_change,
+            step_norm,
+            relative_decrease,
+            linear_iterations,
+            successful,
+            cost=None if successful else candidate_total,
+        )
+        return self.finalize_iteration(step_is_successful=successful)
+
+    # --- the named steps ---------------------------------------------------------------------
+
+    def compute_trust_region_step(self) -> tuple[torch.Tensor, torch.Tensor, float, int] | None:
+        """The LM step on the scaled Jacobian, unscaled; None where it is invalid."""
+        sc = self.scaled
+        Jc, Jp, r = sc.Jc, sc.Jp, self.here.r
+        s = self.e.s
+        camera_damping = self.strategy.damping(sc.camera_norms)
+        point_damping = self.strategy.damping(sc.point_norms)
+        dense = self.solver == "dense_schur"
+        normals = linear.eliminate(Jc, Jp, r, s, camera_damping, point_damping, dense)
+        comm = self.e.comm
+        normals.rhs = comm.sum(normals.rhs)
+        normals.camera_blocks = comm.sum(normals.camera_blocks)
+        normals.ftf = comm.sum(normals.ftf)
+        if normals.S is not None:
+            normals.S = comm.sum(normals.S)
+        nc = self.e.tangent
+        if dense:
+            y_cameras, iterations = self.solve_dense(normals)
+        else:
+            y_cameras, iterations = self.solve_pcg(Jc, Jp, normals)
+        if y_cameras is None or not bool(torch.isfinite(y_cameras).all()):
+            return None
+        y_points, model_part = linear.back_substitute(Jc, Jp, r, s, normals, y_cameras)
+        # solved J y = r, the step is -y; its model cost change -(J step)'(r + J step / 2)
+        model_cost_change = float(comm.sum(torch.tensor([model_part], dtype=torch.float64)))
+        if not model_cost_change > 0.0:  # also false for nan: an invalid step
+            return None
+        step_cameras, step_points = -y_cameras.reshape(-1, nc), -y_points
+        return step_cameras * self.camera_scale, step_points * self.point_scale, model_cost_change, iterations
+
+    def solve_dense(self, normals: linear.Normals) -> tuple[torch.Tensor | None, int]:
+        """Cholesky of the reduced camera system (its lower triangle)."""
+        assert normals.S is not None
+        if normals.S.numel() == 0:
+            return normals.rhs.clone(), 1
+        factor, info = torch.linalg.cholesky_ex(normals.S)
+        if int(info) != 0:
+            return None, 1
+        return torch.cholesky_solve(normals.rhs.unsqueeze(-1), factor).squeeze(-1), 1
+
+    def solve_pcg(self, Jc: torch.Tensor, Jp: torch.Tensor, normals: linear.Normals) -> tuple[torch.Tensor | None, int]:
+        """Ceres's conjugate gradients on S, Schur-Jacobi preconditioned, quadratic-model stopping rule."""
+        o = self.options
+        comm = self.e.comm
+        b = normals.rhs
+        x = torch.zeros_like(b)
+        if float(torch.linalg.vector_norm(b)) == 0.0:
+            return x, 0
+        nc = self.e.tangent
+        block_factor, info = torch.linalg.cholesky_ex(normals.camera_blocks)
+        if bool((info != 0).any()):
+            return None, 0
+        block_inverse = torch.cholesky_inverse(block_factor)
+
+        def matvec(v: torch.Tensor) -> torch.Tensor:
+            return comm.sum(linear.schur_matvec(Jc, Jp, self.e.s, normals, v))
+
+        def precondition(v: torch.Tensor) -> torch.Tensor:
+            return (block_inverse @ v.reshape(-1, nc, 1)).reshape(-1)
+
+        r = b.clone()  # b - A x with x = 0
+        p = torch.zeros_like(b)
+        rho = 1.0
+        Q0 = 0.0  # -x'(b + r)
+        iterations = 0
+        for iterations in range(1, o.max_linear_solver_iterations + 1):
+            z = precondition(r)
+            last_rho = rho
+            rho = float(r @ z)
+            if rho == 0.0 or math.isinf(rho):
+                return None, iterations
+            if iterations == 1:
+                p = z
+            else:
+                beta = rho / last_rho
+                if beta == 0.0 or math.isinf(beta):
+                    return None, iterations
+                p = z + beta * p
+            q = matvec(p)
+            pq = float(p @ q)
+            if pq <= 0 or math.isinf(pq):
+                break  # indefinite: no more progress (Ceres: NO_CONVERGENCE, the step is used)
+            alpha = rho / pq
+            if math.isinf(alpha):
+                return None, iterations
+            x = x + alpha * p
+            # every residual_reset_period iterations from scratch: the recurrence drifts
+            r = b - matvec(x) if iterations % o.residual_reset_period == 0 else r - alpha * q
+            Q1 = -float(x @ (b + r))
+            zeta = iterations * (Q1 - Q0) / Q1
+            if zeta < o.eta:
+                break
+            Q0 = Q1
+        return x, iterations
+
+    def handle_invalid_step(self, iteration: int) -> tuple[Status, str] | None:
+        self.invalid_in_a_row += 1
+        if self.invalid_in_a_row >= self.options.max_consecutive_invalid_steps:
+            return Status.NUMERICAL_FAILURE, f"{self.invalid_in_a_row} invalid steps in a row (linear solver failures)"
+        self.strategy.update(torch.tensor(False), torch.tensor(0.0))
+        self.candidate_finite = True
+        self.record(iteration, 0.0, 0.0, 0.0, 0, False, gradient_max_norm=self.history[-1].gradient_max_norm)
+        return self.finalize_iteration(step_is_successful=False)
+
+    def handle_successful_step(
+        self, candidate: tuple[torch.Tensor, torch.Tensor], candidate_cost: float, candidate_total: float
+    ) -> tuple[Status, str] | None:
+        cameras, points = candidate
+        here = self.e.linearize(cameras, points)
+        scaled = self.e.scaled(here, self.camera_scale, self.point_scale)
+        if scaled is None:  # Ceres: "Residual and Jacobian evaluation failed" at an accepted point
+            return Status.NUMERICAL_FAILURE, "the Jacobian is not finite at the accepted point"
+        self.invalid_in_a_row = 0
+        self.cameras, self.points, self.here, self.scaled = cameras, points, here, scaled
+        self.cost, self.total_cost = candidate_cost, candidate_total
+        self.x_norm = self.e.norm(cameras, points)
+        self.gradient_max_norm = self.gradient_norm(scaled)
+        return None
+
+    def finalize_iteration(self, step_is_successful: bool) -> tuple[Status, str] | None:
+        o = self.options
+        last = self.history[-1]
+        if last.iteration >= o.max_iterations:
+            return Status.MAX_ITERATIONS, f"Maximum number of iterations reached: {last.iteration}"
+        if step_is_successful and last.gradient_max_norm <= o.gradient_tolerance:
+            return Status.GRADIENT_TOLERANCE, f"Gradient tolerance reached: {last.gradient_max_norm:.3e}"
+        if last.trust_region_radius <= o.min_trust_region_radius:
+            if not step_is_successful and not getattr(self, "candidate_finite", True):
+                return Status.NUMERICAL_FAILURE, "the trust region shrank to nothing on non-finite candidates"
+            return (
+                Status.MIN_TRUST_REGION_RADIUS,
+                f"Minimum trust region radius reached: {last.trust_region_radius:.3e}",
+            )
+        return None
+
+    # --- helpers -------------------------------------------------------------------------------
+
+    def gradient_norm(self, scaled: linear.Scaled) -> float:
+        """max |J^T r| over the free parameters (the unscaled gradient), as Ceres's test."""
+        g_cam, g_pt = scaled.camera_gradient, scaled.point_gradient
+        local = max(
+            float(g_cam.abs().max()) if g_cam.numel() else 0.0, float(g_pt.abs().max()) if g_pt.numel() else 0.0
+        )
+        return float(self.e.comm.max(torch.tensor([local], dtype=torch.float64)))
+
+    def record(
+        self,
+        iteration: int,
+        cost_change: float,
+        step_norm: float,
+        relative_decrease: float,
+        linear_iterations: int,
+        successful: bool,
+        cost: float | None = None,
+        gradient_max_norm: float | None = None,
+    ) -> None:
+        summary = IterationSummary(
+            iteration=iteration,
+            cost=self.total_cost if cost is None else cost,
+            cost_change=cost_change,
+            gradient_max_norm=self.gradient_max_norm if gradient_max_norm is None else gradient_max_norm,
+            step_norm=step_norm,
+            relative_decrease=relative_decrease,
+            trust_region_radius=float(self.strategy.radius),
+            linear_solver_iterations=linear_iterations,
+            step_is_successful=successful,
+            time=time.perf_counter() - self.start,
+        )
+        self.history.append(summary)
+        if self.callback is not None:
+            self.callback(summary)

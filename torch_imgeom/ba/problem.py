@@ -1,0 +1,106 @@
+"""The structure of a bundle-adjustment problem: which parameters are free, and the index arrays
+that the normal equations walk (observations grouped by point, as Ceres's Schur eliminator)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass(frozen=True)
+class Structure:
+    """Free parameters and observation indices of a problem (all int64 tensors on one device).
+
+    Attributes:
+        num_cameras, num_points, num_observations: of the whole problem.
+        tangent: parameters per free camera (the camera model's, less fixed intrinsics).
+        camera_slot: ``(C,)`` the free camera's row in the solver's camera arrays, -1 if fixed.
+        point_slot: ``(N,)`` the same for points.
+        obs_camera: ``(O,)`` ``camera_slot`` of each observation's camera.
+        obs_point: ``(O,)`` ``point_slot`` of each observation's point.
+        point_order: ``(K,)`` the observations of free points, grouped by point slot.
+        point_offsets: ``(Nf + 1,)``: point slot p's observations are
+            ``point_order[point_offsets[p] : point_offsets[p + 1]]``.
+        active: ``(O,)`` bool: the observation depends on a free parameter (Ceres keeps only
+            those residual blocks; the others are its "fixed cost").
+        unobserved_cameras, unobserved_points: free-declared parameters no observation sees
+            (left unchanged, as Ceres drops them).
+        cache: index lists the torch path derives once (pairs of observations per point).
+    """
+
+    num_cameras: int
+    num_points: int
+    num_observations: int
+    tangent: int
+    camera_slot: torch.Tensor
+    point_slot: torch.Tensor
+    obs_camera: torch.Tensor
+    obs_point: torch.Tensor
+    point_order: torch.Tensor
+    point_offsets: torch.Tensor
+    active: torch.Tensor
+    unobserved_cameras: int
+    unobserved_points: int
+    cache: dict = field(default_factory=dict, compare=False, repr=False)  # the torch path's index lists
+
+    @property
+    def num_free_cameras(self) -> int:
+        return int((self.camera_slot >= 0).sum())
+
+    @property
+    def num_free_points(self) -> int:
+        return self.point_offsets.numel() - 1
+
+    @property
+    def num_parameters(self) -> int:
+        """Free parameters: the tangent dimension of the problem."""
+        return self.num_free_cameras * self.tangent + 3 * self.num_free_points
+
+    @property
+    def num_residuals(self) -> int:
+        """Residuals of the active observations."""
+        return 2 * int(self.active.sum())
+
+
+def build_structure(
+    num_cameras: int,
+    num_points: int,
+    camera_index: torch.Tensor,
+    point_index: torch.Tensor,
+    camera_fixed: torch.Tensor,
+    point_fixed: torch.Tensor,
+    tangent: int,
+) -> Structure:
+    """The ``Structure`` of observations ``(camera_index, point_index)`` with fixed masks."""
+    device = camera_index.device
+    seen_cameras = torch.bincount(camera_index, minlength=num_cameras) > 0
+    seen_points = torch.bincount(point_index, minlength=num_points) > 0
+    camera_free = ~camera_fixed & seen_cameras
+    point_free = ~point_fixed & seen_points
+    camera_slot = torch.full((num_cameras,), -1, dtype=torch.int64, device=device)
+    camera_slot[camera_free] = torch.arange(int(camera_free.sum()), device=device)
+    point_slot = torch.full((num_points,), -1, dtype=torch.int64, device=device)
+    point_slot[point_free] = torch.arange(int(point_free.sum()), device=device)
+    obs_camera = camera_slot[camera_index]
+    obs_point = point_slot[point_index]
+    free_obs = (obs_point >= 0).nonzero().squeeze(-1)
+    order = free_obs[torch.argsort(obs_point[free_obs], stable=True)]
+    counts = torch.bincount(obs_point[free_obs], minlength=int(point_free.sum()))
+    offsets = torch.zeros(counts.numel() + 1, dtype=torch.int64, device=device)
+    offsets[1:] = torch.cumsum(counts, 0)
+    return Structure(
+        num_cameras=num_cameras,
+        num_points=num_points,
+        num_observations=camera_index.numel(),
+        tangent=tangent,
+        camera_slot=camera_slot,
+        point_slot=point_slot,
+        obs_camera=obs_camera,
+        obs_point=obs_point,
+        point_order=order,
+        point_offsets=offsets,
+        active=(obs_camera >= 0) | (obs_point >= 0),
+        unobserved_cameras=int((~camera_fixed & ~seen_cameras).sum()),
+        unobserved_points=int((~point_fixed & ~seen_points).sum()),
+    )
