@@ -100,7 +100,13 @@ def _extension_setup() -> dict:
     extension = CppExtension(
         name="torch_imgeom._C",
         sources=["csrc/imgeom_kernels.cpp", "csrc/ba_kernels.cpp"],
-        depends=["csrc/imgeom_math.h", "csrc/imgeom_loops.h", "csrc/imgeom_ops.h", "csrc/imgeom_series.h", "csrc/ba_loops.h"],
+        depends=[
+            "csrc/imgeom_math.h",
+            "csrc/imgeom_loops.h",
+            "csrc/imgeom_ops.h",
+            "csrc/imgeom_series.h",
+            "csrc/ba_loops.h",
+        ],
         extra_compile_args={"cxx": cxx},
         extra_link_args=link,
     )
@@ -115,7 +121,7 @@ setup(
     python_requires=">=3.10",
     install_requires=["torch>=2.4"],
     extras_require={
-        "test": ["pytest", "hypothesis", "numpy", "mpmath", "kornia", "ruff", "mypy"],
+        "test": ["pytest", "hypothesis", "numpy", "mpmath", "kornia", "ruff", "mypy", "matplotlib"],
         # make bench: plots, scipy's and COLMAP's solvers (pycolmap pulls only numpy, no torch)
         "bench": ["matplotlib", "scipy", "pycolmap==4.2.1"],
     },

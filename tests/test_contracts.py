@@ -343,56 +343,80 @@ def test_the_python_series_are_the_table_s():
 # --- the package: imports without a circle, the extension's error, torch alone ----------------
 
 
-def _imports(path: pathlib.Path) -> set[str]:
-    """The torch_imgeom modules a module imports at run time (relative or absolute).
+def _module_name(path: pathlib.Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
-    Imports under ``if TYPE_CHECKING:`` are for annotations only and never run.
+
+def _imports(path: pathlib.Path, modules: set[str]) -> set[str]:
+    """The torch_imgeom modules (dotted names) a module imports at run time.
+
+    Relative imports resolve against the module's package; ``from P import n`` imports the
+    module ``P.n`` when there is one, else ``P`` itself. Imports under ``if TYPE_CHECKING:`` are
+    for annotations only and never run.
     """
     tree = ast.parse(path.read_text())
     for node in ast.walk(tree):
         if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
             node.body = []
+    name = _module_name(path)
+    package = name if path.stem == "__init__" else name.rpartition(".")[0]
     out = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
-            if node.level == 1:
-                base = node.module or ""
-                if base:
-                    out.add(base.split(".")[0])
-                else:
-                    out.update(alias.name for alias in node.names)
-            elif node.module and node.module.startswith("torch_imgeom"):
-                parts = node.module.split(".")
-                out.add(parts[1] if len(parts) > 1 else "")
-        elif isinstance(node, ast.Import):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
             for alias in node.names:
-                if alias.name.startswith("torch_imgeom."):
-                    out.add(alias.name.split(".")[1])
-    return {m for m in out if (PACKAGE / f"{m}.py").exists()}
+                sub = f"{target}.{alias.name}"
+                out.add(sub if sub in modules else target)
+        elif isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+    return {m for m in out if m in modules and m != name}
 
 
 def test_the_package_import_graph_has_no_cycle():
-    graph = {p.stem: _imports(p) for p in PACKAGE.glob("*.py") if p.stem != "__init__"}
+    paths = sorted(PACKAGE.rglob("*.py"))
+    assert any(p.parent != PACKAGE for p in paths)  # the walk reaches the subpackages
+    modules = {_module_name(p) for p in paths}
+    graph = {_module_name(p): _imports(p, modules) for p in paths}
     state: dict[str, int] = {}
 
     def visit(node, path):
         state[node] = 1
-        for nxt in graph.get(node, ()):
+        for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
                 raise AssertionError("import cycle: " + " -> ".join([*path, node, nxt]))
             if nxt not in state:
                 visit(nxt, [*path, node])
         state[node] = 2
 
-    for node in graph:
+    for node in sorted(graph):
         if node not in state:
             visit(node, [])
 
 
+def test_the_import_graph_walk_sees_a_cycle_through_a_subpackage(tmp_path, monkeypatch):
+    # The check above must be able to fail: a package ``torch_imgeom`` whose ba.adjust imports
+    # the top level, which imports ba.adjust.
+    fake = tmp_path / "torch_imgeom"
+    (fake / "ba").mkdir(parents=True)
+    (fake / "__init__.py").write_text("from .ba import adjust\n")
+    (fake / "ba" / "__init__.py").write_text("")
+    (fake / "ba" / "adjust.py").write_text("from .. import verify\n")
+    (fake / "verify.py").write_text("import torch_imgeom\n")
+    monkeypatch.setattr(sys.modules[__name__], "PACKAGE", fake)
+    with pytest.raises(AssertionError, match=r"import cycle: .*torch_imgeom\.ba\.adjust"):
+        test_the_package_import_graph_has_no_cycle()
+
+
 def test_no_module_imports_another_only_for_its_side_effects():
-    for path in PACKAGE.glob("*.py"):
+    for path in PACKAGE.rglob("*.py"):
         text = path.read_text()
-        assert "noqa: F401" not in text, f"{path.name} imports something it does not use"
+        assert "noqa: F401" not in text, f"{path.relative_to(PACKAGE)} imports something it does not use"
 
 
 def test_cpp_extension_error_says_the_file_is_missing(tmp_path):

@@ -236,13 +236,7 @@ def bundle_adjust(
         local = owned[point_index]
         seen_cameras = torch.bincount(camera_index, minlength=C) > 0
         structure = build_structure(
-            C,
-            N,
-            camera_index[local],
-            point_index[local],
-            camera_fixed | ~seen_cameras,
-            point_fixed | ~owned,
-            tangent,
+            C, N, camera_index[local], point_index[local], camera_fixed, point_fixed | ~owned, tangent, seen_cameras
         )
         evaluator = Evaluator(
             model, structure, camera_index[local], point_index[local], observations[local], robust, comm

@@ -41,7 +41,7 @@ class Normals:
             filled), or None (iterative).
         rhs: ``(Cf * nc,)`` its right-hand side ``b``.
         camera_blocks: ``(Cf, nc, nc)`` the diagonal blocks of S (Schur-Jacobi).
-        ftf: ``(Cf, nc, nc)`` ``F^T F + D_F^2`` per camera.
+        ftf: ``(Cf, nc, nc)`` ``F^T F + D_F^2`` per camera (this process's observations only).
         point_inverse: ``(Nf, 3, 3)`` ``V_p^-1``.
         etr: ``(Nf, 3)`` ``E_p^T r``.
     """

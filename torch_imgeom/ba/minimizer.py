@@ -244,14 +244,17 @@ class TrustRegionMinimizer:
         sc = self.scaled
         Jc, Jp, r = sc.Jc, sc.Jp, self.here.r
         s = self.e.s
+        comm = self.e.comm
         camera_damping = self.strategy.damping(sc.camera_norms)
+        if comm.rank > 0:  # the camera blocks are summed over ranks: D^2 once, from rank 0
+            camera_damping = torch.zeros_like(camera_damping)
         point_damping = self.strategy.damping(sc.point_norms)
         dense = self.solver == "dense_schur"
         normals = linear.eliminate(Jc, Jp, r, s, camera_damping, point_damping, dense)
-        comm = self.e.comm
+        # Camera quantities are sums over every rank's observations. ftf stays this rank's own
+        # part: the PCG mat-vec adds it to this rank's point terms, then sums over ranks.
         normals.rhs = comm.sum(normals.rhs)
         normals.camera_blocks = comm.sum(normals.camera_blocks)
-        normals.ftf = comm.sum(normals.ftf)
         if normals.S is not None:
             normals.S = comm.sum(normals.S)
         nc = self.e.tangent

@@ -71,10 +71,16 @@ def build_structure(
     camera_fixed: torch.Tensor,
     point_fixed: torch.Tensor,
     tangent: int,
+    seen_cameras: torch.Tensor | None = None,
 ) -> Structure:
-    """The ``Structure`` of observations ``(camera_index, point_index)`` with fixed masks."""
+    """The ``Structure`` of observations ``(camera_index, point_index)`` with fixed masks.
+
+    ``seen_cameras`` overrides which cameras count as observed: on one rank of a distributed
+    solve, every camera any rank sees, so that every rank numbers the cameras alike.
+    """
     device = camera_index.device
-    seen_cameras = torch.bincount(camera_index, minlength=num_cameras) > 0
+    if seen_cameras is None:
+        seen_cameras = torch.bincount(camera_index, minlength=num_cameras) > 0
     seen_points = torch.bincount(point_index, minlength=num_points) > 0
     camera_free = ~camera_fixed & seen_cameras
     point_free = ~point_fixed & seen_points

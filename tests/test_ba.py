@@ -1,0 +1,433 @@
+"""Bundle adjustment: Ceres's results on the shipped BAL problems (both solvers), its traces, the
+torch path, camera models, fixed parameters, robust losses, two gloo ranks, and every bad input."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import torch_imgeom
+from torch_imgeom.ba import NormalizedCamera, bundle_adjust, bundle_adjust_bal, synthetic_problem, write_bal
+from torch_imgeom.bal import bal_project, load_bal
+from torch_imgeom.lm import Status
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DATA = ROOT / "examples" / "data"
+TRACES = ROOT / "benchmarks" / "ceres_traces"
+LADYBUG = DATA / "problem-49-7776-pre.txt"
+SHRINK = DATA / "bal-ladybug-problem-49-7776-pre-shrink-1800.txt"
+DUBROVNIK = DATA / "dubrovnik-3-7-pre.txt"
+FIXED = {"fix_intrinsics": True, "fixed_cameras": [0]}
+
+
+@pytest.fixture(scope="module")
+def problems():
+    return {path.name: load_bal(path) for path in (LADYBUG, SHRINK, DUBROVNIK)}
+
+
+# (file, fixed, solver, initial, final, iterations): Ceres 2.2.0 for dense_schur (the issue's table),
+# native Ceres 2.1 for iterative_schur with SCHUR_JACOBI (benchmarks/ceres_reference.md).
+CERES = [
+    (LADYBUG, False, "dense_schur", 8.509124607e05, 1.334431840e04, 32),
+    (LADYBUG, True, "dense_schur", 8.509124607e05, 1.636727490e04, 7),
+    (SHRINK, False, "dense_schur", 2.345197986e05, 3.001362099e03, 8),
+    (SHRINK, True, "dense_schur", 2.345197986e05, 3.581163404e03, 4),
+    (LADYBUG, False, "iterative_schur", 8.509124607e05, 1.334431667e04, 33),
+    (LADYBUG, True, "iterative_schur", 8.509124607e05, 1.636727787e04, 7),
+    (SHRINK, False, "iterative_schur", 2.345197986e05, 3.001359330e03, 9),
+    (SHRINK, True, "iterative_schur", 2.345197986e05, 3.581164170e03, 5),
+]
+
+
+@pytest.mark.parametrize(
+    ("path", "fixed", "solver", "initial", "final", "iterations"),
+    CERES,
+    ids=[f"{p.stem[:16]}-{'fixed' if f else 'full'}-{s}" for p, f, s, *_ in CERES],
+)
+def test_reproduces_ceres(problems, path, fixed, solver, initial, final, iterations):
+    result = bundle_adjust_bal(problems[path.name], solver=solver, **(FIXED if fixed else {}))
+    assert result.status == Status.FUNCTION_TOLERANCE, result.message
+    assert result.initial_cost == pytest.approx(initial, rel=1e-9)
+    assert result.final_cost == pytest.approx(final, rel=1e-6)
+    assert abs(result.final_cost - final) / final < 1e-9  # in fact to the printed digits
+    assert result.iterations == iterations
+
+
+def _trace(name):
+    with open(TRACES / name) as f:
+        return {int(row[1]): float(row[2]) for row in csv.reader(f) if row[0] == "iter" and row[1] != "iteration"}
+
+
+@pytest.mark.parametrize(
+    ("trace", "path", "fixed", "solver", "tolerance"),
+    [
+        ("problem-49-7776-pre-full-dense_schur.csv", LADYBUG, False, "dense_schur", 1e-9),
+        ("problem-49-7776-pre-full-iterative_schur.csv", LADYBUG, False, "iterative_schur", 1e-8),
+        ("bal-ladybug-problem-49-7776-pre-shrink-1800-fixed-dense_schur.csv", SHRINK, True, "dense_schur", 1e-10),
+    ],
+    ids=["ladybug-dense", "ladybug-iterative", "shrink-fixed-dense"],
+)
+def test_every_iteration_follows_ceres_s_trace(problems, trace, path, fixed, solver, tolerance):
+    expected = _trace(trace)
+    result = bundle_adjust_bal(problems[path.name], solver=solver, **(FIXED if fixed else {}))
+    assert [h.iteration for h in result.history] == sorted(expected)
+    for h in result.history:
+        assert abs(h.cost - expected[h.iteration]) / expected[h.iteration] < tolerance, h
+
+
+def test_an_underdetermined_problem_is_reported_not_solved(problems):
+    p = problems[DUBROVNIK.name]
+    result = bundle_adjust_bal(p)
+    assert result.status == Status.TOO_FEW_RESIDUALS and result.iterations == 0
+    assert (result.num_parameters, result.num_residuals) == (48, 38)
+    assert "48 free parameters, 38 residuals" in result.message
+    assert torch.equal(result.cameras, p.cameras) and torch.equal(result.points, p.points)
+    assert result.final_cost == pytest.approx(2.764219984e03, rel=1e-9)
+
+
+def test_dubrovnik_with_fixed_intrinsics_and_camera_matches_ceres(problems):
+    result = bundle_adjust_bal(problems[DUBROVNIK.name], **FIXED)  # 33 parameters, 38 residuals
+    assert result.final_cost == pytest.approx(2.319915272e00, rel=1e-6)
+    assert result.iterations == 7
+
+
+@pytest.mark.parametrize("solver", ["dense_schur", "iterative_schur"])
+def test_the_torch_path_reproduces_ceres_too(problems, solver):
+    with torch_imgeom.use_backend("torch"):
+        result = bundle_adjust_bal(problems[SHRINK.name], solver=solver, **FIXED)
+    final = 3.581163404e03 if solver == "dense_schur" else 3.581164170e03
+    assert result.final_cost == pytest.approx(final, rel=1e-9)
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+@pytest.mark.parametrize("solver", ["dense_schur", "iterative_schur"])
+@pytest.mark.parametrize("loss", ["trivial", "huber", "cauchy"])
+def test_cpp_and_torch_paths_take_the_same_steps(solver, loss):
+    # Two fixed cameras fix the scale gauge too; with one, points may drift along it by
+    # round-off and the comparison would measure the gauge, not the solvers.
+    problem, _ = synthetic_problem(num_cameras=6, num_points=150, noise=1.0, seed=4)
+    runs = {}
+    for backend in ("torch", "cpp"):
+        with torch_imgeom.use_backend(backend):
+            runs[backend] = bundle_adjust_bal(problem, solver=solver, loss=loss, loss_scale=2.0, fixed_cameras=[0, 1])
+    a, b = runs["torch"], runs["cpp"]
+    assert a.iterations == b.iterations
+    for ha, hb in zip(a.history, b.history, strict=True):
+        assert ha.cost == pytest.approx(hb.cost, rel=1e-9)
+    torch.testing.assert_close(a.points, b.points, rtol=1e-7, atol=1e-7)
+    torch.testing.assert_close(a.cameras, b.cameras, rtol=1e-7, atol=1e-7)
+
+
+# --- what a user checks: the truth comes back -------------------------------------------------
+
+
+def _anchored(problem, truth):
+    """The problem with camera 0 and every camera's intrinsics started at the truth: with them
+    fixed, camera 0 fixes six of the seven gauge freedoms, and no focal-length error is left
+    that no other parameter could absorb. (Free radial distortion fitted to outliers is a
+    long, ill-conditioned valley: native Ceres does not converge there in 100 iterations either.)"""
+    cameras = problem.cameras.clone()
+    cameras[0] = truth.cameras[0]
+    cameras[:, 6:] = truth.cameras[:, 6:]
+    return type(problem)(cameras, problem.points, problem.camera_index, problem.point_index, problem.observations)
+
+
+def test_noise_free_problem_converges_to_zero_cost():
+    problem, truth = synthetic_problem(num_cameras=8, num_points=300, noise=0.0, seed=1)
+    problem = _anchored(problem, truth)
+    result = bundle_adjust_bal(problem, **FIXED)
+    assert result.converged and result.final_cost < 1e-12 * result.initial_cost
+    predicted = bal_project(result.cameras[problem.camera_index], result.points[problem.point_index])
+    assert float((predicted - problem.observations).abs().max()) < 1e-6
+
+
+def test_the_normalized_camera_model_is_one_small_class():
+    problem, truth = synthetic_problem(num_cameras=6, num_points=200, noise=0.0, seed=2)
+    cameras = truth.cameras[:, :6].clone()
+    cameras[1:] += 0.01 * torch.randn(5, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    model = NormalizedCamera()
+    observed = model.project(truth.cameras[problem.camera_index, :6], truth.points[problem.point_index])
+    points = truth.points + 0.01
+    result = bundle_adjust(
+        cameras,
+        points,
+        problem.camera_index,
+        problem.point_index,
+        observed,
+        camera_model="normalized",
+        fixed_cameras=[0],
+    )
+    assert result.converged and result.final_cost < 1e-20
+
+
+def test_fixed_parameters_do_not_move():
+    problem, _ = synthetic_problem(num_cameras=6, num_points=200, noise=0.5, seed=3)
+    fixed_points = [0, 5, 17]
+    result = bundle_adjust_bal(problem, fix_intrinsics=True, fixed_cameras=[0, 2], fixed_points=fixed_points)
+    assert result.converged
+    assert torch.equal(result.cameras[[0, 2]], problem.cameras[[0, 2]])
+    assert torch.equal(result.cameras[:, 6:], problem.cameras[:, 6:])
+    assert torch.equal(result.points[fixed_points], problem.points[fixed_points])
+    assert not torch.equal(result.cameras[1], problem.cameras[1])
+    mask = torch.zeros(problem.num_points, dtype=torch.bool)
+    mask[fixed_points] = True
+    again = bundle_adjust_bal(problem, fix_intrinsics=True, fixed_cameras=[0, 2], fixed_points=mask)
+    assert again.final_cost == result.final_cost
+
+
+CERES_ROBUST = {"huber": 4.324133633e04, "cauchy": 1.804477411e03}
+
+
+def test_robust_losses_resist_outliers():
+    problem, truth = synthetic_problem(num_cameras=8, num_points=400, noise=0.5, seed=5)
+    problem = _anchored(problem, truth)
+    obs = problem.observations.clone()
+    bad = torch.arange(0, problem.num_observations, 20)  # 5% outliers, 200 pixels off
+    obs[bad] += 200.0
+    p = type(problem)(problem.cameras, problem.points, problem.camera_index, problem.point_index, obs)
+    good = torch.ones(problem.num_observations, dtype=torch.bool)
+    good[bad] = False
+    errors = {}
+    for loss in ("trivial", "huber", "cauchy"):
+        result = bundle_adjust_bal(p, loss=loss, loss_scale=2.0, max_iterations=100, **FIXED)
+        # Plain least squares bends the scene toward the outliers down a long valley and does
+        # not settle in 100 iterations; the robust losses must, at native Ceres 2.1's cost
+        # (benchmarks/ceres_bal on this problem written by write_bal: huber in 58 iterations).
+        assert result.converged or loss == "trivial", (loss, result.message)
+        if loss in CERES_ROBUST:
+            assert result.final_cost == pytest.approx(CERES_ROBUST[loss], rel=1e-9)
+        predicted = bal_project(result.cameras[p.camera_index], result.points[p.point_index])
+        errors[loss] = float((predicted - obs)[good].norm(dim=-1).median())
+    assert errors["huber"] < 1.0 and errors["cauchy"] < 1.0  # the noise is 0.5 px
+    assert errors["trivial"] > 2 * errors["cauchy"]
+
+
+def test_threads_change_rounding_only():
+    problem, _ = synthetic_problem(num_cameras=10, num_points=2000, noise=0.5, seed=6)
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            results.append(bundle_adjust_bal(problem, solver="iterative_schur", **FIXED))
+    finally:
+        torch.set_num_threads(before)
+    assert results[0].iterations == results[1].iterations
+    assert results[0].final_cost == pytest.approx(results[1].final_cost, rel=1e-9)
+
+
+# --- structure the solver must tolerate ----------------------------------------------------------
+
+
+def test_unobserved_blocks_single_views_and_points_behind_are_reported():
+    problem, _ = synthetic_problem(num_cameras=5, num_points=100, noise=0.5, seed=7)
+    cameras = torch.cat([problem.cameras, problem.cameras[:1]])  # camera 5: no observation
+    points = torch.cat([problem.points, torch.zeros(1, 3, dtype=torch.float64)])  # point 100: none
+    keep = torch.ones(problem.num_observations, dtype=torch.bool)
+    first = (problem.point_index == 3).nonzero().flatten()
+    keep[first[1:]] = False  # point 3 seen once
+    ci, pi, obs = problem.camera_index[keep], problem.point_index[keep], problem.observations[keep]
+    result = bundle_adjust(cameras, points, ci, pi, obs, fixed_cameras=[0], fix_intrinsics=True)
+    assert result.converged
+    assert (result.unobserved_cameras, result.unobserved_points, result.points_seen_once) == (1, 1, 1)
+    assert torch.equal(result.cameras[5], cameras[5]) and torch.equal(result.points[100], points[100])
+    behind = points.clone()
+    behind[10] = -behind[10] * 20  # far behind the ring of cameras for some of them
+    result = bundle_adjust(cameras, behind, ci, pi, obs, fixed_cameras=[0], fix_intrinsics=True, max_iterations=3)
+    assert result.behind_camera > 0 and math.isfinite(result.final_cost)
+
+
+def test_a_point_at_a_camera_center_is_a_numerical_failure_not_a_crash():
+    problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
+    points, cameras = problem.points.clone(), problem.cameras.clone()
+    cameras[int(problem.camera_index[0]), :6] = 0.0  # camera at the origin, unrotated
+    points[int(problem.point_index[0])] = 0.0  # and a point exactly there: 0 / 0
+    result = bundle_adjust(cameras, points, problem.camera_index, problem.point_index, problem.observations)
+    assert result.status == Status.NUMERICAL_FAILURE and "not finite at the start" in result.message
+    assert torch.equal(result.cameras, cameras) and torch.equal(result.points, points)
+
+
+def test_a_step_into_a_camera_center_is_rejected_not_taken():
+    # Nearly at the centre (round-off away): the start is finite, its gradient huge; every step
+    # that lands on an infinite cost must be rejected, and the cost must never go up.
+    problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
+    points = problem.points.clone()
+    c = int(problem.camera_index[0])
+    from torch_imgeom import angle_axis_to_rotation_matrix
+
+    R = angle_axis_to_rotation_matrix(problem.cameras[c, :3])
+    points[int(problem.point_index[0])] = -(R.T @ problem.cameras[c, 3:6])  # P = R X + t ~ 0
+    result = bundle_adjust(problem.cameras, points, problem.camera_index, problem.point_index, problem.observations)
+    costs = [h.cost for h in result.history if h.step_is_successful]
+    assert all(math.isfinite(c) for c in costs) and costs == sorted(costs, reverse=True)
+    assert any(not math.isfinite(h.cost) and not h.step_is_successful for h in result.history)
+
+
+# --- bad input -------------------------------------------------------------------------------------
+
+
+def _args(problem):
+    return [problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations]
+
+
+@pytest.mark.parametrize(
+    ("change", "error", "match"),
+    [
+        (
+            lambda a: a.__setitem__(
+                4, a[4].index_put((torch.tensor([3]),), torch.tensor(float("nan"), dtype=torch.float64))
+            ),
+            ValueError,
+            r"observations row 3 is not finite",
+        ),
+        (
+            lambda a: a.__setitem__(
+                0, a[0].index_put((torch.tensor([1]),), torch.tensor(float("inf"), dtype=torch.float64))
+            ),
+            ValueError,
+            r"cameras row 1 is not finite",
+        ),
+        (lambda a: a.__setitem__(2, a[2] + 100), ValueError, r"has camera_index 10\d, expected 0\.\.4"),
+        (lambda a: a.__setitem__(3, a[3].int()), TypeError, r"'point_index' must be an int64 tensor, got torch.int32"),
+        (lambda a: a.__setitem__(0, a[0][:, :8]), ValueError, r"'cameras' must have shape \(\*, 9\), got \(5, 8\)"),
+        (lambda a: a.__setitem__(1, a[1].float()), TypeError, r"share one dtype"),
+        (
+            lambda a: a.__setitem__(4, a[4][:-1]),
+            ValueError,
+            r"'camera_index' must have shape \(\d+,\) like 'observations'",
+        ),
+    ],
+    ids=["nan-observation", "inf-camera", "index-range", "index-dtype", "camera-shape", "mixed-dtype", "lengths"],
+)
+def test_bad_inputs_are_clear_errors(change, error, match):
+    problem, _ = synthetic_problem(num_cameras=5, num_points=40, seed=9)
+    args = _args(problem)
+    change(args)
+    with pytest.raises(error, match=match):
+        bundle_adjust(*args)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"solver": "qr"}, ValueError, r"'solver' must be one of \('dense_schur', 'iterative_schur'\), got 'qr'"),
+        ({"loss": "l1"}, ValueError, r"'loss' must be one of"),
+        ({"loss": "huber", "loss_scale": 0.0}, ValueError, r"'loss_scale' must be a positive number"),
+        ({"max_iterations": -1}, ValueError, r"'max_iterations' must be a nonnegative int"),
+        ({"function_tolerance": "1e-6"}, ValueError, r"'function_tolerance' must be a positive number"),
+        ({"tolerance": 1e-3}, TypeError, r"unknown options \['tolerance'\]"),
+        ({"camera_model": "pinhole"}, ValueError, r"'camera_model' must be one of \('bal', 'normalized'\)"),
+        ({"fixed_cameras": [7]}, ValueError, r"'fixed_cameras' has indices outside 0\.\.4"),
+        ({"fixed_points": torch.ones(3, dtype=torch.bool)}, ValueError, r"'fixed_points' as a mask must have shape"),
+    ],
+)
+def test_bad_options_are_clear_errors(kwargs, error, match):
+    problem, _ = synthetic_problem(num_cameras=5, num_points=40, seed=9)
+    with pytest.raises(error, match=match):
+        bundle_adjust(*_args(problem), **kwargs)
+
+
+def test_fixing_intrinsics_of_a_model_without_them_is_an_error():
+    problem, _ = synthetic_problem(num_cameras=5, num_points=40, seed=9)
+    with pytest.raises(ValueError, match=r"fix_intrinsics=True, but the normalized camera has no intrinsics"):
+        bundle_adjust(problem.cameras[:, :6], *_args(problem)[1:], camera_model="normalized", fix_intrinsics=True)
+
+
+# --- several processes, and the program users run ---------------------------------------------------
+
+
+def _rank(rank, world, init, path, solver, out):
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    try:
+        result = bundle_adjust_bal(load_bal(path), solver=solver, distributed=True)
+        if rank == 0:
+            torch.save(
+                {
+                    "cost": result.final_cost,
+                    "iterations": result.iterations,
+                    "points": result.points,
+                    "cameras": result.cameras,
+                },
+                out,
+            )
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("solver", ["iterative_schur", "dense_schur"])
+def test_two_gloo_ranks_give_the_one_process_result(tmp_path, problems, solver):
+    import torch.multiprocessing as mp
+
+    out = tmp_path / "rank0.pt"
+    mp.spawn(_rank, args=(2, f"file://{tmp_path / 'store'}", str(SHRINK), solver, str(out)), nprocs=2, join=True)
+    two = torch.load(out)
+    one = bundle_adjust_bal(problems[SHRINK.name], solver=solver)
+    assert two["iterations"] == one.iterations
+    assert two["cost"] == pytest.approx(one.final_cost, rel=1e-10)
+    torch.testing.assert_close(two["points"], one.points, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(two["cameras"], one.cameras, rtol=1e-6, atol=1e-6)
+
+
+def _example(*args, env=None):
+    cmd = [sys.executable, str(ROOT / "examples" / "bal_bundle_adjustment.py"), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+
+
+def test_the_example_prints_ceres_style_lines_then_exactly_three(tmp_path):
+    run = _example(str(SHRINK), "--fix-intrinsics", "--fix-first-camera", "--plot", str(tmp_path / "ba.png"))
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.strip().splitlines()
+    assert lines[-3] == "initial cost: 2.345197986e+05"
+    assert lines[-2] == "final cost: 3.581163404e+03"
+    assert lines[-1].startswith("time: ") and lines[-1].endswith(" s") and float(lines[-1].split()[1]) > 0
+    rows = [line for line in lines if line.split() and line.split()[0].isdigit()]
+    assert len(rows) == 4 and len(rows[0].split()) == 9  # iteration, cost, change, |g|, |step|, ratio, radius, ls, time
+    assert (tmp_path / "ba.png").stat().st_size > 10_000
+
+
+def test_the_example_under_torchrun_on_two_processes():
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        str(ROOT / "examples" / "bal_bundle_adjustment.py"),
+        str(SHRINK),
+        "--solver",
+        "iterative_schur",
+        "--quiet",
+    ]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    lines = run.stdout.strip().splitlines()
+    assert lines[-2] == "final cost: 3.001359330e+03", lines
+
+
+def test_the_example_reads_compressed_files(tmp_path):
+    import bz2
+
+    packed = tmp_path / "dubrovnik.txt.bz2"
+    packed.write_bytes(bz2.compress(DUBROVNIK.read_bytes()))
+    run = _example(str(packed), "--fix-intrinsics", "--fix-first-camera", "--quiet")
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-2] == "final cost: 2.319915272e+00"
+
+
+def test_write_bal_round_trips(tmp_path):
+    problem, _ = synthetic_problem(num_cameras=3, num_points=20, seed=10)
+    write_bal(problem, tmp_path / "p.txt")
+    again = load_bal(tmp_path / "p.txt")
+    for name in ("cameras", "points", "camera_index", "point_index", "observations"):
+        assert torch.equal(getattr(again, name), getattr(problem, name)), name
