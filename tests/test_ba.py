@@ -15,6 +15,7 @@ import torch
 
 import torch_imgeom
 from torch_imgeom.ba import NormalizedCamera, bundle_adjust, bundle_adjust_bal, synthetic_problem, write_bal
+from torch_imgeom.ba import minimizer as ba_minimizer
 from torch_imgeom.bal import bal_project, load_bal
 from torch_imgeom.lm import Status
 
@@ -182,7 +183,7 @@ def test_fixed_parameters_do_not_move():
     assert again.final_cost == result.final_cost
 
 
-CERES_ROBUST = {"huber": 4.324133633e04, "cauchy": 1.804477411e03}
+CERES_ROBUST = {"huber": 4.454062015e04, "cauchy": 1.826154335e03}
 
 
 def test_robust_losses_resist_outliers():
@@ -199,7 +200,7 @@ def test_robust_losses_resist_outliers():
         result = bundle_adjust_bal(p, loss=loss, loss_scale=2.0, max_iterations=100, **FIXED)
         # Plain least squares bends the scene toward the outliers down a long valley and does
         # not settle in 100 iterations; the robust losses must, at native Ceres 2.1's cost
-        # (benchmarks/ceres_bal on this problem written by write_bal: huber in 58 iterations).
+        # (benchmarks/ceres_bal on this problem written by write_bal: huber in 64 iterations).
         assert result.converged or loss == "trivial", (loss, result.message)
         if loss in CERES_ROBUST:
             assert result.final_cost == pytest.approx(CERES_ROBUST[loss], rel=1e-9)
@@ -254,9 +255,9 @@ def test_a_point_at_a_camera_center_is_a_numerical_failure_not_a_crash():
     assert torch.equal(result.cameras, cameras) and torch.equal(result.points, points)
 
 
-def test_a_step_into_a_camera_center_is_rejected_not_taken():
-    # Nearly at the centre (round-off away): the start is finite, its gradient huge; every step
-    # that lands on an infinite cost must be rejected, and the cost must never go up.
+def test_a_point_round_off_from_a_camera_center_does_not_break_the_solve():
+    # Nearly at the centre (round-off away): the start is finite, its gradient huge; the cost
+    # of the accepted steps must stay finite and never go up.
     problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
     points = problem.points.clone()
     c = int(problem.camera_index[0])
@@ -267,7 +268,37 @@ def test_a_step_into_a_camera_center_is_rejected_not_taken():
     result = bundle_adjust(problem.cameras, points, problem.camera_index, problem.point_index, problem.observations)
     costs = [h.cost for h in result.history if h.step_is_successful]
     assert all(math.isfinite(c) for c in costs) and costs == sorted(costs, reverse=True)
-    assert any(not math.isfinite(h.cost) and not h.step_is_successful for h in result.history)
+    assert result.status != Status.NUMERICAL_FAILURE or "not finite" in result.message
+
+
+def _poison_candidates(monkeypatch, which):
+    """Make the candidate costs ``which(call)`` infinite (call 1 is the start's cost)."""
+    original = ba_minimizer.Evaluator.cost
+    calls = [0]
+
+    def cost(self, cameras, points):
+        calls[0] += 1
+        return (math.inf, math.inf) if which(calls[0]) else original(self, cameras, points)
+
+    monkeypatch.setattr(ba_minimizer.Evaluator, "cost", cost)
+
+
+def test_non_finite_candidates_are_rejected_and_the_solve_recovers(monkeypatch):
+    problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
+    _poison_candidates(monkeypatch, lambda call: call in (2, 3))
+    result = bundle_adjust_bal(problem, **FIXED)
+    assert [h.step_is_successful for h in result.history[:4]] == [True, False, False, True]
+    assert not math.isfinite(result.history[1].cost) and not math.isfinite(result.history[2].cost)
+    assert result.converged and math.isfinite(result.final_cost)
+
+
+def test_non_finite_cost_at_every_trial_step_is_a_numerical_failure(monkeypatch):
+    # Not PARAMETER_TOLERANCE once the shrinking steps get tiny: no convergence was seen.
+    problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
+    _poison_candidates(monkeypatch, lambda call: call > 1)
+    result = bundle_adjust_bal(problem, **FIXED)
+    assert result.status == Status.NUMERICAL_FAILURE and not result.converged
+    assert torch.equal(result.cameras, problem.cameras) and torch.equal(result.points, problem.points)
 
 
 # --- bad input -------------------------------------------------------------------------------------

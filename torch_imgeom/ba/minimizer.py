@@ -207,7 +207,9 @@ class TrustRegionMinimizer:
             float((delta_cameras**2).sum()) + float(self.e.comm.sum((delta_points**2).sum().reshape(1)))
         )
         o = self.options
-        if step_norm <= o.parameter_tolerance * (self.x_norm + o.parameter_tolerance):
+        # A tiny step onto a non-finite cost is no convergence (as in refine): the radius
+        # shrinks on, to NUMERICAL_FAILURE at its minimum if no finite candidate turns up.
+        if math.isfinite(candidate_cost) and step_norm <= o.parameter_tolerance * (self.x_norm + o.parameter_tolerance):
             return Status.PARAMETER_TOLERANCE, f"Parameter tolerance reached: |step| {step_norm:.3e}"
         cost_change = self.cost - candidate_cost
         if abs(cost_change) <= o.function_tolerance * self.cost:
@@ -220,10 +222,10 @@ class TrustRegionMinimizer:
             failure = self.handle_successful_step(candidate, candidate_cost, candidate_total)
             if failure is not None:
                 return failure
-            self.strategy.update(torch.tensor(True), torch.tensor(relative_decrease))
+            self.strategy.step_accepted(relative_decrease)
             successful = True
         else:
-            self.strategy.update(torch.tensor(False), torch.tensor(relative_decrease))
+            self.strategy.step_rejected()
             successful = False
             self.candidate_finite = math.isfinite(candidate_cost)
         self.record(
@@ -341,7 +343,7 @@ class TrustRegionMinimizer:
         self.invalid_in_a_row += 1
         if self.invalid_in_a_row >= self.options.max_consecutive_invalid_steps:
             return Status.NUMERICAL_FAILURE, f"{self.invalid_in_a_row} invalid steps in a row (linear solver failures)"
-        self.strategy.update(torch.tensor(False), torch.tensor(0.0))
+        self.strategy.step_rejected()
         self.candidate_finite = True
         self.record(iteration, 0.0, 0.0, 0.0, 0, False, gradient_max_norm=self.history[-1].gradient_max_norm)
         return self.finalize_iteration(step_is_successful=False)

@@ -53,7 +53,8 @@ def synthetic_problem(
         num_cameras: cameras on a ring of radius 10 around the points, looking at the origin.
         num_points: points uniform in a cube of side 4 at the origin.
         views_per_point: each point is observed by a uniform number of distinct cameras in this
-            range (clamped to ``num_cameras``).
+            range (clamped to ``num_cameras``), drawn from a window of ``3 * max`` consecutive
+            cameras around the ring.
         noise: pixel noise, standard deviation.
         perturbation: relative perturbation of the start (rotations and points: this many
             radians and units times 10; translations, focal lengths proportionally).
@@ -96,10 +97,15 @@ def synthetic_problem(
     lo, hi = views_per_point
     lo, hi = max(1, min(lo, num_cameras)), max(1, min(hi, num_cameras))
     views = torch.randint(lo, hi + 1, (num_points,), generator=g)
-    ranks = torch.argsort(torch.rand(num_points, num_cameras, generator=g), dim=-1)  # a random order of cameras
-    keep = torch.arange(num_cameras).expand(num_points, -1) < views.unsqueeze(-1)
-    point_index = torch.arange(num_points).unsqueeze(-1).expand(-1, num_cameras)[keep]
-    camera_index = ranks[keep]
+    # A point's cameras: distinct ones in a window of 3 * hi cameras from a random first one
+    # around the ring, so that neighbouring cameras share points as along a capture path (and
+    # memory stays O(N * hi), not O(N * C)).
+    window = min(num_cameras, 3 * hi)
+    first = torch.randint(0, num_cameras, (num_points, 1), generator=g)
+    offsets = torch.topk(torch.rand(num_points, window, generator=g), hi, dim=-1).indices
+    keep = torch.arange(hi).expand(num_points, -1) < views.unsqueeze(-1)
+    point_index = torch.arange(num_points).unsqueeze(-1).expand(-1, hi)[keep]
+    camera_index = ((first + offsets) % num_cameras)[keep]
     order = torch.argsort(point_index * num_cameras + camera_index)
     point_index, camera_index = point_index[order], camera_index[order]
     observed = project_points_bal(cameras[camera_index], points[point_index])

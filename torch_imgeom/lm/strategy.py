@@ -32,8 +32,19 @@ class LevenbergMarquardtStrategy:
         clamped = diagonal.clamp(self.options.min_diagonal, self.options.max_diagonal)
         return clamped / radius.unsqueeze(-1) if radius.dim() else clamped / radius
 
+    def step_accepted(self, quality: torch.Tensor | float, index: torch.Tensor | None = None) -> None:
+        """Ceres's ``StepAccepted``: grow the radius by the step quality (relative decrease)."""
+        ones = torch.ones_like(self.radius if index is None else self.radius[index], dtype=torch.bool)
+        self.update(ones, torch.as_tensor(quality, dtype=self.radius.dtype, device=self.radius.device), index)
+
+    def step_rejected(self, index: torch.Tensor | None = None) -> None:
+        """Ceres's ``StepRejected``: shrink the radius, double the decrease factor."""
+        zeros = torch.zeros_like(self.radius if index is None else self.radius[index], dtype=torch.bool)
+        self.update(zeros, torch.zeros((), dtype=self.radius.dtype, device=self.radius.device), index)
+
     def update(self, accepted: torch.Tensor, quality: torch.Tensor, index: torch.Tensor | None = None) -> None:
-        """``step_accepted(quality)`` where ``accepted``, ``step_rejected()`` elsewhere."""
+        """``step_accepted(quality)`` where ``accepted``, ``step_rejected()`` elsewhere, at once
+        for a batch of problems."""
         radius = self.radius if index is None else self.radius[index]
         factor = self.decrease_factor if index is None else self.decrease_factor[index]
         grown = radius / torch.clamp(1.0 - (2.0 * quality - 1.0) ** 3, min=1.0 / 3.0)
