@@ -32,11 +32,15 @@ ext: venv
 	$(PY) -c "import torch_imgeom as t; assert t.has_cpp_extension(), t.cpp_extension_error(); print('torch_imgeom._C loaded')"
 
 demo: venv
+	@echo '--- [1/4] every op and Jacobian checked against autograd, finite differences, compositions (torch_imgeom.verify) ---'
 	$(PY) -m torch_imgeom.verify
-	@echo '--- [2/3] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
+	@echo '--- [2/4] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
 	$(PY) -u examples/pose_refinement.py --jacrev-cameras 200
-	@echo '--- [3/3] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
+	@echo '--- [3/4] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
 	$(PY) -u examples/bal_pose_refinement.py
+	@echo '--- [4/4] BAL Ladybug full bundle adjustment, Ceres'"'"'s algorithm (examples/bal_bundle_adjustment.py) ---'
+	@echo '    Ceres 2.2 DENSE_SCHUR: initial 8.509124607e+05, final 1.334431840e+04 in 32 iterations'
+	$(PY) -u examples/bal_bundle_adjustment.py --plot bal_bundle_adjustment.png
 
 # CI and `make test` always build and test the C++ path (both backends run in pytest).
 test: export TORCH_IMGEOM_FORCE_EXT = 1
@@ -51,14 +55,17 @@ typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom
 
 # Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
-# benchmarks/bench_refine.py when present; writes benchmarks/results.md and the plots.
+# benchmarks/bench_refine.py (batched refinement), then benchmarks/bench_ba.py (bundle
+# adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points);
+# writes benchmarks/results*.md and the plots.
 $(VENV)/.bench-installed: $(VENV)/.installed
 	$(PIP) install --quiet matplotlib scipy pycolmap==4.2.1
 	touch $@
 
 bench: export TORCH_IMGEOM_FORCE_EXT = 1
-bench: ext $(VENV)/.bench-installed
+bench: ext $(VENV)/.bench-installed ceres
 	$(PY) benchmarks/run.py
+	$(PY) benchmarks/bench_ba.py
 
 # Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ceres_bal.cc;
 # results in benchmarks/ceres_reference.md). Debian's libceres-dev (Ceres 2.1) ships no

@@ -130,12 +130,12 @@ def test_cpp_and_torch_paths_take_the_same_steps(solver, loss):
 
 
 def _anchored(problem, truth):
-    """The problem with camera 0 and every camera's intrinsics started at the truth: with them
-    fixed, camera 0 fixes six of the seven gauge freedoms, and no focal-length error is left
-    that no other parameter could absorb. (Free radial distortion fitted to outliers is a
-    long, ill-conditioned valley: native Ceres does not converge there in 100 iterations either.)"""
+    """The problem with every camera's intrinsics started at the truth (camera 0 starts there):
+    fixed, they leave no focal-length error that no other parameter could absorb. (Free radial
+    distortion fitted to outliers is a long, ill-conditioned valley: native Ceres does not
+    converge there in 100 iterations either.)"""
+    assert torch.equal(problem.cameras[0], truth.cameras[0])
     cameras = problem.cameras.clone()
-    cameras[0] = truth.cameras[0]
     cameras[:, 6:] = truth.cameras[:, 6:]
     return type(problem)(cameras, problem.points, problem.camera_index, problem.point_index, problem.observations)
 

@@ -195,8 +195,8 @@ def bundle_adjust(
         >>> problem, truth = synthetic_problem(num_cameras=4, num_points=30, seed=0, noise=0.0)
         >>> result = bundle_adjust(problem.cameras, problem.points, problem.camera_index,
         ...                        problem.point_index, problem.observations, fixed_cameras=[0])
-        >>> result.status_name, result.final_cost < 1e-12
-        ('GRADIENT_TOLERANCE', True)
+        >>> result.converged, result.final_cost < 1e-12
+        (True, True)
     """
     fn = "bundle_adjust"
     model = (

@@ -57,7 +57,9 @@ def synthetic_problem(
             cameras around the ring.
         noise: pixel noise, standard deviation.
         perturbation: relative perturbation of the start (rotations and points: this many
-            radians and units times 10; translations, focal lengths proportionally).
+            radians and units times 10; translations, focal lengths proportionally). Camera 0
+            starts at the truth: held fixed (``fixed_cameras=[0]``), it fixes six of the seven
+            gauge freedoms (all but scale) and the truth stays reachable.
         seed: the random seed.
         dtype: floating dtype of the tensors.
 
@@ -115,6 +117,7 @@ def synthetic_problem(
     start_cameras[:, 3:6] += 10 * perturbation * torch.randn(num_cameras, 3, generator=g, dtype=f64)
     start_cameras[:, 6] *= 1.0 + perturbation * torch.randn(num_cameras, generator=g, dtype=f64)
     start_points = points + 10 * perturbation * torch.randn(num_points, 3, generator=g, dtype=f64)
+    start_cameras[0] = cameras[0]  # the gauge: held fixed, camera 0 leaves the truth reachable
     problem = BALProblem(
         cameras=start_cameras.to(dtype),
         points=start_points.to(dtype),

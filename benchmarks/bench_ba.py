@@ -1,0 +1,351 @@
+"""Bundle adjustment: torch_imgeom.ba vs native Ceres 2.1 (and peers), side by side in one run.
+
+    python benchmarks/bench_ba.py [--repeats 3] [--growth | --no-growth] [--max-growth-points N]
+
+1. Shipped BAL problems (examples/data), every mode and solver, 1 and 2 threads: native Ceres
+   (``benchmarks/ceres_bal``, built by ``make ceres``) and this project, interleaved run by run,
+   best of ``--repeats``; the final costs must agree (they are printed), the ratio is
+   Ceres time / our time (> 1: we are faster). Both times are of the solve alone: Ceres's
+   ``ceres::Solve`` wall time and our ``result.time`` (problem in memory to result).
+2. Peers, where they run (``benchmarks/peers_ba.py``: COLMAP's cost functions on Ceres through
+   pycolmap/pyceres, theseus), on the same problems.
+3. Growth: synthetic problems with known truth (``torch_imgeom.ba.synthetic_problem``) from 50
+   cameras x 10k points to 2,000 cameras x 500k points, ``iterative_schur``, 5 iterations, 1
+   thread: time per iteration and peak resident memory of each process (``/usr/bin/time``),
+   written as ``benchmarks/results_ba_growth.png``.
+
+Writes ``benchmarks/results_ba.md``. Absolute times on a shared 2-core machine are noise;
+the ratios of runs interleaved in one session are what to read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import pathlib
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+
+import torch
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+DATA = ROOT / "examples" / "data"
+CERES = HERE / "ceres_bal"
+FILES = {
+    "problem-49-7776-pre": ("problem-49-7776-pre.txt", ["full", "fixed"]),
+    "shrink-1800": ("bal-ladybug-problem-49-7776-pre-shrink-1800.txt", ["full", "fixed"]),
+    # full is underdetermined (48 parameters, 38 residuals): we refuse it, so only "fixed" is timed
+    "dubrovnik-3-7": ("dubrovnik-3-7-pre.txt", ["fixed"]),
+}
+SOLVERS = ["dense_schur", "iterative_schur"]
+GROWTH = [(50, 10_000), (100, 25_000), (200, 50_000), (500, 100_000), (1000, 250_000), (2000, 500_000)]
+GROWTH_ITERATIONS = 5
+
+
+# --- one run of each side ----------------------------------------------------------------------
+
+
+def run_ceres(path: pathlib.Path, mode: str, solver: str, threads: int, max_iterations: int = 50) -> dict:
+    """One native Ceres solve: its printed costs, iterations and time, and its peak RSS."""
+    args = [
+        str(CERES),
+        str(path),
+        "--solver",
+        solver,
+        "--threads",
+        str(threads),
+        "--max-iterations",
+        str(max_iterations),
+    ]
+    if mode == "fixed":
+        args += ["--fix-intrinsics", "--fix-first-camera"]
+    out = _timed(args)
+    fields = dict(
+        re.findall(r"^(initial cost|final cost|time|iterations|last_iteration): ([^\s]+)", out["stdout"], re.M)
+    )
+    return {
+        "initial_cost": float(fields["initial cost"]),
+        "final_cost": float(fields["final cost"]),
+        "time": float(fields["time"]),
+        "steps": int(fields["last_iteration"]),
+        "iterations": int(fields["iterations"]),
+        "peak_rss_mb": out["peak_rss_mb"],
+    }
+
+
+def run_ours(problem: object, mode: str, solver: str, threads: int, max_iterations: int = 50) -> dict:
+    from torch_imgeom.ba import bundle_adjust_bal
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        result = bundle_adjust_bal(
+            problem,
+            solver=solver,
+            fix_intrinsics=mode == "fixed",
+            fixed_cameras=[0] if mode == "fixed" else None,
+            max_iterations=max_iterations,
+        )
+    finally:
+        torch.set_num_threads(before)
+    return {
+        "initial_cost": result.initial_cost,
+        "final_cost": result.final_cost,
+        "time": result.time,
+        "steps": result.history[-1].iteration,
+        "iterations": result.iterations,
+        "status": result.status_name,
+    }
+
+
+def _timed(args: list[str]) -> dict:
+    """Run ``args`` under /usr/bin/time -f %M: stdout and the peak resident set in MB."""
+    with tempfile.NamedTemporaryFile("r", suffix=".rss") as rss:
+        done = subprocess.run(["/usr/bin/time", "-f", "%M", "-o", rss.name, *args], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{args[0]} failed ({done.returncode}): {done.stderr[-2000:]}")
+        return {"stdout": done.stdout, "peak_rss_mb": int(rss.read().split()[-1]) / 1024}
+
+
+# --- 1. shipped problems ---------------------------------------------------------------------
+
+
+def shipped(repeats: int) -> list[dict]:
+    from torch_imgeom.bal import load_bal
+
+    rows = []
+    for name, (file, modes) in FILES.items():
+        problem = load_bal(DATA / file)
+        for mode in modes:
+            for solver in SOLVERS:
+                for threads in (1, 2):
+                    ceres, ours = [], []
+                    for _ in range(repeats):  # interleaved: both see the same machine load
+                        ceres.append(run_ceres(DATA / file, mode, solver, threads))
+                        ours.append(run_ours(problem, mode, solver, threads))
+                    c = min(ceres, key=lambda r: r["time"])
+                    o = min(ours, key=lambda r: r["time"])
+                    row = {"problem": name, "mode": mode, "solver": solver, "threads": threads, "ceres": c, "ours": o}
+                    rows.append(row)
+                    print(
+                        f"{name:20s} {mode:5s} {solver:15s} {threads}t  ceres {c['time']:7.3f}s "
+                        f"({c['final_cost']:.9e}, {c['iterations']})  ours {o['time']:7.3f}s "
+                        f"({o['final_cost']:.9e}, {o['iterations']})  ceres/ours {c['time'] / o['time']:5.2f}",
+                        flush=True,
+                    )
+    return rows
+
+
+# --- 2. peers ----------------------------------------------------------------------------------
+
+
+def peers() -> list[dict]:
+    try:
+        sys.path.insert(0, str(HERE))
+        import peers_ba
+    except ImportError as error:
+        print(f"peers: benchmarks/peers_ba.py not importable ({error})")
+        return []
+    rows = []
+    for name, (file, modes) in FILES.items():
+        if name == "dubrovnik-3-7":
+            continue
+        for mode in modes:
+            for peer in peers_ba.PEERS:
+                try:
+                    out = peer(
+                        str(DATA / file), fix_intrinsics=mode == "fixed", fix_first_camera=mode == "fixed", threads=1
+                    )
+                except Exception as error:  # a peer that fails is reported, not fatal
+                    out = {"name": getattr(peer, "__name__", str(peer)), "error": f"{type(error).__name__}: {error}"}
+                if out is None:
+                    continue
+                out.update(problem=name, mode=mode)
+                rows.append(out)
+                print(f"peer {name} {mode}: {out}", flush=True)
+    return rows
+
+
+# --- 3. growth ---------------------------------------------------------------------------------
+
+
+def growth(max_points: int) -> list[dict]:
+    from torch_imgeom.ba import synthetic_problem, write_bal
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for cameras, points in GROWTH:
+            if points > max_points:
+                continue
+            problem, _ = synthetic_problem(num_cameras=cameras, num_points=points, seed=0)
+            path = pathlib.Path(tmp) / f"synthetic-{cameras}-{points}.txt"
+            write_bal(problem, path)
+            del problem
+            ceres = run_ceres(path, "fixed", "iterative_schur", 1, GROWTH_ITERATIONS)
+            ours = _timed([sys.executable, __file__, "--one", str(path), "--max-iterations", str(GROWTH_ITERATIONS)])
+            ours = {**json.loads(ours["stdout"].strip().splitlines()[-1]), "peak_rss_mb": ours["peak_rss_mb"]}
+            row = {"cameras": cameras, "points": points, "ceres": ceres, "ours": ours}
+            rows.append(row)
+            print(
+                f"growth {cameras:5d} cameras {points:7d} points {ours['observations']:8d} obs: "
+                f"ceres {ceres['time'] / ceres['steps']:.3f} s/it {ceres['peak_rss_mb']:.0f} MB, "
+                f"ours {ours['time'] / ours['steps']:.3f} s/it {ours['peak_rss_mb']:.0f} MB "
+                f"(after import+load {ours['loaded_rss_mb']:.0f} MB)",
+                flush=True,
+            )
+            path.unlink()
+    return rows
+
+
+def one(path: str, max_iterations: int) -> None:
+    """``--one``: our solve of one file (fixed mode, iterative, 1 thread) as one JSON line."""
+    import resource
+
+    from torch_imgeom.bal import load_bal
+
+    problem = load_bal(path)
+    loaded = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = run_ours(problem, "fixed", "iterative_schur", 1, max_iterations)
+    out.update(loaded_rss_mb=loaded, observations=problem.num_observations)
+    print(json.dumps(out))
+
+
+def plot_growth(rows: list[dict], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    obs = [r["ours"]["observations"] for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
+    for side, label in (("ceres", "native Ceres 2.1"), ("ours", "torch_imgeom.ba")):
+        ax1.plot(obs, [r[side]["time"] / r[side]["steps"] for r in rows], "o-", label=label)
+        ax2.plot(obs, [r[side]["peak_rss_mb"] for r in rows], "o-", label=label)
+    ax2.plot(
+        obs,
+        [r["ours"]["loaded_rss_mb"] for r in rows],
+        "--",
+        color="gray",
+        label="ours: torch + problem, before solving",
+    )
+    for ax, ylabel in ((ax1, "seconds per iteration"), (ax2, "peak resident memory (MB)")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("observations (synthetic; cameras 50 to 2,000, points 10k to 500k)")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.suptitle("bundle adjustment growth: iterative_schur, 1 thread, camera 0 and intrinsics fixed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+# --- report ----------------------------------------------------------------------------------
+
+
+def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[dict]) -> str:
+    lines = [
+        "# Bundle adjustment: torch_imgeom.ba vs native Ceres",
+        "",
+        f"Generated by `benchmarks/bench_ba.py` ({datetime.date.today()}; "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; torch {torch.__version__}). "
+        "Times: best of the repeats, the two sides interleaved "
+        "run by run; `ceres/ours` > 1 means torch_imgeom is faster. Both times are the solve alone.",
+        "",
+    ]
+    if shipped_rows:
+        lines += [
+            "## Shipped BAL problems",
+            "",
+            "| problem | mode | solver | threads | Ceres final (iterations) | ours final (iterations) "
+            "| Ceres s | ours s | ceres/ours |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in shipped_rows:
+            c, o = r["ceres"], r["ours"]
+            lines.append(
+                f"| {r['problem']} | {r['mode']} | {r['solver']} | {r['threads']} "
+                f"| {c['final_cost']:.9e} ({c['iterations']}) | {o['final_cost']:.9e} ({o['iterations']}) "
+                f"| {c['time']:.3f} | {o['time']:.3f} | {c['time'] / o['time']:.2f} |"
+            )
+        lines.append("")
+    if peer_rows:
+        lines += [
+            "## Peers (1 thread)",
+            "",
+            "| problem | mode | peer | initial | final | iterations | s | note |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in peer_rows:
+            if "error" in r:
+                lines.append(f"| {r['problem']} | {r['mode']} | {r['name']} | | | | | did not run: {r['error']} |")
+            else:
+                lines.append(
+                    f"| {r['problem']} | {r['mode']} | {r['name']} | {r['initial_cost']:.9e} | {r['final_cost']:.9e} "
+                    f"| {r['iterations']} | {r['time']:.3f} | {r.get('note', '')} |"
+                )
+        lines.append("")
+    if growth_rows:
+        lines += [
+            "## Growth",
+            "",
+            f"Synthetic problems (`synthetic_problem(C, N, seed=0)`, 2 to 6 views per point), `iterative_schur`, "
+            f"{GROWTH_ITERATIONS} iterations, 1 thread, camera 0 and intrinsics fixed. Peak RSS of each process "
+            "(`/usr/bin/time -f %M`); ours includes the torch runtime, shown alone as 'ours before solving'.",
+            "",
+            "![growth](results_ba_growth.png)",
+            "",
+            "| cameras | points | observations | Ceres s/iteration | ours s/iteration | ceres/ours "
+            "| Ceres MB | ours MB | ours before solving MB |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in growth_rows:
+            c, o = r["ceres"], r["ours"]
+            tc, to = c["time"] / c["steps"], o["time"] / o["steps"]
+            lines.append(
+                f"| {r['cameras']} | {r['points']} | {o['observations']} | {tc:.3f} | {to:.3f} | {tc / to:.2f} "
+                f"| {c['peak_rss_mb']:.0f} | {o['peak_rss_mb']:.0f} | {o['loaded_rss_mb']:.0f} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--growth", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--peers", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--max-growth-points", type=int, default=500_000)
+    parser.add_argument("--one", metavar="FILE", help=argparse.SUPPRESS)
+    parser.add_argument("--max-iterations", type=int, default=GROWTH_ITERATIONS, help=argparse.SUPPRESS)
+    parser.add_argument("--out", default=str(HERE / "results_ba.md"))
+    args = parser.parse_args()
+    if args.one:
+        one(args.one, args.max_iterations)
+        return 0
+    if not CERES.exists():
+        print(f"{CERES} is missing: run `make ceres` (builds native Ceres's driver)", file=sys.stderr)
+        return 1
+    import torch_imgeom
+
+    if not torch_imgeom.has_cpp_extension():
+        print(f"the C++ extension is not loaded: {torch_imgeom.cpp_extension_error()}", file=sys.stderr)
+        return 1
+    shipped_rows = shipped(args.repeats)
+    peer_rows = peers() if args.peers else []
+    growth_rows = growth(args.max_growth_points) if args.growth else []
+    if growth_rows:
+        plot_growth(growth_rows, HERE / "results_ba_growth.png")
+    pathlib.Path(args.out).write_text(report(shipped_rows, peer_rows, growth_rows))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
