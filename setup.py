@@ -106,6 +106,7 @@ def _extension_setup() -> dict:
             "csrc/imgeom_ops.h",
             "csrc/imgeom_series.h",
             "csrc/ba_loops.h",
+            "csrc/imgeom_parallel.h",
         ],
         extra_compile_args={"cxx": cxx},
         extra_link_args=link,

@@ -6,6 +6,8 @@
 // chunk order afterwards: parallel, and deterministic for a given number of threads.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
+
+#include "imgeom_parallel.h"
 #include <torch/library.h>
 
 #include <algorithm>
@@ -138,7 +140,7 @@ std::tuple<Tensor, double> ba_back_substitute(const Tensor& Jc_in, const Tensor&
     };
     Chunks ch(Nf);
     std::vector<double> part(ch.count, 0.0);
-    at::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
+    ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
         double acc = 0;
         for (int64_t p = ch.begin(c, Nf); p < ch.end(c, Nf); ++p) {
@@ -202,7 +204,7 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
       }
     Chunks ch(Nf);
     std::vector<scalar_t> part(ch.count * Cf * nc, scalar_t(0));
-    at::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
+    ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
         scalar_t* acc = part.data() + c * Cf * nc;
         for (int64_t p = ch.begin(c, Nf); p < ch.end(c, Nf); ++p) {
@@ -265,7 +267,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool> ba_scale(
     Chunks ch(O);
     std::vector<scalar_t> part_norm(ch.count * Cf * nc, 0), part_grad(ch.count * Cf * nc, 0);
     std::vector<char> part_finite(ch.count, 1);
-    at::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
+    ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
         scalar_t* nrm = part_norm.data() + c * Cf * nc;
         scalar_t* grd = part_grad.data() + c * Cf * nc;
@@ -300,7 +302,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool> ba_scale(
     }
     scalar_t *pn = pnorm.mutable_data_ptr<scalar_t>(), *pg = pgrad.mutable_data_ptr<scalar_t>();
     // points: their observations are grouped, so no two chunks write one point
-    at::parallel_for(0, Nf, 256, [&](int64_t p0, int64_t p1) {
+    ::imgeom::parallel_for(0, Nf, 256, [&](int64_t p0, int64_t p1) {
       for (int64_t p = p0; p < p1; ++p)
         for (int64_t i = off[p]; i < off[p + 1]; ++i) {
           const int64_t o = order[i];

@@ -37,7 +37,7 @@ struct Chunks {
   int64_t count;
   int64_t size;
   Chunks(int64_t n) {
-    count = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (n + 63) / 64));
+    count = std::max<int64_t>(1, std::min<int64_t>(::imgeom::kernel_threads(), (n + 63) / 64));
     size = (n + count - 1) / count;
   }
   int64_t begin(int64_t c, int64_t n) const { return std::min(n, c * size); }
@@ -57,7 +57,7 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
   {
     Chunks ch(O);
     std::vector<T> part_ftf(ch.count * Cf * nc * nc, T(0)), part_ftr(ch.count * dim, T(0));
-    at::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
+    ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
         T* __restrict F = part_ftf.data() + c * Cf * nc * nc;
         T* __restrict b = part_ftr.data() + c * dim;
@@ -90,7 +90,7 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
   std::vector<T> part_rhs(ch.count * dim, T(0)), part_blocks(ch.count * Cf * nc * nc, T(0));
   std::vector<T> part_S(ch.count > 1 ? (ch.count - 1) * s_size : 0, T(0));
   if (dense) std::fill(S, S + s_size, T(0));
-  at::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
+  ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
     // per observation of the point: Wt = (Jc^T Jp)^T (3 x nc, rows contiguous), Tm = W V^-1 (nc x 3)
     std::vector<T> Wt, Tm;
     std::vector<int64_t> cams;

@@ -41,7 +41,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
       return;
     }
     const int64_t cameras = b.numel / n0;
-    at::parallel_for(0, cameras, std::max<int64_t>(1, kGrain / n0), [&](int64_t begin, int64_t end) {
+    ::imgeom::parallel_for(0, cameras, std::max<int64_t>(1, kGrain / n0), [&](int64_t begin, int64_t end) {
       RodriguesBlock<scalar_t> blk(p0, s0, true);
       scalar_t R[9];
       for (int64_t c0 = begin; c0 < end; c0 += kTrigBlock) {
@@ -92,6 +92,9 @@ TORCH_LIBRARY(torch_imgeom, m) {
   IMGEOM_OPS(IMGEOM_DEFINE)
   // "op:args:min_sizes" of every op, for tests/test_cpp.py (the declarations agree with Python's).
   m.def("_signatures() -> str[]");
+  // The kernels' thread count on the calling thread (0: torch's); returns the previous
+  // override. The bundle adjuster runs torch's own ops on one thread and its kernels on these.
+  m.def("_set_kernel_threads(int n) -> int");
 }
 
 namespace {
@@ -102,10 +105,15 @@ std::vector<std::string> signatures() {
 #undef IMGEOM_SIGNATURE
   return out;
 }
+
+int64_t set_kernel_threads(int64_t n) { return ::imgeom::set_kernel_threads(static_cast<int>(n)); }
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { IMGEOM_OPS(IMGEOM_IMPL) }
-TORCH_LIBRARY_IMPL(torch_imgeom, CompositeExplicitAutograd, m) { m.impl("_signatures", &signatures); }
+TORCH_LIBRARY_IMPL(torch_imgeom, CompositeExplicitAutograd, m) {
+  m.impl("_signatures", &signatures);
+  m.impl("_set_kernel_threads", &set_kernel_threads);
+}
 
 // `import torch_imgeom._C` loads this library, whose static initializers above register
 // the ops with the dispatcher; the module itself is empty (no pybind: Dynamo traces

@@ -4,6 +4,8 @@
 #pragma once
 
 #include <ATen/Parallel.h>
+
+#include "imgeom_parallel.h"
 #include <torch/library.h>
 #include <ATen/ATen.h>
 #include <ATen/ExpandUtils.h>
@@ -111,7 +113,7 @@ struct RodriguesBlock {
 // body(i, k) for every element, k its Rodrigues coefficients, in parallel chunks.
 template <typename T, typename F>
 inline void for_each_rodrigues(int64_t n, const T* omega, int64_t stride, bool derivatives, const F& body) {
-  at::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
+  ::imgeom::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
     RodriguesBlock<T> blk(omega, stride, derivatives);
     for (int64_t b0 = begin; b0 < end; b0 += kTrigBlock) {
       const int64_t m = std::min(kTrigBlock, end - b0);
@@ -231,7 +233,7 @@ inline at::Tensor empty_rows(const Batch& b, at::IntArrayRef tail, const at::Ten
 // Run body(i) for every element, in parallel chunks.
 template <typename F>
 inline void for_each_element(int64_t n, const F& body) {
-  at::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
+  ::imgeom::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) body(i);
   });
 }
@@ -288,7 +290,7 @@ struct GradientSink {
     }
     const Rodrigues<T> none{};
     if (reduced_size == 0) {
-      at::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
+      ::imgeom::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
         std::array<T*, K> g;
         RodriguesBlock<T> blk(omega, omega_stride, derivatives);
         for (int64_t b0 = begin; b0 < end; b0 += kTrigBlock) {
@@ -304,10 +306,10 @@ struct GradientSink {
       return;
     }
     const int64_t rs = reduced_size;
-    const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (n + kGrain - 1) / kGrain));
+    const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(::imgeom::kernel_threads(), (n + kGrain - 1) / kGrain));
     std::vector<acc_t> acc(chunks * rs, acc_t(0));
     constexpr int64_t kBlock = kTrigBlock;  // elements per scratch block
-    at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+    ::imgeom::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
       std::vector<T> scratch_buf(kBlock * rs);
       std::vector<acc_t> local_buf(rs);
       T* __restrict scratch = scratch_buf.data();

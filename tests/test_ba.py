@@ -224,6 +224,51 @@ def test_threads_change_rounding_only():
     assert results[0].final_cost == pytest.approx(results[1].final_cost, rel=1e-9)
 
 
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+def test_a_solve_leaves_the_thread_settings_as_it_found_them(monkeypatch):
+    problem, _ = synthetic_problem(num_cameras=5, num_points=300, noise=0.5, seed=6)
+    before = torch.get_num_threads()
+    seen = []
+    try:
+        torch.set_num_threads(2)
+        # inside: torch's ops on one thread, the kernels on the two the caller had
+        result = bundle_adjust_bal(problem, callback=lambda it: seen.append(torch.get_num_threads()), **FIXED)
+        assert set(seen) == {1} and torch.get_num_threads() == 2
+        assert torch.ops.torch_imgeom._set_kernel_threads(0) == 0  # no override left behind
+
+        # and after a failure inside the solve, too
+        def fail(it):
+            raise RuntimeError("callback failed")
+
+        with pytest.raises(RuntimeError, match="callback failed"):
+            bundle_adjust_bal(problem, callback=fail, **FIXED)
+        assert torch.get_num_threads() == 2 and torch.ops.torch_imgeom._set_kernel_threads(0) == 0
+    finally:
+        torch.set_num_threads(before)
+    assert result.converged
+
+
+def test_solves_on_several_python_threads_at_once_agree_with_one_by_one():
+    # The kernels' pool takes one job at a time; a second caller runs its chunks itself.
+    import threading
+
+    problems = [synthetic_problem(num_cameras=6, num_points=800, noise=0.5, seed=s)[0] for s in range(3)]
+    alone = [bundle_adjust_bal(p, solver="iterative_schur", **FIXED) for p in problems]
+    together: dict[int, object] = {}
+
+    def solve(k):
+        together[k] = bundle_adjust_bal(problems[k], solver="iterative_schur", **FIXED)
+
+    threads = [threading.Thread(target=solve, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for k in range(3):
+        assert together[k].iterations == alone[k].iterations
+        assert together[k].final_cost == pytest.approx(alone[k].final_cost, rel=1e-9)
+
+
 # --- structure the solver must tolerate ----------------------------------------------------------
 
 

@@ -152,3 +152,26 @@ def runs_on_cpp(fn: str, inputs: Sequence[torch.Tensor], has_kernel: bool) -> bo
             "use backend 'auto' or 'torch' for other devices and dtypes"
         )
     return True
+
+
+@contextlib.contextmanager
+def threads_for_kernels(active: bool) -> Iterator[None]:
+    """Within: torch's own ops on one thread, this library's C++ kernels on the threads torch had.
+
+    For loops of many mid-sized ops (bundle adjustment): with OpenMP every torch op ends at a
+    barrier that waits for a descheduled thread whenever another process holds a core (2
+    threads ran 3x slower than 1); the kernels' own pool (``csrc/imgeom_parallel.h``) never
+    waits for a late thread. ``torch.set_num_threads`` is process-wide: other Python threads'
+    torch ops run on one thread meanwhile. A no-op when not ``active`` or with one thread.
+    """
+    threads = torch.get_num_threads()
+    if not active or not LOADED or threads <= 1:
+        yield
+        return
+    previous = torch.ops.torch_imgeom._set_kernel_threads(threads)
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        torch.ops.torch_imgeom._set_kernel_threads(previous)

@@ -8,10 +8,12 @@ from typing import Any
 
 import torch
 
+from .._backend import threads_for_kernels
 from .._checks import check_same_dtype_device, check_tensor
 from ..lm import CONVERGED, Loss, SolverOptions, Status
 from .cameras import CAMERA_MODELS, CameraModel
 from .comm import Communicator, DistributedCommunicator
+from .linear import use_cpp
 from .minimizer import Evaluator, IterationSummary, TrustRegionMinimizer
 from .problem import build_structure
 
@@ -226,7 +228,7 @@ def bundle_adjust(
     import time
 
     start = time.perf_counter()
-    with torch.no_grad():
+    with torch.no_grad(), threads_for_kernels(use_cpp(points)):
         # Global facts first (every rank has the whole problem): what is observed at all.
         whole = build_structure(C, N, camera_index, point_index, camera_fixed, point_fixed, tangent)
         owned = torch.ones(N, dtype=torch.bool, device=device)

@@ -1,0 +1,160 @@
+// The kernels' parallel loop: chunks claimed dynamically by a small pool, the caller taking part.
+//
+// Why not at::parallel_for: with OpenMP it splits the work statically and ends each region at
+// a barrier. When another process holds a core, every region waits for a descheduled thread
+// (a scheduler slice, milliseconds), and 2 threads ran 3x slower than 1 (measured on bundle
+// adjustment, docs/backends.md). Here a worker that wakes late finds every chunk taken and
+// nobody waits for it; a claimed chunk is the most anyone waits for.
+//
+// Results stay deterministic: callers that accumulate give each chunk its own accumulator and
+// sum them in chunk order, and the chunk count depends on the thread count only.
+#pragma once
+
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <condition_variable>
+#include <cstdint>
+#include <exception>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <thread>
+#include <vector>
+
+namespace imgeom {
+
+namespace detail {
+
+inline int& thread_override() {
+  thread_local int n = 0;
+  return n;
+}
+
+class Pool {
+ public:
+  static Pool& get() {
+    static Pool* pool = new Pool();  // never destroyed: its threads live until the process ends
+    return *pool;
+  }
+
+  // fn(c) for c in [0, count), on up to `threads` threads including the caller.
+  void run(int64_t count, int threads, const std::function<void(int64_t)>& fn) {
+    if (threads <= 1 || count <= 1) return serial(count, fn);
+    std::unique_lock<std::mutex> submit(submit_, std::try_to_lock);
+    if (!submit.owns_lock()) return serial(count, fn);  // nested, or another thread's job runs
+    auto job = std::make_shared<Job>();
+    job->fn = &fn;
+    job->count = count;
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      while (static_cast<int>(workers_.size()) < threads - 1) {
+        const int index = static_cast<int>(workers_.size());
+        workers_.emplace_back([this, index] { loop(index); });
+        workers_.back().detach();
+      }
+      job_ = job;
+      wanted_ = threads - 1;
+      ++generation_;
+    }
+    wake_.notify_all();
+    work(*job);
+    {
+      std::unique_lock<std::mutex> lock(mutex_);
+      finished_.wait(lock, [&] { return job->done.load(std::memory_order_acquire) >= job->count; });
+      job_.reset();
+    }
+    if (job->error) std::rethrow_exception(job->error);
+  }
+
+ private:
+  struct Job {
+    const std::function<void(int64_t)>* fn = nullptr;
+    int64_t count = 0;
+    std::atomic<int64_t> next{0};
+    std::atomic<int64_t> done{0};
+    std::mutex error_mutex;
+    std::exception_ptr error;
+  };
+
+  static void serial(int64_t count, const std::function<void(int64_t)>& fn) {
+    for (int64_t c = 0; c < count; ++c) fn(c);
+  }
+
+  void work(Job& job) {
+    for (;;) {
+      const int64_t c = job.next.fetch_add(1, std::memory_order_relaxed);
+      if (c >= job.count) return;
+      try {
+        (*job.fn)(c);
+      } catch (...) {
+        std::lock_guard<std::mutex> lock(job.error_mutex);
+        if (!job.error) job.error = std::current_exception();
+      }
+      if (job.done.fetch_add(1, std::memory_order_acq_rel) + 1 == job.count) {
+        std::lock_guard<std::mutex> lock(mutex_);  // the caller waits under it: no lost wake-up
+        finished_.notify_all();
+      }
+    }
+  }
+
+  void loop(int index) {
+    uint64_t seen = 0;
+    for (;;) {
+      std::shared_ptr<Job> job;
+      {
+        std::unique_lock<std::mutex> lock(mutex_);
+        wake_.wait(lock, [&] { return generation_ != seen; });
+        seen = generation_;
+        if (index < wanted_) job = job_;
+      }
+      if (job) work(*job);
+    }
+  }
+
+  std::mutex submit_;  // one job at a time
+  std::mutex mutex_;
+  std::condition_variable wake_, finished_;
+  std::vector<std::thread> workers_;
+  std::shared_ptr<Job> job_;
+  uint64_t generation_ = 0;
+  int wanted_ = 0;
+};
+
+}  // namespace detail
+
+// Threads of the kernels: this thread's override (set_kernel_threads), else torch's setting.
+inline int kernel_threads() {
+  const int n = detail::thread_override();
+  return n > 0 ? n : std::max(1, at::get_num_threads());
+}
+
+// Override the kernels' thread count on this thread (0: follow torch); returns the old override.
+inline int set_kernel_threads(int n) {
+  const int old = detail::thread_override();
+  detail::thread_override() = std::max(0, n);
+  return old;
+}
+
+// fn(c) for every chunk c in [0, count), in parallel.
+template <typename F>
+inline void run_chunks(int64_t count, const F& fn) {
+  if (count <= 0) return;
+  const std::function<void(int64_t)> f = [&](int64_t c) { fn(c); };
+  detail::Pool::get().run(count, static_cast<int>(std::min<int64_t>(kernel_threads(), count)), f);
+}
+
+// at::parallel_for's contract: f(b, e) over [begin, end) in blocks of at least `grain`
+// (the last may be shorter), here 4 blocks per thread at most so that late threads balance.
+template <typename F>
+inline void parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f) {
+  const int64_t n = end - begin;
+  if (n <= 0) return;
+  const int64_t threads = kernel_threads();
+  const int64_t blocks = std::max<int64_t>(1, std::min<int64_t>(4 * threads, n / std::max<int64_t>(grain, 1)));
+  if (threads <= 1 || blocks <= 1) return f(begin, end);
+  run_chunks(blocks, [&](int64_t c) { f(begin + n * c / blocks, begin + n * (c + 1) / blocks); });
+}
+
+}  // namespace imgeom
