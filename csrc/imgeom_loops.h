@@ -227,7 +227,7 @@ inline Batch flatten_batch(const std::vector<at::Tensor>& xs, const std::vector<
 }
 
 inline at::Tensor empty_rows(const Batch& b, at::IntArrayRef tail, const at::Tensor& like) {
-  return at::empty(concat(b.shape, tail), like.options());
+  return ::imgeom::empty_output(concat(b.shape, tail), like.options());
 }
 
 // Run body(i) for every element, in parallel chunks.
@@ -257,7 +257,7 @@ struct GradientSink {
       reduced[j] = f.batch_numel == 1 && b.numel > 1;
       offset[j] = reduced_size;
       if (reduced[j]) reduced_size += f.row;
-      out[j] = at::empty({reduced[j] ? int64_t(1) : b.numel, f.row}, like.options());
+      out[j] = ::imgeom::empty_output({reduced[j] ? int64_t(1) : b.numel, f.row}, like.options());
     }
   }
 

@@ -10,10 +10,12 @@
 // sum them in chunk order, and the chunk count depends on the thread count only.
 #pragma once
 
+#include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
 #include <atomic>
+#include <cstdlib>
 #include <condition_variable>
 #include <cstdint>
 #include <exception>
@@ -22,6 +24,10 @@
 #include <mutex>
 #include <thread>
 #include <vector>
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 namespace imgeom {
 
@@ -155,6 +161,39 @@ inline void parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f) 
   const int64_t blocks = std::max<int64_t>(1, std::min<int64_t>(4 * threads, n / std::max<int64_t>(grain, 1)));
   if (threads <= 1 || blocks <= 1) return f(begin, end);
   run_chunks(blocks, [&](int64_t c) { f(begin + n * c / blocks, begin + n * (c + 1) / blocks); });
+}
+
+// Advise transparent huge pages for the 2 MB-aligned interior of a fresh output of at least
+// 8 MB, before its first write. Why: first-touch page faults of fresh 4 kB pages dominated the
+// large kernels (a fresh 128 MB fill ~95 ms against ~17 ms on 2 MB pages, benchmarks/profile.md);
+// with the kernel's THP mode "madvise" nothing else asks for them. Only this buffer is
+// advised; TORCH_IMGEOM_HUGEPAGES=0 turns it off.
+inline bool huge_pages_enabled() {
+  static const bool on = [] {
+    const char* v = std::getenv("TORCH_IMGEOM_HUGEPAGES");
+    return !(v && v[0] == '0' && v[1] == 0);
+  }();
+  return on;
+}
+
+inline void advise_huge_pages(void* data, size_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  constexpr uintptr_t kHuge = uintptr_t(2) << 20;
+  if (bytes < 4 * kHuge || !huge_pages_enabled()) return;
+  const uintptr_t begin = (reinterpret_cast<uintptr_t>(data) + kHuge - 1) & ~(kHuge - 1);
+  const uintptr_t end = (reinterpret_cast<uintptr_t>(data) + bytes) & ~(kHuge - 1);
+  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);  // advice: errors ignored
+#else
+  (void)data;
+  (void)bytes;
+#endif
+}
+
+// at::empty, with huge pages advised for a large result (advise_huge_pages).
+inline at::Tensor empty_output(at::IntArrayRef sizes, const at::TensorOptions& options) {
+  at::Tensor out = at::empty(sizes, options);
+  advise_huge_pages(out.data_ptr(), out.nbytes());
+  return out;
 }
 
 }  // namespace imgeom

@@ -419,6 +419,41 @@ def test_no_module_imports_another_only_for_its_side_effects():
         assert "noqa: F401" not in text, f"{path.relative_to(PACKAGE)} imports something it does not use"
 
 
+def _thp_mode() -> str:
+    try:
+        text = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+    except OSError:
+        return "unavailable"
+    return text.split("[")[1].split("]")[0]
+
+
+HUGE_PAGES_PROBE = """
+import torch, torch_imgeom
+from torch_imgeom import jacobians
+def huge():
+    for line in open('/proc/self/smaps_rollup'):
+        if line.startswith('AnonHugePages'):
+            return int(line.split()[1])
+before = huge()
+out = jacobians.project_points(torch.randn(3, 4), torch.randn(1_000_000, 4))  # J_P: 91 MB
+print(huge() - before)
+"""
+
+
+@needs_cpp
+@pytest.mark.skipif(_thp_mode() != "madvise", reason="the kernel's THP mode is not madvise")
+@pytest.mark.parametrize("setting", ["1", "0"])
+def test_large_outputs_get_huge_pages_unless_turned_off(setting):
+    env = {**os.environ, "TORCH_IMGEOM_HUGEPAGES": setting}
+    out = subprocess.run([sys.executable, "-c", HUGE_PAGES_PROBE], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    gained_kb = int(out.stdout.split()[-1])
+    if setting == "1":
+        assert gained_kb >= 64 * 1024  # most of the 91 + 30 MB interiors
+    else:
+        assert gained_kb == 0
+
+
 def test_cpp_extension_error_says_the_file_is_missing(tmp_path):
     copy = tmp_path / "torch_imgeom"
     shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("_C*.so", "__pycache__"))
