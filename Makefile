@@ -49,7 +49,7 @@ test: ext lint typecheck cxx-warnings
 
 # csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers).
 cxx-warnings: venv
-	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))") csrc/imgeom_kernels.cpp csrc/ba_kernels.cpp
+	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))") csrc/imgeom_kernels.cpp csrc/ba_kernels.cpp csrc/refine_kernels.cpp
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom
@@ -58,8 +58,15 @@ typecheck: venv
 # benchmarks/bench_refine.py (batched refinement), then benchmarks/bench_ba.py (bundle
 # adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points);
 # writes benchmarks/results*.md and the plots.
-$(VENV)/.bench-installed: $(VENV)/.installed
+# theseus (a peer in benchmarks/peers_ba.py) goes in with --no-deps, or pip would replace torch;
+# its CHOLMOD solver is scikit-sparse 0.4 (0.5 dropped what theseus imports), built against
+# libsuitesparse-dev, which `ceres` installs. If it fails to build, the benchmark reports theseus
+# unavailable and goes on.
+$(VENV)/.bench-installed: $(VENV)/.installed | ceres
 	$(PIP) install --quiet matplotlib scipy pycolmap==4.2.1
+	$(PIP) install --quiet Cython==3.3.2 urdf-parser-py==0.0.4 PyYAML lxml && \
+		$(PIP) install --quiet --no-deps --no-build-isolation scikit-sparse==0.4.16 theseus-ai==0.2.3 \
+			torchlie==0.1.0 torchkin==0.1.1 || echo "theseus not installed: benchmarks/peers_ba.py reports it unavailable"
 	touch $@
 
 bench: export TORCH_IMGEOM_FORCE_EXT = 1

@@ -99,7 +99,7 @@ def _extension_setup() -> dict:
 
     extension = CppExtension(
         name="torch_imgeom._C",
-        sources=["csrc/imgeom_kernels.cpp", "csrc/ba_kernels.cpp"],
+        sources=["csrc/imgeom_kernels.cpp", "csrc/ba_kernels.cpp", "csrc/refine_kernels.cpp"],
         depends=[
             "csrc/imgeom_math.h",
             "csrc/imgeom_loops.h",

@@ -153,22 +153,27 @@ def peers() -> list[dict]:
         print(f"peers: benchmarks/peers_ba.py not importable ({error})")
         return []
     rows = []
-    for name, (file, modes) in FILES.items():
-        if name == "dubrovnik-3-7":
-            continue
-        for mode in modes:
-            for peer in peers_ba.PEERS:
+    for peer, runner in peers_ba.RUNNERS.items():
+        for name, (file, modes) in FILES.items():
+            if name == "dubrovnik-3-7":
+                continue
+            for mode in modes:
+                fixed = mode == "fixed"
                 try:
-                    out = peer(
-                        str(DATA / file), fix_intrinsics=mode == "fixed", fix_first_camera=mode == "fixed", threads=1
-                    )
+                    out = runner(str(DATA / file), fix_intrinsics=fixed, fix_first_camera=fixed, threads=1)
                 except Exception as error:  # a peer that fails is reported, not fatal
-                    out = {"name": getattr(peer, "__name__", str(peer)), "error": f"{type(error).__name__}: {error}"}
+                    out = {"name": peer, "error": f"{type(error).__name__}: {str(error)[:300]}"}
                 if out is None:
-                    continue
+                    reason = peers_ba.UNAVAILABLE.get(peer, "not importable")
+                    rows.append({"problem": "all", "mode": "", "name": peer, "error": f"unavailable ({reason})"})
+                    print(f"peer {peer}: unavailable ({reason})", flush=True)
+                    break
                 out.update(problem=name, mode=mode)
                 rows.append(out)
-                print(f"peer {name} {mode}: {out}", flush=True)
+                print(f"peer {name} {mode}: {out.get('name')} {out.get('final_cost')} {out.get('time')}", flush=True)
+            else:
+                continue
+            break
     return rows
 
 
@@ -187,16 +192,24 @@ def growth(max_points: int) -> list[dict]:
             path = pathlib.Path(tmp) / f"synthetic-{cameras}-{points}.txt"
             write_bal(problem, path)
             del problem
-            ceres = run_ceres(path, "fixed", "iterative_schur", 1, GROWTH_ITERATIONS)
-            ours = _timed([sys.executable, __file__, "--one", str(path), "--max-iterations", str(GROWTH_ITERATIONS)])
-            ours = {**json.loads(ours["stdout"].strip().splitlines()[-1]), "peak_rss_mb": ours["peak_rss_mb"]}
-            row = {"cameras": cameras, "points": points, "ceres": ceres, "ours": ours}
+            # Per iteration: (time of GROWTH_ITERATIONS iterations - time of 1) / (steps between),
+            # so that setup (Ceres's preprocessing, our structure and first calls) cancels out.
+            ceres = [run_ceres(path, "fixed", "iterative_schur", 1, n) for n in (1, GROWTH_ITERATIONS)]
+            ours = []
+            for n in (1, GROWTH_ITERATIONS):
+                out = _timed([sys.executable, __file__, "--one", str(path), "--max-iterations", str(n)])
+                ours.append({**json.loads(out["stdout"].strip().splitlines()[-1]), "peak_rss_mb": out["peak_rss_mb"]})
+            row = {"cameras": cameras, "points": points, "observations": ours[1]["observations"]}
+            for side, (short, long) in (("ceres", ceres), ("ours", ours)):
+                steps = long["steps"] - short["steps"]
+                row[side] = {**long, "per_iteration": (long["time"] - short["time"]) / max(steps, 1)}
             rows.append(row)
+            c, o = row["ceres"], row["ours"]
             print(
-                f"growth {cameras:5d} cameras {points:7d} points {ours['observations']:8d} obs: "
-                f"ceres {ceres['time'] / ceres['steps']:.3f} s/it {ceres['peak_rss_mb']:.0f} MB, "
-                f"ours {ours['time'] / ours['steps']:.3f} s/it {ours['peak_rss_mb']:.0f} MB "
-                f"(after import+load {ours['loaded_rss_mb']:.0f} MB)",
+                f"growth {cameras:5d} cameras {points:7d} points {row['observations']:8d} obs: "
+                f"ceres {c['per_iteration']:.3f} s/it {c['peak_rss_mb']:.0f} MB, "
+                f"ours {o['per_iteration']:.3f} s/it {o['peak_rss_mb']:.0f} MB "
+                f"(after import+load {o['loaded_rss_mb']:.0f} MB)",
                 flush=True,
             )
             path.unlink()
@@ -222,10 +235,10 @@ def plot_growth(rows: list[dict], path: pathlib.Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    obs = [r["ours"]["observations"] for r in rows]
+    obs = [r["observations"] for r in rows]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
     for side, label in (("ceres", "native Ceres 2.1"), ("ours", "torch_imgeom.ba")):
-        ax1.plot(obs, [r[side]["time"] / r[side]["steps"] for r in rows], "o-", label=label)
+        ax1.plot(obs, [r[side]["per_iteration"] for r in rows], "o-", label=label)
         ax2.plot(obs, [r[side]["peak_rss_mb"] for r in rows], "o-", label=label)
     ax2.plot(
         obs,
@@ -296,8 +309,10 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
             "## Growth",
             "",
             f"Synthetic problems (`synthetic_problem(C, N, seed=0)`, 2 to 6 views per point), `iterative_schur`, "
-            f"{GROWTH_ITERATIONS} iterations, 1 thread, camera 0 and intrinsics fixed. Peak RSS of each process "
-            "(`/usr/bin/time -f %M`); ours includes the torch runtime, shown alone as 'ours before solving'.",
+            f"1 thread, camera 0 and intrinsics fixed. Time per iteration: (solve of {GROWTH_ITERATIONS} "
+            "iterations - solve of 1) / the steps between, each side in its own process, so that setup cancels. "
+            f"Peak RSS of the {GROWTH_ITERATIONS}-iteration process (`/usr/bin/time -f %M`); ours includes the "
+            "torch runtime and the problem as loaded, shown alone as 'ours before solving'.",
             "",
             "![growth](results_ba_growth.png)",
             "",
@@ -307,9 +322,9 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
         ]
         for r in growth_rows:
             c, o = r["ceres"], r["ours"]
-            tc, to = c["time"] / c["steps"], o["time"] / o["steps"]
+            tc, to = c["per_iteration"], o["per_iteration"]
             lines.append(
-                f"| {r['cameras']} | {r['points']} | {o['observations']} | {tc:.3f} | {to:.3f} | {tc / to:.2f} "
+                f"| {r['cameras']} | {r['points']} | {r['observations']} | {tc:.3f} | {to:.3f} | {tc / to:.2f} "
                 f"| {c['peak_rss_mb']:.0f} | {o['peak_rss_mb']:.0f} | {o['loaded_rss_mb']:.0f} |"
             )
         lines.append("")
@@ -319,12 +334,14 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--shipped", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--growth", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--peers", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--max-growth-points", type=int, default=500_000)
     parser.add_argument("--one", metavar="FILE", help=argparse.SUPPRESS)
     parser.add_argument("--max-iterations", type=int, default=GROWTH_ITERATIONS, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(HERE / "results_ba.md"))
+    parser.add_argument("--json", metavar="FILE", help="also write every measurement as JSON")
     args = parser.parse_args()
     if args.one:
         one(args.one, args.max_iterations)
@@ -337,12 +354,16 @@ def main() -> int:
     if not torch_imgeom.has_cpp_extension():
         print(f"the C++ extension is not loaded: {torch_imgeom.cpp_extension_error()}", file=sys.stderr)
         return 1
-    shipped_rows = shipped(args.repeats)
+    shipped_rows = shipped(args.repeats) if args.shipped else []
     peer_rows = peers() if args.peers else []
     growth_rows = growth(args.max_growth_points) if args.growth else []
     if growth_rows:
         plot_growth(growth_rows, HERE / "results_ba_growth.png")
     pathlib.Path(args.out).write_text(report(shipped_rows, peer_rows, growth_rows))
+    if args.json:
+        pathlib.Path(args.json).write_text(
+            json.dumps({"shipped": shipped_rows, "peers": peer_rows, "growth": growth_rows})
+        )
     print(f"wrote {args.out}")
     return 0
 

@@ -225,19 +225,19 @@ def test_threads_change_rounding_only():
 
 
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
-def test_a_solve_leaves_the_thread_settings_as_it_found_them(monkeypatch):
+def test_a_solve_leaves_the_thread_settings_as_it_found_them():
     problem, _ = synthetic_problem(num_cameras=5, num_points=300, noise=0.5, seed=6)
     before = torch.get_num_threads()
     seen = []
     try:
         torch.set_num_threads(2)
         # inside: torch's ops on one thread, the kernels on the two the caller had
-        result = bundle_adjust_bal(problem, callback=lambda it: seen.append(torch.get_num_threads()), **FIXED)
+        result = bundle_adjust_bal(problem, callback=lambda _it: seen.append(torch.get_num_threads()), **FIXED)
         assert set(seen) == {1} and torch.get_num_threads() == 2
         assert torch.ops.torch_imgeom._set_kernel_threads(0) == 0  # no override left behind
 
         # and after a failure inside the solve, too
-        def fail(it):
+        def fail(_it):
             raise RuntimeError("callback failed")
 
         with pytest.raises(RuntimeError, match="callback failed"):

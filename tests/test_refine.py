@@ -506,3 +506,115 @@ def test_homography_dlt_counts_the_kept_correspondences():
     mask = torch.tensor([[True, True, True, False, False, False]])
     with pytest.raises(ValueError, match=r"at least 4 correspondences per problem, got 3"):
         homography_dlt(x1, x1, mask=mask)
+
+
+# --- refine_pose's C++ solve takes the batched minimizer's steps ----------------------------
+
+
+def _pose_scenario(name, dtype=F64):
+    """(args, kwargs) of refine_pose for one scenario of the parity test."""
+    if name == "noise-free":
+        _, _, X, x, omega0, t0 = pose_problems(12, 30, dtype=dtype)
+        return (omega0, t0, X, x), dict(TIGHT)
+    if name == "noisy":
+        _, _, X, x, omega0, t0 = pose_problems(40, 50, noise=2e-3, seed=11, dtype=dtype)
+        return (omega0, t0, X, x), {}
+    if name in ("huber", "cauchy"):
+        _, _, X, x, omega0, t0 = pose_problems(20, 60, noise=1e-3, seed=5, dtype=dtype)
+        g = torch.Generator().manual_seed(6)
+        outliers = torch.rand(20, 60, generator=g) < 0.2
+        x = torch.where(outliers[..., None], x + 0.3 * torch.randn(x.shape, generator=g, dtype=dtype), x)
+        return (omega0, t0, X, x), {"loss": name, "loss_scale": 3e-3, "max_iterations": 100}
+    if name == "ragged-weighted":
+        _, _, X, x, omega0, t0 = pose_problems(6, 30, noise=1e-3, seed=4, dtype=dtype)
+        mask = torch.arange(30)[None] < torch.tensor([30, 12, 5, 3, 2, 30])[:, None]
+        weights = 0.5 + torch.rand(6, 30, generator=torch.Generator().manual_seed(1), dtype=dtype)
+        weights[5, ::3] = 0.0
+        X = torch.where(mask[..., None], X, torch.nan)
+        return (omega0, t0, X, x), {"mask": mask, "weights": weights}
+    if name == "degenerate":
+        _, _, X, x, omega0, t0 = pose_problems(5, 20, noise=1e-3, seed=7, dtype=dtype)
+        X = X.clone()
+        X[3, 0] = torch.tensor([0.0, 0.0, -100.0], dtype=dtype)  # behind at the start
+        t0 = t0.clone()
+        t0[4, 2] -= 3.0  # steps that would cross the camera plane
+        return (omega0, t0, X, x), {"max_iterations": 100}
+    if name == "few-iterations":
+        _, _, X, x, omega0, t0 = pose_problems(10, 20, noise=1e-3, seed=9, dtype=dtype)
+        return (omega0, t0, X, x), {"max_iterations": 2, "initial_trust_region_radius": 1e-3}
+    raise AssertionError(name)
+
+
+POSE_SCENARIOS = ["noise-free", "noisy", "huber", "cauchy", "ragged-weighted", "degenerate", "few-iterations"]
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+@pytest.mark.parametrize("scenario", POSE_SCENARIOS)
+def test_cpp_pose_solve_takes_the_batched_minimizer_s_steps(scenario):
+    args, kwargs = _pose_scenario(scenario)
+    with torch_imgeom.use_backend("torch"):
+        ref = refine_pose(*args, **kwargs)
+    with torch_imgeom.use_backend("cpp"):
+        out = refine_pose(*args, **kwargs)
+    assert out.status_names() == ref.status_names()
+    assert torch.equal(out.iterations, ref.iterations)
+    torch.testing.assert_close(out.x, ref.x, atol=1e-9, rtol=0)
+    torch.testing.assert_close(out.initial_cost, ref.initial_cost, atol=1e-24, rtol=1e-11, equal_nan=True)
+    torch.testing.assert_close(out.final_cost, ref.final_cost, atol=1e-24, rtol=1e-8, equal_nan=True)
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+@pytest.mark.parametrize("scenario", ["noisy", "huber", "ragged-weighted"])
+def test_cpp_pose_solve_in_float32_matches_float64(scenario):
+    # float32 accumulates J^T J in double on the C++ path: it converges where float64 does,
+    # to float32's precision (measured, not assumed: the bounds below hold with margin).
+    args64, kwargs64 = _pose_scenario(scenario)
+    args32 = tuple(a.float() for a in args64)  # the same problem, rounded to float32
+    kwargs32 = {
+        k: v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v for k, v in kwargs64.items()
+    }
+    with torch_imgeom.use_backend("cpp"):
+        ref, out = refine_pose(*args64, **kwargs64), refine_pose(*args32, **kwargs32)
+    assert out.x.dtype == torch.float32
+    both = ref.converged & out.converged
+    assert both.sum() >= ref.converged.sum() - 1
+    assert float((out.x.double() - ref.x)[both].abs().max()) < 2e-4
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+def test_cpp_pose_solve_is_the_same_on_any_thread_count():
+    args, kwargs = _pose_scenario("noisy")
+    before = torch.get_num_threads()
+    try:
+        runs = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            runs.append(refine_pose(*args, **kwargs))
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(runs[0].x, runs[1].x) and torch.equal(runs[0].iterations, runs[1].iterations)
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+def test_the_raw_pose_solver_op_checks_its_arguments():
+    op = torch.ops.torch_imgeom.refine_pose_lm
+    x0, X, x = torch.zeros(2, 6, dtype=F64), torch.zeros(2, 5, 3, dtype=F64), torch.zeros(2, 5, 2, dtype=F64)
+    keep, none = torch.ones(2, 5, dtype=F64), torch.empty(0, dtype=torch.bool)
+    options = [50.0, 1e-6, 1e-10, 1e-8, 1e4, 1e16, 1e-32, 1e-3, 1e-6, 1e32]
+    with pytest.raises(ValueError, match=r"argument 'x' must have shape \(2, 5, 2\), got \(2, 4, 2\)"):
+        op(x0, X, x[:, :4], keep, none, 0, 1.0, options)
+    with pytest.raises(ValueError, match=r"'options' must have 10 entries"):
+        op(x0, X, x, keep, none, 0, 1.0, options[:3])
+    with pytest.raises(ValueError, match=r"'loss' must be 0"):
+        op(x0, X, x, keep, none, 7, 1.0, options)
+    with pytest.raises(TypeError, match=r"share one dtype"):
+        op(x0, X.float(), x, keep, none, 0, 1.0, options)
+
+
+def test_refine_pose_rejects_unknown_options_on_both_paths():
+    args, _ = _pose_scenario("noisy")
+    for backend in ["torch", *(["cpp"] if torch_imgeom.has_cpp_extension() else [])]:
+        with torch_imgeom.use_backend(backend), pytest.raises(TypeError, match="unexpected keyword"):
+            refine_pose(*args, no_such_option=1)
+        with torch_imgeom.use_backend(backend), pytest.raises(ValueError, match="max_iterations"):
+            refine_pose(*args, max_iterations=-1)

@@ -8,8 +8,9 @@ from typing import Any
 import torch
 
 from .. import jacobians
+from .._backend import runs_on_cpp
 from .._checks import check_same_dtype_device, check_tensor
-from ..lm import Status
+from ..lm import Loss, SolverOptions, Status
 from .minimizer import LMResult, _take, levenberg_marquardt
 
 
@@ -129,6 +130,13 @@ def refine_pose(
         return torch.where(behind.repeat_interleave(2, dim=-1), torch.nan, r), J
 
     params0 = torch.cat([omega, t], dim=-1).detach()
+    if weights is not None:
+        check_same_dtype_device(fn, {"X": X, "weights": weights})
+    if runs_on_cpp(fn, [params0, X, x], has_kernel=True):
+        keep = torch.ones(B, N, dtype=X.dtype) if weights is None else weights.detach()
+        if mask is not None:
+            keep = keep * mask
+        return _refine_pose_cpp(fn, params0, X, x, keep, mask, point_mask, Loss(loss, loss_scale).check(fn), options)
     with torch.no_grad():
         behind0 = terms(params0, torch.arange(B, device=X.device))[2].any(-1)
     too_few = point_mask.sum(-1) < 3
@@ -147,3 +155,57 @@ def refine_pose(
     result.status[too_few] = Status.TOO_FEW_RESIDUALS
     result.status[behind0 & ~too_few] = Status.POINTS_BEHIND_CAMERA
     return PoseResult(**vars(result), omega=result.x[:, :3], t=result.x[:, 3:])
+
+
+#: The options of ``levenberg_marquardt`` that the C++ solve takes (chunk_size: memory only).
+_CPP_OPTIONS = (
+    "max_iterations",
+    "function_tolerance",
+    "gradient_tolerance",
+    "parameter_tolerance",
+    "initial_trust_region_radius",
+    "max_trust_region_radius",
+    "min_trust_region_radius",
+    "min_relative_decrease",
+    "min_diagonal",
+    "max_diagonal",
+)
+_LOSS_CODES = {"trivial": 0, "huber": 1, "cauchy": 2}
+
+
+def _refine_pose_cpp(
+    fn: str,
+    params0: torch.Tensor,
+    X: torch.Tensor,
+    x: torch.Tensor,
+    keep: torch.Tensor,
+    mask: torch.Tensor | None,
+    point_mask: torch.Tensor,
+    loss: Loss,
+    options: dict[str, Any],
+) -> PoseResult:
+    """Every camera's LM loop in C++ (``csrc/refine_kernels.cpp``): the rules of the batched
+    minimizer, one camera at a time, with J never written and no Python per iteration."""
+    unknown = sorted(set(options) - set(_CPP_OPTIONS) - {"chunk_size"})
+    if unknown:
+        raise TypeError(f"{fn}: unexpected keyword argument(s) {', '.join(map(repr, unknown))}")
+    chunk_size = options.get("chunk_size", 512)
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"{fn}: 'chunk_size' must be a positive int or None, got {chunk_size!r}")
+    settings = SolverOptions(**{k: v for k, v in options.items() if k in _CPP_OPTIONS}, jacobi_scaling=False).check(fn)
+    values = [float(getattr(settings, name)) for name in _CPP_OPTIONS]
+    empty = torch.empty(0, dtype=torch.bool)
+    with torch.no_grad():
+        x_out, initial, final, iterations, status = torch.ops.torch_imgeom.refine_pose_lm(
+            params0,
+            X.detach(),
+            x.detach(),
+            keep,
+            empty if mask is None else mask,
+            _LOSS_CODES[loss.name],
+            float(loss.scale),
+            values,
+        )
+    status[point_mask.sum(-1) < 3] = Status.TOO_FEW_RESIDUALS
+    status[status == Status.SKIPPED] = Status.POINTS_BEHIND_CAMERA
+    return PoseResult(x_out, initial, final, iterations, status, omega=x_out[:, :3], t=x_out[:, 3:])
