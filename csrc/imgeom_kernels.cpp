@@ -12,8 +12,9 @@ namespace imgeom {
 namespace {
 
 // J of the normalized projection with omega constant over runs of points (a camera (B, 1, 3)
-// against its points (B, N, 3)): its Rodrigues coefficients and R once per camera, a block of
-// cameras at a time, and the camera read in place (FlatInput::inner), never expanded.
+// against its points (B, N, 3)): its Rodrigues coefficients, R and left Jacobian once per camera
+// (normalized_jacobians_with_Jl), a block of cameras at a time, and the camera read in place
+// (FlatInput::inner), never expanded.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_per_camera(const at::Tensor& omega,
                                                                                            const at::Tensor& t,
                                                                                            const at::Tensor& X) {
@@ -42,8 +43,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
     }
     const int64_t cameras = b.numel / n0;
     ::imgeom::parallel_for(0, cameras, std::max<int64_t>(1, kGrain / n0), [&](int64_t begin, int64_t end) {
-      RodriguesBlock<scalar_t> blk(p0, s0, true);
-      scalar_t R[9];
+      RodriguesBlock<scalar_t> blk(p0, s0, false);
+      scalar_t R[9], Jl[9];
       for (int64_t c0 = begin; c0 < end; c0 += kTrigBlock) {
         const int64_t m = std::min(kTrigBlock, end - c0);
         blk.fill(c0, m);
@@ -53,9 +54,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
           const Rodrigues<scalar_t>& k = blk.k[e];
           const scalar_t* tc = n1 == n0 ? p1 + c * s1 : nullptr;  // t per camera too (the usual case)
           rotation_matrix_with(k, w, R);
+          left_jacobian_with(k, w, Jl);
           for (int64_t i = c * n0; i < (c + 1) * n0; ++i)
-            normalized_jacobians_with_R(k, w, R, tc ? tc : row(p1, s1, n1, i), row(p2, s2, n2, i), o + 2 * i,
-                                        jw + 6 * i, jt + 6 * i, jx + 6 * i);
+            normalized_jacobians_with_Jl(R, Jl, tc ? tc : row(p1, s1, n1, i), row(p2, s2, n2, i), o + 2 * i,
+                                         jw + 6 * i, jt + 6 * i, jx + 6 * i);
         }
       }
     });

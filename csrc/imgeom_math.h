@@ -382,30 +382,57 @@ inline void normalized_vjp_with(const Rodrigues<T>& k, const T* omega, const T* 
   rotate_vjp_with(k, omega, X, g_t, g_omega, g_X);
 }
 
-// The per-point part, R = rotation_matrix_with(k, omega) given (shared by the points of a camera).
+// The left Jacobian of SO(3), J_l(w) = I + B [w]x + E [w]x^2 with B = (1 - cos theta) / theta^2
+// (k.b) and E = (theta - sin theta) / theta^3, smooth at 0 and regular at pi. It gives the
+// Jacobian of a rotated point as d(R(w) v)/dw = -[R v]x J_l(w), equal to section 6's
+// d(R v)/d omega (tests compare the two paths): 9 numbers once per camera, then per point
+// two cross products and a 2x3 by 3x3 product instead of section 6's per-point products.
 template <typename T>
-inline void normalized_jacobians_with_R(const Rodrigues<T>& k, const T* omega, const T* R, const T* t, const T* X,
-                                        T* out, T* J_omega, T* J_t, T* J_X) {
-  T h[3], Jr[9];
-  rotate_with(k, omega, X, h);
-  for (int i = 0; i < 3; ++i) h[i] += t[i];
+inline void left_jacobian_with(const Rodrigues<T>& k, const T* w, T* Jl) {
+  const T s = dot3(w, w);
+  // E = (1 - A) / theta^2 off the series: k.a is sin(theta) / theta already (one sine fewer).
+  const T e = rodrigues_on_series(s) ? horner<T, kTerms<T>>(s, series::kXMinusSinOverCube) : (T(1) - k.a) / s;
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) Jl[r * 3 + c] = (r == c ? T(1) - e * s : T(0)) + e * w[r] * w[c];  // I + E W^2
+  Jl[1] -= k.b * w[2];  // + B W, W = [w]x
+  Jl[2] += k.b * w[1];
+  Jl[3] += k.b * w[2];
+  Jl[5] -= k.b * w[0];
+  Jl[6] -= k.b * w[1];
+  Jl[7] += k.b * w[0];
+}
+
+// dehom(R X + t) (out, 2), J_omega and J_t (2x3 each) and, when J_X is not null, J_X = J_t R,
+// from a camera's R and J_l (left_jacobian_with): J_omega row r = (u x D_r)^T J_l, u = R X,
+// D = J_t the dehomogenization Jacobian (eq. 24).
+template <typename T>
+inline void normalized_jacobians_with_Jl(const T* R, const T* Jl, const T* t, const T* X, T* out, T* J_omega, T* J_t,
+                                         T* J_X) {
+  T u[3], h[3];
+  for (int r = 0; r < 3; ++r) {
+    u[r] = R[r * 3] * X[0] + R[r * 3 + 1] * X[1] + R[r * 3 + 2] * X[2];
+    h[r] = u[r] + t[r];
+  }
   out[0] = h[0] / h[2];
   out[1] = h[1] / h[2];
   dehomogenize_jacobian(h, J_t);
-  rotate_jacobian_omega_with(k, omega, X, Jr);
-  for (int r = 0; r < 2; ++r)
-    for (int c = 0; c < 3; ++c) {
-      J_omega[r * 3 + c] = J_t[r * 3 + 0] * Jr[0 * 3 + c] + J_t[r * 3 + 1] * Jr[1 * 3 + c] + J_t[r * 3 + 2] * Jr[2 * 3 + c];
-      J_X[r * 3 + c] = J_t[r * 3 + 0] * R[0 * 3 + c] + J_t[r * 3 + 1] * R[1 * 3 + c] + J_t[r * 3 + 2] * R[2 * 3 + c];
-    }
+  for (int r = 0; r < 2; ++r) {
+    T q[3];
+    cross3(u, J_t + 3 * r, q);
+    for (int c = 0; c < 3; ++c) J_omega[r * 3 + c] = q[0] * Jl[c] + q[1] * Jl[3 + c] + q[2] * Jl[6 + c];
+    if (J_X)
+      for (int c = 0; c < 3; ++c)
+        J_X[r * 3 + c] = J_t[r * 3] * R[c] + J_t[r * 3 + 1] * R[3 + c] + J_t[r * 3 + 2] * R[6 + c];
+  }
 }
 
 template <typename T>
 inline void normalized_jacobians_with(const Rodrigues<T>& k, const T* omega, const T* t, const T* X, T* out,
                                       T* J_omega, T* J_t, T* J_X) {
-  T R[9];
+  T R[9], Jl[9];
   rotation_matrix_with(k, omega, R);
-  normalized_jacobians_with_R(k, omega, R, t, X, out, J_omega, J_t, J_X);
+  left_jacobian_with(k, omega, Jl);
+  normalized_jacobians_with_Jl(R, Jl, t, X, out, J_omega, J_t, J_X);
 }
 
 // --- the BAL camera (projection.py): camera = (w, t, f, k1, k2) --------------------------------

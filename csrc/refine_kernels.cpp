@@ -97,14 +97,15 @@ struct Camera {
 
   Linearization<T, A> evaluate(const T* pose) const {
     Linearization<T, A> L{};
-    const Rodrigues<T> k = rodrigues(pose, true);
-    T R[9];
+    const Rodrigues<T> k = rodrigues(pose, false);
+    T R[9], Jl[9];
     rotation_matrix_with(k, pose, R);
+    left_jacobian_with(k, pose, Jl);
     bool behind = false;
     for (int64_t i = 0; i < N; ++i) {
       const T w = keep[i];
-      T proj[2], Jw[6], Jt[6], Jx[6];
-      normalized_jacobians_with_R(k, pose, R, pose + 3, X + 3 * i, proj, Jw, Jt, Jx);
+      T proj[2], Jw[6], Jt[6];
+      normalized_jacobians_with_Jl(R, Jl, pose + 3, X + 3 * i, proj, Jw, Jt, static_cast<T*>(nullptr));
       const bool at_or_behind = Jt[0] <= T(0);  // J_t[0, 0] = 1 / depth (eq. 24)
       if (at_or_behind && (mask ? mask[i] : true)) L.masked_behind = true;
       if (w == T(0)) continue;

@@ -203,7 +203,11 @@ def test_robust_losses_resist_outliers():
         # (benchmarks/ceres_bal on this problem written by write_bal: huber in 64 iterations).
         assert result.converged or loss == "trivial", (loss, result.message)
         if loss in CERES_ROBUST:
-            assert result.final_cost == pytest.approx(CERES_ROBUST[loss], rel=1e-9)
+            # Huber creeps down the valley by ~1e-6 of the cost per step until function_tolerance
+            # (1e-6) stops it, so where it stops moves with the last bits of J (64 iterations in
+            # Ceres, 64 or 68 here with two exact J formulas): the cost is pinned to the
+            # tolerance the issue asks for, not to the step it happens to stop on.
+            assert result.final_cost == pytest.approx(CERES_ROBUST[loss], rel=1e-6)
         predicted = bal_project(result.cameras[p.camera_index], result.points[p.point_index])
         errors[loss] = float((predicted - obs)[good].norm(dim=-1).median())
     assert errors["huber"] < 1.0 and errors["cauchy"] < 1.0  # the noise is 0.5 px
