@@ -11,7 +11,8 @@
    pycolmap/pyceres, theseus), on the same problems.
 3. Growth: synthetic problems with known truth (``torch_imgeom.ba.synthetic_problem``) from 50
    cameras x 10k points to 2,000 cameras x 500k points, ``iterative_schur``, 5 iterations, 1
-   thread: time per iteration and peak resident memory of each process (``/usr/bin/time``),
+   thread: time of the solve, time per PCG iteration and peak resident memory of each process
+   (``/usr/bin/time``),
    written as ``benchmarks/results_ba_growth.png``.
 
 Writes ``benchmarks/results_ba.md``. Absolute times on a shared 2-core machine are noise;
@@ -62,6 +63,7 @@ def run_ceres(path: pathlib.Path, mode: str, solver: str, threads: int, max_iter
         str(threads),
         "--max-iterations",
         str(max_iterations),
+        "--trace",
     ]
     if mode == "fixed":
         args += ["--fix-intrinsics", "--fix-first-camera"]
@@ -75,6 +77,8 @@ def run_ceres(path: pathlib.Path, mode: str, solver: str, threads: int, max_iter
         "time": float(fields["time"]),
         "steps": int(fields["last_iteration"]),
         "iterations": int(fields["iterations"]),
+        # column 9 of the trace lines: linear_solver_iterations (0 at iteration 0)
+        "linear_iterations": sum(int(line.split(",")[8]) for line in re.findall(r"^iter,\d.*$", out["stdout"], re.M)),
         "peak_rss_mb": out["peak_rss_mb"],
     }
 
@@ -100,6 +104,7 @@ def run_ours(problem: object, mode: str, solver: str, threads: int, max_iteratio
         "time": result.time,
         "steps": result.history[-1].iteration,
         "iterations": result.iterations,
+        "linear_iterations": sum(h.linear_solver_iterations for h in result.history),
         "status": result.status_name,
     }
 
@@ -192,8 +197,10 @@ def growth(max_points: int) -> list[dict]:
             path = pathlib.Path(tmp) / f"synthetic-{cameras}-{points}.txt"
             write_bal(problem, path)
             del problem
-            # Per iteration: (time of GROWTH_ITERATIONS iterations - time of 1) / (steps between),
-            # so that setup (Ceres's preprocessing, our structure and first calls) cancels out.
+            # The PCG iterations per LM step grow along the solve (2, 7, 15, 37, 76 at 1,000
+            # cameras) and the two sides need not take the same number, so the unit of work is one
+            # PCG iteration: (time of GROWTH_ITERATIONS iterations - time of 1) / (PCG iterations
+            # between), which cancels setup (Ceres's preprocessing, our structure, first calls).
             ceres = [run_ceres(path, "fixed", "iterative_schur", 1, n) for n in (1, GROWTH_ITERATIONS)]
             ours = []
             for n in (1, GROWTH_ITERATIONS):
@@ -201,14 +208,16 @@ def growth(max_points: int) -> list[dict]:
                 ours.append({**json.loads(out["stdout"].strip().splitlines()[-1]), "peak_rss_mb": out["peak_rss_mb"]})
             row = {"cameras": cameras, "points": points, "observations": ours[1]["observations"]}
             for side, (short, long) in (("ceres", ceres), ("ours", ours)):
-                steps = long["steps"] - short["steps"]
-                row[side] = {**long, "per_iteration": (long["time"] - short["time"]) / max(steps, 1)}
+                pcg = long["linear_iterations"] - short["linear_iterations"]
+                row[side] = {**long, "per_linear_iteration": (long["time"] - short["time"]) / max(pcg, 1)}
             rows.append(row)
             c, o = row["ceres"], row["ours"]
             print(
                 f"growth {cameras:5d} cameras {points:7d} points {row['observations']:8d} obs: "
-                f"ceres {c['per_iteration']:.3f} s/it {c['peak_rss_mb']:.0f} MB, "
-                f"ours {o['per_iteration']:.3f} s/it {o['peak_rss_mb']:.0f} MB "
+                f"ceres {c['time']:.3f} s ({c['linear_iterations']} PCG), "
+                f"{1e3 * c['per_linear_iteration']:.2f} ms/PCG, {c['peak_rss_mb']:.0f} MB; "
+                f"ours {o['time']:.3f} s ({o['linear_iterations']} PCG), "
+                f"{1e3 * o['per_linear_iteration']:.2f} ms/PCG, {o['peak_rss_mb']:.0f} MB "
                 f"(after import+load {o['loaded_rss_mb']:.0f} MB)",
                 flush=True,
             )
@@ -236,9 +245,10 @@ def plot_growth(rows: list[dict], path: pathlib.Path) -> None:
     import matplotlib.pyplot as plt
 
     obs = [r["observations"] for r in rows]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
+    fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(16, 4.5))
     for side, label in (("ceres", "native Ceres 2.1"), ("ours", "torch_imgeom.ba")):
-        ax1.plot(obs, [r[side]["per_iteration"] for r in rows], "o-", label=label)
+        ax0.plot(obs, [r[side]["time"] for r in rows], "o-", label=label)
+        ax1.plot(obs, [1e3 * r[side]["per_linear_iteration"] for r in rows], "o-", label=label)
         ax2.plot(obs, [r[side]["peak_rss_mb"] for r in rows], "o-", label=label)
     ax2.plot(
         obs,
@@ -247,10 +257,14 @@ def plot_growth(rows: list[dict], path: pathlib.Path) -> None:
         color="gray",
         label="ours: torch + problem, before solving",
     )
-    for ax, ylabel in ((ax1, "seconds per iteration"), (ax2, "peak resident memory (MB)")):
+    for ax, ylabel in (
+        (ax0, f"seconds, solve of {GROWTH_ITERATIONS} LM iterations"),
+        (ax1, "ms per PCG iteration"),
+        (ax2, "peak resident memory (MB)"),
+    ):
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("observations (synthetic; cameras 50 to 2,000, points 10k to 500k)")
+        ax.set_xlabel("observations (cameras 50 to 2,000, points 10k to 500k)")
         ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
@@ -309,22 +323,27 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
             "## Growth",
             "",
             f"Synthetic problems (`synthetic_problem(C, N, seed=0)`, 2 to 6 views per point), `iterative_schur`, "
-            f"1 thread, camera 0 and intrinsics fixed. Time per iteration: (solve of {GROWTH_ITERATIONS} "
-            "iterations - solve of 1) / the steps between, each side in its own process, so that setup cancels. "
+            f"1 thread, camera 0 and intrinsics fixed, each side in its own process. 'solve s': the solve of "
+            f"{GROWTH_ITERATIONS} LM iterations (PCG iterations in brackets: they grow along the solve, and the "
+            "two sides need not take the same number). 'ms/PCG': (solve of "
+            f"{GROWTH_ITERATIONS} iterations - solve of 1) / the PCG iterations between, the cost of the unit "
+            "of work with setup cancelled. "
             f"Peak RSS of the {GROWTH_ITERATIONS}-iteration process (`/usr/bin/time -f %M`); ours includes the "
             "torch runtime and the problem as loaded, shown alone as 'ours before solving'.",
             "",
             "![growth](results_ba_growth.png)",
             "",
-            "| cameras | points | observations | Ceres s/iteration | ours s/iteration | ceres/ours "
-            "| Ceres MB | ours MB | ours before solving MB |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| cameras | points | observations | Ceres solve s (PCG) | ours solve s (PCG) | ceres/ours "
+            "| Ceres ms/PCG | ours ms/PCG | ceres/ours | Ceres MB | ours MB | ours before solving MB |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in growth_rows:
             c, o = r["ceres"], r["ours"]
-            tc, to = c["per_iteration"], o["per_iteration"]
+            pc, po = 1e3 * c["per_linear_iteration"], 1e3 * o["per_linear_iteration"]
             lines.append(
-                f"| {r['cameras']} | {r['points']} | {r['observations']} | {tc:.3f} | {to:.3f} | {tc / to:.2f} "
+                f"| {r['cameras']} | {r['points']} | {r['observations']} "
+                f"| {c['time']:.3f} ({c['linear_iterations']}) | {o['time']:.3f} ({o['linear_iterations']}) "
+                f"| {c['time'] / o['time']:.2f} | {pc:.2f} | {po:.2f} | {pc / po:.2f} "
                 f"| {c['peak_rss_mb']:.0f} | {o['peak_rss_mb']:.0f} | {o['loaded_rss_mb']:.0f} |"
             )
         lines.append("")
@@ -342,6 +361,9 @@ def main() -> int:
     parser.add_argument("--max-iterations", type=int, default=GROWTH_ITERATIONS, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(HERE / "results_ba.md"))
     parser.add_argument("--json", metavar="FILE", help="also write every measurement as JSON")
+    parser.add_argument(
+        "--reuse", metavar="FILE", help="a --json file of an earlier run: the sections turned off come from it"
+    )
     args = parser.parse_args()
     if args.one:
         one(args.one, args.max_iterations)
@@ -354,10 +376,11 @@ def main() -> int:
     if not torch_imgeom.has_cpp_extension():
         print(f"the C++ extension is not loaded: {torch_imgeom.cpp_extension_error()}", file=sys.stderr)
         return 1
-    shipped_rows = shipped(args.repeats) if args.shipped else []
-    peer_rows = peers() if args.peers else []
-    growth_rows = growth(args.max_growth_points) if args.growth else []
-    if growth_rows:
+    kept = json.loads(pathlib.Path(args.reuse).read_text()) if args.reuse else {}
+    shipped_rows = shipped(args.repeats) if args.shipped else kept.get("shipped", [])
+    peer_rows = peers() if args.peers else kept.get("peers", [])
+    growth_rows = growth(args.max_growth_points) if args.growth else kept.get("growth", [])
+    if growth_rows and args.growth:
         plot_growth(growth_rows, HERE / "results_ba_growth.png")
     pathlib.Path(args.out).write_text(report(shipped_rows, peer_rows, growth_rows))
     if args.json:
