@@ -15,6 +15,9 @@
 #include <cmath>
 #include <cstddef>
 #include <cstdint>
+#include <cstring>
+#include <limits>
+#include <type_traits>
 #include <vector>
 
 #include "imgeom_series.h"
@@ -529,6 +532,20 @@ inline void affine_jacobians(const T* A, const T* t, const T* v, T* out, T* J_A,
 
 // --- norm (norm.py) -------------------------------------------------------------------------------
 
+// 2^floor(log2 x) for x > 0, exactly: a normal x with its mantissa bits cleared (no log2 and
+// exp2 calls); libm's form for the rest (subnormal, 0: 0, inf, nan).
+template <typename T>
+inline T power_of_two_floor(T x) {
+  if (!std::isnormal(x)) return std::exp2(std::floor(std::log2(x)));
+  using Bits = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
+  constexpr int kMantissa = std::numeric_limits<T>::digits - 1;
+  Bits bits;
+  std::memcpy(&bits, &x, sizeof(T));
+  bits &= ~((Bits(1) << kMantissa) - 1);
+  std::memcpy(&x, &bits, sizeof(T));
+  return x;
+}
+
 // 2^k with max |v_i| / 2^k in [1, 2): dividing by it is exact, and the squares of the scaled
 // entries neither overflow nor underflow. 1 when v is 0 or not finite (nothing to scale).
 template <typename T>
@@ -536,7 +553,7 @@ inline T power_of_two_scale(const T* v, int64_t n) {
   T largest = 0;
   for (int64_t i = 0; i < n; ++i) largest = std::max(largest, std::abs(v[i]));
   if (!(largest > T(0)) || !std::isfinite(largest)) return T(1);
-  return std::exp2(std::floor(std::log2(largest)));
+  return power_of_two_floor(largest);
 }
 
 // ||v||, without overflow or underflow of the squares.
@@ -571,7 +588,7 @@ inline Parameterization<T> parameterization_parts(const T* v_bar, int64_t n) {
   T largest = 0;
   for (int64_t i = 0; i < n; ++i) largest = std::max(largest, std::abs(v_bar[i]));
   // As the torch path: 2^floor(log2(max |v_i|)), which is 0 (nan result) for a zero vector.
-  p.scale = std::exp2(std::floor(std::log2(largest)));
+  p.scale = power_of_two_floor(largest);
   p.sign = v_bar[0] < 0 ? T(-1) : T(1);
   const T a = p.sign * (v_bar[0] / p.scale);
   const T a_sq = a * a;

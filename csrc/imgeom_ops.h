@@ -279,10 +279,19 @@ struct Kernels<Op, std::index_sequence<I...>> {
     return x.sizes().slice(x.dim() - rank).vec();
   }
 
+  // The inputs' base pointers and strides, read once per call (const_data_ptr checks the
+  // dtype on every call: per element, that was most of the time of the cheap ops).
   template <typename T>
-  static Elem<T, N> element(const Batch& b, const Checked& c, int64_t i, const Rodrigues<T>& k) {
-    return Elem<T, N>{{(b.template ptr<T>(I) + i * b.inputs[I].stride)...}, c.dims.data(), k};
-  }
+  struct Rows {
+    std::array<const T*, N> base;
+    std::array<int64_t, N> stride;
+    const int64_t* dims;
+    Rows(const Batch& b, const Checked& c)
+        : base{b.template ptr<T>(I)...}, stride{b.inputs[I].stride...}, dims(c.dims.data()) {}
+    Elem<T, N> operator()(int64_t i, const Rodrigues<T>& k) const {
+      return Elem<T, N>{{(base[I] + i * stride[I])...}, dims, k};
+    }
+  };
 
   static at::Tensor forward(TensorRef<I>... xs) {
     const std::vector<at::Tensor> in{xs...};
@@ -293,9 +302,10 @@ struct Kernels<Op, std::index_sequence<I...>> {
     at::Tensor out = empty_rows(b, out_tail, in[0]);
     AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
       scalar_t* o = out.mutable_data_ptr<scalar_t>();
+      const Rows<scalar_t> element(b, c);
       for_each_with_rodrigues<Op>(b.numel, b.template ptr<scalar_t>(0), b.inputs[0].stride, false,
                                   [&](int64_t i, const Rodrigues<scalar_t>& k) {
-                                    Op::value(element<scalar_t>(b, c, i, k), o + i * row);
+                                    Op::value(element(i, k), o + i * row);
                                   });
     });
     return out;
@@ -323,10 +333,13 @@ struct Kernels<Op, std::index_sequence<I...>> {
       const scalar_t* g = b.template ptr<scalar_t>(N);
       const int64_t gs = b.inputs[N].stride;
       GradientSink<scalar_t, N> sink(b, in[0]);
-      sink.run_rodrigues(Op::kRodrigues ? b.template ptr<scalar_t>(0) : nullptr, b.inputs[0].stride, true,
-                         [&](int64_t i, const std::array<scalar_t*, N>& out, const Rodrigues<scalar_t>& k) {
-                           Op::vjp(element<scalar_t>(b, c, i, k), g + i * gs, out.data());
-                         });
+      const scalar_t* omega = Op::kRodrigues ? b.template ptr<scalar_t>(0) : nullptr;
+      const Rows<scalar_t> element(b, c);
+      sink.run_rodrigues(
+          omega, b.inputs[0].stride, true,
+          [&](int64_t i, const std::array<scalar_t*, N>& out, const Rodrigues<scalar_t>& k) {
+            Op::vjp(element(i, k), g + i * gs, out.data());
+          });
       result = sink.finish();
     });
     if constexpr (N == 1) {
@@ -353,10 +366,11 @@ struct Kernels<Op, std::index_sequence<I...>> {
     AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
       scalar_t* o = value.mutable_data_ptr<scalar_t>();
       std::array<scalar_t*, N> base{jacs[I].template mutable_data_ptr<scalar_t>()...};
+      const Rows<scalar_t> element(b, c);
       for_each_with_rodrigues<Op>(b.numel, b.template ptr<scalar_t>(0), b.inputs[0].stride, true,
                                   [&](int64_t i, const Rodrigues<scalar_t>& k) {
                                     std::array<scalar_t*, N> out{(base[I] + i * jac_row[I])...};
-                                    Op::jacobians(element<scalar_t>(b, c, i, k), o + i * row, out.data());
+                                    Op::jacobians(element(i, k), o + i * row, out.data());
                                   });
     });
     return JacTuple{value, jacs[I]...};

@@ -15,9 +15,9 @@ import torch
 
 from . import _reference
 from ._checks import Arg
-from ._linalg import matvec, outer, rmatvec
+from ._linalg import cross, matvec, outer, rmatvec
 from ._op import Edge, Op
-from .rotation import edge_axis_angles, rotate_jacobians, rotate_value, rotate_vjp
+from .rotation import edge_axis_angles, rotate_value, rotate_vjp, rotation_and_left_jacobian
 
 
 def dehomogenize(h: torch.Tensor) -> torch.Tensor:
@@ -221,10 +221,16 @@ def normalized_value(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> t
 
 
 def _normalized_jacobians(omega: torch.Tensor, t: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    rotated, jac_rot_omega, rot = rotate_jacobians(omega, X)
+    # J_omega = D d(R X)/domega = -D [R X]_x J_l (rotation_and_left_jacobian): the C++ kernels'
+    # formula too, so that both backends agree also where an input is inf.
+    rot, left = rotation_and_left_jacobian(omega)
+    rotated = matvec(rot, X)
     h = rotated + t
     dehom = dehomogenize_jacobian(h)  # eq. 24 is this matrix
-    return dehomogenize(h), dehom @ jac_rot_omega, dehom, dehom @ rot
+    # rows (R X) x D_r: cross products, not D @ [R X]_x, whose structural zeros times an inf
+    # entry of D would be nan where the C++ kernel has inf
+    rows = cross(rotated.unsqueeze(-2).expand_as(dehom), dehom)
+    return dehomogenize(h), rows @ left, dehom, dehom @ rot
 
 
 def _normalized_vjp(

@@ -22,7 +22,13 @@ from . import _reference
 from ._checks import Arg
 from ._linalg import cross, dot, outer, skew, vee_antisymmetric
 from ._op import Edge, Op
-from ._series import one_minus_cos_deriv_over_x, one_minus_cos_over_sq, sinc_deriv_over_x, sinc_sq_arg
+from ._series import (
+    one_minus_cos_deriv_over_x,
+    one_minus_cos_over_sq,
+    sinc_deriv_over_x,
+    sinc_sq_arg,
+    x_minus_sin_over_cube,
+)
 
 # --- the math ------------------------------------------------------------------------
 
@@ -42,6 +48,18 @@ def rotation_matrix_value(omega: torch.Tensor) -> torch.Tensor:
     k = skew(omega)
     eye = torch.eye(3, dtype=omega.dtype, device=omega.device)
     return eye + a.unsqueeze(-1) * k + b.unsqueeze(-1) * (k @ k)
+
+
+def rotation_and_left_jacobian(omega: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(R(omega), J_l(omega)), each ``(*, 3, 3)``: J_l = I + B K + E K^2 with E = (theta - sin
+    theta) / theta^3, the left Jacobian of SO(3), so that d(R v)/domega = -[R v]_x J_l (the
+    same matrix as eq. 17, with J_l shared by every v of one omega)."""
+    a, b = rodrigues_coefficients(omega, derivatives=False)
+    e = x_minus_sin_over_cube(dot(omega, omega))
+    k = skew(omega)
+    k2 = k @ k
+    eye = torch.eye(3, dtype=omega.dtype, device=omega.device)
+    return eye + a.unsqueeze(-1) * k + b.unsqueeze(-1) * k2, eye + b.unsqueeze(-1) * k + e.unsqueeze(-1) * k2
 
 
 def rotate_value(omega: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
