@@ -58,12 +58,16 @@ typecheck: venv
 # benchmarks/bench_refine.py (batched refinement), then benchmarks/bench_ba.py (bundle
 # adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points);
 # writes benchmarks/results*.md and the plots.
-# theseus (a peer in benchmarks/peers_ba.py) goes in with --no-deps, or pip would replace torch;
+# roma and pypose (peers of the rotation ops in benchmarks/run.py) go in with --no-deps: both
+# declare torch, and pypose declares pytest and imports packaging (undeclared); those two come with
+# the test extra above (pytest requires packaging), roma imports torch only.
+# theseus (a peer in benchmarks/peers_ba.py and bench_refine.py) goes in with --no-deps, or pip would replace torch;
 # its CHOLMOD solver is scikit-sparse 0.4 (0.5 dropped what theseus imports), built against
 # libsuitesparse-dev, which `ceres` installs. If it fails to build, the benchmark reports theseus
 # unavailable and goes on.
 $(VENV)/.bench-installed: $(VENV)/.installed | ceres
 	$(PIP) install --quiet matplotlib scipy pycolmap==4.2.1
+	$(PIP) install --quiet --no-deps roma==1.8.0 pypose==0.9.5
 	$(PIP) install --quiet Cython==3.3.2 urdf-parser-py==0.0.4 PyYAML lxml && \
 		$(PIP) install --quiet --no-deps --no-build-isolation scikit-sparse==0.4.16 theseus-ai==0.2.3 \
 			torchlie==0.1.0 torchkin==0.1.1 || echo "theseus not installed: benchmarks/peers_ba.py reports it unavailable"
