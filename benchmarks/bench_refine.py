@@ -1,6 +1,7 @@
 """Benchmark: batched pose refinement against per-problem solvers.
 
     python benchmarks/bench_refine.py [--sizes 100 1000 10000] [--points 100] [--max-jacrev B] [--quick]
+        [--output results_refine.md] [--targets-json PATH] [--threads 1] [--repeats 3]
 
 B synthetic cameras x 100 points (examples/pose_refinement.py, Gaussian noise 1e-3 in
 normalized image units, no outliers), float64, the same starting poses for every method:
@@ -12,7 +13,19 @@ normalized image units, no outliers), float64, the same starting poses for every
 - ``scipy.optimize.least_squares(method="lm")`` (MINPACK) over the problems one by one, with
   the analytic Jacobian of one problem from ``torch_imgeom.jacobians``;
 - COLMAP's ``pycolmap.refine_absolute_pose`` (Ceres) over the problems one by one, a PINHOLE
-  camera with unit focal length and zero principal point (normalized coordinates).
+  camera with unit focal length and zero principal point (normalized coordinates);
+- theseus's batched Levenberg-Marquardt (``th.LevenbergMarquardt``, ``th.CholeskyDenseSolver``,
+  ``vectorize=True``): one ``th.SE3`` variable batched over the B cameras, one cost function per
+  point (batched over the cameras; the vectorizer evaluates the 100 of them as one), each a
+  ``th.RobustCostFunction`` with a Cauchy loss. theseus 0.2.3 ships no Cauchy loss (Huber,
+  Welsch, Hinge, Geman-McClure), so it is a ``th.RobustLoss`` subclass, the library's own
+  extension point: rho(s) = a^2 log(1 + s / a^2), weight rho'(s) = 1 / (1 + s / a^2), the loss of
+  Ceres and of this solver. Jacobians by hand, from theseus's own ``SE3.transform_from``
+  Jacobian (theseus's retraction) and the dehomogenization: theseus's idiomatic fast way, as in
+  its ``th.eb.Reprojection``; its ``th.AutoDiffCostFunction`` (``autograd_mode="vmap"``) gives
+  the same answer about 20x slower (3.2 s against 0.14 s at B = 100). The time is the solve
+  (``objective.update`` and ``optimize``); building the objective (100 cost functions and the
+  vectorizer, reusable for every batch of that size) is timed apart and given in the notes.
 
 Like for like: COLMAP's refine_absolute_pose always puts a Cauchy loss on each point's
 2-residual block (``ceres::CauchyLoss(loss_function_scale)``); a huge scale does not make it
@@ -21,20 +34,31 @@ the main comparison uses that loss everywhere, with a = 1e-2 (about 10 px at f =
 noise 1e-3). scipy's "lm" has no robust loss: it runs least squares and is compared with
 this solver on least squares. Tolerances: this solver uses Ceres's defaults (function 1e-6,
 parameter 1e-8) with gradient 1e-10; COLMAP's Ceres gets the same (function and parameter at
-Ceres's defaults, which pycolmap does not expose; gradient 1e-10, 100 iterations); scipy gets
-ftol = xtol = gtol = 1e-10. Final costs are recomputed here with one function per loss and
-compared with this solver's on the C++ path (largest relative difference of any camera).
+Ceres's defaults, which pycolmap does not expose; gradient 1e-10, 100 iterations); theseus gets
+the function tolerance as its relative error tolerance (1e-6; absolute 1e-10, its default),
+100 iterations, adaptive damping on the diagonal of J^T J (ellipsoidal, as Ceres's LM) from
+1e-4 (Ceres's initial trust region radius 1e4); scipy gets ftol = xtol = gtol = 1e-10. Final
+costs are recomputed here with one function per loss and compared with this solver's on the C++
+path (largest relative difference of any camera).
 Every method runs on one thread (``--threads``) so the per-problem loops are like for like.
+A method whose time, predicted linearly from the previous B, would pass its limit (theseus:
+60 s) is skipped at that B with a note.
 
-Writes benchmarks/results_refine.md and benchmarks/refine_time_vs_B.png.
+Writes benchmarks/results_refine.md (``--output``, with its targets table) and
+refine_time_vs_B.png beside it; ``--targets-json`` also writes the target rows for run.py.
 """
 
 import argparse
+import importlib.metadata
+import json
+import math
 import os
 import pathlib
 import platform
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -52,6 +76,16 @@ MAX_ITERATIONS = 100
 CAUCHY_SCALE = 1e-2
 CAUCHY = {"loss": "cauchy", "loss_scale": CAUCHY_SCALE}
 LEAST_SQUARES = {"loss": "trivial"}
+THESEUS_MAX_SECONDS = 60.0  # skip theseus at a B where it would take longer (predicted from the B before)
+THESEUS_DAMPING = 1e-4  # 1 / Ceres's initial_trust_region_radius (1e4)
+THESEUS_BUILD_SECONDS: dict[int, float] = {}  # B -> seconds to build the objective and the optimizer
+# The issue's refinement targets: refine_pose at B = 10,000 >= 10x faster than COLMAP's loop and
+# than theseus, and at most 2 ms at B = 100.
+TARGET_B = 10_000
+TARGET_SPEEDUP = 10.0
+LATENCY_B = 100
+LATENCY_TARGET = 2e-3
+LATENCY_RUNS = 21  # the latency is the median of this many solves at B = LATENCY_B (each about ms)
 
 
 def costs_at(R, t, X, x, loss):
@@ -169,28 +203,171 @@ def run_colmap(p, loss):
     return seconds, costs_at(R, t, p["X"], p["x"], loss), converged
 
 
+def _theseus_classes(th):
+    """The Cauchy loss and the normalized reprojection cost, as theseus classes (built once)."""
+
+    class CauchyLoss(th.RobustLoss):
+        """Ceres's CauchyLoss on the squared norm s with theseus's radius = a^2: a^2 log(1 + s / a^2)."""
+
+        @staticmethod
+        def _evaluate_impl(x, radius):
+            return radius * torch.log1p(x / radius)
+
+        @staticmethod
+        def _linearize_impl(x, radius):
+            return 1.0 / (1.0 + x / radius)
+
+    class NormalizedReprojection(th.CostFunction):
+        """(R X + t)_xy / (R X + t)_z - x for an SE3 pose (optimized), a world point and its observation."""
+
+        def __init__(self, pose, point, observed, name=None):
+            super().__init__(th.ScaleCostWeight(torch.tensor(1.0, dtype=pose.dtype)), name=name)
+            self.pose, self.point, self.observed = pose, point, observed
+            self.register_optim_vars(["pose"])
+            self.register_aux_vars(["point", "observed"])
+
+        def error(self):
+            P = self.pose.transform_from(self.point).tensor
+            return P[:, :2] / P[:, 2:] - self.observed.tensor
+
+        def jacobians(self):
+            J: list[torch.Tensor] = []
+            P = self.pose.transform_from(self.point, jacobians=J).tensor  # J[0]: (B, 3, 6) in theseus's tangent
+            inv_z = 1.0 / P[:, 2:]
+            projected = P[:, :2] * inv_z
+            J_pose = (J[0][:, :2] - projected.unsqueeze(2) * J[0][:, 2:3]) * inv_z.unsqueeze(2)
+            return [J_pose], projected - self.observed.tensor
+
+        def dim(self):
+            return 2
+
+        def _copy_impl(self, new_name=None):
+            return NormalizedReprojection(self.pose.copy(), self.point.copy(), self.observed.copy(), name=new_name)
+
+    return CauchyLoss, NormalizedReprojection
+
+
+def run_theseus(p, loss, th, classes):
+    """theseus LM + dense Cholesky, vectorized, on all B cameras at once; seconds of the solve."""
+    CauchyLoss, NormalizedReprojection = classes
+    B, N = p["X"].shape[:2]
+    dtype = p["X"].dtype
+    start = time.perf_counter()
+    R0 = th.SO3.exp_map(p["omega0"]).tensor
+    pose = th.SE3(tensor=torch.cat([R0, p["t0"].unsqueeze(-1)], -1), name="pose")
+    log_radius = th.Variable(torch.full((1, 1), math.log(loss["loss_scale"] ** 2), dtype=dtype), name="log_radius")
+    objective = th.Objective(dtype=dtype)
+    for i in range(N):
+        point = th.Point3(tensor=p["X"][:, i].contiguous(), name=f"X{i}")
+        observed = th.Point2(tensor=p["x"][:, i].contiguous(), name=f"x{i}")
+        cost = NormalizedReprojection(pose, point, observed, name=f"reprojection{i}")
+        objective.add(th.RobustCostFunction(cost, CauchyLoss, log_radius, name=f"cauchy{i}"))
+    optimizer = th.LevenbergMarquardt(
+        objective,
+        linear_solver_cls=th.CholeskyDenseSolver,
+        vectorize=True,
+        max_iterations=MAX_ITERATIONS,
+        rel_err_tolerance=TOLERANCES["function_tolerance"],
+        abs_err_tolerance=1e-10,
+    )
+    THESEUS_BUILD_SECONDS[B] = time.perf_counter() - start
+    start = time.perf_counter()
+    with torch.no_grad():
+        objective.update({"pose": pose.tensor})
+        info = optimizer.optimize(damping=THESEUS_DAMPING, adaptive_damping=True, ellipsoidal_damping=True)
+    seconds = time.perf_counter() - start
+    T = pose.tensor
+    converged = int((info.status == th.NonlinearOptimizerStatus.CONVERGED).sum())
+    return seconds, costs_at(T[:, :, :3], T[:, :, 3], p["X"], p["x"], loss), converged
+
+
+def cpu_seconds():
+    """(wall, busy CPU seconds of the whole machine incl. steal, CPU seconds of this process), or None."""
+    try:
+        fields = [int(x) for x in pathlib.Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = fields
+    own = os.times()
+    return (
+        time.perf_counter(),
+        (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK"),
+        (own.user + own.system),
+    )
+
+
+def others_cores(start):
+    """Cores used on average by everything but this process since start (other jobs, the hypervisor)."""
+    end = cpu_seconds()
+    if start is None or end is None or end[0] <= start[0]:
+        return None
+    return max(0.0, ((end[1] - start[1]) - (end[2] - start[2])) / (end[0] - start[0]))
+
+
+@dataclass
+class Method:
+    key: str  # "ours" (the reference of the Cauchy loss), "ours_torch", "jacrev", "jacfwd", "colmap", ...
+    name: str
+    loss: str
+    run: Callable
+    max_batch: int | None = None  # not run above this B
+    max_seconds: float | None = None  # not run where the time predicted from the B before is above this
+
+
+PEER_KEYS = ("colmap", "theseus", "scipy")
+MISSING: list[str] = []  # peers that could not be imported, with the reason
+MISSING_ROWS: list[tuple[str, str]] = []  # (method name, loss) of those peers: their rows show "-"
+
+
 def available_methods(max_jacrev):
-    """(name, loss name, run, largest B or None); the first of each loss is its reference."""
+    """The methods to time (Method); the first of each loss is its reference."""
     cpp = torch_imgeom.has_cpp_extension()
     fast = "cpp" if cpp else "torch"
     fast_name = "C++ path" if cpp else "torch path"
-    methods = [(f"analytic, {fast_name}", "Cauchy", lambda p: run_ours(p, fast, CAUCHY), None)]
+    if not cpp:
+        MISSING.append(
+            f"the C++ extension ({torch_imgeom.cpp_extension_error()}): refine_pose is timed on the torch path"
+        )
+        print(f"WARNING: {MISSING[-1]}")
+    methods = [Method("ours", f"analytic, {fast_name}", "Cauchy", lambda p: run_ours(p, fast, CAUCHY))]
     if cpp:
-        methods.append(("analytic, torch path", "Cauchy", lambda p: run_ours(p, "torch", CAUCHY), None))
+        methods.append(Method("ours_torch", "analytic, torch path", "Cauchy", lambda p: run_ours(p, "torch", CAUCHY)))
     methods += [
-        ("vmap(jacrev)", "Cauchy", lambda p: run_autodiff(p, jacrev_pose_residuals, CAUCHY), max_jacrev),
-        ("vmap(jacfwd)", "Cauchy", lambda p: run_autodiff(p, jacfwd_pose_residuals, CAUCHY), None),
+        Method(
+            "jacrev", "vmap(jacrev)", "Cauchy", lambda p: run_autodiff(p, jacrev_pose_residuals, CAUCHY), max_jacrev
+        ),
+        Method("jacfwd", "vmap(jacfwd)", "Cauchy", lambda p: run_autodiff(p, jacfwd_pose_residuals, CAUCHY)),
     ]
     try:
         import pycolmap
 
         name = f"pycolmap {pycolmap.__version__} refine_absolute_pose, one by one"
-        methods.append((name, "Cauchy", lambda p: run_colmap(p, CAUCHY), None))
+        methods.append(Method("colmap", name, "Cauchy", lambda p: run_colmap(p, CAUCHY)))
     except ImportError as error:
-        print(f"pycolmap not available ({error}); `pip install pycolmap` to include COLMAP")
+        MISSING.append(f"pycolmap not available ({error}); `pip install pycolmap==4.2.1` to include COLMAP")
+        MISSING_ROWS.append(("pycolmap refine_absolute_pose, one by one (not installed)", "Cauchy"))
+        print(MISSING[-1])
+    try:
+        import theseus as th
+
+        classes = _theseus_classes(th)
+        name = f"theseus {importlib.metadata.version('theseus-ai')} LM, CholeskyDenseSolver, vectorized"
+        methods.append(
+            Method(
+                "theseus",
+                name,
+                "Cauchy",
+                lambda p: run_theseus(p, CAUCHY, th, classes),
+                max_seconds=THESEUS_MAX_SECONDS,
+            )
+        )
+    except Exception as error:  # theseus's import pulls optional native pieces: any failure means "not here"
+        MISSING.append(f"theseus not available ({type(error).__name__}: {error}); see the Makefile's bench install")
+        MISSING_ROWS.append(("theseus LM (not installed)", "Cauchy"))
+        print(MISSING[-1])
     methods += [
-        (f"analytic, {fast_name}", "least squares", lambda p: run_ours(p, fast, LEAST_SQUARES), None),
-        ("scipy least_squares lm, one by one", "least squares", lambda p: run_scipy(p, LEAST_SQUARES), None),
+        Method("ours_ls", f"analytic, {fast_name}", "least squares", lambda p: run_ours(p, fast, LEAST_SQUARES)),
+        Method("scipy", "scipy least_squares lm, one by one", "least squares", lambda p: run_scipy(p, LEAST_SQUARES)),
     ]
     return methods
 
@@ -200,70 +377,171 @@ def main(argv=None):
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1_000, 10_000])
     parser.add_argument("--points", type=int, default=100)
     parser.add_argument("--max-jacrev", type=int, default=10_000, help="largest B for the jacrev variant")
-    parser.add_argument("--quick", action="store_true", help="B = 20 and 200 only (a smoke run)")
+    parser.add_argument("--quick", action="store_true", help="B = 100 only, one run each (the latency: a median of 21)")
     parser.add_argument("--output", type=pathlib.Path, default=HERE / "results_refine.md")
+    parser.add_argument("--targets-json", type=pathlib.Path, help="also write the target rows here (for run.py)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--repeats", type=int, default=3, help="best of this many runs for runs under 20 s")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    sizes = [20, 200] if args.quick else args.sizes
+    for path in (args.output, args.targets_json):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+    sizes = [LATENCY_B] if args.quick else args.sizes
+    repeats = 1 if args.quick else args.repeats
     methods = available_methods(args.max_jacrev)
     # Warm up every path once (first-call costs: imports, the C++ library, vmap tracing).
     warm = make_pose_problems(4, args.points, outlier_fraction=0.0, seed=99)
-    for _, _, run, _ in methods:
-        run(warm)
+    for method in list(methods):
+        if method.key not in PEER_KEYS:
+            method.run(warm)  # this solver's own paths: a failure is a bug, not a missing peer
+            continue
+        try:
+            method.run(warm)
+        except Exception as error:  # a peer that is installed but cannot run: "-" and the reason
+            MISSING.append(f"{method.name} raised in its warm-up ({type(error).__name__}: {error})")
+            MISSING_ROWS.append((f"{method.name} (raised)", method.loss))
+            print(MISSING[-1])
+            methods.remove(method)
 
-    load_start = os.getloadavg()[0]
-    table = {}  # (method, loss, B) -> (seconds, cost difference, converged, total cost, time ratio)
+    load_start = os.getloadavg()
+    cpu_start = cpu_seconds()
+    table = {}  # (method key, B) -> (seconds, cost difference, converged, total cost, time ratio)
+    skipped = {}  # (method key, B) -> why
     for B in sizes:
         p = make_pose_problems(B, args.points, outlier_fraction=0.0, seed=B)
         reference = {}
-        for name, loss, run, limit in methods:
-            if limit is not None and limit < B:
+        for method in methods:
+            if method.max_batch is not None and method.max_batch < B:
                 continue
-            print(f"B = {B:>6}: {name} ({loss}) ...", flush=True, end=" ")
-            seconds, costs, converged = run(p)
+            before = [b for b in sizes if b < B and (method.key, b) in table]
+            if method.max_seconds is not None and before:
+                predicted = table[(method.key, before[-1])][0] * B / before[-1]
+                if predicted > method.max_seconds:
+                    limit = f"(limit {method.max_seconds:.0f} s)"
+                    skipped[(method.key, B)] = f"skipped: {predicted:.0f} s predicted from B = {before[-1]:,} {limit}"
+                    print(f"B = {B:>6}: {method.name} ({method.loss}) {skipped[(method.key, B)]}", flush=True)
+                    continue
+            print(f"B = {B:>6}: {method.name} ({method.loss}) ...", flush=True, end=" ")
+            seconds, costs, converged = method.run(p)
             # Best of --repeats for the quick runs: this machine is shared, single runs are noisy.
-            for _ in range(args.repeats - 1 if seconds < 20.0 else 0):
-                seconds = min(seconds, run(p)[0])
-            ref_costs, ref_seconds = reference.setdefault(loss, (costs, seconds))
+            for _ in range(repeats - 1 if seconds < 20.0 else 0):
+                seconds = min(seconds, method.run(p)[0])
+            ref_costs, ref_seconds = reference.setdefault(method.loss, (costs, seconds))
             rel = float(((costs - ref_costs).abs() / ref_costs).max())
-            table[(name, loss, B)] = (seconds, rel, converged, float(costs.sum()), seconds / ref_seconds)
+            table[(method.key, B)] = (seconds, rel, converged, float(costs.sum()), seconds / ref_seconds)
             print(
                 f"{seconds:.3f} s ({seconds / ref_seconds:.1f}x), total cost {float(costs.sum()):.9e}, "
                 f"largest relative cost difference {rel:.1e}, converged {converged}/{B}",
                 flush=True,
             )
-    loads = (load_start, os.getloadavg()[0])
-    write_results(args.output, table, methods, sizes, args.points, loads)
-    plot(HERE / "refine_time_vs_B.png", table, methods, sizes)
+    loads = (load_start, os.getloadavg(), others_cores(cpu_start))
+    latency = None
+    if LATENCY_B in sizes:
+        # The latency target on its own timing: the median of LATENCY_RUNS solves of one problem set.
+        p = make_pose_problems(LATENCY_B, args.points, outlier_fraction=0.0, seed=LATENCY_B)
+        ours = next(m for m in methods if m.key == "ours")
+        runs = sorted(ours.run(p)[0] for _ in range(LATENCY_RUNS))
+        latency = (runs[len(runs) // 2], runs[0], runs[-1])
+        print(
+            f"B = {LATENCY_B:>6}: {ours.name} latency over {LATENCY_RUNS} runs: median {latency[0] * 1e3:.2f} ms "
+            f"(min {latency[1] * 1e3:.2f}, max {latency[2] * 1e3:.2f})",
+            flush=True,
+        )
+    targets = target_rows(table, methods, sizes, args.threads, latency)
+    write_results(args.output, table, skipped, methods, sizes, args.points, loads, targets, repeats)
+    plot(args.output.parent / "refine_time_vs_B.png", table, methods, sizes)
+    if args.targets_json is not None:
+        args.targets_json.write_text(json.dumps(targets, indent=1))
     return 0
 
 
-def write_results(path, table, methods, sizes, points, loads):
+def _target_row(what, target, measured, ratio, met, evaluated=True):
+    """One target; ``evaluated=False``: measured off the target's size (a quick run), met is not claimed."""
+    verdict = "-" if met is None else ("yes" if met else "**NO**")
+    if met is not None and not evaluated:
+        verdict = f"not evaluated (off-size: {'yes' if met else 'no'})"
+    return {
+        "what": what,
+        "target": target,
+        "measured": measured,
+        "ratio": "" if ratio is None else f"{ratio:.1f}x",
+        "met": verdict,
+    }
+
+
+def target_rows(table, methods, sizes, threads, latency=None):
+    """refine_pose (C++ path when built, Cauchy) against COLMAP's loop and theseus at B = 10,000, and at B = 100."""
+    names = {m.key: m.name for m in methods}
+    on = f"{threads} thread{'s' if threads > 1 else ''}"
+    rows = []
+    measured = [B for B in sizes if ("ours", B) in table]
+    B = TARGET_B if TARGET_B in measured else max(measured)
+    at = f"B = {B:,} x 100 points" + ("" if B == TARGET_B else f" (B = {TARGET_B:,} not run: the largest B run)")
+    ours = table[("ours", B)][0]
+    for key, peer in (("colmap", "COLMAP refine_absolute_pose loop"), ("theseus", "theseus LM")):
+        what = f"refine_pose vs {peer}, {at}, {on}"
+        goal = f">= {TARGET_SPEEDUP:g}x"
+        if (key, B) not in table:
+            why = "not available (see the notes)" if key not in names else "not run at this B (see the notes)"
+            rows.append(_target_row(what, goal, why, None, None))
+            continue
+        theirs = table[(key, B)][0]
+        rows.append(
+            _target_row(
+                what,
+                goal,
+                f"{peer} {theirs:.3f} s, refine_pose {ours:.3f} s",
+                theirs / ours,
+                theirs / ours >= TARGET_SPEEDUP,
+                evaluated=B == TARGET_B,
+            )
+        )
+    what = f"refine_pose latency, B = {LATENCY_B} x 100 points, {on}"
+    goal = f"<= {LATENCY_TARGET * 1e3:g} ms"
+    if latency is not None:
+        seconds, fastest, slowest = latency
+        measured = f"median {seconds * 1e3:.2f} ms of {LATENCY_RUNS} (min {fastest * 1e3:.2f}, max {slowest * 1e3:.2f})"
+        rows.append(_target_row(what, goal, measured, seconds / LATENCY_TARGET, seconds <= LATENCY_TARGET))
+    else:
+        rows.append(_target_row(what, goal, f"B = {LATENCY_B} not run", None, None))
+    return rows
+
+
+def write_results(path, table, skipped, methods, sizes, points, loads, targets, repeats):
+    best = f"best of {repeats} for runs under 20 s (one run above)" if repeats > 1 else "one run each"
     lines = [
         "## Batched pose refinement (`benchmarks/bench_refine.py`)",
         "",
         f"B cameras x {points} points, float64, noise 1e-3 (normalized units), the same starts for every "
         f"method; {platform.machine()}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}. "
-        "Times are wall-clock seconds, best of 3 for runs under 20 s (one run above), side by side in one "
-        "process; the ratio is against this "
+        f"Times are wall-clock seconds, {best}, side by side in one process; the ratio is against this "
         'solver with analytic Jacobians on the same loss (first row of each loss). "cost diff" is the '
         "largest relative difference of any camera's final cost from that row's.",
         "",
         "| method | loss | " + " | ".join(f"B = {B:,}" for B in sizes) + " |",
         "|---|---|" + "---|" * len(sizes),
     ]
-    for name, loss, _, _ in methods:
+    for method in methods:
         cells = []
         for B in sizes:
-            if (name, loss, B) not in table:
-                cells.append("not run")
+            if (method.key, B) not in table:
+                cells.append(skipped.get((method.key, B), "not run"))
                 continue
-            seconds, rel, converged, _, ratio = table[(name, loss, B)]
+            seconds, rel, converged, _, ratio = table[(method.key, B)]
             cells.append(f"{seconds:.3f} s ({ratio:.1f}x), cost diff {rel:.0e}, {converged}/{B} conv.")
-        lines.append(f"| {name} | {loss} | " + " | ".join(cells) + " |")
+        lines.append(f"| {method.name} | {method.loss} | " + " | ".join(cells) + " |")
+    lines += [f"| {name} | {loss} | " + " | ".join("-" for _ in sizes) + " |" for name, loss in MISSING_ROWS]
     lines += [
+        "",
+        "### Targets (refinement)",
+        "",
+        "| what | target | measured | ratio | met |",
+        "|---|---|---|---|---|",
+        *(f"| {t['what']} | {t['target']} | {t['measured']} | {t['ratio']} | {t['met']} |" for t in targets),
+        "",
+        "(refine_pose: this solver on the C++ path when built, Cauchy loss; the ratio of a `<=` target is the "
+        "measured value over the target.)",
         "",
         "Settings: this solver: function tolerance 1e-6, gradient 1e-10, parameter 1e-8, at most 100 "
         "iterations (Ceres's defaults but the gradient tolerance), Cauchy loss a = 1e-2 on each point's "
@@ -273,8 +551,37 @@ def write_results(path, table, methods, sizes, points, loads):
         "`ftol = xtol = gtol = 1e-10`, analytic Jacobian per problem. The autodiff rows run the same solver "
         "with Jacobians from `torch.func.vmap(torch.func.jacrev(...))` / `jacfwd` of the autograd ops.",
         "",
-        f"Machine load (1-minute load average; the 2 cores are shared with other jobs): {loads[0]:.1f} at the "
-        f"start, {loads[1]:.1f} at the end of this run. Load moves the ratios: compare rows of one run only.",
+        "theseus: `th.LevenbergMarquardt(vectorize=True, linear_solver_cls=th.CholeskyDenseSolver)`, one "
+        "`th.SE3` variable batched over the B cameras (a dense 6 x 6 system per camera), one "
+        "`th.RobustCostFunction` per point, batched over the cameras (the vectorizer evaluates the 100 as one "
+        "batch). The loss is Cauchy, a = 1e-2, on each point's 2-residual block, like the others: theseus "
+        "0.2.3 has robust costs but no Cauchy loss (Huber, Welsch, Hinge, Geman-McClure), so it is a "
+        "`th.RobustLoss` subclass (rho(s) = a^2 log(1 + s / a^2), weight 1 / (1 + s / a^2)). Jacobians by "
+        "hand from theseus's `SE3.transform_from` Jacobian and the dehomogenization (the idiomatic fast way, "
+        "as theseus's `th.eb.Reprojection`; `th.AutoDiffCostFunction` with `autograd_mode='vmap'` was about "
+        "20x slower at B = 100). `rel_err_tolerance = 1e-6` (the function tolerance), `abs_err_tolerance = "
+        "1e-10`, 100 iterations, `adaptive_damping=True`, `ellipsoidal_damping=True` (damping on diag J^T J, "
+        f"as Ceres's LM), initial damping {THESEUS_DAMPING:g} (1 / Ceres's initial trust region radius). "
+        "theseus counts a camera converged when its cost changes by less than the tolerances, and a rejected "
+        "step changes nothing: its `conv.` count is of that rule. The time is the solve, `objective.update` "
+        "and `optimize`; building the objective and the optimizer is apart"
+        + (
+            " ("
+            + ", ".join(f"{s:.2f} s at B = {B:,}" for B, s in sorted(THESEUS_BUILD_SECONDS.items()) if B in sizes)
+            + ")"
+            if any(B in sizes for B in THESEUS_BUILD_SECONDS)
+            else ""
+        )
+        + f"; at a B where its time predicted from the B before is over {THESEUS_MAX_SECONDS:.0f} s it is skipped.",
+        "",
+        *(f"Not available: {why}" for why in MISSING),
+        *([""] if MISSING else []),
+        f"Machine load (1, 5, 15-minute load averages; the cores are shared with other jobs): "
+        f"{', '.join(f'{x:.2f}' for x in loads[0])} at the start, {', '.join(f'{x:.2f}' for x in loads[1])} at "
+        "the end of this run; other jobs used "
+        + ("an unknown number of" if loads[2] is None else f"{loads[2]:.2f}")
+        + f" of the {os.cpu_count()} cores on average during it (/proc/stat, less this process). "
+        "Load moves the ratios: compare rows of one run only.",
         "",
         "![time against B](refine_time_vs_B.png)",
         "",
@@ -293,9 +600,9 @@ def plot(path, table, methods, sizes):
         print("matplotlib not available: no plot")
         return
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    for name, loss, _, _ in methods:
-        Bs = [B for B in sizes if (name, loss, B) in table]
-        ax.loglog(Bs, [table[(name, loss, B)][0] for B in Bs], "o-", label=f"{name} ({loss})")
+    for method in methods:
+        Bs = [B for B in sizes if (method.key, B) in table]
+        ax.loglog(Bs, [table[(method.key, B)][0] for B in Bs], "o-", label=f"{method.name} ({method.loss})")
     ax.set_xlabel("B (cameras, 100 points each)")
     ax.set_ylabel("wall time (s)")
     ax.set_title("Pose refinement: time against batch size (float64, CPU)")
