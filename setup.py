@@ -103,9 +103,11 @@ def _extension_setup() -> dict:
         depends=[
             "csrc/imgeom_math.h",
             "csrc/imgeom_loops.h",
+            "csrc/imgeom_sleef.h",
             "csrc/imgeom_ops.h",
             "csrc/imgeom_series.h",
             "csrc/ba_loops.h",
+            "csrc/refine_loops.h",
             "csrc/imgeom_parallel.h",
         ],
         extra_compile_args={"cxx": cxx},

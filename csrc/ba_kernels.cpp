@@ -8,6 +8,7 @@
 #include <ATen/Parallel.h>
 
 #include "imgeom_parallel.h"
+#include "imgeom_sleef.h"
 #include <torch/library.h>
 
 #include <algorithm>
@@ -40,8 +41,7 @@ using generic::Chunks;
 
 bool use_avx2() {
 #ifdef IMGEOM_BA_AVX2
-  static const bool ok = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-  return ok;
+  return avx2_enabled();
 #else
   return false;
 #endif

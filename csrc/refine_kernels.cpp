@@ -14,6 +14,7 @@
 
 #include "imgeom_math.h"
 #include "imgeom_parallel.h"
+#include "imgeom_sleef.h"
 
 #include <algorithm>
 #include <cmath>
@@ -21,7 +22,47 @@
 #include <vector>
 
 namespace imgeom {
+namespace refine {
+// One camera's evaluation (refine_loops.h): cost, J^T r, J^T J's lower triangle row by row.
+struct Sums {
+  double cost, g[6], JtJ[21];
+  bool masked_behind, behind;
+};
+// The generic copy passes 32-byte vectors between its own inline helpers; GCC's note that
+// their ABI differs from AVX code's does not apply to functions that never leave this file.
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wpsabi"
+namespace generic {
+#include "refine_loops.h"
+}  // namespace generic
+#pragma GCC diagnostic pop
+#if defined(__x86_64__) && defined(__GNUC__)
+#define IMGEOM_REFINE_AVX2 1
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+namespace avx2 {
+#include "refine_loops.h"
+}  // namespace avx2
+#pragma GCC pop_options
+#endif
+}  // namespace refine
+
 namespace {
+
+namespace generic = refine::generic;
+#ifdef IMGEOM_REFINE_AVX2
+namespace avx2 = refine::avx2;
+#else
+namespace avx2 = refine::generic;
+#endif
+
+bool use_avx2() {
+#ifdef IMGEOM_REFINE_AVX2
+  return avx2_enabled();
+#else
+  return false;
+#endif
+}
 
 // torch_imgeom.lm.Status
 enum : int64_t {
@@ -43,7 +84,8 @@ struct Options {
   double initial_radius, max_radius, min_radius, min_relative_decrease, min_diagonal, max_diagonal;
 };
 
-// torch_imgeom.lm.Loss: (rho(s), rho'(s)); kind 0 trivial, 1 huber, 2 cauchy.
+// torch_imgeom.lm.Loss: (rho(s), rho'(s)); kind 0 trivial, 1 huber, 2 cauchy (refine_loops.h
+// has them again for four points at a time).
 template <typename A>
 inline void loss_rho(int kind, A a, A s, A& rho, A& drho) {
   const A a2 = a * a;
@@ -56,9 +98,6 @@ inline void loss_rho(int kind, A a, A s, A& rho, A& drho) {
       rho = A(2) * a * root - a2;
       drho = a / root;
     }
-  } else if (kind == 2) {
-    rho = a2 * std::log1p(s / a2);
-    drho = A(1) / (A(1) + s / a2);
   } else {
     rho = s;
     drho = A(1);
@@ -96,42 +135,28 @@ struct Camera {
   A scale;
 
   Linearization<T, A> evaluate(const T* pose) const {
-    Linearization<T, A> L{};
     const Rodrigues<T> k = rodrigues(pose, false);
     T R[9], Jl[9];
     rotation_matrix_with(k, pose, R);
     left_jacobian_with(k, pose, Jl);
-    bool behind = false;
-    for (int64_t i = 0; i < N; ++i) {
-      const T w = keep[i];
-      T proj[2], Jw[6], Jt[6];
-      normalized_jacobians_with_Jl(R, Jl, pose + 3, X + 3 * i, proj, Jw, Jt, static_cast<T*>(nullptr));
-      const bool at_or_behind = Jt[0] <= T(0);  // J_t[0, 0] = 1 / depth (eq. 24)
-      if (at_or_behind && (mask ? mask[i] : true)) L.masked_behind = true;
-      if (w == T(0)) continue;
-      if (at_or_behind) behind = true;
-      A r[2] = {A(w) * (A(proj[0]) - A(obs[2 * i])), A(w) * (A(proj[1]) - A(obs[2 * i + 1]))};
-      const A s = r[0] * r[0] + r[1] * r[1];
-      A rho, drho;
-      loss_rho<A>(loss, scale, s, rho, drho);
-      L.cost += A(0.5) * rho;
-      const A root = loss == 0 ? A(1) : std::sqrt(drho);
-      const A rw = A(w) * root;
-      A J[2][6];
-      for (int row = 0; row < 2; ++row) {
-        r[row] *= root;
-        for (int c = 0; c < 3; ++c) {
-          J[row][c] = rw * A(Jw[row * 3 + c]);
-          J[row][3 + c] = rw * A(Jt[row * 3 + c]);
-        }
-      }
-      for (int a = 0; a < 6; ++a) {
-        L.g[a] += J[0][a] * r[0] + J[1][a] * r[1];
-        for (int b = 0; b <= a; ++b) L.JtJ[a * 6 + b] += J[0][a] * J[0][b] + J[1][a] * J[1][b];
-      }
+    double Rd[9], Jld[9], td[3];
+    for (int i = 0; i < 9; ++i) {
+      Rd[i] = double(R[i]);
+      Jld[i] = double(Jl[i]);
     }
-    for (int a = 0; a < 6; ++a)
-      for (int b = a + 1; b < 6; ++b) L.JtJ[a * 6 + b] = L.JtJ[b * 6 + a];
+    for (int i = 0; i < 3; ++i) td[i] = double(pose[3 + i]);
+    refine::Sums S;
+    if (use_avx2())
+      avx2::evaluate_lanes(Rd, Jld, td, X, obs, keep, mask, N, loss, double(scale), S);
+    else
+      generic::evaluate_lanes(Rd, Jld, td, X, obs, keep, mask, N, loss, double(scale), S);
+    Linearization<T, A> L{};
+    L.cost = S.cost;
+    for (int a = 0; a < 6; ++a) L.g[a] = S.g[a];
+    for (int a = 0, e = 0; a < 6; ++a)
+      for (int b = 0; b <= a; ++b, ++e) L.JtJ[a * 6 + b] = L.JtJ[b * 6 + a] = S.JtJ[e];
+    L.masked_behind = S.masked_behind;
+    const bool behind = S.behind;
     if (behind) L.cost = std::numeric_limits<A>::quiet_NaN();
     return L;
   }

@@ -498,3 +498,62 @@ def test_docs_point_inside_the_repository():
                 continue
             assert (doc.parent / target).resolve().is_relative_to(ROOT), f"{doc.name}: {target}"
             assert (doc.parent / target).exists(), f"{doc.name}: {target} does not exist"
+
+
+# --- the generic copies of the vectorized kernels ----------------------------------------------
+
+_SIMD_RUN = """
+import sys, torch, torch_imgeom
+from torch_imgeom import jacobians
+from torch_imgeom.ba import bundle_adjust_bal, synthetic_problem
+from torch_imgeom.refine import refine_pose
+g = torch.Generator().manual_seed(3)
+out = {}
+for dtype in (torch.float32, torch.float64):
+    B, N = 7, 41  # N not a multiple of the 4 lanes
+    X = torch.randn(B, N, 3, generator=g, dtype=torch.float64) + torch.tensor([0.0, 0.0, 6.0], dtype=torch.float64)
+    w = 0.3 * torch.randn(B, 3, generator=g, dtype=torch.float64)
+    t = 0.2 * torch.randn(B, 3, generator=g, dtype=torch.float64)
+    x = torch_imgeom.project_points_normalized(w[:, None], t[:, None], X)
+    x = x + 1e-3 * torch.randn(B, N, 2, generator=g, dtype=torch.float64)
+    x[:, ::9] += 0.05  # outliers for the robust losses
+    keep = torch.rand(B, N, generator=g) > 0.1
+    w0 = w + 0.05 * torch.randn(B, 3, generator=g, dtype=torch.float64)
+    t0 = t + 0.05 * torch.randn(B, 3, generator=g, dtype=torch.float64)
+    for loss in ("trivial", "huber", "cauchy"):
+        r = refine_pose(*(v.to(dtype) for v in (w0, t0, X, x)), mask=keep, loss=loss, loss_scale=1e-2)
+        out[("refine", str(dtype), loss)] = (r.x, r.final_cost, r.iterations, r.status)
+    omega = torch.randn(1000, 3, generator=g, dtype=torch.float64).to(dtype)
+    v = torch.randn(1000, 3, generator=g, dtype=torch.float64).to(dtype)
+    out[("rotate", str(dtype))] = jacobians.rotate_angle_axis(omega, v)
+problem, _ = synthetic_problem(num_cameras=6, num_points=300, seed=4)
+result = bundle_adjust_bal(problem, max_iterations=5, fix_intrinsics=True, fixed_cameras=[0])
+out[("ba",)] = (result.cameras, result.points, result.final_cost, result.iterations)
+torch.save(out, sys.argv[1])
+"""
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
+def test_the_generic_kernels_agree_with_the_avx2_ones(tmp_path):
+    """TORCH_IMGEOM_NO_AVX2=1 runs the copies a CPU without AVX2 gets (refine_pose's lanes, the BA
+    loops, libm's sin/cos/log1p): the same statuses and iteration counts, values within rounding
+    (FMA contraction and SLEEF's 1-ulp functions are the only differences)."""
+    results = {}
+    for setting in ("0", "1"):
+        path = tmp_path / f"simd{setting}.pt"
+        env = {**os.environ, "TORCH_IMGEOM_NO_AVX2": setting, "TORCH_IMGEOM_BACKEND": "cpp"}
+        run = subprocess.run(
+            [sys.executable, "-c", _SIMD_RUN, str(path)], capture_output=True, text=True, cwd=ROOT, env=env
+        )
+        assert run.returncode == 0, run.stderr[-3000:]
+        results[setting] = torch.load(path)
+    fast, generic = results["0"], results["1"]
+    assert fast.keys() == generic.keys()
+    for key in fast:
+        for a, b in zip(fast[key], generic[key], strict=True):
+            a, b = torch.as_tensor(a), torch.as_tensor(b)
+            if not a.is_floating_point():
+                assert torch.equal(a, b), key
+                continue
+            tol = 1e-4 if "torch.float32" in key else 1e-9
+            torch.testing.assert_close(a, b, rtol=tol, atol=tol * float(b.abs().max()), equal_nan=True, msg=str(key))
