@@ -71,6 +71,9 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "examples"))
 from pose_refinement import jacrev_pose_residuals, make_pose_problems  # noqa: E402
 
+sys.path.insert(0, str(HERE))
+from targets import target_row  # noqa: E402
+
 TOLERANCES = {"function_tolerance": 1e-6, "gradient_tolerance": 1e-10, "parameter_tolerance": 1e-8}
 MAX_ITERATIONS = 100
 CAUCHY_SCALE = 1e-2
@@ -456,20 +459,6 @@ def main(argv=None):
     return 0
 
 
-def _target_row(what, target, measured, ratio, met, evaluated=True):
-    """One target; ``evaluated=False``: measured off the target's size (a quick run), met is not claimed."""
-    verdict = "-" if met is None else ("yes" if met else "**NO**")
-    if met is not None and not evaluated:
-        verdict = f"not evaluated (off-size: {'yes' if met else 'no'})"
-    return {
-        "what": what,
-        "target": target,
-        "measured": measured,
-        "ratio": "" if ratio is None else f"{ratio:.1f}x",
-        "met": verdict,
-    }
-
-
 def target_rows(table, methods, sizes, threads, latency=None):
     """refine_pose (C++ path when built, Cauchy) against COLMAP's loop and theseus at B = 10,000, and at B = 100."""
     names = {m.key: m.name for m in methods}
@@ -484,11 +473,11 @@ def target_rows(table, methods, sizes, threads, latency=None):
         goal = f">= {TARGET_SPEEDUP:g}x"
         if (key, B) not in table:
             why = "not available (see the notes)" if key not in names else "not run at this B (see the notes)"
-            rows.append(_target_row(what, goal, why, None, None))
+            rows.append(target_row(what, goal, why, None, None))
             continue
         theirs = table[(key, B)][0]
         rows.append(
-            _target_row(
+            target_row(
                 what,
                 goal,
                 f"{peer} {theirs:.3f} s, refine_pose {ours:.3f} s",
@@ -502,9 +491,9 @@ def target_rows(table, methods, sizes, threads, latency=None):
     if latency is not None:
         seconds, fastest, slowest = latency
         measured = f"median {seconds * 1e3:.2f} ms of {LATENCY_RUNS} (min {fastest * 1e3:.2f}, max {slowest * 1e3:.2f})"
-        rows.append(_target_row(what, goal, measured, seconds / LATENCY_TARGET, seconds <= LATENCY_TARGET))
+        rows.append(target_row(what, goal, measured, seconds / LATENCY_TARGET, seconds <= LATENCY_TARGET))
     else:
-        rows.append(_target_row(what, goal, f"B = {LATENCY_B} not run", None, None))
+        rows.append(target_row(what, goal, f"B = {LATENCY_B} not run", None, None))
     return rows
 
 

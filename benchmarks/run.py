@@ -54,6 +54,9 @@ import torch_imgeom
 from torch_imgeom import jacobians as explicit_jacobians
 from torch_imgeom._op import REGISTRY, sample_inputs
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from targets import target_row
+
 HERE = Path(__file__).resolve().parent
 SIZES = [100, 10_000, 1_000_000]
 QUICK_SIZES = [100, 10_000]
@@ -731,22 +734,6 @@ def _thread_table(rows: list[dict]) -> list[str]:
     return out
 
 
-def _target_row(
-    what: str, target: str, measured: str, ratio: float | None, met: bool | None, evaluated: bool = True
-) -> dict:
-    """One target; ``evaluated=False``: measured off the target's size (a quick run), met is not claimed."""
-    verdict = "-" if met is None else ("yes" if met else "**NO**")
-    if met is not None and not evaluated:
-        verdict = f"not evaluated (off-size: {'yes' if met else 'no'})"
-    return {
-        "what": what,
-        "target": target,
-        "measured": measured,
-        "ratio": "" if ratio is None else f"{ratio:.1f}x",
-        "met": verdict,
-    }
-
-
 def target_rows(rows: list[dict]) -> list[dict]:
     """The op rows of the targets table, at the largest N measured, float32."""
     n = max(r["N"] for r in rows)
@@ -757,7 +744,7 @@ def target_rows(rows: list[dict]) -> list[dict]:
         f = at[(name, THREADS)]["forward"]
         r = f["cpp"] / f["bound"]
         out.append(
-            _target_row(
+            target_row(
                 f"{name}: forward vs memory-traffic bound ({THREADS} threads)",
                 f"<= {FORWARD_TARGET:g}x the bound",
                 f"cpp {_ms(f['cpp'])} ms, bound {_ms(f['bound'])} ms",
@@ -772,12 +759,12 @@ def target_rows(rows: list[dict]) -> list[dict]:
             what = f"{name}: forward+backward vs kornia ({threads} thread{'s' if threads > 1 else ''})"
             if row is None or row["forward+backward"]["kornia"] is None:
                 why = peer_missing("kornia") or "not measured"
-                out.append(_target_row(what, f">= {goal:g}x", why, None, None))
+                out.append(target_row(what, f">= {goal:g}x", why, None, None))
                 continue
             b = row["forward+backward"]
             r = b["kornia"] / b["cpp"]
             out.append(
-                _target_row(
+                target_row(
                     what,
                     f">= {goal:g}x",
                     f"kornia {_ms(b['kornia'])} ms, cpp {_ms(b['cpp'])} ms",
@@ -794,11 +781,11 @@ def target_rows(rows: list[dict]) -> list[dict]:
             what = f"{name}: explicit Jacobians vs vmap(jacrev) of {of} ({THREADS} threads)"
             if j.get(impl) is None:
                 why = peer_missing("kornia") or "failed (see below)"
-                out.append(_target_row(what, f">= {JACREV_TARGET:g}x", why, None, None))
+                out.append(target_row(what, f">= {JACREV_TARGET:g}x", why, None, None))
                 continue
             r = j[impl] / j["cpp"]
             out.append(
-                _target_row(
+                target_row(
                     what,
                     f">= {JACREV_TARGET:g}x",
                     f"vmap(jacrev) {_ms(j[impl])} ms, cpp {_ms(j['cpp'])} ms",
