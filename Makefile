@@ -47,9 +47,10 @@ test: export TORCH_IMGEOM_FORCE_EXT = 1
 test: ext lint typecheck cxx-warnings
 	$(PY) -m pytest
 
-# csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers).
+# csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers);
+# one g++ per file, two at a time (xargs fails when any of them does).
 cxx-warnings: venv
-	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))") csrc/imgeom_kernels.cpp csrc/ba_kernels.cpp csrc/refine_kernels.cpp
+	ls csrc/*.cpp | xargs -P 2 -n 1 g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))")
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom
