@@ -45,7 +45,7 @@ demo: venv
 # CI and `make test` always build and test the C++ path (both backends run in pytest).
 test: export TORCH_IMGEOM_FORCE_EXT = 1
 test: ext lint typecheck cxx-warnings
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2
 
 # csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers);
 # one g++ per file, two at a time (xargs fails when any of them does).

@@ -124,7 +124,7 @@ setup(
     python_requires=">=3.10",
     install_requires=["torch>=2.4"],
     extras_require={
-        "test": ["pytest", "hypothesis", "numpy", "mpmath", "kornia", "ruff", "mypy", "matplotlib"],
+        "test": ["pytest", "pytest-xdist", "hypothesis", "numpy", "mpmath", "kornia", "ruff", "mypy", "matplotlib"],
         # make bench: plots, scipy's and COLMAP's solvers (pycolmap pulls only numpy, no torch)
         "bench": ["matplotlib", "scipy", "pycolmap==4.2.1"],
     },
