@@ -308,13 +308,14 @@ inline void dehomogenize_vjp(const T* h, const T* g, T* q) {
   q[2] = -(s0 * p0 + s1 * p1);
 }
 
-// D = [[1/w, 0, -x~/w], [0, 1/w, -y~/w]], row by row (2 x 3).
+// D = [[1/w, 0, -x~/w], [0, 1/w, -y~/w]], row by row (2 x 3). Written for lanes too (T a GCC
+// vector, refine_loops.h): 1 / h and T() in place of T(1) / h and T(0).
 template <typename T>
 inline void dehomogenize_jacobian(const T* h, T* D) {
-  const T inv_w = T(1) / h[2];
+  const T inv_w = 1 / h[2];
   const T p0 = h[0] * inv_w, p1 = h[1] * inv_w;
-  D[0] = inv_w; D[1] = 0; D[2] = -p0 * inv_w;
-  D[3] = 0; D[4] = inv_w; D[5] = -p1 * inv_w;
+  D[0] = inv_w; D[1] = T(); D[2] = -p0 * inv_w;
+  D[3] = T(); D[4] = inv_w; D[5] = -p1 * inv_w;
 }
 
 // h = M x, M (3 x K) row by row: the homogeneous image point of the projective ops.

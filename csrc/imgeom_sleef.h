@@ -1,6 +1,6 @@
 // SLEEF's AVX2 kernels, exported by libtorch_cpu (the functions torch.sin, torch.cos and
 // torch.log1p run on the CPU), used a block of elements at a time: sin/cos for the Rodrigues
-// coefficients (imgeom_loops.h), log1p for the Cauchy loss (refine_kernels.cpp). Weak symbols,
+// coefficients (imgeom_loops.h), log1p for the Cauchy loss (refine_loops.h). Weak symbols,
 // so that a torch without them still loads this library and the scalar libm loops run.
 #pragma once
 
@@ -79,28 +79,12 @@ inline void trig_block(const T* x, const T* h, T* sx, T* cx, T* sh, bool cos_too
   }
 }
 
-// out[k] = log1p(u[k]) for k < n (1 ulp, SLEEF's when it is there: torch.log1p's on the CPU).
+// SLEEF's log1p (1 ulp, torch.log1p's on the CPU) for refine_loops.h's Cauchy loss.
 #ifdef IMGEOM_SLEEF
 inline bool vector_log1p_available() {
   static const bool ok = avx2_enabled() && Sleef_log1pd4_u10 != nullptr;
   return ok;
 }
-__attribute__((target("avx2,fma"))) inline void log1p_block_avx2(const double* u, double* out, int64_t n) {
-  int64_t k = 0;
-  for (; k + 4 <= n; k += 4) _mm256_storeu_pd(out + k, Sleef_log1pd4_u10(_mm256_loadu_pd(u + k)));
-  if (k < n) {
-    alignas(32) double in[4] = {0, 0, 0, 0}, res[4];
-    for (int64_t j = k; j < n; ++j) in[j - k] = u[j];
-    _mm256_store_pd(res, Sleef_log1pd4_u10(_mm256_load_pd(in)));
-    for (int64_t j = k; j < n; ++j) out[j] = res[j - k];
-  }
-}
 #endif
-inline void log1p_block(const double* u, double* out, int64_t n) {
-#ifdef IMGEOM_SLEEF
-  if (vector_log1p_available()) return log1p_block_avx2(u, out, n);
-#endif
-  for (int64_t k = 0; k < n; ++k) out[k] = std::log1p(u[k]);
-}
 
 }  // namespace imgeom

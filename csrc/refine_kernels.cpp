@@ -84,26 +84,6 @@ struct Options {
   double initial_radius, max_radius, min_radius, min_relative_decrease, min_diagonal, max_diagonal;
 };
 
-// torch_imgeom.lm.Loss: (rho(s), rho'(s)); kind 0 trivial, 1 huber, 2 cauchy (refine_loops.h
-// has them again for four points at a time).
-template <typename A>
-inline void loss_rho(int kind, A a, A s, A& rho, A& drho) {
-  const A a2 = a * a;
-  if (kind == 1) {
-    if (s <= a2) {
-      rho = s;
-      drho = A(1);
-    } else {
-      const A root = std::sqrt(s);
-      rho = A(2) * a * root - a2;
-      drho = a / root;
-    }
-  } else {
-    rho = s;
-    drho = A(1);
-  }
-}
-
 // Cost, J^T J and J^T r of one camera at pose x (omega, t), in A; cost is nan when a kept point
 // is at depth <= 0 (the Python path's nan residual), infinite or nan when a residual is.
 // masked_behind: a point of the mask (weights aside) is at depth <= 0 (refine_pose's start test).
@@ -156,8 +136,7 @@ struct Camera {
     for (int a = 0, e = 0; a < 6; ++a)
       for (int b = 0; b <= a; ++b, ++e) L.JtJ[a * 6 + b] = L.JtJ[b * 6 + a] = S.JtJ[e];
     L.masked_behind = S.masked_behind;
-    const bool behind = S.behind;
-    if (behind) L.cost = std::numeric_limits<A>::quiet_NaN();
+    if (S.behind) L.cost = std::numeric_limits<A>::quiet_NaN();
     return L;
   }
 };

@@ -4,9 +4,8 @@
 // registers in the generic one). This file is included twice, like ba_loops.h, and the kernel
 // picks the copy the CPU runs at run time.
 //
-// The per-point math is normalized_jacobians_with_Jl's (imgeom_math.h) written for lanes:
-// u = R X, h = u + t, D the dehomogenization Jacobian (eq. 24), J_omega row r = (u x D_r)^T J_l,
-// J_t = D. Each lane accumulates its own points' sums (point i in lane i % 4), and the lanes are
+// The per-point math is normalized_jacobians_with_Jl (imgeom_math.h) itself, instantiated on
+// lanes: the projection, J_omega = rows (u x D_r)^T J_l and J_t = D (eq. 24). Each lane accumulates its own points' sums (point i in lane i % 4), and the lanes are
 // added in order at the end: deterministic, and within rounding of one pass in point order.
 
 typedef double Lanes __attribute__((vector_size(32)));
@@ -31,42 +30,41 @@ struct LaneSums {
 
 // R, J_l (3x3 each), t (3) of the camera; X (N, 3), obs (N, 2), keep (N,), mask (N,) or null;
 // loss 0 trivial, 1 huber, 2 cauchy with scale a.
+// flatten: the shared math (normalized_jacobians_with_Jl and what it calls) is inlined here and
+// so compiled for this copy's target; a call would reach one generic out-of-line instance.
 template <typename T>
-void evaluate_lanes(const double* R, const double* Jl, const double* t, const T* X, const T* obs, const T* keep,
+__attribute__((flatten)) void evaluate_lanes(const double* R, const double* Jl, const double* t, const T* X, const T* obs, const T* keep,
                     const bool* mask, int64_t N, int loss, double a, Sums& out) {
   LaneSums S{};
   const double a2 = a * a;
+  Lanes R4[9], Jl4[9], t4[3];  // the camera, the same in every lane
+  for (int j = 0; j < 9; ++j) {
+    R4[j] = splat(R[j]);
+    Jl4[j] = splat(Jl[j]);
+  }
+  for (int j = 0; j < 3; ++j) t4[j] = splat(t[j]);
   LaneMask any_masked_behind{}, any_behind{};
   for (int64_t i0 = 0; i0 < N; i0 += kLanes) {
-    Lanes x, y, z, o0, o1, w;
+    Lanes Xl[3], o0, o1, w;
     LaneMask counts{};  // mask[i] (or every point without a mask)
     for (int l = 0; l < kLanes; ++l) {
       const int64_t i = i0 + l;
       const bool in = i < N;
-      x[l] = in ? double(X[3 * i]) : 0.0;
-      y[l] = in ? double(X[3 * i + 1]) : 0.0;
-      z[l] = in ? double(X[3 * i + 2]) : 1.0;
+      Xl[0][l] = in ? double(X[3 * i]) : 0.0;
+      Xl[1][l] = in ? double(X[3 * i + 1]) : 0.0;
+      Xl[2][l] = in ? double(X[3 * i + 2]) : 1.0;
       o0[l] = in ? double(obs[2 * i]) : 0.0;
       o1[l] = in ? double(obs[2 * i + 1]) : 0.0;
       w[l] = in ? double(keep[i]) : 0.0;
       counts[l] = in && (mask ? mask[i] : true) ? -1 : 0;
     }
-    const Lanes u0 = R[0] * x + R[1] * y + R[2] * z;
-    const Lanes u1 = R[3] * x + R[4] * y + R[5] * z;
-    const Lanes u2 = R[6] * x + R[7] * y + R[8] * z;
-    const Lanes h0 = u0 + t[0], h1 = u1 + t[1], h2 = u2 + t[2];
-    const Lanes inv_w = 1.0 / h2;
-    const Lanes p0 = h0 * inv_w, p1 = h1 * inv_w;
-    // D = [[inv_w, 0, d02], [0, inv_w, d12]]
-    const Lanes d02 = -p0 * inv_w, d12 = -p1 * inv_w;
-    // q_r = u x D_r
-    const Lanes q00 = u1 * d02, q01 = u2 * inv_w - u0 * d02, q02 = -u1 * inv_w;
-    const Lanes q10 = u1 * d12 - u2 * inv_w, q11 = -u0 * d12, q12 = u0 * inv_w;
-    const LaneMask at_or_behind = inv_w <= 0.0;  // J_t[0, 0] = 1 / depth
+    Lanes proj[2], Jw[6], Jt[6];
+    ::imgeom::normalized_jacobians_with_Jl<Lanes>(R4, Jl4, t4, Xl, proj, Jw, Jt, nullptr);
+    const LaneMask at_or_behind = Jt[0] <= 0.0;  // J_t[0, 0] = 1 / depth
     const LaneMask kept = w != 0.0;
     any_masked_behind |= at_or_behind & counts;
     any_behind |= at_or_behind & kept;
-    const Lanes r0 = w * (h0 / h2 - o0), r1 = w * (h1 / h2 - o1);
+    const Lanes r0 = w * (proj[0] - o0), r1 = w * (proj[1] - o1);
     const Lanes s = r0 * r0 + r1 * r1;
     Lanes rho, root;
     if (loss == 2) {
@@ -90,15 +88,11 @@ void evaluate_lanes(const double* R, const double* Jl, const double* t, const T*
     // J rows: [J_omega | J_t] times rw; zero in the lanes of dropped points (they may be nan)
     Lanes J0[6], J1[6];
     for (int c = 0; c < 3; ++c) {
-      J0[c] = pick(kept, rw * (q00 * Jl[c] + q01 * Jl[3 + c] + q02 * Jl[6 + c]), splat(0.0));
-      J1[c] = pick(kept, rw * (q10 * Jl[c] + q11 * Jl[3 + c] + q12 * Jl[6 + c]), splat(0.0));
+      J0[c] = pick(kept, rw * Jw[c], splat(0.0));
+      J1[c] = pick(kept, rw * Jw[3 + c], splat(0.0));
+      J0[3 + c] = pick(kept, rw * Jt[c], splat(0.0));
+      J1[3 + c] = pick(kept, rw * Jt[3 + c], splat(0.0));
     }
-    J0[3] = pick(kept, rw * inv_w, splat(0.0));
-    J0[4] = splat(0.0);
-    J0[5] = pick(kept, rw * d02, splat(0.0));
-    J1[3] = splat(0.0);
-    J1[4] = J0[3];
-    J1[5] = pick(kept, rw * d12, splat(0.0));
     int e = 0;
     for (int p = 0; p < 6; ++p) {
       S.g[p] += J0[p] * rr0 + J1[p] * rr1;
