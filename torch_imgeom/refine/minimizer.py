@@ -68,6 +68,12 @@ class Linearization:
         )
 
 
+def check_chunk_size(fn: str, chunk_size: object) -> None:
+    """``chunk_size``: a positive int or None (evaluate the whole batch at once)."""
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"{fn}: 'chunk_size' must be a positive int or None, got {chunk_size!r}")
+
+
 def levenberg_marquardt(
     residual_fn: ResidualFn,
     x0: torch.Tensor,
@@ -170,8 +176,7 @@ def levenberg_marquardt(
         max_diagonal=max_diagonal,
         jacobi_scaling=False,
     ).check(fn)
-    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
-        raise ValueError(f"{fn}: 'chunk_size' must be a positive int or None, got {chunk_size!r}")
+    check_chunk_size(fn, chunk_size)
     if not isinstance(residual_block_size, int) or residual_block_size < 1:
         raise ValueError(f"{fn}: 'residual_block_size' must be a positive int, got {residual_block_size!r}")
     B = x0.shape[0]

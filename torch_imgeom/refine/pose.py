@@ -11,7 +11,7 @@ from .. import jacobians
 from .._backend import runs_on_cpp
 from .._checks import check_same_dtype_device, check_tensor
 from ..lm import Loss, SolverOptions, Status
-from .minimizer import LMResult, _take, levenberg_marquardt
+from .minimizer import LMResult, _take, check_chunk_size, levenberg_marquardt
 
 
 @dataclass
@@ -189,9 +189,7 @@ def _refine_pose_cpp(
     unknown = sorted(set(options) - set(_CPP_OPTIONS) - {"chunk_size"})
     if unknown:
         raise TypeError(f"{fn}: unexpected keyword argument(s) {', '.join(map(repr, unknown))}")
-    chunk_size = options.get("chunk_size", 512)
-    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
-        raise ValueError(f"{fn}: 'chunk_size' must be a positive int or None, got {chunk_size!r}")
+    check_chunk_size(fn, options.get("chunk_size"))
     settings = SolverOptions(**{k: v for k, v in options.items() if k in _CPP_OPTIONS}, jacobi_scaling=False).check(fn)
     values = [float(getattr(settings, name)) for name in _CPP_OPTIONS]
     empty = torch.empty(0, dtype=torch.bool)
