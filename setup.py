@@ -60,7 +60,11 @@ def _extension_setup() -> dict:
         return {}
 
     _write_series_header()
-    cxx = ["-O3", "-fno-math-errno", "-Wall", "-Wextra"]
+    # -ffp-contract=off: no fused multiply-adds the source does not write, so that every loop
+    # (lanes or one element, a camera broadcast or materialized) rounds each element alike.
+    # -Wno-psabi: the lane loops pass 32-byte vectors between inline functions of one copy only;
+    # GCC's note that their ABI differs from AVX code's does not apply (csrc/imgeom_lanes.h).
+    cxx = ["-O3", "-fno-math-errno", "-ffp-contract=off", "-Wall", "-Wextra", "-Wno-psabi"]
     # torch's headers as system headers: -Wall -Wextra then speak about csrc/ only (GCC ignores
     # the -I of a directory that is also given with -isystem).
     from torch.utils.cpp_extension import include_paths

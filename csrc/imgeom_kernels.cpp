@@ -20,7 +20,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
                                                                                            const at::Tensor& X) {
   using K = Kernels<ProjectPointsNormalizedOp>;
   const std::vector<at::Tensor> in{omega, t, X};
-  check_call(K::signature(), in, "project_points_normalized_jacobians");
+  const Checked c = check_call(K::signature(), in, "project_points_normalized_jacobians");
   Batch b = flatten_batch(in, {1, 1, 1}, /*allow_inner=*/true);
   at::Tensor value = empty_rows(b, {2}, X), J_omega = empty_rows(b, {2, 3}, X), J_t = empty_rows(b, {2, 3}, X),
              J_X = empty_rows(b, {2, 3}, X);
@@ -33,6 +33,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
     scalar_t* jx = J_X.mutable_data_ptr<scalar_t>();
     const int64_t n0 = b.inputs[0].inner, n1 = b.inputs[1].inner, n2 = b.inputs[2].inner;
     auto row = [](const scalar_t* p, int64_t s, int64_t n, int64_t i) { return p + (n == 1 ? i : i / n) * s; };
+    if (n0 == 1 && n1 == 1 && n2 == 1 && K::use_lanes(b, {2, 6, 6, 6})) {
+      const LaneInputs<scalar_t, 3> x = K::lane_inputs<scalar_t>(b, c);
+      const std::array<scalar_t*, 3> jac{jw, jt, jx};
+      const std::array<int64_t, 3> jac_row{6, 6, 6};
+      ::imgeom::parallel_for(0, b.numel, kGrain, [&](int64_t begin, int64_t end) {
+        lanes_jacobians<ProjectPointsNormalizedOp>(x, o, 2, jac, jac_row, begin, end);
+      });
+      return;
+    }
+    if (lanes_enabled()) {  // the lane code of the loop above, so both give the same bits
+      const int64_t cameras = b.numel / n0;
+      ::imgeom::parallel_for(0, cameras, std::max<int64_t>(1, kGrain / n0), [&](int64_t begin, int64_t end) {
+        lanes_normalized_jacobians_per_camera(p0, s0, n0, p1, s1, n1, p2, s2, n2, o, jw, jt, jx, begin, end);
+      });
+      return;
+    }
     if (n0 == 1) {
       for_each_with_rodrigues<ProjectPointsNormalizedOp>(
           b.numel, p0, s0, true, [&](int64_t i, const Rodrigues<scalar_t>& k) {

@@ -207,11 +207,6 @@ struct GradientSink {
   }
 
   // body(i, grads) writes the gradient of element i into grads[j] (row scalars each).
-  //
-  // Without reduced gradients this is a plain parallel loop writing in place. With them,
-  // each chunk writes a block of per-element gradients into its own scratch and adds them,
-  // element by element in order, into its own accumulators (thread-local memory: chunks
-  // never write to a shared cache line in the loop), stored into acc at the chunk's end.
   template <typename F>
   void run(const F& body) {
     run_rodrigues(static_cast<const T*>(nullptr), 0, false,
@@ -222,6 +217,27 @@ struct GradientSink {
   // omega + i * stride), computed a block at a time; omega == nullptr: k is not computed.
   template <typename F>
   void run_rodrigues(const T* omega, int64_t omega_stride, bool derivatives, const F& body) {
+    const Rodrigues<T> none{};
+    run_blocks([&](int64_t b0, int64_t m, const std::array<T*, K>& start, const std::array<int64_t, K>& step) {
+      RodriguesBlock<T> blk(omega, omega_stride, derivatives);
+      if (omega) blk.fill(b0, m);
+      std::array<T*, K> g;
+      for (int64_t e = 0; e < m; ++e) {
+        for (size_t j = 0; j < K; ++j) g[j] = start[j] + e * step[j];
+        body(b0 + e, g, omega ? blk.k[e] : none);
+      }
+    });
+  }
+
+  // block(b0, m, start, step) for consecutive blocks of m <= kTrigBlock elements from b0: the
+  // gradient of element b0 + e for input j goes to start[j] + e * step[j].
+  //
+  // Without reduced gradients this is a plain parallel loop writing in place. With them,
+  // each chunk writes a block of per-element gradients into its own scratch and adds them,
+  // element by element in order, into its own accumulators (thread-local memory: chunks
+  // never write to a shared cache line in the loop), stored into acc at the chunk's end.
+  template <typename F>
+  void run_blocks(const F& block) {
     const int64_t n = batch.numel;
     if (n == 0) {
       for (size_t j = 0; j < K; ++j) out[j].zero_();
@@ -233,19 +249,13 @@ struct GradientSink {
       base[j] = out[j].template mutable_data_ptr<T>();
       row[j] = batch.inputs[j].row;
     }
-    const Rodrigues<T> none{};
     if (reduced_size == 0) {
       ::imgeom::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
-        std::array<T*, K> g;
-        RodriguesBlock<T> blk(omega, omega_stride, derivatives);
+        std::array<T*, K> start;
         for (int64_t b0 = begin; b0 < end; b0 += kTrigBlock) {
           const int64_t m = std::min(kTrigBlock, end - b0);
-          if (omega) blk.fill(b0, m);
-          for (int64_t e = 0; e < m; ++e) {
-            const int64_t i = b0 + e;
-            for (size_t j = 0; j < K; ++j) g[j] = base[j] + i * row[j];
-            body(i, g, omega ? blk.k[e] : none);
-          }
+          for (size_t j = 0; j < K; ++j) start[j] = base[j] + b0 * row[j];
+          block(b0, m, start, row);
         }
       });
       return;
@@ -259,20 +269,16 @@ struct GradientSink {
       std::vector<acc_t> local_buf(rs);
       T* __restrict scratch = scratch_buf.data();
       acc_t* __restrict local = local_buf.data();
-      std::array<T*, K> g;
-      RodriguesBlock<T> blk(omega, omega_stride, derivatives);
+      std::array<T*, K> start;
+      std::array<int64_t, K> step;
+      for (size_t j = 0; j < K; ++j) step[j] = reduced[j] ? rs : row[j];
       for (int64_t c = c0; c < c1; ++c) {
         std::fill(local, local + rs, acc_t(0));
         const int64_t begin = n * c / chunks, end = n * (c + 1) / chunks;
         for (int64_t b0 = begin; b0 < end; b0 += kBlock) {
           const int64_t m = std::min(kBlock, end - b0);
-          if (omega) blk.fill(b0, m);
-          for (int64_t e = 0; e < m; ++e) {
-            const int64_t i = b0 + e;
-            for (size_t j = 0; j < K; ++j)
-              g[j] = reduced[j] ? scratch + e * rs + offset[j] : base[j] + i * row[j];
-            body(i, g, omega ? blk.k[e] : none);
-          }
+          for (size_t j = 0; j < K; ++j) start[j] = reduced[j] ? scratch + offset[j] : base[j] + b0 * row[j];
+          block(b0, m, start, step);
           for (int64_t e = 0; e < m; ++e) {
             const T* __restrict s = scratch + e * rs;
             for (int64_t t = 0; t < rs; ++t) local[t] += static_cast<acc_t>(s[t]);

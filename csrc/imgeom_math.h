@@ -20,6 +20,7 @@
 #include <type_traits>
 #include <vector>
 
+#include "imgeom_lanes.h"
 #include "imgeom_series.h"
 
 namespace imgeom {
@@ -28,14 +29,14 @@ namespace imgeom {
 
 constexpr double kPi = 3.141592653589793;
 template <typename T>
-constexpr int kTerms = series::Terms<T>::value;
+constexpr int kTerms = series::Terms<ScalarOf<T>>::value;
 
 // Horner in s from the last coefficient, each coefficient rounded to T first (as torch
 // does with a Python float operand).
 template <typename T, int Terms>
 inline T horner(T s, const double* c) {
-  T out = static_cast<T>(c[Terms - 1]);
-  for (int j = Terms - 2; j >= 0; --j) out = out * s + static_cast<T>(c[j]);
+  T out = lit<T>(c[Terms - 1]);
+  for (int j = Terms - 2; j >= 0; --j) out = out * s + lit<T>(c[j]);
   return out;
 }
 
@@ -49,8 +50,7 @@ inline T cos_sq_arg(T s) {
 // sin(x)/x as a function of s = x^2; x is the angle where the caller has it.
 template <typename T>
 inline T sinc_sq_arg(T s, T x) {
-  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincSqArg);
-  return std::sin(x) / x;
+  return s < lit<T>(series::kBelowSq) ? horner<T, kTerms<T>>(s, series::kSincSqArg) : lane_sin(x) / x;
 }
 template <typename T>
 inline T sinc_sq_arg(T s) {
@@ -62,8 +62,8 @@ inline T sinc_sq_arg(T s) {
 // sinc'(x)/x = (x cos x - sin x)/x^3; -1/3 at 0.
 template <typename T>
 inline T sinc_deriv_over_x(T s, T x) {
-  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincDerivOverX);
-  return (std::cos(x) - std::sin(x) / x) / (x * x);
+  return s < lit<T>(series::kBelowSq) ? horner<T, kTerms<T>>(s, series::kSincDerivOverX)
+                                      : (lane_cos(x) - lane_sin(x) / x) / (x * x);
 }
 template <typename T>
 inline T sinc_deriv_over_x(T s) {
@@ -152,36 +152,33 @@ struct Rodrigues {
 // sqrt and six sin/cos. B's closed form takes sin(sqrt(s / 4)) / sqrt(s / 4) and
 // sqrt(s / 4) == theta / 2 exactly (scaling by 4 is exact, sqrt commutes with it).
 template <typename T>
-inline bool rodrigues_on_series(T s) {
-  return s < static_cast<T>(series::kBelowSq);
+inline auto rodrigues_on_series(T s) {  // bool, or a lane mask
+  return s < lit<T>(series::kBelowSq);
 }
 
 // The coefficients from s = theta^2 and, off the series (!rodrigues_on_series(s)), x = theta,
 // sin_x = sin(x), cos_x = cos(x) (read only with derivatives) and sin_half = sin(x / 2) (read
 // only with derivatives or when B is off its series, q >= 1); callers compute the sines and
 // cosines one at a time (rodrigues below) or a block at once (vectorized, imgeom_loops.h).
+//
+// Written for lanes too: with T a vector, each coefficient is its series or its closed form
+// selected lane by lane (both computed; the unselected one may be nan).
 template <typename T>
 inline Rodrigues<T> rodrigues_from(T s, T x, T sin_x, T cos_x, T sin_half, bool derivatives) {
-  const T q = s * static_cast<T>(0.25);  // (theta / 2)^2, for B
+  const T q = s * lit<T>(0.25);  // (theta / 2)^2, for B; on its series whenever s is
+  const auto on = rodrigues_on_series(s);
+  const T half_sinc =
+      rodrigues_on_series(q) ? horner<T, kTerms<T>>(q, series::kSincSqArg) : sin_half / (lit<T>(0.5) * x);
   Rodrigues<T> r;
-  if (rodrigues_on_series(s)) {  // then q is on its series too
-    const T half_sinc = horner<T, kTerms<T>>(q, series::kSincSqArg);
-    r.a = horner<T, kTerms<T>>(s, series::kSincSqArg);
-    r.b = static_cast<T>(0.5) * half_sinc * half_sinc;
-    r.c = derivatives ? horner<T, kTerms<T>>(s, series::kSincDerivOverX) : T(0);
-    r.d = derivatives ? horner<T, kTerms<T>>(s, series::kOneMinusCosDerivOverX) : T(0);
-    return r;
-  }
-  const T half_x = static_cast<T>(0.5) * x;
-  const T half_sinc = rodrigues_on_series(q) ? horner<T, kTerms<T>>(q, series::kSincSqArg) : sin_half / half_x;
-  r.a = sin_x / x;
-  r.b = static_cast<T>(0.5) * half_sinc * half_sinc;
+  r.a = on ? horner<T, kTerms<T>>(s, series::kSincSqArg) : sin_x / x;
+  r.b = lit<T>(0.5) * half_sinc * half_sinc;
   if (derivatives) {
-    r.c = (cos_x - sin_x / x) / (x * x);
-    r.d = (sin_x / x - static_cast<T>(4.0) * sin_half * sin_half / s) / s;
+    r.c = on ? horner<T, kTerms<T>>(s, series::kSincDerivOverX) : (cos_x - sin_x / x) / (x * x);
+    r.d = on ? horner<T, kTerms<T>>(s, series::kOneMinusCosDerivOverX)
+             : (sin_x / x - lit<T>(4.0) * sin_half * sin_half / s) / s;
   } else {
-    r.c = T(0);
-    r.d = T(0);
+    r.c = T();
+    r.d = T();
   }
   return r;
 }
@@ -189,11 +186,17 @@ inline Rodrigues<T> rodrigues_from(T s, T x, T sin_x, T cos_x, T sin_half, bool 
 template <typename T>
 inline Rodrigues<T> rodrigues(const T* omega, bool derivatives) {
   const T s = dot3(omega, omega);
-  if (rodrigues_on_series(s)) return rodrigues_from(s, T(1), T(0), T(1), T(0), derivatives);
-  const T x = std::sqrt(s);
-  const bool need_half = derivatives || !rodrigues_on_series(s * static_cast<T>(0.25));
-  return rodrigues_from(s, x, std::sin(x), derivatives ? std::cos(x) : T(1),
-                        need_half ? std::sin(static_cast<T>(0.5) * x) : T(0), derivatives);
+  if constexpr (std::is_same_v<T, ScalarOf<T>>) {
+    if (rodrigues_on_series(s)) return rodrigues_from(s, T(1), T(0), T(1), T(0), derivatives);
+    const T x = std::sqrt(s);
+    const bool need_half = derivatives || !rodrigues_on_series(s * static_cast<T>(0.25));
+    return rodrigues_from(s, x, std::sin(x), derivatives ? std::cos(x) : T(1),
+                          need_half ? std::sin(static_cast<T>(0.5) * x) : T(0), derivatives);
+  } else {  // every lane's sines, a vector call each
+    const T x = lane_sqrt(s);
+    return rodrigues_from(s, x, lane_sin(x), derivatives ? lane_cos(x) : lit<T>(1), lane_sin(lit<T>(0.5) * x),
+                          derivatives);
+  }
 }
 
 // v' = v + A omega x v + B omega x (omega x v)
@@ -208,11 +211,11 @@ inline void rotate_with(const Rodrigues<T>& k, const T* omega, const T* v, T* ou
 // R = I + A K + B K^2, K = [omega]_x, row by row.
 template <typename T>
 inline void rotation_matrix_with(const Rodrigues<T>& k, const T* w, T* R) {
-  const T K[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
+  const T K[9] = {T(), -w[2], w[1], w[2], T(), -w[0], -w[1], w[0], T()};
   for (int r = 0; r < 3; ++r)
     for (int c = 0; c < 3; ++c) {
       const T k2 = K[r * 3 + 0] * K[0 * 3 + c] + K[r * 3 + 1] * K[1 * 3 + c] + K[r * 3 + 2] * K[2 * 3 + c];
-      R[r * 3 + c] = T(r == c) + k.a * K[r * 3 + c] + k.b * k2;
+      R[r * 3 + c] = (r == c ? lit<T>(1) : T()) + k.a * K[r * 3 + c] + k.b * k2;
     }
 }
 
@@ -238,9 +241,9 @@ inline void rotate_jacobian_omega_with(const Rodrigues<T>& k, const T* omega, co
   T u[3], w[3];
   cross3(omega, v, u);
   cross3(omega, u, w);
-  const T mv[9] = {0, v[2], -v[1], -v[2], 0, v[0], v[1], -v[0], 0};  // [-v]_x
-  const T K[9] = {0, -omega[2], omega[1], omega[2], 0, -omega[0], -omega[1], omega[0], 0};
-  const T U[9] = {0, -u[2], u[1], u[2], 0, -u[0], -u[1], u[0], 0};
+  const T mv[9] = {T(), v[2], -v[1], -v[2], T(), v[0], v[1], -v[0], T()};  // [-v]_x
+  const T K[9] = {T(), -omega[2], omega[1], omega[2], T(), -omega[0], -omega[1], omega[0], T()};
+  const T U[9] = {T(), -u[2], u[1], u[2], T(), -u[0], -u[1], u[0], T()};
   for (int r = 0; r < 3; ++r)
     for (int c = 0; c < 3; ++c) {
       const T kmv = K[r * 3 + 0] * mv[0 * 3 + c] + K[r * 3 + 1] * mv[1 * 3 + c] + K[r * 3 + 2] * mv[2 * 3 + c];
@@ -251,18 +254,18 @@ inline void rotate_jacobian_omega_with(const Rodrigues<T>& k, const T* omega, co
 // dR/domega_k = C w_k K + A E_k + D w_k K^2 + B (E_k K + K E_k); J[(r*3+c)*3 + k].
 template <typename T>
 inline void rotation_matrix_jacobian_with(const Rodrigues<T>& k, const T* w, T* J) {
-  const T K[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
+  const T K[9] = {T(), -w[2], w[1], w[2], T(), -w[0], -w[1], w[0], T()};
   T K2[9];
   for (int r = 0; r < 3; ++r)
     for (int c = 0; c < 3; ++c)
       K2[r * 3 + c] = K[r * 3 + 0] * K[0 * 3 + c] + K[r * 3 + 1] * K[1 * 3 + c] + K[r * 3 + 2] * K[2 * 3 + c];
   for (int e = 0; e < 3; ++e) {
-    T E[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};  // [e_e]_x
-    const T ev[3] = {T(e == 0), T(e == 1), T(e == 2)};
+    T E[9] = {};  // [e_e]_x
+    const T ev[3] = {e == 0 ? lit<T>(1) : T(), e == 1 ? lit<T>(1) : T(), e == 2 ? lit<T>(1) : T()};
     E[1] = -ev[2]; E[2] = ev[1]; E[3] = ev[2]; E[5] = -ev[0]; E[6] = -ev[1]; E[7] = ev[0];
     for (int r = 0; r < 3; ++r)
       for (int c = 0; c < 3; ++c) {
-        T ek = 0, ke = 0;
+        T ek = T(), ke = T();
         for (int j = 0; j < 3; ++j) {
           ek += E[r * 3 + j] * K[j * 3 + c];
           ke += K[r * 3 + j] * E[j * 3 + c];
@@ -276,11 +279,11 @@ inline void rotation_matrix_jacobian_with(const Rodrigues<T>& k, const T* w, T* 
 // sum_ij G_ij dR_ij/domega = (C <G,K> + D <G,K^2>) omega + A vee(G) + B vee(G K^T + K^T G).
 template <typename T>
 inline void rotation_matrix_vjp_with(const Rodrigues<T>& k, const T* w, const T* G, T* out) {
-  const T K[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
-  T gk = 0, gk2 = 0, S[9];
+  const T K[9] = {T(), -w[2], w[1], w[2], T(), -w[0], -w[1], w[0], T()};
+  T gk = T(), gk2 = T(), S[9];
   for (int r = 0; r < 3; ++r)
     for (int c = 0; c < 3; ++c) {
-      T k2 = 0, s = 0;
+      T k2 = T(), s = T();
       for (int j = 0; j < 3; ++j) {
         k2 += K[r * 3 + j] * K[j * 3 + c];
         s += G[r * 3 + j] * K[c * 3 + j] + K[j * 3 + r] * G[j * 3 + c];  // (G K^T + K^T G)_rc
@@ -300,7 +303,7 @@ inline void rotation_matrix_vjp_with(const Rodrigues<T>& k, const T* w, const T*
 // D^T g = (g/w, -(g . x~)/w) with x~ = h[:2] * (1/w), as the torch path rounds it.
 template <typename T>
 inline void dehomogenize_vjp(const T* h, const T* g, T* q) {
-  const T inv_w = T(1) / h[2];
+  const T inv_w = lit<T>(1) / h[2];
   const T p0 = h[0] * inv_w, p1 = h[1] * inv_w;
   const T s0 = g[0] * inv_w, s1 = g[1] * inv_w;
   q[0] = s0;
@@ -308,11 +311,10 @@ inline void dehomogenize_vjp(const T* h, const T* g, T* q) {
   q[2] = -(s0 * p0 + s1 * p1);
 }
 
-// D = [[1/w, 0, -x~/w], [0, 1/w, -y~/w]], row by row (2 x 3). Written for lanes too (T a GCC
-// vector, refine_loops.h): 1 / h and T() in place of T(1) / h and T(0).
+// D = [[1/w, 0, -x~/w], [0, 1/w, -y~/w]], row by row (2 x 3).
 template <typename T>
 inline void dehomogenize_jacobian(const T* h, T* D) {
-  const T inv_w = 1 / h[2];
+  const T inv_w = lit<T>(1) / h[2];
   const T p0 = h[0] * inv_w, p1 = h[1] * inv_w;
   D[0] = inv_w; D[1] = T(); D[2] = -p0 * inv_w;
   D[3] = T(); D[4] = inv_w; D[5] = -p1 * inv_w;
@@ -322,7 +324,7 @@ inline void dehomogenize_jacobian(const T* h, T* D) {
 template <typename T, int K>
 inline void projective_homogeneous(const T* M, const T* x, T* h) {
   for (int r = 0; r < 3; ++r) {
-    T s = 0;
+    T s = T();
     for (int j = 0; j < K; ++j) s += M[r * K + j] * x[j];
     h[r] = s;
   }
@@ -358,7 +360,7 @@ inline void projective_jacobians(const T* M, const T* x, T* out, T* J_M, T* J_x)
   for (int r = 0; r < 2; ++r) {
     // D[r][1 - r] is a structural zero: its block of J_M is written 0, not 0 * x (nan for x = inf).
     for (int c = 0; c < 3; ++c)
-      for (int j = 0; j < K; ++j) J_M[r * 3 * K + c * K + j] = c == 1 - r ? T(0) : D[r * 3 + c] * x[j];
+      for (int j = 0; j < K; ++j) J_M[r * 3 * K + c * K + j] = c == 1 - r ? T() : D[r * 3 + c] * x[j];
     for (int j = 0; j < K; ++j)
       J_x[r * K + j] = D[r * 3 + 0] * M[0 * K + j] + D[r * 3 + 1] * M[1 * K + j] + D[r * 3 + 2] * M[2 * K + j];
   }
@@ -395,9 +397,10 @@ template <typename T>
 inline void left_jacobian_with(const Rodrigues<T>& k, const T* w, T* Jl) {
   const T s = dot3(w, w);
   // E = (1 - A) / theta^2 off the series: k.a is sin(theta) / theta already (one sine fewer).
-  const T e = rodrigues_on_series(s) ? horner<T, kTerms<T>>(s, series::kXMinusSinOverCube) : (T(1) - k.a) / s;
+  const T e =
+      rodrigues_on_series(s) ? horner<T, kTerms<T>>(s, series::kXMinusSinOverCube) : (lit<T>(1) - k.a) / s;
   for (int r = 0; r < 3; ++r)
-    for (int c = 0; c < 3; ++c) Jl[r * 3 + c] = (r == c ? T(1) - e * s : T(0)) + e * w[r] * w[c];  // I + E W^2
+    for (int c = 0; c < 3; ++c) Jl[r * 3 + c] = (r == c ? lit<T>(1) - e * s : T()) + e * w[r] * w[c];  // I + E W^2
   Jl[1] -= k.b * w[2];  // + B W, W = [w]x
   Jl[2] += k.b * w[1];
   Jl[3] += k.b * w[2];
@@ -455,10 +458,10 @@ inline BalPoint<T> bal_point(const Rodrigues<T>& k, const T* camera, const T* X)
   b.p[1] = -(b.h[1] / b.h[2]);
   const T f = camera[6], k1 = camera[7], k2 = camera[8];
   b.r2 = b.p[0] * b.p[0] + b.p[1] * b.p[1];
-  b.d = T(1) + b.r2 * (k1 + k2 * b.r2);
-  const T slope = T(2) * (k1 + T(2) * k2 * b.r2);
+  b.d = lit<T>(1) + b.r2 * (k1 + k2 * b.r2);
+  const T slope = lit<T>(2) * (k1 + lit<T>(2) * k2 * b.r2);
   for (int r = 0; r < 2; ++r)
-    for (int c = 0; c < 2; ++c) b.Jp[r * 2 + c] = f * ((r == c ? b.d : T(0)) + slope * (b.p[r] * b.p[c]));
+    for (int c = 0; c < 2; ++c) b.Jp[r * 2 + c] = f * ((r == c ? b.d : T()) + slope * (b.p[r] * b.p[c]));
   return b;
 }
 template <typename T>
@@ -737,6 +740,9 @@ struct OpTraits {
   static constexpr const char* kMinSizes = "";
   static constexpr bool kRodrigues = false;
   static constexpr bool kElementwise = false;
+  // value, vjp and jacobians are written for lanes too (T a vector: imgeom_lanes.h), so the
+  // kernels run them W elements at a time (imgeom_lane_loops.h).
+  static constexpr bool kLanes = false;
 };
 
 struct SincOp : OpTraits {
@@ -744,6 +750,7 @@ struct SincOp : OpTraits {
   static constexpr const char* kArgs = "x:";
   static constexpr size_t kArity = 1;
   static constexpr bool kElementwise = true;
+  static constexpr bool kLanes = true;
   static std::vector<int64_t> out_tail(const int64_t*) { return {}; }
   template <typename T> static void value(const Elem<T, 1>& e, T* out) { *out = sinc_value(*e.in[0]); }
   template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
@@ -819,6 +826,7 @@ struct VectorNormOp : OpTraits {
 template <int K>
 struct ProjectiveOp : OpTraits {
   static constexpr size_t kArity = 2;
+  static constexpr bool kLanes = true;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
   template <typename T> static void value(const Elem<T, 2>& e, T* out) {
     projective_value<T, K>(e.in[0], e.in[1], out);
@@ -860,6 +868,7 @@ struct RotateAngleAxisOp : OpTraits {
   static constexpr const char* kArgs = "omega:3;v:3";
   static constexpr size_t kArity = 2;
   static constexpr bool kRodrigues = true;
+  static constexpr bool kLanes = true;
   static std::vector<int64_t> out_tail(const int64_t*) { return {3}; }
   template <typename T> static void value(const Elem<T, 2>& e, T* out) { rotate_with(e.k, e.in[0], e.in[1], out); }
   template <typename T> static void vjp(const Elem<T, 2>& e, const T* g, T* const* grads) {
@@ -877,6 +886,7 @@ struct AngleAxisToRotationMatrixOp : OpTraits {
   static constexpr const char* kArgs = "omega:3";
   static constexpr size_t kArity = 1;
   static constexpr bool kRodrigues = true;
+  static constexpr bool kLanes = true;
   static std::vector<int64_t> out_tail(const int64_t*) { return {3, 3}; }
   template <typename T> static void value(const Elem<T, 1>& e, T* out) { rotation_matrix_with(e.k, e.in[0], out); }
   template <typename T> static void vjp(const Elem<T, 1>& e, const T* g, T* const* grads) {
@@ -893,6 +903,7 @@ struct ProjectPointsNormalizedOp : OpTraits {
   static constexpr const char* kArgs = "omega:3;t:3;X:3";
   static constexpr size_t kArity = 3;
   static constexpr bool kRodrigues = true;
+  static constexpr bool kLanes = true;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
   template <typename T> static void value(const Elem<T, 3>& e, T* out) {
     normalized_value_with(e.k, e.in[0], e.in[1], e.in[2], out);
@@ -910,6 +921,7 @@ struct ProjectPointsBalOp : OpTraits {
   static constexpr const char* kArgs = "camera:9;X:3";
   static constexpr size_t kArity = 2;
   static constexpr bool kRodrigues = true;  // of camera[0:3]
+  static constexpr bool kLanes = true;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
   template <typename T> static void value(const Elem<T, 2>& e, T* out) { bal_value_with(e.k, e.in[0], e.in[1], out); }
   template <typename T> static void vjp(const Elem<T, 2>& e, const T* g, T* const* grads) {

@@ -9,6 +9,9 @@
 // (imgeom_loops.h) and run the op's per-element functions over it in parallel.
 #pragma once
 
+#include <cstdlib>
+#include <cstring>
+#include <initializer_list>
 #include <map>
 #include <sstream>
 #include <string>
@@ -20,6 +23,83 @@
 #include "imgeom_math.h"
 
 namespace imgeom {
+
+// --- the lane loops (imgeom_lane_loops.h): a generic copy and one compiled for AVX2 -----------
+
+// The largest row (of an input, the value, a Jacobian) a lane block holds: 27, d vec(R)/d omega.
+constexpr int64_t kMaxLaneRow = 32;
+
+// Rows of the inputs: element i of input j at base[j] + i * stride[j] (stride 0: shared).
+template <typename T, size_t N>
+struct LaneInputs {
+  std::array<const T*, N> base;
+  std::array<int64_t, N> stride, row;
+  const int64_t* dims;
+};
+
+namespace lanes_generic {
+using VecF = F4;
+using VecD = D2;
+#include "imgeom_lane_loops.h"
+}  // namespace lanes_generic
+#ifdef IMGEOM_SLEEF
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+namespace lanes_avx2 {
+using VecF = F8;
+using VecD = D4;
+#include "imgeom_lane_loops.h"
+}  // namespace lanes_avx2
+#pragma GCC pop_options
+#endif
+
+// Whether kernels of kLanes ops run their lane loops: unless TORCH_IMGEOM_NO_LANES=1 (one
+// element at a time, for tests comparing the two). Read once.
+inline bool lanes_enabled() {
+  static const bool on = [] {
+    const char* off = std::getenv("TORCH_IMGEOM_NO_LANES");
+    return !(off && std::strcmp(off, "1") == 0);
+  }();
+  return on;
+}
+
+// The copy of each lane loop the CPU runs.
+template <class Op, typename T, size_t N>
+inline void lanes_value(const LaneInputs<T, N>& x, T* o, int64_t out_row, int64_t begin, int64_t end) {
+#ifdef IMGEOM_SLEEF
+  if (avx2_enabled()) return lanes_avx2::value_range<Op>(x, o, out_row, begin, end);
+#endif
+  lanes_generic::value_range<Op>(x, o, out_row, begin, end);
+}
+template <class Op, typename T, size_t N>
+inline void lanes_vjp(const LaneInputs<T, N>& x, const T* g, int64_t g_stride, int64_t g_row, int64_t b0, int64_t m,
+                      const std::array<T*, N>& start, const std::array<int64_t, N>& step) {
+#ifdef IMGEOM_SLEEF
+  if (avx2_enabled()) return lanes_avx2::vjp_block<Op>(x, g, g_stride, g_row, b0, m, start, step);
+#endif
+  lanes_generic::vjp_block<Op>(x, g, g_stride, g_row, b0, m, start, step);
+}
+template <class Op, typename T, size_t N>
+inline void lanes_jacobians(const LaneInputs<T, N>& x, T* o, int64_t out_row, const std::array<T*, N>& jac,
+                            const std::array<int64_t, N>& jac_row, int64_t begin, int64_t end) {
+#ifdef IMGEOM_SLEEF
+  if (avx2_enabled()) return lanes_avx2::jacobians_range<Op>(x, o, out_row, jac, jac_row, begin, end);
+#endif
+  lanes_generic::jacobians_range<Op>(x, o, out_row, jac, jac_row, begin, end);
+}
+template <typename T>
+inline void lanes_normalized_jacobians_per_camera(const T* omega, int64_t omega_stride, int64_t n, const T* t,
+                                                  int64_t t_stride, int64_t t_inner, const T* X, int64_t X_stride,
+                                                  int64_t X_inner, T* o, T* jw, T* jt, T* jx, int64_t c_begin,
+                                                  int64_t c_end) {
+#ifdef IMGEOM_SLEEF
+  if (avx2_enabled())
+    return lanes_avx2::normalized_jacobians_per_camera_range(omega, omega_stride, n, t, t_stride, t_inner, X, X_stride,
+                                                             X_inner, o, jw, jt, jx, c_begin, c_end);
+#endif
+  lanes_generic::normalized_jacobians_per_camera_range(omega, omega_stride, n, t, t_stride, t_inner, X, X_stride,
+                                                       X_inner, o, jw, jt, jx, c_begin, c_end);
+}
 
 // --- signatures ---------------------------------------------------------------------------
 
@@ -293,6 +373,20 @@ struct Kernels<Op, std::index_sequence<I...>> {
     }
   };
 
+  // The inputs for the lane loops, and whether every row fits a lane block.
+  template <typename T>
+  static LaneInputs<T, N> lane_inputs(const Batch& b, const Checked& c) {
+    return LaneInputs<T, N>{{b.template ptr<T>(I)...}, {b.inputs[I].stride...}, {b.inputs[I].row...}, c.dims.data()};
+  }
+  static bool use_lanes(const Batch& b, std::initializer_list<int64_t> out_rows) {
+    if (!Op::kLanes || !lanes_enabled()) return false;
+    for (size_t j = 0; j < N; ++j)
+      if (b.inputs[j].row > kMaxLaneRow || b.inputs[j].inner != 1) return false;
+    for (int64_t r : out_rows)
+      if (r > kMaxLaneRow) return false;
+    return true;
+  }
+
   static at::Tensor forward(TensorRef<I>... xs) {
     const std::vector<at::Tensor> in{xs...};
     const Checked c = check_call(signature(), in, Op::kName);
@@ -302,6 +396,14 @@ struct Kernels<Op, std::index_sequence<I...>> {
     at::Tensor out = empty_rows(b, out_tail, in[0]);
     AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
       scalar_t* o = out.mutable_data_ptr<scalar_t>();
+      if constexpr (Op::kLanes) {
+        if (use_lanes(b, {row})) {
+          const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
+          ::imgeom::parallel_for(0, b.numel, kGrain,
+                                 [&](int64_t begin, int64_t end) { lanes_value<Op>(x, o, row, begin, end); });
+          return;
+        }
+      }
       const Rows<scalar_t> element(b, c);
       for_each_with_rodrigues<Op>(b.numel, b.template ptr<scalar_t>(0), b.inputs[0].stride, false,
                                   [&](int64_t i, const Rodrigues<scalar_t>& k) {
@@ -333,6 +435,18 @@ struct Kernels<Op, std::index_sequence<I...>> {
       const scalar_t* g = b.template ptr<scalar_t>(N);
       const int64_t gs = b.inputs[N].stride;
       GradientSink<scalar_t, N> sink(b, in[0]);
+      const int64_t g_row = b.inputs[N].row;
+      if constexpr (Op::kLanes) {
+        if (use_lanes(b, {g_row})) {
+          const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
+          sink.run_blocks([&](int64_t b0, int64_t m, const std::array<scalar_t*, N>& start,
+                              const std::array<int64_t, N>& step) {
+            lanes_vjp<Op>(x, g, gs, g_row, b0, m, start, step);
+          });
+          result = sink.finish();
+          return;
+        }
+      }
       const scalar_t* omega = Op::kRodrigues ? b.template ptr<scalar_t>(0) : nullptr;
       const Rows<scalar_t> element(b, c);
       sink.run_rodrigues(
@@ -366,6 +480,15 @@ struct Kernels<Op, std::index_sequence<I...>> {
     AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
       scalar_t* o = value.mutable_data_ptr<scalar_t>();
       std::array<scalar_t*, N> base{jacs[I].template mutable_data_ptr<scalar_t>()...};
+      if constexpr (Op::kLanes) {
+        if (use_lanes(b, {row, jac_row[I]...})) {
+          const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
+          ::imgeom::parallel_for(0, b.numel, kGrain, [&](int64_t begin, int64_t end) {
+            lanes_jacobians<Op>(x, o, row, base, jac_row, begin, end);
+          });
+          return;
+        }
+      }
       const Rows<scalar_t> element(b, c);
       for_each_with_rodrigues<Op>(b.numel, b.template ptr<scalar_t>(0), b.inputs[0].stride, true,
                                   [&](int64_t i, const Rodrigues<scalar_t>& k) {

@@ -557,3 +557,62 @@ def test_the_generic_kernels_agree_with_the_avx2_ones(tmp_path):
                 continue
             tol = 1e-4 if "torch.float32" in key else 1e-9
             torch.testing.assert_close(a, b, rtol=tol, atol=tol * float(b.abs().max()), equal_nan=True, msg=str(key))
+
+
+# --- the lane loops against one element at a time ------------------------------------------------
+
+_LANES_RUN = """
+import sys, torch, torch_imgeom
+from torch_imgeom._op import REGISTRY, sample_inputs
+ops = torch.ops.torch_imgeom
+out = {}
+for name, op in REGISTRY.items():
+    if not op.cpp:
+        continue
+    for dtype in (torch.float32, torch.float64):
+        # 37 elements: no multiple of any lane count; the first argument also shared by the batch
+        # (splat once) and the edge cases, each element cycled through every lane position.
+        cases = {"random": sample_inputs(op, (37,), dtype, seed=5)}
+        shared = list(sample_inputs(op, (37,), dtype, seed=6))
+        shared[0] = shared[0][:1]
+        cases["shared"] = tuple(shared)
+        for k, edge in enumerate(op.edges):
+            cases["edge%d" % k] = tuple(x.to(dtype).expand(11, *x.shape).contiguous() for x in edge.inputs)
+        for label, inputs in cases.items():
+            value = getattr(ops, name)(*inputs)
+            grad = torch.linspace(-1, 1, value.numel(), dtype=dtype).reshape(value.shape)
+            grads = getattr(ops, name + "_backward")(grad, *inputs)
+            jacs = getattr(ops, name + "_jacobians")(*inputs)
+            out[(name, str(dtype), label)] = (value, *(grads if isinstance(grads, (tuple, list)) else [grads]), *jacs)
+torch.save(out, sys.argv[1])
+"""
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
+def test_the_lane_loops_agree_with_one_element_at_a_time(tmp_path):
+    """TORCH_IMGEOM_NO_LANES=1 runs every op one element at a time. Every op's value, backward and
+    Jacobian kernels, on random inputs, a shared first argument and the edge cases: on the generic
+    copies (libm's sin and cos in both) the lanes give the same bits (the build contracts no
+    multiply-adds); on the AVX2 copies within rounding of SLEEF's 1-ulp sin and cos."""
+    results = {}
+    for lanes in ("0", "1"):
+        for avx2 in ("0", "1"):
+            path = tmp_path / f"lanes{lanes}{avx2}.pt"
+            env = {**os.environ, "TORCH_IMGEOM_NO_LANES": lanes, "TORCH_IMGEOM_NO_AVX2": avx2}
+            run = subprocess.run(
+                [sys.executable, "-c", _LANES_RUN, str(path)], capture_output=True, text=True, cwd=ROOT, env=env
+            )
+            assert run.returncode == 0, run.stderr[-3000:]
+            results[lanes, avx2] = torch.load(path)
+    assert results["0", "0"].keys() == results["1", "1"].keys()
+    assert any(key[2].startswith("edge") for key in results["0", "0"])
+    for key, scalar in results["1", "1"].items():
+        for a, b in zip(results["0", "1"][key], scalar, strict=True):
+            assert torch.equal(a.isnan(), b.isnan()), key
+            assert torch.equal(a.nan_to_num(), b.nan_to_num()), f"{key}: generic lanes differ by {(a - b).abs().max()}"
+    for key, scalar in results["1", "0"].items():
+        tol = 64 * torch.finfo(scalar[0].dtype).eps
+        for a, b in zip(results["0", "0"][key], scalar, strict=True):
+            torch.testing.assert_close(
+                a, b, rtol=tol, atol=tol * float(b.nan_to_num().abs().max()), equal_nan=True, msg=str(key)
+            )

@@ -1,0 +1,196 @@
+// The value, backward and Jacobian loops of an op whose math is written for lanes (kLanes in
+// imgeom_math.h): W consecutive elements at a time, one per lane of a vector, through the
+// op's own per-element functions instantiated on that vector type. Inputs are gathered lane by
+// lane (an input shared by the batch is splat once), outputs scattered back; a last, partial
+// block repeats its last element in the spare lanes and writes only its own elements.
+//
+// Included twice by imgeom_ops.h, with VecF / VecD the vector types of the copy: 16-byte
+// vectors in the generic copy, 32-byte ones in the copy compiled for AVX2 (`#pragma GCC
+// target`). flatten: the shared math is inlined here and so compiled for this copy's target.
+
+template <typename T>
+using Vec = std::conditional_t<std::is_same_v<T, float>, VecF, VecD>;
+
+constexpr int64_t kMaxRow = kMaxLaneRow;
+
+// The vector of p[l * stride] over the lanes l (lanes past m - 1 repeat element m - 1), built in
+// registers: lane-by-lane stores into a vector's memory would stall its load (store forwarding).
+template <typename V, typename T, size_t... L>
+inline V lanes_of(const T* p, int64_t stride, int64_t m, std::index_sequence<L...>) {
+  if (m == int64_t(sizeof...(L))) return V{p[int64_t(L) * stride]...};
+  return V{p[std::min<int64_t>(int64_t(L), m - 1) * stride]...};
+}
+template <typename V, typename T>
+inline V lanes_of(const T* p, int64_t stride, int64_t m) {
+  return lanes_of<V>(p, stride, m, std::make_index_sequence<kLanesOf<V>>{});
+}
+
+template <typename T, size_t N>
+struct LaneBlock {
+  using V = Vec<T>;
+  static constexpr int W = kLanesOf<V>;
+  V in[N][kMaxRow];
+  Elem<V, N> e;
+
+  // The shared inputs, once.
+  explicit LaneBlock(const LaneInputs<T, N>& x) {
+    for (size_t j = 0; j < N; ++j) {
+      e.in[j] = in[j];
+      if (x.stride[j] == 0)
+        for (int64_t c = 0; c < x.row[j]; ++c) in[j][c] = lit<V>(x.base[j][c]);
+    }
+    e.dims = x.dims;
+    e.k = Rodrigues<V>{};
+  }
+  // Elements i0 .. i0 + m - 1 (m <= W) of the inputs with a stride.
+  void gather(const LaneInputs<T, N>& x, int64_t i0, int64_t m) {
+    for (size_t j = 0; j < N; ++j) {
+      if (x.stride[j] == 0) continue;
+      const T* p = x.base[j] + i0 * x.stride[j];
+      for (int64_t c = 0; c < x.row[j]; ++c) in[j][c] = lanes_of<V>(p + c, x.stride[j], m);
+    }
+  }
+};
+
+// Lanes l < m of out (row entries) to o + l * step, lane by lane from registers.
+template <typename V, typename T, size_t... L>
+inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m, std::index_sequence<L...>) {
+  if (row == 1 && step == 1 && m == int64_t(sizeof...(L))) {
+    std::memcpy(o, &out[0], sizeof(V));
+    return;
+  }
+  for (int64_t c = 0; c < row; ++c) {
+    const V v = out[c];
+    if (m == int64_t(sizeof...(L))) {
+      ((o[int64_t(L) * step + c] = v[L]), ...);
+    } else {
+      ((int64_t(L) < m ? void(o[int64_t(L) * step + c] = v[L]) : void()), ...);
+    }
+  }
+}
+template <typename V, typename T>
+inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m) {
+  scatter(out, row, o, step, m, std::make_index_sequence<kLanesOf<V>>{});
+}
+
+// Rodrigues coefficients of input 0 per block, or once when omega is shared by the batch.
+template <class Op, typename T, size_t N>
+inline void lane_rodrigues(LaneBlock<T, N>& b, bool shared, bool derivatives, bool first) {
+  if constexpr (Op::kRodrigues) {
+    if (!shared || first) b.e.k = rodrigues(b.e.in[0], derivatives);
+  }
+}
+
+// The value of elements [begin, end) into o (out_row scalars each).
+template <class Op, typename T, size_t N>
+__attribute__((flatten)) void value_range(const LaneInputs<T, N>& x, T* o, int64_t out_row, int64_t begin,
+                                          int64_t end) {
+  using V = Vec<T>;
+  LaneBlock<T, N> b(x);
+  V out[kMaxRow];
+  const bool shared = x.stride[0] == 0;
+  for (int64_t i0 = begin; i0 < end; i0 += b.W) {
+    const int64_t m = std::min<int64_t>(b.W, end - i0);
+    b.gather(x, i0, m);
+    lane_rodrigues<Op>(b, shared, false, i0 == begin);
+    Op::value(b.e, out);
+    scatter(out, out_row, o + i0 * out_row, out_row, m);
+  }
+}
+
+// The gradients of elements b0 .. b0 + m - 1 (a block of GradientSink): the grad of element i
+// at g + i * g_stride (g_row scalars), input j's gradient of element b0 + e at
+// start[j] + e * step[j].
+template <class Op, typename T, size_t N>
+__attribute__((flatten)) void vjp_block(const LaneInputs<T, N>& x, const T* g, int64_t g_stride, int64_t g_row,
+                                        int64_t b0, int64_t m, const std::array<T*, N>& start,
+                                        const std::array<int64_t, N>& step) {
+  using V = Vec<T>;
+  LaneBlock<T, N> b(x);
+  V grad[kMaxRow], outs[N][kMaxRow];
+  V* out_ptrs[N];
+  for (size_t j = 0; j < N; ++j) out_ptrs[j] = outs[j];
+  const bool shared = x.stride[0] == 0;
+  for (int64_t e0 = 0; e0 < m; e0 += b.W) {
+    const int64_t i0 = b0 + e0, w = std::min<int64_t>(b.W, m - e0);
+    b.gather(x, i0, w);
+    for (int64_t c = 0; c < g_row; ++c) grad[c] = lanes_of<V>(g + i0 * g_stride + c, g_stride, w);
+    lane_rodrigues<Op>(b, shared, true, e0 == 0);
+    Op::vjp(b.e, grad, out_ptrs);
+    for (size_t j = 0; j < N; ++j) scatter(outs[j], x.row[j], start[j] + e0 * step[j], step[j], w);
+  }
+}
+
+// The value and the Jacobians of elements [begin, end): jacobian j of element i at
+// jac[j] + i * jac_row[j].
+template <class Op, typename T, size_t N>
+__attribute__((flatten)) void jacobians_range(const LaneInputs<T, N>& x, T* o, int64_t out_row,
+                                              const std::array<T*, N>& jac, const std::array<int64_t, N>& jac_row,
+                                              int64_t begin, int64_t end) {
+  using V = Vec<T>;
+  LaneBlock<T, N> b(x);
+  V out[kMaxRow], jacs[N][kMaxRow];
+  V* jac_ptrs[N];
+  for (size_t j = 0; j < N; ++j) jac_ptrs[j] = jacs[j];
+  const bool shared = x.stride[0] == 0;
+  for (int64_t i0 = begin; i0 < end; i0 += b.W) {
+    const int64_t m = std::min<int64_t>(b.W, end - i0);
+    b.gather(x, i0, m);
+    lane_rodrigues<Op>(b, shared, true, i0 == begin);
+    Op::jacobians(b.e, out, jac_ptrs);
+    scatter(out, out_row, o + i0 * out_row, out_row, m);
+    for (size_t j = 0; j < N; ++j) scatter(jacs[j], jac_row[j], jac[j] + i0 * jac_row[j], jac_row[j], m);
+  }
+}
+
+// The vector of p[index(l)] over the lanes l < m (lanes past m - 1 repeat m - 1), in registers.
+template <typename V, typename T, typename F, size_t... L>
+inline V lanes_at(const T* p, const F& index, int64_t m, std::index_sequence<L...>) {
+  return V{p[index(std::min<int64_t>(int64_t(L), m - 1))]...};
+}
+
+// J of the normalized projection with omega constant over runs of n points (camera c's points
+// c n .. (c + 1) n - 1), for the cameras [c_begin, c_end): the Rodrigues coefficients, R and J_l
+// of W cameras at a time, then each camera's points W at a time through
+// normalized_jacobians_with_Jl with its R and J_l in every lane. The same lane code as the
+// per-element loop (ProjectPointsNormalizedOp::jacobians), so both give the same bits.
+// t of point i at t + (i / t_inner) * t_stride, X likewise.
+template <typename T>
+__attribute__((flatten)) void normalized_jacobians_per_camera_range(const T* omega, int64_t omega_stride, int64_t n,
+                                                                    const T* t, int64_t t_stride, int64_t t_inner,
+                                                                    const T* X, int64_t X_stride, int64_t X_inner,
+                                                                    T* o, T* jw, T* jt, T* jx, int64_t c_begin,
+                                                                    int64_t c_end) {
+  using V = Vec<T>;
+  constexpr int W = kLanesOf<V>;
+  const auto lanes = std::make_index_sequence<W>{};
+  for (int64_t c0 = c_begin; c0 < c_end; c0 += W) {
+    const int64_t cams = std::min<int64_t>(W, c_end - c0);
+    V w[3], R[9], Jl[9];
+    for (int c = 0; c < 3; ++c) w[c] = lanes_of<V>(omega + c0 * omega_stride + c, omega_stride, cams);
+    const Rodrigues<V> k = rodrigues(w, false);
+    rotation_matrix_with(k, w, R);
+    left_jacobian_with(k, w, Jl);
+    for (int64_t e = 0; e < cams; ++e) {
+      V Re[9], Jle[9];
+      for (int j = 0; j < 9; ++j) {
+        Re[j] = lit<V>(R[j][e]);
+        Jle[j] = lit<V>(Jl[j][e]);
+      }
+      const int64_t first = (c0 + e) * n, last = first + n;
+      for (int64_t i0 = first; i0 < last; i0 += W) {
+        const int64_t m = std::min<int64_t>(W, last - i0);
+        V tl[3], Xl[3], out[2], Jw[6], Jt[6], Jx[6];
+        for (int c = 0; c < 3; ++c) {
+          tl[c] = lanes_at<V>(t + c, [&](int64_t l) { return ((i0 + l) / t_inner) * t_stride; }, m, lanes);
+          Xl[c] = lanes_at<V>(X + c, [&](int64_t l) { return ((i0 + l) / X_inner) * X_stride; }, m, lanes);
+        }
+        normalized_jacobians_with_Jl(Re, Jle, tl, Xl, out, Jw, Jt, Jx);
+        scatter(out, 2, o + 2 * i0, 2, m);
+        scatter(Jw, 6, jw + 6 * i0, 6, m);
+        scatter(Jt, 6, jt + 6 * i0, 6, m);
+        scatter(Jx, 6, jx + 6 * i0, 6, m);
+      }
+    }
+  }
+}
