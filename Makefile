@@ -48,9 +48,9 @@ test: ext lint typecheck cxx-warnings
 	$(PY) -m pytest -n 2
 
 # csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers);
-# one g++ per file, two at a time (xargs fails when any of them does).
+# one g++ per file, two at a time (xargs fails when any of them does); -Wno-psabi as in setup.py.
 cxx-warnings: venv
-	ls csrc/*.cpp | xargs -P 2 -n 1 g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))")
+	ls csrc/*.cpp | xargs -P 2 -n 1 g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))")
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom

@@ -28,14 +28,10 @@ struct Sums {
   double cost, g[6], JtJ[21];
   bool masked_behind, behind;
 };
-// The generic copy passes 32-byte vectors between its own inline helpers; GCC's note that
-// their ABI differs from AVX code's does not apply to functions that never leave this file.
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wpsabi"
+// The generic copy passes 32-byte vectors between its own inline helpers (-Wno-psabi: setup.py).
 namespace generic {
 #include "refine_loops.h"
 }  // namespace generic
-#pragma GCC diagnostic pop
 #if defined(__x86_64__) && defined(__GNUC__)
 #define IMGEOM_REFINE_AVX2 1
 #pragma GCC push_options
