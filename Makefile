@@ -56,7 +56,8 @@ typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom
 
 # Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
-# benchmarks/bench_refine.py (batched refinement), then benchmarks/bench_ba.py (bundle
+# benchmarks/bench_refine.py (batched refinement), benchmarks/profile_floors.py (each kernel's
+# floor: lanes vs one element at a time, in L2 vs the traffic bound), then benchmarks/bench_ba.py (bundle
 # adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points);
 # writes benchmarks/results*.md and the plots.
 # roma and pypose (peers of the rotation ops in benchmarks/run.py) go in with --no-deps: both
@@ -77,6 +78,7 @@ $(VENV)/.bench-installed: $(VENV)/.installed | ceres
 bench: export TORCH_IMGEOM_FORCE_EXT = 1
 bench: ext $(VENV)/.bench-installed ceres
 	$(PY) benchmarks/run.py
+	$(PY) benchmarks/profile_floors.py
 	$(PY) benchmarks/bench_ba.py
 
 # Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ceres_bal.cc;

@@ -113,6 +113,8 @@ TORCH_LIBRARY(torch_imgeom, m) {
   // The kernels' thread count on the calling thread (0: torch's); returns the previous
   // override. The bundle adjuster runs torch's own ops on one thread and its kernels on these.
   m.def("_set_kernel_threads(int n) -> int");
+  // Whether the kernels run their lane loops (imgeom_lane_loops.h); returns the previous setting.
+  m.def("_set_lanes(bool on) -> bool");
 }
 
 namespace {
@@ -125,12 +127,14 @@ std::vector<std::string> signatures() {
 }
 
 int64_t set_kernel_threads(int64_t n) { return ::imgeom::set_kernel_threads(static_cast<int>(n)); }
+bool set_lanes(bool on) { return ::imgeom::lanes_flag().exchange(on); }
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { IMGEOM_OPS(IMGEOM_IMPL) }
 TORCH_LIBRARY_IMPL(torch_imgeom, CompositeExplicitAutograd, m) {
   m.impl("_signatures", &signatures);
   m.impl("_set_kernel_threads", &set_kernel_threads);
+  m.impl("_set_lanes", &set_lanes);
 }
 
 // `import torch_imgeom._C` loads this library, whose static initializers above register

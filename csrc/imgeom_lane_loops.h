@@ -55,8 +55,18 @@ struct LaneBlock {
 // Lanes l < m of out (row entries) to o + l * step, lane by lane from registers.
 template <typename V, typename T, size_t... L>
 inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m, std::index_sequence<L...>) {
-  if (row == 1 && step == 1 && m == int64_t(sizeof...(L))) {
+  constexpr int64_t W = sizeof...(L);
+  if (row == 1 && step == 1 && m == W) {
     std::memcpy(o, &out[0], sizeof(V));
+    return;
+  }
+  if (row == 2 && step == 2 && m == W) {  // (x, y) pairs: interleave two registers
+    using Mask = std::conditional_t<sizeof(ScalarOf<V>) == 4, int32_t, int64_t>;
+    typedef Mask MaskV __attribute__((vector_size(sizeof(V))));
+    const V lo = __builtin_shuffle(out[0], out[1], MaskV{Mask(L % 2 ? W + L / 2 : L / 2)...});
+    const V hi = __builtin_shuffle(out[0], out[1], MaskV{Mask(L % 2 ? W + W / 2 + L / 2 : W / 2 + L / 2)...});
+    std::memcpy(o, &lo, sizeof(V));
+    std::memcpy(o + W, &hi, sizeof(V));
     return;
   }
   for (int64_t c = 0; c < row; ++c) {
@@ -87,7 +97,7 @@ __attribute__((flatten)) void value_range(const LaneInputs<T, N>& x, T* o, int64
                                           int64_t end) {
   using V = Vec<T>;
   LaneBlock<T, N> b(x);
-  V out[kMaxRow];
+  V out[kMaxRow] = {};  // zero: the rows an op leaves alone are still defined when scattered
   const bool shared = x.stride[0] == 0;
   for (int64_t i0 = begin; i0 < end; i0 += b.W) {
     const int64_t m = std::min<int64_t>(b.W, end - i0);
@@ -107,7 +117,7 @@ __attribute__((flatten)) void vjp_block(const LaneInputs<T, N>& x, const T* g, i
                                         const std::array<int64_t, N>& step) {
   using V = Vec<T>;
   LaneBlock<T, N> b(x);
-  V grad[kMaxRow], outs[N][kMaxRow];
+  V grad[kMaxRow], outs[N][kMaxRow] = {};
   V* out_ptrs[N];
   for (size_t j = 0; j < N; ++j) out_ptrs[j] = outs[j];
   const bool shared = x.stride[0] == 0;
@@ -129,7 +139,7 @@ __attribute__((flatten)) void jacobians_range(const LaneInputs<T, N>& x, T* o, i
                                               int64_t begin, int64_t end) {
   using V = Vec<T>;
   LaneBlock<T, N> b(x);
-  V out[kMaxRow], jacs[N][kMaxRow];
+  V out[kMaxRow] = {}, jacs[N][kMaxRow] = {};
   V* jac_ptrs[N];
   for (size_t j = 0; j < N; ++j) jac_ptrs[j] = jacs[j];
   const bool shared = x.stride[0] == 0;

@@ -40,11 +40,13 @@ inline T horner(T s, const double* c) {
   return out;
 }
 
+// Each function of s = x^2 below is its series below kBelowSq and its closed form above, chosen
+// with ?: so that it reads the same for lanes (both sides computed, chosen lane by lane).
+
 // cos(x) as a function of s = x^2.
 template <typename T>
 inline T cos_sq_arg(T s) {
-  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kCosSqArg);
-  return std::cos(std::sqrt(s));
+  return s < lit<T>(series::kBelowSq) ? horner<T, kTerms<T>>(s, series::kCosSqArg) : lane_cos(lane_sqrt(s));
 }
 
 // sin(x)/x as a function of s = x^2; x is the angle where the caller has it.
@@ -54,9 +56,8 @@ inline T sinc_sq_arg(T s, T x) {
 }
 template <typename T>
 inline T sinc_sq_arg(T s) {
-  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincSqArg);
-  const T x = std::sqrt(s);
-  return std::sin(x) / x;
+  return s < lit<T>(series::kBelowSq) ? horner<T, kTerms<T>>(s, series::kSincSqArg)
+                                      : lane_sin(lane_sqrt(s)) / lane_sqrt(s);
 }
 
 // sinc'(x)/x = (x cos x - sin x)/x^3; -1/3 at 0.
@@ -67,42 +68,24 @@ inline T sinc_deriv_over_x(T s, T x) {
 }
 template <typename T>
 inline T sinc_deriv_over_x(T s) {
-  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincDerivOverX);
-  const T x = std::sqrt(s);
-  return (std::cos(x) - std::sin(x) / x) / (x * x);
-}
-
-// (1 - cos x)/x^2 = sinc(x/2)^2 / 2, cancellation-free.
-template <typename T>
-inline T one_minus_cos_over_sq(T s) {
-  const T half_sinc = sinc_sq_arg(s * static_cast<T>(0.25));
-  return static_cast<T>(0.5) * half_sinc * half_sinc;
-}
-
-// d/dx[(1 - cos x)/x^2]/x = (x sin x - 2 (1 - cos x))/x^4; -1/12 at 0.
-template <typename T>
-inline T one_minus_cos_deriv_over_x(T s) {
-  if (s < static_cast<T>(series::kBelowSq))
-    return horner<T, kTerms<T>>(s, series::kOneMinusCosDerivOverX);
-  const T x = std::sqrt(s);
-  const T half = std::sin(static_cast<T>(0.5) * x);
-  return (std::sin(x) / x - static_cast<T>(4.0) * half * half / s) / s;
+  if constexpr (std::is_same_v<T, ScalarOf<T>>) {
+    if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kSincDerivOverX);
+  }
+  return sinc_deriv_over_x(s, lane_sqrt(s));
 }
 
 // (x - sin x)/x^3; 1/6 at 0.
 template <typename T>
 inline T x_minus_sin_over_cube(T s) {
-  if (s < static_cast<T>(series::kBelowSq)) return horner<T, kTerms<T>>(s, series::kXMinusSinOverCube);
-  const T x = std::sqrt(s);
-  return (static_cast<T>(1.0) - std::sin(x) / x) / s;
+  return s < lit<T>(series::kBelowSq) ? horner<T, kTerms<T>>(s, series::kXMinusSinOverCube)
+                                      : (lit<T>(1.0) - lane_sin(lane_sqrt(s)) / lane_sqrt(s)) / s;
 }
 
 // atan(sqrt t)/sqrt t for t >= 0; 1 at 0.
 template <typename T>
 inline T atan_sqrt_ratio(T t) {
-  if (t < static_cast<T>(series::kAtanBelow)) return horner<T, series::kAtanTerms>(t, series::kAtanSqrtRatio);
-  const T r = std::sqrt(t);
-  return std::atan(r) / r;
+  return t < lit<T>(series::kAtanBelow) ? horner<T, series::kAtanTerms>(t, series::kAtanSqrtRatio)
+                                        : lane_atan(lane_sqrt(t)) / lane_sqrt(t);
 }
 
 // --- small vector helpers -------------------------------------------------------------
@@ -122,7 +105,7 @@ inline void cross3(const T* a, const T* b, T* out) {
 }
 template <typename T>
 inline T dot_n(const T* a, const T* b, int64_t n) {
-  T s = 0;
+  T s = T();
   for (int64_t i = 0; i < n; ++i) s += a[i] * b[i];
   return s;
 }
@@ -146,8 +129,8 @@ struct Rodrigues {
   T a, b, c, d;
 };
 //
-// The same expressions as sinc_sq_arg, one_minus_cos_over_sq, sinc_deriv_over_x and
-// one_minus_cos_deriv_over_x of s = theta^2 (bit for bit), sharing their transcendental
+// The series of sinc, (1 - cos)/theta^2 (= sinc(theta / 2)^2 / 2), sinc'/theta and its
+// derivative of s = theta^2 (kSincSqArg, kSincDerivOverX, kOneMinusCosDerivOverX), sharing their transcendental
 // calls: one sqrt, sin(theta), cos(theta) and sin(theta / 2) at most, instead of four
 // sqrt and six sin/cos. B's closed form takes sin(sqrt(s / 4)) / sqrt(s / 4) and
 // sqrt(s / 4) == theta / 2 exactly (scaling by 4 is exact, sqrt commutes with it).
@@ -517,7 +500,7 @@ inline void affine_vjp(const T* A, const T* v, const T* g, T* g_A, T* g_t, T* g_
     g_t[i] = g[i];
   }
   for (int64_t j = 0; j < n; ++j) {
-    T s = 0;
+    T s = T();
     for (int64_t i = 0; i < m; ++i) s += A[i * n + j] * g[i];
     g_v[j] = s;
   }
@@ -527,9 +510,9 @@ inline void affine_jacobians(const T* A, const T* t, const T* v, T* out, T* J_A,
                              int64_t n) {
   affine_value(A, t, v, out, m, n);
   for (int64_t i = 0; i < m; ++i) {
-    for (int64_t c = 0; c < m * n; ++c) J_A[i * m * n + c] = 0;
+    for (int64_t c = 0; c < m * n; ++c) J_A[i * m * n + c] = T();
     for (int64_t j = 0; j < n; ++j) J_A[i * m * n + i * n + j] = v[j];
-    for (int64_t c = 0; c < m; ++c) J_t[i * m + c] = T(i == c);
+    for (int64_t c = 0; c < m; ++c) J_t[i * m + c] = i == c ? lit<T>(1) : T();
     for (int64_t j = 0; j < n; ++j) J_v[i * n + j] = A[i * n + j];
   }
 }
@@ -537,45 +520,72 @@ inline void affine_jacobians(const T* A, const T* t, const T* v, T* out, T* J_A,
 // --- norm (norm.py) -------------------------------------------------------------------------------
 
 // 2^floor(log2 x) for x > 0, exactly: a normal x with its mantissa bits cleared (no log2 and
-// exp2 calls); libm's form for the rest (subnormal, 0: 0, inf, nan).
+// exp2 calls); libm's form for the rest (subnormal, 0: 0, inf, nan). Lanes: the bit trick in
+// every lane, libm's form in the lanes that need it.
 template <typename T>
 inline T power_of_two_floor(T x) {
-  if (!std::isnormal(x)) return std::exp2(std::floor(std::log2(x)));
-  using Bits = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
-  constexpr int kMantissa = std::numeric_limits<T>::digits - 1;
-  Bits bits;
-  std::memcpy(&bits, &x, sizeof(T));
-  bits &= ~((Bits(1) << kMantissa) - 1);
-  std::memcpy(&x, &bits, sizeof(T));
-  return x;
+  using S = ScalarOf<T>;
+  using Bits = std::conditional_t<sizeof(S) == 4, uint32_t, uint64_t>;
+  constexpr int kMantissa = std::numeric_limits<S>::digits - 1;
+  if constexpr (std::is_same_v<T, S>) {
+    if (!std::isnormal(x)) return std::exp2(std::floor(std::log2(x)));
+    Bits bits;
+    std::memcpy(&bits, &x, sizeof(T));
+    bits &= ~((Bits(1) << kMantissa) - 1);
+    std::memcpy(&x, &bits, sizeof(T));
+    return x;
+  } else {
+    typedef Bits BitLanes __attribute__((vector_size(sizeof(T))));
+    BitLanes bits;
+    std::memcpy(&bits, &x, sizeof(T));
+    bits &= ~((Bits(1) << kMantissa) - 1);
+    T y;
+    std::memcpy(&y, &bits, sizeof(T));
+    for (int l = 0; l < kLanesOf<T>; ++l)
+      if (!std::isnormal(x[l])) y[l] = std::exp2(std::floor(std::log2(x[l])));
+    return y;
+  }
+}
+
+template <typename T>
+inline T lane_abs(T x) {
+  return per_lane(x, [](ScalarOf<T> v) { return std::abs(v); });
+}
+// std::max(a, b) lane by lane: a unless a < b (a when b is nan).
+template <typename T>
+inline T lane_max(T a, T b) {
+  return a < b ? b : a;
 }
 
 // 2^k with max |v_i| / 2^k in [1, 2): dividing by it is exact, and the squares of the scaled
 // entries neither overflow nor underflow. 1 when v is 0 or not finite (nothing to scale).
 template <typename T>
 inline T power_of_two_scale(const T* v, int64_t n) {
-  T largest = 0;
-  for (int64_t i = 0; i < n; ++i) largest = std::max(largest, std::abs(v[i]));
-  if (!(largest > T(0)) || !std::isfinite(largest)) return T(1);
-  return power_of_two_floor(largest);
+  T largest = T();
+  for (int64_t i = 0; i < n; ++i) largest = lane_max(largest, lane_abs(v[i]));
+  using S = ScalarOf<T>;
+  const auto scalable = (largest > T()) & (largest <= lit<T>(std::numeric_limits<S>::max()));
+  // 1 in the lanes not scaled, so that power_of_two_floor never sees 0, inf or nan there.
+  const T safe = scalable ? largest : lit<T>(1);
+  return scalable ? power_of_two_floor(safe) : lit<T>(1);
 }
 
 // ||v||, without overflow or underflow of the squares.
 template <typename T>
 inline T norm_value(const T* v, int64_t n) {
   const T scale = power_of_two_scale(v, n);
-  T s = 0;
+  T s = T();
   for (int64_t i = 0; i < n; ++i) {
     const T u = v[i] / scale;
     s += u * u;
   }
-  return scale * std::sqrt(s);
+  return scale * lane_sqrt(s);
 }
 // g * v / ||v||, zero subgradient at v = 0; out may be a Jacobian row (g = 1).
 template <typename T>
 inline void norm_vjp(const T* v, T g, T* out, int64_t n) {
   const T norm = norm_value(v, n);
-  for (int64_t i = 0; i < n; ++i) out[i] = norm > 0 ? g * (v[i] / norm) : T(0);
+  for (int64_t i = 0; i < n; ++i) out[i] = norm > T() ? g * (v[i] / norm) : T();
 }
 
 // --- homogeneous (homogeneous.py) -------------------------------------------------------------------
@@ -589,24 +599,24 @@ struct Parameterization {
 template <typename T>
 inline Parameterization<T> parameterization_parts(const T* v_bar, int64_t n) {
   Parameterization<T> p;
-  T largest = 0;
-  for (int64_t i = 0; i < n; ++i) largest = std::max(largest, std::abs(v_bar[i]));
+  T largest = T();
+  for (int64_t i = 0; i < n; ++i) largest = lane_max(largest, lane_abs(v_bar[i]));
   // As the torch path: 2^floor(log2(max |v_i|)), which is 0 (nan result) for a zero vector.
   p.scale = power_of_two_floor(largest);
-  p.sign = v_bar[0] < 0 ? T(-1) : T(1);
+  p.sign = v_bar[0] < T() ? lit<T>(-1) : lit<T>(1);
   const T a = p.sign * (v_bar[0] / p.scale);
   const T a_sq = a * a;
-  T b_sq = 0;
+  T b_sq = T();
   for (int64_t i = 1; i < n; ++i) {
     const T b = p.sign * (v_bar[i] / p.scale);
     b_sq += b * b;
   }
-  const bool near = b_sq <= a_sq;
-  const T a_safe = near ? a : T(1);
-  const T ratio = (near ? b_sq : T(0)) / (a_safe * a_safe);
+  const auto near = b_sq <= a_sq;
+  const T a_safe = near ? a : lit<T>(1);
+  const T ratio = (near ? b_sq : T()) / (a_safe * a_safe);
   const T g_near = atan_sqrt_ratio(ratio);
-  const T b_norm_far = std::sqrt(near ? T(1) : b_sq);
-  const T phi_far = std::atan2(b_norm_far, a);
+  const T b_norm_far = lane_sqrt(near ? lit<T>(1) : b_sq);
+  const T phi_far = lane_atan2(b_norm_far, a);
   p.g = near ? g_near / a_safe : phi_far / b_norm_far;
   p.phi_sq = near ? ratio * g_near * g_near : phi_far * phi_far;
   p.rho_sq = a_sq + b_sq;
@@ -616,24 +626,25 @@ inline Parameterization<T> parameterization_parts(const T* v_bar, int64_t n) {
 template <typename T>
 inline T curvature_term(const Parameterization<T>& p) {
   const T sinc_phi = sinc_sq_arg(p.phi_sq);
-  const T e = T(4) * x_minus_sin_over_cube(T(4) * p.phi_sq) / (sinc_phi * sinc_phi * sinc_phi);
-  return e / (p.rho_sq * std::sqrt(p.rho_sq));
+  const T e = lit<T>(4) * x_minus_sin_over_cube(lit<T>(4) * p.phi_sq) / (sinc_phi * sinc_phi * sinc_phi);
+  return e / (p.rho_sq * lane_sqrt(p.rho_sq));
 }
 template <typename T>
 inline void parameterize_value(const T* v_bar, T* out, int64_t n) {
   const Parameterization<T> p = parameterization_parts(v_bar, n);
-  for (int64_t i = 1; i < n; ++i) out[i - 1] = T(2) * p.g * (p.sign * (v_bar[i] / p.scale));
+  for (int64_t i = 1; i < n; ++i) out[i - 1] = lit<T>(2) * p.g * (p.sign * (v_bar[i] / p.scale));
 }
 template <typename T>
 inline void parameterize_vjp(const T* v_bar, const T* g, T* out, int64_t n) {
   const Parameterization<T> p = parameterization_parts(v_bar, n);
   const T curv = curvature_term(p);
   const T sign_over_scale = p.sign / p.scale;
-  T b_dot_g = 0;
+  T b_dot_g = T();
   for (int64_t i = 1; i < n; ++i) b_dot_g += (p.sign * (v_bar[i] / p.scale)) * g[i - 1];
-  out[0] = sign_over_scale * (T(-2) * b_dot_g / p.rho_sq);
+  out[0] = sign_over_scale * (lit<T>(-2) * b_dot_g / p.rho_sq);
   for (int64_t i = 1; i < n; ++i)
-    out[i] = sign_over_scale * (T(2) * p.g * g[i - 1] - T(2) * curv * b_dot_g * (p.sign * (v_bar[i] / p.scale)));
+    out[i] = sign_over_scale *
+             (lit<T>(2) * p.g * g[i - 1] - lit<T>(2) * curv * b_dot_g * (p.sign * (v_bar[i] / p.scale)));
 }
 // J (n-1 x n): [i][0] = -2 b_i / rho^2, [i][1+j] = 2 g d_ij - 2 curv b_i b_j, times sign / scale.
 template <typename T>
@@ -643,11 +654,11 @@ inline void parameterize_jacobians(const T* v_bar, T* out, T* J, int64_t n) {
   const T sign_over_scale = p.sign / p.scale;
   for (int64_t i = 1; i < n; ++i) {
     const T b_i = p.sign * (v_bar[i] / p.scale);
-    out[i - 1] = T(2) * p.g * b_i;
-    J[(i - 1) * n] = sign_over_scale * (T(-2) * b_i / p.rho_sq);
+    out[i - 1] = lit<T>(2) * p.g * b_i;
+    J[(i - 1) * n] = sign_over_scale * (lit<T>(-2) * b_i / p.rho_sq);
     for (int64_t j = 1; j < n; ++j) {
       const T b_j = p.sign * (v_bar[j] / p.scale);
-      J[(i - 1) * n + j] = sign_over_scale * ((i == j ? T(2) * p.g : T(0)) - T(2) * curv * b_i * b_j);
+      J[(i - 1) * n + j] = sign_over_scale * ((i == j ? lit<T>(2) * p.g : T()) - lit<T>(2) * curv * b_i * b_j);
     }
   }
 }
@@ -656,44 +667,42 @@ inline void parameterize_jacobians(const T* v_bar, T* out, T* J, int64_t n) {
 template <typename T>
 inline void deparameterize_value(const T* v, T* out, int64_t m) {
   const T theta_sq = dot_n(v, v, m);
-  out[0] = cos_sq_arg(T(0.25) * theta_sq);  // cos(theta / 2)
-  const T half_sinc = sinc_sq_arg(T(0.25) * theta_sq);
-  for (int64_t i = 0; i < m; ++i) out[i + 1] = T(0.5) * half_sinc * v[i];
+  out[0] = cos_sq_arg(lit<T>(0.25) * theta_sq);  // cos(theta / 2)
+  const T half_sinc = sinc_sq_arg(lit<T>(0.25) * theta_sq);
+  for (int64_t i = 0; i < m; ++i) out[i + 1] = lit<T>(0.5) * half_sinc * v[i];
 }
 template <typename T>
 inline void deparameterize_vjp(const T* v, const T* g, T* out, int64_t m) {
   const T theta_sq = dot_n(v, v, m);
-  const T half_sinc = sinc_sq_arg(T(0.25) * theta_sq);
-  const T sdx = sinc_deriv_over_x(T(0.25) * theta_sq);
+  const T half_sinc = sinc_sq_arg(lit<T>(0.25) * theta_sq);
+  const T sdx = sinc_deriv_over_x(lit<T>(0.25) * theta_sq);
   const T v_dot_gb = dot_n(v, g + 1, m);
   for (int64_t i = 0; i < m; ++i)
-    out[i] = T(-0.25) * half_sinc * g[0] * v[i] + T(0.5) * half_sinc * g[i + 1] + T(0.125) * sdx * v_dot_gb * v[i];
+    out[i] = lit<T>(-0.25) * half_sinc * g[0] * v[i] + lit<T>(0.5) * half_sinc * g[i + 1] +
+             lit<T>(0.125) * sdx * v_dot_gb * v[i];
 }
 // J (n x m): row 0 = -sinc(theta/2) v^T / 4; rows 1.. = sinc(theta/2)/2 I + sinc'(theta/2)/(4 theta) v v^T.
 template <typename T>
 inline void deparameterize_jacobians(const T* v, T* out, T* J, int64_t m) {
   deparameterize_value(v, out, m);
   const T theta_sq = dot_n(v, v, m);
-  const T half_sinc = sinc_sq_arg(T(0.25) * theta_sq);
-  const T sdx = T(0.125) * sinc_deriv_over_x(T(0.25) * theta_sq);
-  for (int64_t j = 0; j < m; ++j) J[j] = T(-0.25) * half_sinc * v[j];
+  const T half_sinc = sinc_sq_arg(lit<T>(0.25) * theta_sq);
+  const T sdx = lit<T>(0.125) * sinc_deriv_over_x(lit<T>(0.25) * theta_sq);
+  for (int64_t j = 0; j < m; ++j) J[j] = lit<T>(-0.25) * half_sinc * v[j];
   for (int64_t i = 0; i < m; ++i)
-    for (int64_t j = 0; j < m; ++j) J[(i + 1) * m + j] = (i == j ? T(0.5) * half_sinc : T(0)) + sdx * (v[i] * v[j]);
+    for (int64_t j = 0; j < m; ++j)
+      J[(i + 1) * m + j] = (i == j ? lit<T>(0.5) * half_sinc : T()) + sdx * (v[i] * v[j]);
 }
 
 // Wrap of eq. 4: wrap(v) = f v, d wrap / dv = f I + c v v^T.
 template <typename T>
 inline void wrap_scalars(const T* v, int64_t m, T* factor, T* slope) {
   const T theta = norm_value(v, m);
-  const T pi = static_cast<T>(kPi), two_pi = static_cast<T>(2.0 * kPi);
-  if (theta > pi) {
-    const T turns = std::ceil((theta - pi) / two_pi);
-    *factor = T(1) - two_pi * turns / theta;
-    *slope = two_pi * turns / (theta * theta * theta);
-  } else {
-    *factor = T(1);
-    *slope = T(0);
-  }
+  const T pi = lit<T>(kPi), two_pi = lit<T>(2.0 * kPi);
+  const auto wraps = theta > pi;
+  const T turns = per_lane((theta - pi) / two_pi, [](ScalarOf<T> x) { return std::ceil(x); });
+  *factor = wraps ? lit<T>(1) - two_pi * turns / theta : lit<T>(1);
+  *slope = wraps ? two_pi * turns / (theta * theta * theta) : T();
 }
 template <typename T>
 inline void normalize_value(const T* v, T* out, int64_t m) {
@@ -714,7 +723,7 @@ inline void normalize_jacobians(const T* v, T* out, T* J, int64_t m) {
   wrap_scalars(v, m, &f, &c);
   for (int64_t i = 0; i < m; ++i) {
     out[i] = f * v[i];
-    for (int64_t j = 0; j < m; ++j) J[i * m + j] = (i == j ? f : T(0)) + c * (v[i] * v[j]);
+    for (int64_t j = 0; j < m; ++j) J[i * m + j] = (i == j ? f : T()) + c * (v[i] * v[j]);
   }
 }
 
@@ -763,6 +772,7 @@ struct SincOp : OpTraits {
 };
 
 struct ParameterizeHomogeneousOp : OpTraits {
+  static constexpr bool kLanes = true;
   static constexpr const char* kName = "parameterize_homogeneous";
   static constexpr const char* kArgs = "v_bar:n";
   static constexpr const char* kMinSizes = "n:2";
@@ -778,6 +788,7 @@ struct ParameterizeHomogeneousOp : OpTraits {
 };
 
 struct DeparameterizeHomogeneousOp : OpTraits {
+  static constexpr bool kLanes = true;
   static constexpr const char* kName = "deparameterize_homogeneous";
   static constexpr const char* kArgs = "v:n-1";
   static constexpr const char* kMinSizes = "n-1:1";
@@ -793,6 +804,7 @@ struct DeparameterizeHomogeneousOp : OpTraits {
 };
 
 struct NormalizeHomogeneousParameterOp : OpTraits {
+  static constexpr bool kLanes = true;
   static constexpr const char* kName = "normalize_homogeneous_parameter";
   static constexpr const char* kArgs = "v:m";
   static constexpr const char* kMinSizes = "m:1";
@@ -808,6 +820,7 @@ struct NormalizeHomogeneousParameterOp : OpTraits {
 };
 
 struct VectorNormOp : OpTraits {
+  static constexpr bool kLanes = true;
   static constexpr const char* kName = "vector_norm";
   static constexpr const char* kArgs = "v:n";
   static constexpr size_t kArity = 1;
@@ -818,7 +831,7 @@ struct VectorNormOp : OpTraits {
   }
   template <typename T> static void jacobians(const Elem<T, 1>& e, T* out, T* const* jacs) {
     *out = norm_value(e.in[0], e.dims[0]);
-    norm_vjp(e.in[0], T(1), jacs[0], e.dims[0]);
+    norm_vjp(e.in[0], lit<T>(1), jacs[0], e.dims[0]);
   }
 };
 
@@ -826,7 +839,9 @@ struct VectorNormOp : OpTraits {
 template <int K>
 struct ProjectiveOp : OpTraits {
   static constexpr size_t kArity = 2;
-  static constexpr bool kLanes = true;
+  // Written for lanes, but one element at a time is faster: a dozen flops per element, against
+  // gathering 3-4 and scattering 2 of them lane by lane (0.7-0.9x, benchmarks/profile.md).
+  static constexpr bool kLanes = false;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
   template <typename T> static void value(const Elem<T, 2>& e, T* out) {
     projective_value<T, K>(e.in[0], e.in[1], out);
@@ -848,6 +863,7 @@ struct ApplyHomographyOp : ProjectiveOp<3> {
 };
 
 struct AffineTransformOp : OpTraits {
+  static constexpr bool kLanes = true;
   static constexpr const char* kName = "affine_transform";
   static constexpr const char* kArgs = "A:m,n;t:m;v:n";
   static constexpr size_t kArity = 3;

@@ -9,6 +9,7 @@
 // (imgeom_loops.h) and run the op's per-element functions over it in parallel.
 #pragma once
 
+#include <atomic>
 #include <cstdlib>
 #include <cstring>
 #include <initializer_list>
@@ -53,15 +54,17 @@ using VecD = D4;
 #pragma GCC pop_options
 #endif
 
-// Whether kernels of kLanes ops run their lane loops: unless TORCH_IMGEOM_NO_LANES=1 (one
-// element at a time, for tests comparing the two). Read once.
-inline bool lanes_enabled() {
-  static const bool on = [] {
+// Whether kernels of kLanes ops run their lane loops: unless TORCH_IMGEOM_NO_LANES=1 at start
+// or torch.ops.torch_imgeom._set_lanes(False) (one element at a time: for tests and benchmarks
+// comparing the two).
+inline std::atomic<bool>& lanes_flag() {
+  static std::atomic<bool> on{[] {
     const char* off = std::getenv("TORCH_IMGEOM_NO_LANES");
     return !(off && std::strcmp(off, "1") == 0);
-  }();
+  }()};
   return on;
 }
+inline bool lanes_enabled() { return lanes_flag().load(std::memory_order_relaxed); }
 
 // The copy of each lane loop the CPU runs.
 template <class Op, typename T, size_t N>
