@@ -22,6 +22,11 @@ inline V lanes_of(const T* p, int64_t stride, int64_t m, std::index_sequence<L..
 }
 template <typename V, typename T>
 inline V lanes_of(const T* p, int64_t stride, int64_t m) {
+  if (stride == 1 && m == kLanesOf<V>) {  // consecutive scalars (sinc): one vector load
+    V v;
+    std::memcpy(&v, p, sizeof(V));
+    return v;
+  }
   return lanes_of<V>(p, stride, m, std::make_index_sequence<kLanesOf<V>>{});
 }
 
