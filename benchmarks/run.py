@@ -847,7 +847,7 @@ def plot(rows: list[dict], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
-def run_refine(output_dir: Path, quick: bool) -> list[dict] | None:
+def run_refine(output_dir: Path, quick: bool, max_jacrev: int | None = None) -> list[dict] | None:
     """benchmarks/bench_refine.py into output_dir; its target rows, or None when it did not run."""
     refine = HERE / "bench_refine.py"
     if not refine.exists():
@@ -856,6 +856,7 @@ def run_refine(output_dir: Path, quick: bool) -> list[dict] | None:
         targets = Path(tmp) / "targets.json"
         command = [sys.executable, str(refine), "--output", str(output_dir / "results_refine.md")]
         command += ["--targets-json", str(targets)] + (["--quick"] if quick else [])
+        command += [] if max_jacrev is None else ["--max-jacrev", str(max_jacrev)]
         result = subprocess.run(command, check=False)
         if result.returncode != 0 or not targets.exists():
             print(f"benchmarks/bench_refine.py failed (exit {result.returncode}): its targets show as not run")
@@ -872,6 +873,11 @@ def main() -> None:
     )
     parser.add_argument("--ops-only", action="store_true", help="do not run benchmarks/bench_refine.py")
     parser.add_argument("--output-dir", type=Path, help="where results*.md and the plots go (default: benchmarks/)")
+    parser.add_argument(
+        "--max-jacrev",
+        type=int,
+        help="bench_refine.py --max-jacrev: its largest B for the jacrev variant (13 min at 1e4)",
+    )
     args = parser.parse_args()
     if not torch_imgeom.has_cpp_extension():
         raise SystemExit(f"the C++ extension is not built: {torch_imgeom.cpp_extension_error()}")
@@ -882,7 +888,7 @@ def main() -> None:
     load_start = _load_average()
     rows, bandwidth = measure(QUICK_SIZES if args.quick else SIZES)
     loads = (load_start, _load_average())
-    refine_targets = None if args.ops_only else run_refine(output_dir, args.quick)
+    refine_targets = None if args.ops_only else run_refine(output_dir, args.quick, args.max_jacrev)
     text = write_results(rows, bandwidth, loads, refine_targets, args.quick)
     plot(rows, output_dir / "results.png")
     refine_md = output_dir / "results_refine.md"
