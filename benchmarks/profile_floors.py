@@ -7,8 +7,9 @@ run.py), on 1 and 2 threads, interleaved:
 - the forward on N = 65,536 rows, repeated to 1e6 (inputs and output in L2: no memory traffic
   to speak of). When it takes about as long as the 1e6 forward, the kernel is compute bound:
   its floor is its arithmetic, and no memory or page trick moves it;
-- the memory-traffic bounds (bytes moved over this run's copy bandwidth) of the forward and of
-  a forward+backward, and kornia's forward+backward against the latter.
+- the memory-traffic bounds (bytes moved over this run's copy bandwidth) of the forward, of a
+  forward+backward (kornia's forward+backward against it) and of the explicit Jacobians (inputs
+  read, value and Jacobians written), beside the Jacobian kernel's time.
 
 Writes benchmarks/results_floors.md (or --output).
 """
@@ -48,6 +49,13 @@ def traffic(name: str, inputs: tuple[torch.Tensor, ...], n: int) -> tuple[int, i
     return fwd, fwd + per_input + grad_in + per_input
 
 
+def jacobian_traffic(name: str, inputs: tuple[torch.Tensor, ...], n: int) -> int:
+    """Bytes per element of the explicit Jacobians: per-element inputs read, value and Jacobians written."""
+    with torch.no_grad():
+        value, *jacs = getattr(torch.ops.torch_imgeom, name + "_jacobians")(*inputs)
+    return sum(_bytes(x, n) for x in (*inputs, value, *jacs))
+
+
 def lanes(on: bool, fn):
     def call():
         previous = torch.ops.torch_imgeom._set_lanes(on)
@@ -77,6 +85,7 @@ def measure(name: str, threads: int, bandwidth: float) -> dict:
         "fwd one": lanes(False, run.forward_task(raw, inputs)),
         "fwd cached": lanes(True, repeated(run.forward_task(raw, small), N // CACHED)),
         "f+b": run.with_backend("cpp", run.backward_task(public, inputs)),
+        "jac": run.forward_task(getattr(torch.ops.torch_imgeom, name + "_jacobians"), inputs),
     }
     kornia = run.kornia_fn(name)
     if kornia is not None:
@@ -88,6 +97,7 @@ def measure(name: str, threads: int, bandwidth: float) -> dict:
     row = {key: value * 1e3 for key, value in medians.items()}
     row["fwd bound"] = fwd_bytes * N / bandwidth * 1e3
     row["f+b bound"] = fb_bytes * N / bandwidth * 1e3
+    row["jac bound"] = jacobian_traffic(name, inputs, N) * N / bandwidth * 1e3
     row["fwd cached"] *= N / (CACHED * (N // CACHED))
     return row
 
@@ -95,8 +105,8 @@ def measure(name: str, threads: int, bandwidth: float) -> dict:
 def table(rows: dict[tuple[str, int], dict]) -> list[str]:
     out = [
         "| op | threads | fwd lanes | fwd one at a time | lanes gain | fwd in L2 | fwd bound | fwd / bound |"
-        " in L2 / bound | f+b cpp | f+b kornia | f+b bound | kornia / f+b bound |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        " in L2 / bound | f+b cpp | f+b kornia | f+b bound | kornia / f+b bound | jac cpp | jac bound |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (name, threads), r in rows.items():
         kornia = r.get("f+b kornia")
@@ -105,7 +115,7 @@ def table(rows: dict[tuple[str, int], dict]) -> list[str]:
             f"| {name} | {threads} | {r['fwd lanes']:.2f} | {r['fwd one']:.2f} | {r['fwd one'] / r['fwd lanes']:.1f}x"
             f" | {r['fwd cached']:.2f} | {r['fwd bound']:.2f} | {r['fwd lanes'] / r['fwd bound']:.1f}x"
             f" | {r['fwd cached'] / r['fwd bound']:.1f}x | {r['f+b']:.2f}"
-            f" | {kornia_cells[0]} | {r['f+b bound']:.2f} | {kornia_cells[1]} |"
+            f" | {kornia_cells[0]} | {r['f+b bound']:.2f} | {kornia_cells[1]} | {r['jac']:.2f} | {r['jac bound']:.2f} |"
         )
     return out
 
