@@ -616,3 +616,48 @@ def test_the_lane_loops_agree_with_one_element_at_a_time(tmp_path):
             torch.testing.assert_close(
                 a, b, rtol=tol, atol=tol * float(b.nan_to_num().abs().max()), equal_nan=True, msg=str(key)
             )
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
+def test_switching_the_lanes_while_kernels_run_on_other_threads():
+    """_set_lanes returns the previous setting; a kernel reads it once per call, so flipping it
+    while other threads run kernels changes which loop runs, never a result beyond rounding."""
+    set_lanes = torch.ops.torch_imgeom._set_lanes
+    g = torch.Generator().manual_seed(2)
+    omega = torch.randn(20_000, 3, generator=g, dtype=F64)
+    v = torch.randn(20_000, 3, generator=g, dtype=F64)
+    with torch_imgeom.use_backend("torch"):
+        expected = torch_imgeom.rotate_angle_axis(omega, v)
+    errors: list[float] = []
+
+    def work():
+        for _ in range(20):
+            errors.append(float((torch.ops.torch_imgeom.rotate_angle_axis(omega, v) - expected).abs().max()))
+
+    before = set_lanes(True)
+    try:
+        assert set_lanes(False) is True and set_lanes(True) is False
+        threads = [threading.Thread(target=work) for _ in range(3)]
+        for t in threads:
+            t.start()
+        for k in range(200):
+            set_lanes(k % 2 == 0)
+        for t in threads:
+            t.join()
+    finally:
+        set_lanes(before)
+    assert len(errors) == 60 and max(errors) < 1e-13
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
+def test_rows_beyond_a_lane_block_run_one_element_at_a_time():
+    """affine_transform with A (5, 7): J_A has 175 entries per element, more than a lane block holds
+    (32); the kernels take the one-element loop and agree with the torch path."""
+    g = torch.Generator().manual_seed(3)
+    A, t, v = (torch.randn(*s, generator=g, dtype=F64) for s in ((9, 5, 7), (9, 5), (9, 7)))
+    results = {}
+    for backend in ("cpp", "torch"):
+        with torch_imgeom.use_backend(backend):
+            results[backend] = jacobians.affine_transform(A, t, v)
+    for a, b in zip(results["cpp"], results["torch"], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-14)
