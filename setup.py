@@ -103,11 +103,18 @@ def _extension_setup() -> dict:
 
     extension = CppExtension(
         name="torch_imgeom._C",
-        sources=["csrc/imgeom_kernels.cpp", "csrc/ba_kernels.cpp", "csrc/refine_kernels.cpp"],
+        sources=[
+            "csrc/imgeom_kernels.cpp",
+            "csrc/imgeom_rotation_kernels.cpp",
+            "csrc/ba_kernels.cpp",
+            "csrc/refine_kernels.cpp",
+        ],
         depends=[
             "csrc/imgeom_math.h",
             "csrc/imgeom_loops.h",
             "csrc/imgeom_sleef.h",
+            "csrc/imgeom_lanes.h",
+            "csrc/imgeom_lane_loops.h",
             "csrc/imgeom_ops.h",
             "csrc/imgeom_series.h",
             "csrc/ba_loops.h",

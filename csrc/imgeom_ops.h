@@ -532,6 +532,14 @@ struct JacobiansKernel {
   m.def(::imgeom::Kernels<Op>::schema("").c_str());                  \
   m.def(::imgeom::Kernels<Op>::schema("_backward").c_str());         \
   m.def(::imgeom::Kernels<Op>::schema("_jacobians").c_str());
+// clang-format off
+// The Rodrigues ops, compiled in imgeom_rotation_kernels.cpp (the rest: imgeom_kernels.cpp).
+#define IMGEOM_ROTATION_OPS(X)             \
+  X(::imgeom::RotateAngleAxisOp)           \
+  X(::imgeom::AngleAxisToRotationMatrixOp) \
+  X(::imgeom::ProjectPointsNormalizedOp)   \
+  X(::imgeom::ProjectPointsBalOp)
+// clang-format on
 #define IMGEOM_IMPL(Op)                                                                  \
   m.impl(Op::kName, &::imgeom::Kernels<Op>::forward);                                    \
   m.impl((std::string(Op::kName) + "_backward").c_str(), &::imgeom::Kernels<Op>::backward); \

@@ -1,7 +1,7 @@
 """The C++ kernels of an op: teaching PyTorch about them, and the Function that runs them.
 
 Every op with a kernel has three dispatcher ops in the ``torch_imgeom`` namespace, declared
-and implemented in ``csrc/`` (``IMGEOM_OP`` in ``imgeom_kernels.cpp``):
+and implemented in ``csrc/`` (``IMGEOM_OPS`` in ``imgeom_kernels.cpp``):
 
 - ``name(*inputs) -> value``;
 - ``name_backward(grad, *inputs) -> grads``: one gradient per input, with its shape;
