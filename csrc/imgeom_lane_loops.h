@@ -11,8 +11,6 @@
 template <typename T>
 using Vec = std::conditional_t<std::is_same_v<T, float>, VecF, VecD>;
 
-constexpr int64_t kMaxRow = kMaxLaneRow;
-
 // The vector of p[l * stride] over the lanes l (lanes past m - 1 repeat element m - 1), built in
 // registers: lane-by-lane stores into a vector's memory would stall its load (store forwarding).
 template <typename V, typename T, size_t... L>
@@ -34,7 +32,7 @@ template <typename T, size_t N>
 struct LaneBlock {
   using V = Vec<T>;
   static constexpr int W = kLanesOf<V>;
-  V in[N][kMaxRow];
+  V in[N][kMaxLaneRow];
   Elem<V, N> e;
 
   // The shared inputs, once.
@@ -88,11 +86,20 @@ inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m) {
   scatter(out, row, o, step, m, std::make_index_sequence<kLanesOf<V>>{});
 }
 
-// Rodrigues coefficients of input 0 per block, or once when omega is shared by the batch.
-template <class Op, typename T, size_t N>
-inline void lane_rodrigues(LaneBlock<T, N>& b, bool shared, bool derivatives, bool first) {
-  if constexpr (Op::kRodrigues) {
-    if (!shared || first) b.e.k = rodrigues(b.e.in[0], derivatives);
+// body(e, i0, m) for the blocks of elements [begin, end): e the elements i0 .. i0 + m - 1 in
+// lanes, with the Rodrigues coefficients of input 0 per block, or once when it is shared.
+template <class Op, typename T, size_t N, typename F>
+inline void for_each_lane_block(const LaneInputs<T, N>& x, int64_t begin, int64_t end, bool derivatives,
+                                const F& body) {
+  LaneBlock<T, N> b(x);
+  const bool shared = x.stride[0] == 0;
+  for (int64_t i0 = begin; i0 < end; i0 += b.W) {
+    const int64_t m = std::min<int64_t>(b.W, end - i0);
+    b.gather(x, i0, m);
+    if constexpr (Op::kRodrigues) {
+      if (!shared || i0 == begin) b.e.k = rodrigues(b.e.in[0], derivatives);
+    }
+    body(b.e, i0, m);
   }
 }
 
@@ -101,16 +108,11 @@ template <class Op, typename T, size_t N>
 __attribute__((flatten)) void value_range(const LaneInputs<T, N>& x, T* o, int64_t out_row, int64_t begin,
                                           int64_t end) {
   using V = Vec<T>;
-  LaneBlock<T, N> b(x);
-  V out[kMaxRow] = {};  // zero: the rows an op leaves alone are still defined when scattered
-  const bool shared = x.stride[0] == 0;
-  for (int64_t i0 = begin; i0 < end; i0 += b.W) {
-    const int64_t m = std::min<int64_t>(b.W, end - i0);
-    b.gather(x, i0, m);
-    lane_rodrigues<Op>(b, shared, false, i0 == begin);
-    Op::value(b.e, out);
+  V out[kMaxLaneRow] = {};  // zero: the rows an op leaves alone are still defined when scattered
+  for_each_lane_block<Op>(x, begin, end, false, [&](const Elem<V, N>& e, int64_t i0, int64_t m) {
+    Op::value(e, out);
     scatter(out, out_row, o + i0 * out_row, out_row, m);
-  }
+  });
 }
 
 // The gradients of elements b0 .. b0 + m - 1 (a block of GradientSink): the grad of element i
@@ -121,19 +123,14 @@ __attribute__((flatten)) void vjp_block(const LaneInputs<T, N>& x, const T* g, i
                                         int64_t b0, int64_t m, const std::array<T*, N>& start,
                                         const std::array<int64_t, N>& step) {
   using V = Vec<T>;
-  LaneBlock<T, N> b(x);
-  V grad[kMaxRow], outs[N][kMaxRow] = {};
+  V grad[kMaxLaneRow], outs[N][kMaxLaneRow] = {};
   V* out_ptrs[N];
   for (size_t j = 0; j < N; ++j) out_ptrs[j] = outs[j];
-  const bool shared = x.stride[0] == 0;
-  for (int64_t e0 = 0; e0 < m; e0 += b.W) {
-    const int64_t i0 = b0 + e0, w = std::min<int64_t>(b.W, m - e0);
-    b.gather(x, i0, w);
+  for_each_lane_block<Op>(x, b0, b0 + m, true, [&](const Elem<V, N>& e, int64_t i0, int64_t w) {
     for (int64_t c = 0; c < g_row; ++c) grad[c] = lanes_of<V>(g + i0 * g_stride + c, g_stride, w);
-    lane_rodrigues<Op>(b, shared, true, e0 == 0);
-    Op::vjp(b.e, grad, out_ptrs);
-    for (size_t j = 0; j < N; ++j) scatter(outs[j], x.row[j], start[j] + e0 * step[j], step[j], w);
-  }
+    Op::vjp(e, grad, out_ptrs);
+    for (size_t j = 0; j < N; ++j) scatter(outs[j], x.row[j], start[j] + (i0 - b0) * step[j], step[j], w);
+  });
 }
 
 // The value and the Jacobians of elements [begin, end): jacobian j of element i at
@@ -143,19 +140,14 @@ __attribute__((flatten)) void jacobians_range(const LaneInputs<T, N>& x, T* o, i
                                               const std::array<T*, N>& jac, const std::array<int64_t, N>& jac_row,
                                               int64_t begin, int64_t end) {
   using V = Vec<T>;
-  LaneBlock<T, N> b(x);
-  V out[kMaxRow] = {}, jacs[N][kMaxRow] = {};
+  V out[kMaxLaneRow] = {}, jacs[N][kMaxLaneRow] = {};
   V* jac_ptrs[N];
   for (size_t j = 0; j < N; ++j) jac_ptrs[j] = jacs[j];
-  const bool shared = x.stride[0] == 0;
-  for (int64_t i0 = begin; i0 < end; i0 += b.W) {
-    const int64_t m = std::min<int64_t>(b.W, end - i0);
-    b.gather(x, i0, m);
-    lane_rodrigues<Op>(b, shared, true, i0 == begin);
-    Op::jacobians(b.e, out, jac_ptrs);
+  for_each_lane_block<Op>(x, begin, end, true, [&](const Elem<V, N>& e, int64_t i0, int64_t m) {
+    Op::jacobians(e, out, jac_ptrs);
     scatter(out, out_row, o + i0 * out_row, out_row, m);
     for (size_t j = 0; j < N; ++j) scatter(jacs[j], jac_row[j], jac[j] + i0 * jac_row[j], jac_row[j], m);
-  }
+  });
 }
 
 // The vector of p[index(l)] over the lanes l < m (lanes past m - 1 repeat m - 1), in registers.

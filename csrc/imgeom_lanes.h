@@ -22,8 +22,6 @@ namespace imgeom {
 
 typedef float F4 __attribute__((vector_size(16)));
 typedef double D2 __attribute__((vector_size(16)));
-typedef int32_t M4 __attribute__((vector_size(16)));
-typedef int64_t M2 __attribute__((vector_size(16)));
 #ifdef IMGEOM_SLEEF
 typedef float F8 __attribute__((vector_size(32)));
 typedef double D4 __attribute__((vector_size(32)));
@@ -72,26 +70,27 @@ inline T per_lane(T y, T x, const F& f) {
   }
 }
 
-// sqrt lane by lane compiles to the vector instruction (-fno-math-errno).
-template <typename T>
-inline T lane_sqrt(T x) {
-  return per_lane(x, [](ScalarOf<T> v) { return std::sqrt(v); });
-}
-template <typename T>
-inline T lane_sin(T x) {
-  return per_lane(x, [](ScalarOf<T> v) { return std::sin(v); });
-}
-template <typename T>
-inline T lane_cos(T x) {
-  return per_lane(x, [](ScalarOf<T> v) { return std::cos(v); });
-}
-template <typename T>
-inline T lane_atan(T x) {
-  return per_lane(x, [](ScalarOf<T> v) { return std::atan(v); });
-}
+// std::fn lane by lane (sqrt and abs compile to vector instructions, -fno-math-errno); the
+// AVX2 copy's overloads below take SLEEF's kernels instead where torch exports them.
+#define IMGEOM_LANE_LIBM(name, fn)                                      \
+  template <typename T>                                                 \
+  inline T name(T x) {                                                  \
+    return per_lane(x, [](ScalarOf<T> v) { return std::fn(v); });      \
+  }
+IMGEOM_LANE_LIBM(lane_sqrt, sqrt)
+IMGEOM_LANE_LIBM(lane_sin, sin)
+IMGEOM_LANE_LIBM(lane_cos, cos)
+IMGEOM_LANE_LIBM(lane_atan, atan)
+IMGEOM_LANE_LIBM(lane_abs, abs)
+#undef IMGEOM_LANE_LIBM
 template <typename T>
 inline T lane_atan2(T y, T x) {
   return per_lane(y, x, [](ScalarOf<T> a, ScalarOf<T> b) { return std::atan2(a, b); });
+}
+// std::max(a, b) lane by lane: a unless a < b (a when b is nan).
+template <typename T>
+inline T lane_max(T a, T b) {
+  return a < b ? b : a;
 }
 
 #ifdef IMGEOM_SLEEF
@@ -104,37 +103,26 @@ __m256d Sleef_atan2d4_u10(__m256d, __m256d) __attribute__((weak));
 #define IMGEOM_AVX2_FN __attribute__((target("avx2,fma"))) inline
 IMGEOM_AVX2_FN F8 lane_sqrt(F8 x) { return (F8)_mm256_sqrt_ps((__m256)x); }
 IMGEOM_AVX2_FN D4 lane_sqrt(D4 x) { return (D4)_mm256_sqrt_pd((__m256d)x); }
+// SLEEF's kernel where it is there, else the libm template above (lane_sin<F8> names it).
 IMGEOM_AVX2_FN F8 lane_sin(F8 x) {
-  if (vector_trig_available()) return (F8)Sleef_sinf8_u10((__m256)x);
-  return per_lane(x, [](float v) { return std::sin(v); });
+  return vector_trig_available() ? (F8)Sleef_sinf8_u10((__m256)x) : lane_sin<F8>(x);
 }
 IMGEOM_AVX2_FN D4 lane_sin(D4 x) {
-  if (vector_trig_available()) return (D4)Sleef_sind4_u10((__m256d)x);
-  return per_lane(x, [](double v) { return std::sin(v); });
+  return vector_trig_available() ? (D4)Sleef_sind4_u10((__m256d)x) : lane_sin<D4>(x);
 }
 IMGEOM_AVX2_FN F8 lane_cos(F8 x) {
-  if (vector_trig_available()) return (F8)Sleef_cosf8_u10((__m256)x);
-  return per_lane(x, [](float v) { return std::cos(v); });
+  return vector_trig_available() ? (F8)Sleef_cosf8_u10((__m256)x) : lane_cos<F8>(x);
 }
 IMGEOM_AVX2_FN D4 lane_cos(D4 x) {
-  if (vector_trig_available()) return (D4)Sleef_cosd4_u10((__m256d)x);
-  return per_lane(x, [](double v) { return std::cos(v); });
+  return vector_trig_available() ? (D4)Sleef_cosd4_u10((__m256d)x) : lane_cos<D4>(x);
 }
-IMGEOM_AVX2_FN F8 lane_atan(F8 x) {
-  if (Sleef_atanf8_u10) return (F8)Sleef_atanf8_u10((__m256)x);
-  return per_lane(x, [](float v) { return std::atan(v); });
-}
-IMGEOM_AVX2_FN D4 lane_atan(D4 x) {
-  if (Sleef_atand4_u10) return (D4)Sleef_atand4_u10((__m256d)x);
-  return per_lane(x, [](double v) { return std::atan(v); });
-}
+IMGEOM_AVX2_FN F8 lane_atan(F8 x) { return Sleef_atanf8_u10 ? (F8)Sleef_atanf8_u10((__m256)x) : lane_atan<F8>(x); }
+IMGEOM_AVX2_FN D4 lane_atan(D4 x) { return Sleef_atand4_u10 ? (D4)Sleef_atand4_u10((__m256d)x) : lane_atan<D4>(x); }
 IMGEOM_AVX2_FN F8 lane_atan2(F8 y, F8 x) {
-  if (Sleef_atan2f8_u10) return (F8)Sleef_atan2f8_u10((__m256)y, (__m256)x);
-  return per_lane(y, x, [](float a, float b) { return std::atan2(a, b); });
+  return Sleef_atan2f8_u10 ? (F8)Sleef_atan2f8_u10((__m256)y, (__m256)x) : lane_atan2<F8>(y, x);
 }
 IMGEOM_AVX2_FN D4 lane_atan2(D4 y, D4 x) {
-  if (Sleef_atan2d4_u10) return (D4)Sleef_atan2d4_u10((__m256d)y, (__m256d)x);
-  return per_lane(y, x, [](double a, double b) { return std::atan2(a, b); });
+  return Sleef_atan2d4_u10 ? (D4)Sleef_atan2d4_u10((__m256d)y, (__m256d)x) : lane_atan2<D4>(y, x);
 }
 #undef IMGEOM_AVX2_FN
 #endif

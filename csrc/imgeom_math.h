@@ -547,16 +547,6 @@ inline T power_of_two_floor(T x) {
   }
 }
 
-template <typename T>
-inline T lane_abs(T x) {
-  return per_lane(x, [](ScalarOf<T> v) { return std::abs(v); });
-}
-// std::max(a, b) lane by lane: a unless a < b (a when b is nan).
-template <typename T>
-inline T lane_max(T a, T b) {
-  return a < b ? b : a;
-}
-
 // 2^k with max |v_i| / 2^k in [1, 2): dividing by it is exact, and the squares of the scaled
 // entries neither overflow nor underflow. 1 when v is 0 or not finite (nothing to scale).
 template <typename T>

@@ -66,43 +66,12 @@ inline std::atomic<bool>& lanes_flag() {
 }
 inline bool lanes_enabled() { return lanes_flag().load(std::memory_order_relaxed); }
 
-// The copy of each lane loop the CPU runs.
-template <class Op, typename T, size_t N>
-inline void lanes_value(const LaneInputs<T, N>& x, T* o, int64_t out_row, int64_t begin, int64_t end) {
+// call (a function of imgeom_lane_loops.h with its arguments) in the copy the CPU runs.
 #ifdef IMGEOM_SLEEF
-  if (avx2_enabled()) return lanes_avx2::value_range<Op>(x, o, out_row, begin, end);
+#define IMGEOM_LANES(call) (::imgeom::avx2_enabled() ? ::imgeom::lanes_avx2::call : ::imgeom::lanes_generic::call)
+#else
+#define IMGEOM_LANES(call) ::imgeom::lanes_generic::call
 #endif
-  lanes_generic::value_range<Op>(x, o, out_row, begin, end);
-}
-template <class Op, typename T, size_t N>
-inline void lanes_vjp(const LaneInputs<T, N>& x, const T* g, int64_t g_stride, int64_t g_row, int64_t b0, int64_t m,
-                      const std::array<T*, N>& start, const std::array<int64_t, N>& step) {
-#ifdef IMGEOM_SLEEF
-  if (avx2_enabled()) return lanes_avx2::vjp_block<Op>(x, g, g_stride, g_row, b0, m, start, step);
-#endif
-  lanes_generic::vjp_block<Op>(x, g, g_stride, g_row, b0, m, start, step);
-}
-template <class Op, typename T, size_t N>
-inline void lanes_jacobians(const LaneInputs<T, N>& x, T* o, int64_t out_row, const std::array<T*, N>& jac,
-                            const std::array<int64_t, N>& jac_row, int64_t begin, int64_t end) {
-#ifdef IMGEOM_SLEEF
-  if (avx2_enabled()) return lanes_avx2::jacobians_range<Op>(x, o, out_row, jac, jac_row, begin, end);
-#endif
-  lanes_generic::jacobians_range<Op>(x, o, out_row, jac, jac_row, begin, end);
-}
-template <typename T>
-inline void lanes_normalized_jacobians_per_camera(const T* omega, int64_t omega_stride, int64_t n, const T* t,
-                                                  int64_t t_stride, int64_t t_inner, const T* X, int64_t X_stride,
-                                                  int64_t X_inner, T* o, T* jw, T* jt, T* jx, int64_t c_begin,
-                                                  int64_t c_end) {
-#ifdef IMGEOM_SLEEF
-  if (avx2_enabled())
-    return lanes_avx2::normalized_jacobians_per_camera_range(omega, omega_stride, n, t, t_stride, t_inner, X, X_stride,
-                                                             X_inner, o, jw, jt, jx, c_begin, c_end);
-#endif
-  lanes_generic::normalized_jacobians_per_camera_range(omega, omega_stride, n, t, t_stride, t_inner, X, X_stride,
-                                                       X_inner, o, jw, jt, jx, c_begin, c_end);
-}
 
 // --- signatures ---------------------------------------------------------------------------
 
@@ -403,7 +372,7 @@ struct Kernels<Op, std::index_sequence<I...>> {
         if (use_lanes(b, {row})) {
           const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
           ::imgeom::parallel_for(0, b.numel, kGrain,
-                                 [&](int64_t begin, int64_t end) { lanes_value<Op>(x, o, row, begin, end); });
+                                 [&](int64_t begin, int64_t end) { IMGEOM_LANES(value_range<Op>(x, o, row, begin, end)); });
           return;
         }
       }
@@ -444,7 +413,7 @@ struct Kernels<Op, std::index_sequence<I...>> {
           const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
           sink.run_blocks([&](int64_t b0, int64_t m, const std::array<scalar_t*, N>& start,
                               const std::array<int64_t, N>& step) {
-            lanes_vjp<Op>(x, g, gs, g_row, b0, m, start, step);
+            IMGEOM_LANES(vjp_block<Op>(x, g, gs, g_row, b0, m, start, step));
           });
           result = sink.finish();
           return;
@@ -487,7 +456,7 @@ struct Kernels<Op, std::index_sequence<I...>> {
         if (use_lanes(b, {row, jac_row[I]...})) {
           const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
           ::imgeom::parallel_for(0, b.numel, kGrain, [&](int64_t begin, int64_t end) {
-            lanes_jacobians<Op>(x, o, row, base, jac_row, begin, end);
+            IMGEOM_LANES(jacobians_range<Op>(x, o, row, base, jac_row, begin, end));
           });
           return;
         }

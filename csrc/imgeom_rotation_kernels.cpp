@@ -34,14 +34,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
       const std::array<scalar_t*, 3> jac{jw, jt, jx};
       const std::array<int64_t, 3> jac_row{6, 6, 6};
       ::imgeom::parallel_for(0, b.numel, kGrain, [&](int64_t begin, int64_t end) {
-        lanes_jacobians<ProjectPointsNormalizedOp>(x, o, 2, jac, jac_row, begin, end);
+        IMGEOM_LANES(jacobians_range<ProjectPointsNormalizedOp>(x, o, 2, jac, jac_row, begin, end));
       });
       return;
     }
     if (lanes_enabled()) {  // the lane code of the loop above, so both give the same bits
       const int64_t cameras = b.numel / n0;
       ::imgeom::parallel_for(0, cameras, std::max<int64_t>(1, kGrain / n0), [&](int64_t begin, int64_t end) {
-        lanes_normalized_jacobians_per_camera(p0, s0, n0, p1, s1, n1, p2, s2, n2, o, jw, jt, jx, begin, end);
+        IMGEOM_LANES(normalized_jacobians_per_camera_range(p0, s0, n0, p1, s1, n1, p2, s2, n2, o, jw, jt, jx, begin,
+                                                           end));
       });
       return;
     }
