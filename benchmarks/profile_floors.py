@@ -9,7 +9,8 @@ run.py), on 1 and 2 threads, interleaved:
   its floor is its arithmetic, and no memory or page trick moves it;
 - the memory-traffic bounds (bytes moved over this run's copy bandwidth) of the forward, of a
   forward+backward (kornia's forward+backward against it) and of the explicit Jacobians (inputs
-  read, value and Jacobians written), beside the Jacobian kernel's time.
+  read, value and Jacobians written), beside the Jacobian kernel's time: fresh results, and
+  written into buffers allocated once (``<op>_jacobians_out``, the ``out=`` of the public functions).
 
 Writes benchmarks/results_floors.md (or --output).
 """
@@ -67,6 +68,10 @@ def lanes(on: bool, fn):
     return call
 
 
+def raw_jacobians(name: str, out: bool = False):
+    return getattr(torch.ops.torch_imgeom, name + ("_jacobians_out" if out else "_jacobians"))
+
+
 def repeated(fn, times: int):
     def call():
         for _ in range(times):
@@ -87,6 +92,9 @@ def measure(name: str, threads: int, bandwidth: float) -> dict:
         "f+b": run.with_backend("cpp", run.backward_task(public, inputs)),
         "jac": run.forward_task(getattr(torch.ops.torch_imgeom, name + "_jacobians"), inputs),
     }
+    with torch.no_grad():  # out=: the results' buffers allocated once and rewritten (no fresh pages)
+        buffers = dict(zip(REGISTRY[name].result_names, raw_jacobians(name)(*inputs), strict=True))
+    tasks["jac out"] = run.forward_task(lambda *xs: raw_jacobians(name, out=True)(*xs, **buffers), inputs)
     kornia = run.kornia_fn(name)
     if kornia is not None:
         tasks["f+b kornia"] = run.backward_task(kornia, inputs)
@@ -105,8 +113,9 @@ def measure(name: str, threads: int, bandwidth: float) -> dict:
 def table(rows: dict[tuple[str, int], dict]) -> list[str]:
     out = [
         "| op | threads | fwd lanes | fwd one at a time | lanes gain | fwd in L2 | fwd bound | fwd / bound |"
-        " in L2 / bound | f+b cpp | f+b kornia | f+b bound | kornia / f+b bound | jac cpp | jac bound |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        " in L2 / bound | f+b cpp | f+b kornia | f+b bound | kornia / f+b bound | jac cpp | jac out= | jac bound"
+        " | jac out= / bound |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (name, threads), r in rows.items():
         kornia = r.get("f+b kornia")
@@ -115,7 +124,8 @@ def table(rows: dict[tuple[str, int], dict]) -> list[str]:
             f"| {name} | {threads} | {r['fwd lanes']:.2f} | {r['fwd one']:.2f} | {r['fwd one'] / r['fwd lanes']:.1f}x"
             f" | {r['fwd cached']:.2f} | {r['fwd bound']:.2f} | {r['fwd lanes'] / r['fwd bound']:.1f}x"
             f" | {r['fwd cached'] / r['fwd bound']:.1f}x | {r['f+b']:.2f}"
-            f" | {kornia_cells[0]} | {r['f+b bound']:.2f} | {kornia_cells[1]} | {r['jac']:.2f} | {r['jac bound']:.2f} |"
+            f" | {kornia_cells[0]} | {r['f+b bound']:.2f} | {kornia_cells[1]} | {r['jac']:.2f} | {r['jac out']:.2f}"
+            f" | {r['jac bound']:.2f} | {r['jac out'] / r['jac bound']:.1f}x |"
         )
     return out
 
@@ -144,7 +154,9 @@ def main() -> None:
         "float32, N = 1e6 per-element rows, matrix arguments shared; medians in ms, interleaved."
         " `fwd in L2`: the forward on 65,536 rows (in L2), repeated to 1e6 rows. The bounds are bytes"
         " moved over this run's copy bandwidth on the row's threads; `f+b` reads the inputs and the"
-        " incoming gradient again and writes one gradient per per-element input.",
+        " incoming gradient again and writes one gradient per per-element input. `jac out=`: the"
+        " Jacobian kernel writing into buffers allocated once (`<op>_jacobians_out`), as an LM loop"
+        " calls it; `jac cpp` allocates fresh results on every call (page faults on first write).",
         "",
         *table(rows),
         "",

@@ -452,6 +452,9 @@ def measure_row(name: str, dtype: torch.dtype, n: int, inputs, compiled, bandwid
     op = REGISTRY[name]
     jac_fn = getattr(explicit_jacobians, name)
     fns = {impl: with_backend(impl, forward_task(jac_fn, inputs)) for impl in ("cpp", "torch")}
+    with torch.no_grad(), torch_imgeom.use_backend("cpp"):  # out=: buffers allocated once, as an LM loop does
+        buffers = tuple(torch.empty_like(r) for r in jac_fn(*inputs))
+    fns["cpp_out"] = with_backend("cpp", forward_task(lambda *xs: jac_fn(*xs, out=buffers), inputs))
     fns["vmap_jacrev"] = vmap_jacrev_task(op.value, inputs, n, op.elementwise)
     if peers["kornia"] is not None:
         fns["vmap_jacrev_kornia"] = vmap_jacrev_task(per_element_fn(peers["kornia"], inputs, n), inputs, n)
@@ -609,8 +612,8 @@ def write_results(
     lines += ["", "## All measurements", ""]
     header = (
         "| op | dtype | N | threads | load | others | fwd cpp | fwd torch | fwd kornia | fwd compile | bound "
-        "| cpp/bound | f+b cpp | f+b torch | f+b kornia | f+b compile | jac cpp | jac torch | vmap(jacrev) "
-        "| vmap(jacrev) kornia |"
+        "| cpp/bound | f+b cpp | f+b torch | f+b kornia | f+b compile | jac cpp | jac out= | jac torch "
+        "| vmap(jacrev) | vmap(jacrev) kornia |"
     )
     lines += [header, "|" + "---|" * (header.count("|") - 1)]
     for r in rows:
@@ -621,10 +624,16 @@ def write_results(
             f"| {_ratio(f['torch'], f['cpp'])} | {_peer_cell(r, 'forward', 'kornia')} "
             f"| {_ratio(f['compile'], f['cpp'])} | {_ms(f['bound'])} | {f['cpp'] / f['bound']:.1f} | {_ms(b['cpp'])} "
             f"| {_ratio(b['torch'], b['cpp'])} | {_peer_cell(r, 'forward+backward', 'kornia')} "
-            f"| {_ratio(b['compile'], b['cpp'])} | {_ms(j['cpp'])} | {_ratio(j['torch'], j['cpp'])} "
+            f"| {_ratio(b['compile'], b['cpp'])} | {_ms(j['cpp'])} | {_ms(j.get('cpp_out'))} "
+            f"| {_ratio(j['torch'], j['cpp'])} "
             f"| {_ratio(j['vmap_jacrev'], j['cpp'])} | {_peer_cell(r, 'jacobians', 'vmap_jacrev_kornia')} |"
         )
-    lines += ["", "(`fwd cpp`, `f+b cpp`, `jac cpp`, `bound`: ms; the other columns: ratio to the C++ path.)", ""]
+    lines += [
+        "",
+        "(`fwd cpp`, `f+b cpp`, `jac cpp`, `jac out=`, `bound`: ms; the other columns: ratio to the C++ path. "
+        "`jac out=`: the C++ Jacobians written into buffers allocated once, `jacobians.<op>(..., out=...)`.)",
+        "",
+    ]
     lines += _peer_table(rows)
     failures = [(r, key, why) for r in rows for key, why in r["failures"].items()]
     if failures:
@@ -784,11 +793,13 @@ def target_rows(rows: list[dict]) -> list[dict]:
                 out.append(target_row(what, f">= {JACREV_TARGET:g}x", why, None, None))
                 continue
             r = j[impl] / j["cpp"]
+            reused = j.get("cpp_out")
+            out_note = "" if reused is None else f" (out= {_ms(reused)} ms: {j[impl] / reused:.1f}x)"
             out.append(
                 target_row(
                     what,
                     f">= {JACREV_TARGET:g}x",
-                    f"vmap(jacrev) {_ms(j[impl])} ms, cpp {_ms(j['cpp'])} ms",
+                    f"vmap(jacrev) {_ms(j[impl])} ms, cpp {_ms(j['cpp'])} ms{out_note}",
                     r,
                     r >= JACREV_TARGET,
                     full,

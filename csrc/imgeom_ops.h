@@ -20,6 +20,8 @@
 #include <utility>
 #include <vector>
 
+#include <ATen/MemoryOverlap.h>
+
 #include "imgeom_loops.h"
 #include "imgeom_math.h"
 
@@ -288,6 +290,59 @@ inline Checked check_call(const Signature& sig, const std::vector<at::Tensor>& x
   return c;
 }
 
+// --- the results of a Jacobian kernel -----------------------------------------------------------
+
+// Fresh tensors (name_jacobians), or the caller's (name_jacobians_out: an LM loop reuses its
+// buffers, and a buffer written again costs no page faults). The caller's must be exactly what
+// the kernel would allocate (shape, dtype, device, contiguous) and share no memory with the
+// inputs or with one another; the results are not differentiable, so no input may require grad
+// while grad mode is on.
+class JacobianResults {
+ public:
+  JacobianResults(std::string fn, const std::vector<at::Tensor>& inputs, const std::vector<std::string>& names,
+                  const at::Tensor* given)
+      : fn_(std::move(fn)), inputs_(inputs), given_(given) {
+    if (!given_) return;
+    for (size_t j = 0; j < inputs_.size(); ++j)
+      TORCH_CHECK(!(at::GradMode::is_enabled() && inputs_[j].requires_grad()), fn_,
+                  ": out= results are not differentiable, but argument '", names[j],
+                  "' requires grad (call it under torch.no_grad(), or without out=)");
+  }
+  // The next result (value, then J_1 .. J_k), of shape batch + tail.
+  at::Tensor take(const std::string& name, const Batch& b, at::IntArrayRef tail) {
+    const at::Tensor& like = inputs_[0];
+    if (!given_) return taken(empty_rows(b, tail, like));
+    const at::Tensor& out = given_[taken_.size()];
+    const std::vector<int64_t> expected = concat(b.shape, tail);
+    TORCH_CHECK_VALUE(out.sizes().vec() == expected, fn_, ": argument '", name, "' must have shape ",
+                      fmt_shape(expected), ", got ", fmt_shape(out.sizes()));
+    TORCH_CHECK_TYPE(out.scalar_type() == like.scalar_type(), fn_, ": argument '", name, "' must have dtype ",
+                     dtype_name(like.scalar_type()), " (the inputs'), got ", dtype_name(out.scalar_type()));
+    TORCH_CHECK_VALUE(out.device() == like.device(), fn_, ": argument '", name, "' must be on ", like.device().str(),
+                      " (the inputs' device), got ", out.device().str());
+    TORCH_CHECK_VALUE(out.is_contiguous(), fn_, ": argument '", name, "' must be contiguous");
+    // get_overlap_status says TooHard for any expanded tensor: only one of the same storage counts.
+    auto overlaps = [&](const at::Tensor& other) {
+      return out.storage().is_alias_of(other.storage()) && at::get_overlap_status(out, other) != at::MemOverlapStatus::No;
+    };
+    for (const at::Tensor& x : inputs_)
+      TORCH_CHECK_VALUE(!overlaps(x), fn_, ": argument '", name, "' shares memory with an input");
+    for (const at::Tensor& t : taken_)
+      TORCH_CHECK_VALUE(!overlaps(t), fn_, ": argument '", name, "' shares memory with another result");
+    return taken(out);
+  }
+
+ private:
+  at::Tensor taken(at::Tensor t) {
+    taken_.push_back(t);
+    return t;
+  }
+  std::string fn_;
+  const std::vector<at::Tensor>& inputs_;
+  const at::Tensor* given_;
+  std::vector<at::Tensor> taken_;
+};
+
 // --- the kernels of an op -------------------------------------------------------------------
 
 template <size_t>
@@ -435,19 +490,31 @@ struct Kernels<Op, std::index_sequence<I...>> {
     }
   }
 
-  static JacTuple jacobians(TensorRef<I>... xs) {
-    const std::vector<at::Tensor> in{xs...};
+  static JacTuple jacobians(TensorRef<I>... xs) { return jacobians_into({xs...}, nullptr); }
+  // name_jacobians_out: the same results, written into value and js (JacobianResults).
+  static void jacobians_out(TensorRef<I>... xs, const at::Tensor& value, TensorRef<I>... js) {
+    const std::array<at::Tensor, N + 1> given{value, js...};
+    jacobians_into({xs...}, given.data());
+  }
+  // The names of the results: value, J_<argument> per input.
+  static std::vector<std::string> result_names() { return {"value", "J_" + signature().args[I].name...}; }
+  static std::vector<std::string> arg_names() { return {signature().args[I].name...}; }
+
+  static JacTuple jacobians_into(const std::vector<at::Tensor>& in, const at::Tensor* given) {
     const Checked c = check_call(signature(), in, std::string(Op::kName) + "_jacobians");
     const Batch b = flatten_batch(in, tail_dims());
     const std::vector<int64_t> out_tail = Op::out_tail(c.dims.data());
     const int64_t row = product(out_tail);
-    at::Tensor value = empty_rows(b, out_tail, in[0]);
+    const std::vector<std::string> names = result_names();
+    JacobianResults results(std::string(Op::kName) + "_jacobians_out", in, arg_names(), given);
+    at::Tensor value = results.take(names[0], b, out_tail);
     std::array<at::Tensor, N> jacs;
     std::array<int64_t, N> jac_row{};
     for (size_t j = 0; j < N; ++j) {
       const std::vector<int64_t> tail = in_tail(in[j], j);
       jac_row[j] = row * product(tail);
-      jacs[j] = Op::kElementwise ? empty_rows(b, tail, in[0]) : empty_rows(b, {row, product(tail)}, in[0]);
+      jacs[j] = results.take(names[j + 1], b,
+                             Op::kElementwise ? at::IntArrayRef(tail) : at::IntArrayRef({row, product(tail)}));
     }
     AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
       scalar_t* o = value.mutable_data_ptr<scalar_t>();
@@ -483,6 +550,12 @@ struct Kernels<Op, std::index_sequence<I...>> {
     };
     if (suffix.empty()) return name + "(" + args + ") -> Tensor";
     if (suffix == "_backward") return name + "(Tensor grad, " + args + ") -> " + (N == 1 ? "Tensor" : tensors(N));
+    if (suffix == "_jacobians_out") {  // keyword-only results, each written in place: Tensor(a!) value, ...
+      std::string outs;
+      const std::vector<std::string> names = result_names();
+      for (size_t j = 0; j < names.size(); ++j) outs += ", Tensor(" + std::string(1, char('a' + j)) + "!) " + names[j];
+      return name + "(" + args + ", *" + outs + ") -> ()";
+    }
     return name + "(" + args + ") -> " + tensors(N + 1);
   }
 };
@@ -492,6 +565,7 @@ struct Kernels<Op, std::index_sequence<I...>> {
 template <class Op>
 struct JacobiansKernel {
   static constexpr auto value = &Kernels<Op>::jacobians;
+  static constexpr auto out = &Kernels<Op>::jacobians_out;
 };
 
 }  // namespace imgeom
@@ -500,7 +574,8 @@ struct JacobiansKernel {
 #define IMGEOM_DEFINE(Op)                                            \
   m.def(::imgeom::Kernels<Op>::schema("").c_str());                  \
   m.def(::imgeom::Kernels<Op>::schema("_backward").c_str());         \
-  m.def(::imgeom::Kernels<Op>::schema("_jacobians").c_str());
+  m.def(::imgeom::Kernels<Op>::schema("_jacobians").c_str());        \
+  m.def(::imgeom::Kernels<Op>::schema("_jacobians_out").c_str());
 // clang-format off
 // The Rodrigues ops, compiled in imgeom_rotation_kernels.cpp (the rest: imgeom_kernels.cpp).
 #define IMGEOM_ROTATION_OPS(X)             \
@@ -512,4 +587,5 @@ struct JacobiansKernel {
 #define IMGEOM_IMPL(Op)                                                                  \
   m.impl(Op::kName, &::imgeom::Kernels<Op>::forward);                                    \
   m.impl((std::string(Op::kName) + "_backward").c_str(), &::imgeom::Kernels<Op>::backward); \
-  m.impl((std::string(Op::kName) + "_jacobians").c_str(), ::imgeom::JacobiansKernel<Op>::value);
+  m.impl((std::string(Op::kName) + "_jacobians").c_str(), ::imgeom::JacobiansKernel<Op>::value); \
+  m.impl((std::string(Op::kName) + "_jacobians_out").c_str(), ::imgeom::JacobiansKernel<Op>::out);

@@ -11,15 +11,18 @@ namespace {
 // against its points (B, N, 3)): its Rodrigues coefficients, R and left Jacobian once per camera
 // (normalized_jacobians_with_Jl), a block of cameras at a time, and the camera read in place
 // (FlatInput::inner), never expanded.
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_per_camera(const at::Tensor& omega,
-                                                                                           const at::Tensor& t,
-                                                                                           const at::Tensor& X) {
+// given: the caller's results (value, J_omega, J_t, J_X) or null (JacobianResults).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_into(const at::Tensor& omega,
+                                                                                     const at::Tensor& t,
+                                                                                     const at::Tensor& X,
+                                                                                     const at::Tensor* given) {
   using K = Kernels<ProjectPointsNormalizedOp>;
   const std::vector<at::Tensor> in{omega, t, X};
   const Checked c = check_call(K::signature(), in, "project_points_normalized_jacobians");
   Batch b = flatten_batch(in, {1, 1, 1}, /*allow_inner=*/true);
-  at::Tensor value = empty_rows(b, {2}, X), J_omega = empty_rows(b, {2, 3}, X), J_t = empty_rows(b, {2, 3}, X),
-             J_X = empty_rows(b, {2, 3}, X);
+  JacobianResults results("project_points_normalized_jacobians_out", in, K::arg_names(), given);
+  at::Tensor value = results.take("value", b, {2}), J_omega = results.take("J_omega", b, {2, 3}),
+             J_t = results.take("J_t", b, {2, 3}), J_X = results.take("J_X", b, {2, 3});
   AT_DISPATCH_FLOATING_TYPES(X.scalar_type(), "torch_imgeom", [&] {
     const scalar_t *p0 = b.ptr<scalar_t>(0), *p1 = b.ptr<scalar_t>(1), *p2 = b.ptr<scalar_t>(2);
     const int64_t s0 = b.inputs[0].stride, s1 = b.inputs[1].stride, s2 = b.inputs[2].stride;
@@ -77,12 +80,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
   });
   return {value, J_omega, J_t, J_X};
 }
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_per_camera(const at::Tensor& omega,
+                                                                                           const at::Tensor& t,
+                                                                                           const at::Tensor& X) {
+  return normalized_jacobians_into(omega, t, X, nullptr);
+}
+void normalized_jacobians_per_camera_out(const at::Tensor& omega, const at::Tensor& t, const at::Tensor& X,
+                                         const at::Tensor& value, const at::Tensor& J_omega, const at::Tensor& J_t,
+                                         const at::Tensor& J_X) {
+  const std::array<at::Tensor, 4> given{value, J_omega, J_t, J_X};
+  normalized_jacobians_into(omega, t, X, given.data());
+}
 
 }  // namespace
 
 template <>
 struct JacobiansKernel<ProjectPointsNormalizedOp> {
   static constexpr auto value = &normalized_jacobians_per_camera;
+  static constexpr auto out = &normalized_jacobians_per_camera_out;
 };
 
 }  // namespace imgeom

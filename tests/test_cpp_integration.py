@@ -80,7 +80,7 @@ def test_environment_variable_chooses_the_backend():
 
 def test_every_registry_op_has_kernels():
     for name in NAMES:
-        for suffix in ("", "_backward", "_jacobians"):
+        for suffix in ("", "_backward", "_jacobians", "_jacobians_out"):
             assert hasattr(torch.ops.torch_imgeom, f"{name}{suffix}"), f"{name}{suffix}"
     assert torch_imgeom.cpp_extension_error() is None
 

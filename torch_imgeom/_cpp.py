@@ -119,6 +119,17 @@ def _fake_jacobians(op: Op) -> Callable[..., tuple[torch.Tensor, ...]]:
     return fake
 
 
+def _fake_jacobians_out(op: Op) -> Callable[..., None]:
+    def fake(*inputs: torch.Tensor, **out: torch.Tensor) -> None:
+        batch, sizes = op.validate(inputs)
+        for name, tail in zip(op.result_names, op.result_tails(sizes), strict=True):
+            shape = (*batch, *tail)
+            if tuple(out[name].shape) != shape:
+                raise ValueError(f"{op.name}: out {name!r} must have shape {shape}, got {tuple(out[name].shape)}")
+
+    return fake
+
+
 def _differentiate(fn: Callable[..., tuple[torch.Tensor, ...]]) -> tuple[Callable, Callable]:
     """(setup_context, backward) that differentiate ``fn``, the torch-path twin of a kernel."""
 
@@ -141,6 +152,7 @@ def register(op: Op) -> None:
     torch.library.register_fake(qualified, _fake_value(op))
     torch.library.register_fake(f"{qualified}_backward", _fake_backward(op))
     torch.library.register_fake(f"{qualified}_jacobians", _fake_jacobians(op))
+    torch.library.register_fake(f"{qualified}_jacobians_out", _fake_jacobians_out(op))
 
     backward_op = raw(f"{op.name}_backward")
 

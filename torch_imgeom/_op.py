@@ -184,12 +184,50 @@ class Op:
             return self.value(*inputs)  # nothing to differentiate: the plain formula, for Inductor
         return self.function.apply(*inputs)
 
-    def explicit_jacobians(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Validate and return ``(value, J_1, ..., J_k)``, fresh and contiguous, over the batch."""
+    @property
+    def result_names(self) -> tuple[str, ...]:
+        """Names of ``(value, J_1, ..., J_k)``: ``value``, then ``J_<argument>`` per input."""
+        return ("value", *(f"J_{a.name}" for a in self.args))
+
+    def explicit_jacobians(
+        self, *inputs: torch.Tensor, out: Sequence[torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, ...]:
+        """Validate and return ``(value, J_1, ..., J_k)``, fresh and contiguous, over the batch,
+        or written into ``out`` (see ``_jacobians_into``)."""
         batch, sizes = self.validate(inputs)
+        if out is not None:
+            return self._jacobians_into(inputs, out, batch, sizes)
         if self.runs_on_cpp(inputs) and (torch.compiler.is_compiling() or not _cpp.needs_torch_formula(inputs)):
             return tuple(_cpp.raw(f"{self.name}_jacobians")(*inputs))
         return self._shaped(self.jacobians(*inputs), batch, sizes)
+
+    def _jacobians_into(
+        self, inputs: Sequence[torch.Tensor], out: Sequence[torch.Tensor], batch: torch.Size, sizes: Mapping[str, int]
+    ) -> tuple[torch.Tensor, ...]:
+        """``out=``: the results written into the caller's tensors (an LM loop reuses its buffers:
+        no allocation, no fresh pages), returned as a tuple of those tensors. Not differentiable:
+        an input that requires grad, a dual tensor or a ``torch.func`` transform raises."""
+        names = self.result_names
+        if not isinstance(out, (tuple, list)) or len(out) != len(names):
+            raise TypeError(
+                f"{self.name}: out must be a tuple of {len(names)} tensors ({', '.join(names)}), got {_describe(out)}"
+            )
+        if _cpp.needs_torch_formula(inputs):
+            raise RuntimeError(
+                f"{self.name}: out= results are not differentiable, but an input requires grad, is a dual "
+                "tensor or is inside a torch.func transform (call it under torch.no_grad(), or without out=)"
+            )
+        like = inputs[0]
+        written: list[torch.Tensor] = []
+        for name, result, tail in zip(names, out, self.result_tails(sizes), strict=True):
+            _check_out(self.name, name, result, (*batch, *tail), like, (*inputs, *written))
+            written.append(result)
+        if self.runs_on_cpp(inputs):
+            _cpp.raw(f"{self.name}_jacobians_out")(*inputs, **dict(zip(names, out, strict=True)))
+        else:
+            for result, value in zip(out, self._shaped(self.jacobians(*inputs), batch, sizes), strict=True):
+                result.copy_(value)
+        return tuple(out)
 
     def torch_jacobians(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The torch-path ``(value, J_1, ..., J_k)``, shaped as the C++ kernel returns them."""
@@ -215,6 +253,47 @@ class Op:
 
     def __repr__(self) -> str:
         return f"Op({self.name!r})"
+
+
+def _describe(x: object) -> str:
+    if isinstance(x, (tuple, list)):
+        return f"a {type(x).__name__} of {len(x)}"
+    return type(x).__name__
+
+
+def _check_out(
+    fn: str, name: str, out: object, shape: tuple[int, ...], like: torch.Tensor, others: Sequence[torch.Tensor]
+) -> None:
+    """One ``out=`` tensor: exactly what the kernel would allocate, sharing memory with nothing."""
+    if not isinstance(out, torch.Tensor):
+        raise TypeError(f"{fn}: out {name!r} must be a tensor, got {type(out).__name__}")
+    if out.dtype != like.dtype:
+        raise TypeError(f"{fn}: out {name!r} must have dtype {like.dtype} (the inputs'), got {out.dtype}")
+    if tuple(out.shape) != shape:
+        raise ValueError(f"{fn}: out {name!r} must have shape {tuple(shape)}, got {tuple(out.shape)}")
+    if out.device != like.device:
+        raise ValueError(f"{fn}: out {name!r} must be on {like.device} (the inputs' device), got {out.device}")
+    if not out.is_contiguous():
+        raise ValueError(f"{fn}: out {name!r} must be contiguous")
+    if out.requires_grad and torch.is_grad_enabled():
+        raise RuntimeError(f"{fn}: out {name!r} requires grad; out= results are not differentiable")
+    for other in others:
+        if _overlap(out, other):
+            raise ValueError(f"{fn}: out {name!r} shares memory with an input or another result")
+
+
+def _overlap(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether the byte ranges the two tensors span intersect (exact for contiguous ones)."""
+
+    def span(t: torch.Tensor) -> tuple[int, int]:
+        low = sum(min(0, (n - 1) * s) for n, s in zip(t.shape, t.stride(), strict=True))
+        high = sum(max(0, (n - 1) * s) for n, s in zip(t.shape, t.stride(), strict=True))
+        return t.data_ptr() + low * t.element_size(), t.data_ptr() + (high + 1) * t.element_size()
+
+    if a.numel() == 0 or b.numel() == 0 or a.device != b.device:
+        return False
+    (a0, a1), (b0, b1) = span(a), span(b)
+    return a0 < b1 and b0 < a1
 
 
 class _AnySizes(dict):
