@@ -321,6 +321,8 @@ class JacobianResults {
     TORCH_CHECK_VALUE(out.device() == like.device(), fn_, ": argument '", name, "' must be on ", like.device().str(),
                       " (the inputs' device), got ", out.device().str());
     TORCH_CHECK_VALUE(out.is_contiguous(), fn_, ": argument '", name, "' must be contiguous");
+    TORCH_CHECK(!(at::GradMode::is_enabled() && out.requires_grad()), fn_, ": argument '", name,
+                "' requires grad; out= results are not differentiable");
     // get_overlap_status says TooHard for any expanded tensor: only one of the same storage counts.
     auto overlaps = [&](const at::Tensor& other) {
       return out.storage().is_alias_of(other.storage()) && at::get_overlap_status(out, other) != at::MemOverlapStatus::No;
@@ -329,6 +331,9 @@ class JacobianResults {
       TORCH_CHECK_VALUE(!overlaps(x), fn_, ": argument '", name, "' shares memory with an input");
     for (const at::Tensor& t : taken_)
       TORCH_CHECK_VALUE(!overlaps(t), fn_, ": argument '", name, "' shares memory with another result");
+    // Written in place: its version counter moves, as for any in-place op, so that autograd
+    // refuses a graph that saved it before (and an inference tensor outside inference mode raises).
+    out.unsafeGetTensorImpl()->bump_version();
     return taken(out);
   }
 

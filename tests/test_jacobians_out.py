@@ -117,6 +117,30 @@ def test_out_is_not_differentiable_and_says_so(case):
         case.jac(*inputs, out=grad_out)
 
 
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_out_moves_the_version_counters_as_in_place_writes_do(case):
+    """A graph that saved a buffer before out= rewrote it must refuse to backpropagate (it would
+    use the new values: a silently wrong gradient); an inference tensor outside inference mode
+    cannot be written."""
+    inputs = sample(case, [(3,)] * case.arity, F64)
+    out = _buffers(case.jac(*inputs))
+    weight = torch.ones_like(out[-1], requires_grad=True)
+    loss = (weight * out[-1]).sum()  # saves out[-1] for the backward
+    versions = [o._version for o in out]
+    case.jac(*inputs, out=out)
+    assert all(o._version > v for o, v in zip(out, versions, strict=True))
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        loss.backward()
+    with torch.inference_mode():
+        frozen = _buffers(case.jac(*inputs))
+    with pytest.raises(RuntimeError, match="Inplace update to inference tensor outside InferenceMode"):
+        case.jac(*inputs, out=frozen)
+    with torch.inference_mode():  # inside inference mode they are written
+        for g, f in zip(case.jac(*inputs, out=frozen), case.jac(*inputs), strict=True):
+            torch.testing.assert_close(g, f, rtol=0, atol=0)
+
+
 @needs_cpp
 @pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
 def test_raw_out_op_checks_what_it_writes(case):
@@ -145,6 +169,8 @@ def test_raw_out_op_checks_what_it_writes(case):
     tracked = (inputs[0].clone().requires_grad_(True), *inputs[1:])
     with pytest.raises(RuntimeError, match="out= results are not differentiable"):
         raw(*tracked, **out)
+    with pytest.raises(RuntimeError, match=f"argument '{last}' requires grad; out= results are not differentiable"):
+        raw(*inputs, **{**out, last: out[last].clone().requires_grad_(True)})
 
 
 def _overlap_raw(raw, inputs, out, last):
