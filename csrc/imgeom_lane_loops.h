@@ -28,6 +28,87 @@ inline V lanes_of(const T* p, int64_t stride, int64_t m) {
   return lanes_of<V>(p, stride, m, std::make_index_sequence<kLanesOf<V>>{});
 }
 
+// A full block of W consecutive AoS rows of R <= 4 scalars (W * R scalars, that is R vectors)
+// and its R component vectors (lane l: element l), one into the other by R (R - 1) two-source
+// shuffles with constant masks, instead of W * R lane-by-lane inserts or extracts: in the AoS
+// order, scalar f sits in vector f / W, lane f % W, and is component f % R of element f / R.
+template <int W, int R, bool kToLanes>
+struct Transpose {
+  static constexpr int flat(int t, int j) { return kToLanes ? j * R + t : t * W + j; }
+  // the source vector and lane of target vector t's lane j
+  static constexpr int source(int t, int j) { return kToLanes ? flat(t, j) / W : flat(t, j) % R; }
+  static constexpr int lane(int t, int j) { return kToLanes ? flat(t, j) % W : flat(t, j) / R; }
+  static constexpr bool draws(int t, int s) {
+    for (int j = 0; j < W; ++j)
+      if (source(t, j) == s) return true;
+    return false;
+  }
+};
+template <int R, bool kToLanes, int t, int s, typename V, size_t... J>
+inline V shuffle_in(V acc, V src, std::index_sequence<J...>) {
+  using Tr = Transpose<kLanesOf<V>, R, kToLanes>;
+  using Mask = std::conditional_t<sizeof(ScalarOf<V>) == 4, int32_t, int64_t>;
+  typedef Mask MaskV __attribute__((vector_size(sizeof(V))));
+  if constexpr (!Tr::draws(t, s)) {
+    return acc;
+  } else if constexpr (s == 0) {
+    return __builtin_shuffle(src, MaskV{Mask(Tr::source(t, J) == 0 ? Tr::lane(t, J) : 0)...});
+  } else {
+    constexpr Mask W = kLanesOf<V>;
+    return __builtin_shuffle(acc, src, MaskV{Mask(Tr::source(t, J) == s ? W + Tr::lane(t, J) : Mask(J))...});
+  }
+}
+template <int R, bool kToLanes, typename V, int... t, int... s>
+inline void transpose(const V* src, V* dst, std::integer_sequence<int, t...>, std::integer_sequence<int, s...> all) {
+  const auto lanes = std::make_index_sequence<kLanesOf<V>>{};
+  auto one = [&](auto target) {
+    constexpr int T = decltype(target)::value;
+    V acc{};
+    ((acc = shuffle_in<R, kToLanes, T, s>(acc, src[s], lanes)), ...);
+    return acc;
+  };
+  (void)all;
+  ((dst[t] = one(std::integral_constant<int, t>{})), ...);
+}
+template <int R, bool kToLanes, typename V>
+inline void transpose(const V* src, V* dst) {
+  transpose<R, kToLanes>(src, dst, std::make_integer_sequence<int, R>{}, std::make_integer_sequence<int, R>{});
+}
+// The R <= 4 component vectors of W consecutive rows at p (R scalars each, contiguous); false
+// (nothing read) for other rows, which go lane by lane.
+template <typename V, typename T>
+inline bool load_rows(const T* p, int64_t row, V* out) {
+  auto load = [&](auto r) {
+    constexpr int R = decltype(r)::value;
+    V flat[R];
+    for (int r = 0; r < R; ++r) std::memcpy(&flat[r], p + r * kLanesOf<V>, sizeof(V));  // one load each
+    transpose<R, true>(flat, out);
+    return true;
+  };
+  switch (row) {
+    case 2: return load(std::integral_constant<int, 2>{});
+    case 3: return load(std::integral_constant<int, 3>{});
+    default: return false;
+  }
+}
+// The inverse: R <= 4 component vectors stored as W consecutive rows at o.
+template <typename V, typename T>
+inline bool store_rows(const V* in, int64_t row, T* o) {
+  auto store = [&](auto r) {
+    constexpr int R = decltype(r)::value;
+    V flat[R];
+    transpose<R, false>(in, flat);
+    for (int r = 0; r < R; ++r) std::memcpy(o + r * kLanesOf<V>, &flat[r], sizeof(V));  // one store each
+    return true;
+  };
+  switch (row) {
+    case 2: return store(std::integral_constant<int, 2>{});
+    case 3: return store(std::integral_constant<int, 3>{});
+    case 4: return store(std::integral_constant<int, 4>{});
+    default: return false;
+  }
+}
+
 template <typename T, size_t N>
 struct LaneBlock {
   using V = Vec<T>;
@@ -50,6 +131,7 @@ struct LaneBlock {
     for (size_t j = 0; j < N; ++j) {
       if (x.stride[j] == 0) continue;
       const T* p = x.base[j] + i0 * x.stride[j];
+      if (m == W && x.stride[j] == x.row[j] && load_rows(p, x.row[j], in[j])) continue;
       for (int64_t c = 0; c < x.row[j]; ++c) in[j][c] = lanes_of<V>(p + c, x.stride[j], m);
     }
   }
@@ -63,15 +145,7 @@ inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m, st
     std::memcpy(o, &out[0], sizeof(V));
     return;
   }
-  if (row == 2 && step == 2 && m == W) {  // (x, y) pairs: interleave two registers
-    using Mask = std::conditional_t<sizeof(ScalarOf<V>) == 4, int32_t, int64_t>;
-    typedef Mask MaskV __attribute__((vector_size(sizeof(V))));
-    const V lo = __builtin_shuffle(out[0], out[1], MaskV{Mask(L % 2 ? W + L / 2 : L / 2)...});
-    const V hi = __builtin_shuffle(out[0], out[1], MaskV{Mask(L % 2 ? W + W / 2 + L / 2 : W / 2 + L / 2)...});
-    std::memcpy(o, &lo, sizeof(V));
-    std::memcpy(o + W, &hi, sizeof(V));
-    return;
-  }
+  if (step == row && m == W && store_rows(out, row, o)) return;  // rows of 2-4 scalars: shuffled
   for (int64_t c = 0; c < row; ++c) {
     const V v = out[c];
     if (m == int64_t(sizeof...(L))) {
@@ -127,7 +201,9 @@ __attribute__((flatten)) void vjp_block(const LaneInputs<T, N>& x, const T* g, i
   V* out_ptrs[N];
   for (size_t j = 0; j < N; ++j) out_ptrs[j] = outs[j];
   for_each_lane_block<Op>(x, b0, b0 + m, true, [&](const Elem<V, N>& e, int64_t i0, int64_t w) {
-    for (int64_t c = 0; c < g_row; ++c) grad[c] = lanes_of<V>(g + i0 * g_stride + c, g_stride, w);
+    const T* gi = g + i0 * g_stride;
+    if (!(w == kLanesOf<V> && g_stride == g_row && load_rows(gi, g_row, grad)))
+      for (int64_t c = 0; c < g_row; ++c) grad[c] = lanes_of<V>(gi + c, g_stride, w);
     Op::vjp(e, grad, out_ptrs);
     for (size_t j = 0; j < N; ++j) scatter(outs[j], x.row[j], start[j] + (i0 - b0) * step[j], step[j], w);
   });
