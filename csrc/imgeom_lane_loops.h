@@ -88,6 +88,7 @@ inline bool load_rows(const T* p, int64_t row, V* out) {
   switch (row) {
     case 2: return load(std::integral_constant<int, 2>{});
     case 3: return load(std::integral_constant<int, 3>{});
+    case 4: return load(std::integral_constant<int, 4>{});
     default: return false;
   }
 }

@@ -742,6 +742,9 @@ struct OpTraits {
   // value, vjp and jacobians are written for lanes too (T a vector: imgeom_lanes.h), so the
   // kernels run them W elements at a time (imgeom_lane_loops.h).
   static constexpr bool kLanes = false;
+  // Whether the Jacobian kernel runs in lanes too (given kLanes): not where the Jacobians' rows,
+  // scattered from lanes entry by entry, cost more than the lanes save.
+  static constexpr bool kLanesJacobians = true;
 };
 
 struct SincOp : OpTraits {
@@ -829,9 +832,11 @@ struct VectorNormOp : OpTraits {
 template <int K>
 struct ProjectiveOp : OpTraits {
   static constexpr size_t kArity = 2;
-  // Written for lanes, but one element at a time is faster: a dozen flops per element, against
-  // gathering 3-4 and scattering 2 of them lane by lane (0.7-0.9x, benchmarks/profile.md).
-  static constexpr bool kLanes = false;
+  // A dozen flops per element: lanes pay only since rows move by shuffles (load_rows, forward
+  // 1.08-1.32x, forward+backward 0.98-1.18x); the Jacobians' rows of 8 and 24 entries go lane by
+  // lane and lose (0.68-0.99x), so they run one element at a time (benchmarks/profile.md).
+  static constexpr bool kLanes = true;
+  static constexpr bool kLanesJacobians = false;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
   template <typename T> static void value(const Elem<T, 2>& e, T* out) {
     projective_value<T, K>(e.in[0], e.in[1], out);

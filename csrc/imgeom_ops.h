@@ -524,7 +524,7 @@ struct Kernels<Op, std::index_sequence<I...>> {
     AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
       scalar_t* o = value.mutable_data_ptr<scalar_t>();
       std::array<scalar_t*, N> base{jacs[I].template mutable_data_ptr<scalar_t>()...};
-      if constexpr (Op::kLanes) {
+      if constexpr (Op::kLanes && Op::kLanesJacobians) {
         if (use_lanes(b, {row, jac_row[I]...})) {
           const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
           ::imgeom::parallel_for(0, b.numel, kGrain, [&](int64_t begin, int64_t end) {
