@@ -74,40 +74,36 @@ template <int R, bool kToLanes, typename V>
 inline void transpose(const V* src, V* dst) {
   transpose<R, kToLanes>(src, dst, std::make_integer_sequence<int, R>{}, std::make_integer_sequence<int, R>{});
 }
-// The R <= 4 component vectors of W consecutive rows at p (R scalars each, contiguous); false
-// (nothing read) for other rows, which go lane by lane.
-template <typename V, typename T>
-inline bool load_rows(const T* p, int64_t row, V* out) {
-  auto load = [&](auto r) {
-    constexpr int R = decltype(r)::value;
-    V flat[R];
-    for (int r = 0; r < R; ++r) std::memcpy(&flat[r], p + r * kLanesOf<V>, sizeof(V));  // one load each
-    transpose<R, true>(flat, out);
-    return true;
-  };
+// f(std::integral_constant<int, R>{}) for rows of R = 2, 3 or 4 scalars, and true; false (f
+// not called) for other rows, which go lane by lane.
+template <typename F>
+inline bool with_small_rows(int64_t row, const F& f) {
   switch (row) {
-    case 2: return load(std::integral_constant<int, 2>{});
-    case 3: return load(std::integral_constant<int, 3>{});
-    case 4: return load(std::integral_constant<int, 4>{});
+    case 2: f(std::integral_constant<int, 2>{}); return true;
+    case 3: f(std::integral_constant<int, 3>{}); return true;
+    case 4: f(std::integral_constant<int, 4>{}); return true;
     default: return false;
   }
 }
-// The inverse: R <= 4 component vectors stored as W consecutive rows at o.
+// The component vectors of W consecutive rows of 2-4 scalars at p (contiguous).
+template <typename V, typename T>
+inline bool load_rows(const T* p, int64_t row, V* out) {
+  return with_small_rows(row, [&](auto rows) {
+    constexpr int R = decltype(rows)::value;
+    V flat[R];
+    for (int k = 0; k < R; ++k) std::memcpy(&flat[k], p + k * kLanesOf<V>, sizeof(V));  // one load each
+    transpose<R, true>(flat, out);
+  });
+}
+// The inverse: component vectors stored as W consecutive rows of 2-4 scalars at o.
 template <typename V, typename T>
 inline bool store_rows(const V* in, int64_t row, T* o) {
-  auto store = [&](auto r) {
-    constexpr int R = decltype(r)::value;
+  return with_small_rows(row, [&](auto rows) {
+    constexpr int R = decltype(rows)::value;
     V flat[R];
     transpose<R, false>(in, flat);
-    for (int r = 0; r < R; ++r) std::memcpy(o + r * kLanesOf<V>, &flat[r], sizeof(V));  // one store each
-    return true;
-  };
-  switch (row) {
-    case 2: return store(std::integral_constant<int, 2>{});
-    case 3: return store(std::integral_constant<int, 3>{});
-    case 4: return store(std::integral_constant<int, 4>{});
-    default: return false;
-  }
+    for (int k = 0; k < R; ++k) std::memcpy(o + k * kLanesOf<V>, &flat[k], sizeof(V));  // one store each
+  });
 }
 
 template <typename T, size_t N>
