@@ -53,7 +53,7 @@ def traffic(name: str, inputs: tuple[torch.Tensor, ...], n: int) -> tuple[int, i
 def jacobian_traffic(name: str, inputs: tuple[torch.Tensor, ...], n: int) -> int:
     """Bytes per element of the explicit Jacobians: per-element inputs read, value and Jacobians written."""
     with torch.no_grad():
-        value, *jacs = getattr(torch.ops.torch_imgeom, name + "_jacobians")(*inputs)
+        value, *jacs = raw_jacobians(name)(*inputs)
     return sum(_bytes(x, n) for x in (*inputs, value, *jacs))
 
 
@@ -90,7 +90,7 @@ def measure(name: str, threads: int, bandwidth: float) -> dict:
         "fwd one": lanes(False, run.forward_task(raw, inputs)),
         "fwd cached": lanes(True, repeated(run.forward_task(raw, small), N // CACHED)),
         "f+b": run.with_backend("cpp", run.backward_task(public, inputs)),
-        "jac": run.forward_task(getattr(torch.ops.torch_imgeom, name + "_jacobians"), inputs),
+        "jac": run.forward_task(raw_jacobians(name), inputs),
     }
     with torch.no_grad():  # out=: the results' buffers allocated once and rewritten (no fresh pages)
         buffers = dict(zip(REGISTRY[name].result_names, raw_jacobians(name)(*inputs), strict=True))

@@ -59,7 +59,7 @@ inline V shuffle_in(V acc, V src, std::index_sequence<J...>) {
   }
 }
 template <int R, bool kToLanes, typename V, int... t, int... s>
-inline void transpose(const V* src, V* dst, std::integer_sequence<int, t...>, std::integer_sequence<int, s...> all) {
+inline void transpose(const V* src, V* dst, std::integer_sequence<int, t...>, std::integer_sequence<int, s...>) {
   const auto lanes = std::make_index_sequence<kLanesOf<V>>{};
   auto one = [&](auto target) {
     constexpr int T = decltype(target)::value;
@@ -67,7 +67,6 @@ inline void transpose(const V* src, V* dst, std::integer_sequence<int, t...>, st
     ((acc = shuffle_in<R, kToLanes, T, s>(acc, src[s], lanes)), ...);
     return acc;
   };
-  (void)all;
   ((dst[t] = one(std::integral_constant<int, t>{})), ...);
 }
 template <int R, bool kToLanes, typename V>
@@ -105,6 +104,13 @@ inline bool store_rows(const V* in, int64_t row, T* o) {
     for (int k = 0; k < R; ++k) std::memcpy(o + k * kLanesOf<V>, &flat[k], sizeof(V));  // one store each
   });
 }
+// The row component vectors of elements i .. i + m - 1 (m <= W), element i's row at p + i * stride:
+// by shuffles for a full block of contiguous rows of 2-4 scalars, else lane by lane.
+template <typename V, typename T>
+inline void load_block(const T* p, int64_t stride, int64_t row, int64_t m, V* out) {
+  if (m == kLanesOf<V> && stride == row && load_rows(p, row, out)) return;
+  for (int64_t c = 0; c < row; ++c) out[c] = lanes_of<V>(p + c, stride, m);
+}
 
 template <typename T, size_t N>
 struct LaneBlock {
@@ -127,9 +133,7 @@ struct LaneBlock {
   void gather(const LaneInputs<T, N>& x, int64_t i0, int64_t m) {
     for (size_t j = 0; j < N; ++j) {
       if (x.stride[j] == 0) continue;
-      const T* p = x.base[j] + i0 * x.stride[j];
-      if (m == W && x.stride[j] == x.row[j] && load_rows(p, x.row[j], in[j])) continue;
-      for (int64_t c = 0; c < x.row[j]; ++c) in[j][c] = lanes_of<V>(p + c, x.stride[j], m);
+      load_block(x.base[j] + i0 * x.stride[j], x.stride[j], x.row[j], m, in[j]);
     }
   }
 };
@@ -198,9 +202,7 @@ __attribute__((flatten)) void vjp_block(const LaneInputs<T, N>& x, const T* g, i
   V* out_ptrs[N];
   for (size_t j = 0; j < N; ++j) out_ptrs[j] = outs[j];
   for_each_lane_block<Op>(x, b0, b0 + m, true, [&](const Elem<V, N>& e, int64_t i0, int64_t w) {
-    const T* gi = g + i0 * g_stride;
-    if (!(w == kLanesOf<V> && g_stride == g_row && load_rows(gi, g_row, grad)))
-      for (int64_t c = 0; c < g_row; ++c) grad[c] = lanes_of<V>(gi + c, g_stride, w);
+    load_block(g + i0 * g_stride, g_stride, g_row, w, grad);
     Op::vjp(e, grad, out_ptrs);
     for (size_t j = 0; j < N; ++j) scatter(outs[j], x.row[j], start[j] + (i0 - b0) * step[j], step[j], w);
   });

@@ -833,7 +833,7 @@ template <int K>
 struct ProjectiveOp : OpTraits {
   static constexpr size_t kArity = 2;
   // A dozen flops per element: lanes pay only since rows move by shuffles (load_rows, forward
-  // 1.08-1.32x, forward+backward 0.98-1.18x); the Jacobians' rows of 8 and 24 entries go lane by
+  // 0.98-1.39x, forward+backward 0.99-1.13x); the Jacobians' rows of 8 and 24 entries go lane by
   // lane and lose (0.68-0.99x), so they run one element at a time (benchmarks/profile.md).
   static constexpr bool kLanes = true;
   static constexpr bool kLanesJacobians = false;

@@ -299,19 +299,21 @@ inline Checked check_call(const Signature& sig, const std::vector<at::Tensor>& x
 // while grad mode is on.
 class JacobianResults {
  public:
-  JacobianResults(std::string fn, const std::vector<at::Tensor>& inputs, const std::vector<std::string>& names,
-                  const at::Tensor* given)
-      : fn_(std::move(fn)), inputs_(inputs), given_(given) {
+  // arg_names: the inputs'; result_names: value, J_<argument> per input (Kernels::result_names).
+  JacobianResults(std::string fn, const std::vector<at::Tensor>& inputs, const std::vector<std::string>& arg_names,
+                  std::vector<std::string> result_names, const at::Tensor* given)
+      : fn_(std::move(fn)), inputs_(inputs), names_(std::move(result_names)), given_(given) {
     if (!given_) return;
     for (size_t j = 0; j < inputs_.size(); ++j)
       TORCH_CHECK(!(at::GradMode::is_enabled() && inputs_[j].requires_grad()), fn_,
-                  ": out= results are not differentiable, but argument '", names[j],
+                  ": out= results are not differentiable, but argument '", arg_names[j],
                   "' requires grad (call it under torch.no_grad(), or without out=)");
   }
   // The next result (value, then J_1 .. J_k), of shape batch + tail.
-  at::Tensor take(const std::string& name, const Batch& b, at::IntArrayRef tail) {
+  at::Tensor take(const Batch& b, at::IntArrayRef tail) {
     const at::Tensor& like = inputs_[0];
     if (!given_) return taken(empty_rows(b, tail, like));
+    const std::string& name = names_[taken_.size()];
     const at::Tensor& out = given_[taken_.size()];
     const std::vector<int64_t> expected = concat(b.shape, tail);
     TORCH_CHECK_VALUE(out.sizes().vec() == expected, fn_, ": argument '", name, "' must have shape ",
@@ -344,6 +346,7 @@ class JacobianResults {
   }
   std::string fn_;
   const std::vector<at::Tensor>& inputs_;
+  const std::vector<std::string> names_;
   const at::Tensor* given_;
   std::vector<at::Tensor> taken_;
 };
@@ -510,16 +513,14 @@ struct Kernels<Op, std::index_sequence<I...>> {
     const Batch b = flatten_batch(in, tail_dims());
     const std::vector<int64_t> out_tail = Op::out_tail(c.dims.data());
     const int64_t row = product(out_tail);
-    const std::vector<std::string> names = result_names();
-    JacobianResults results(std::string(Op::kName) + "_jacobians_out", in, arg_names(), given);
-    at::Tensor value = results.take(names[0], b, out_tail);
+    JacobianResults results(std::string(Op::kName) + "_jacobians_out", in, arg_names(), result_names(), given);
+    at::Tensor value = results.take(b, out_tail);
     std::array<at::Tensor, N> jacs;
     std::array<int64_t, N> jac_row{};
     for (size_t j = 0; j < N; ++j) {
       const std::vector<int64_t> tail = in_tail(in[j], j);
       jac_row[j] = row * product(tail);
-      jacs[j] = results.take(names[j + 1], b,
-                             Op::kElementwise ? at::IntArrayRef(tail) : at::IntArrayRef({row, product(tail)}));
+      jacs[j] = results.take(b, Op::kElementwise ? at::IntArrayRef(tail) : at::IntArrayRef({row, product(tail)}));
     }
     AT_DISPATCH_FLOATING_TYPES(in[0].scalar_type(), "torch_imgeom", [&] {
       scalar_t* o = value.mutable_data_ptr<scalar_t>();

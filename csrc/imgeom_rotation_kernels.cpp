@@ -20,9 +20,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normalized_jacobians_
   const std::vector<at::Tensor> in{omega, t, X};
   const Checked c = check_call(K::signature(), in, "project_points_normalized_jacobians");
   Batch b = flatten_batch(in, {1, 1, 1}, /*allow_inner=*/true);
-  JacobianResults results("project_points_normalized_jacobians_out", in, K::arg_names(), given);
-  at::Tensor value = results.take("value", b, {2}), J_omega = results.take("J_omega", b, {2, 3}),
-             J_t = results.take("J_t", b, {2, 3}), J_X = results.take("J_X", b, {2, 3});
+  JacobianResults results("project_points_normalized_jacobians_out", in, K::arg_names(), K::result_names(), given);
+  at::Tensor value = results.take(b, {2}), J_omega = results.take(b, {2, 3}), J_t = results.take(b, {2, 3}),
+             J_X = results.take(b, {2, 3});
   AT_DISPATCH_FLOATING_TYPES(X.scalar_type(), "torch_imgeom", [&] {
     const scalar_t *p0 = b.ptr<scalar_t>(0), *p1 = b.ptr<scalar_t>(1), *p2 = b.ptr<scalar_t>(2);
     const int64_t s0 = b.inputs[0].stride, s1 = b.inputs[1].stride, s2 = b.inputs[2].stride;
