@@ -104,8 +104,51 @@ inline bool store_rows(const V* in, int64_t row, T* o) {
     for (int k = 0; k < R; ++k) std::memcpy(o + k * kLanesOf<V>, &flat[k], sizeof(V));  // one store each
   });
 }
+// The W x W transpose of W vectors, in place: for d = 1, 2, .. W / 2, swap the off-diagonal
+// d x d blocks of every 2d x 2d block (each level swaps bit d of the row index with bit d of the
+// lane; the levels commute). Two-source shuffles with constant masks, 2 W log2(W) in all.
+template <int d, typename V, size_t... L>
+inline void swap_blocks(V* v, std::index_sequence<L...>) {
+  using Mask = std::conditional_t<sizeof(ScalarOf<V>) == 4, int32_t, int64_t>;
+  typedef Mask MaskV __attribute__((vector_size(sizeof(V))));
+  constexpr Mask W = kLanesOf<V>;
+  for (int i = 0; i < W; ++i) {
+    if (i & d) continue;
+    const V a = v[i], b = v[i + d];
+    v[i] = __builtin_shuffle(a, b, MaskV{Mask((L & d) == 0 ? Mask(L) : W + Mask(L) - d)...});
+    v[i + d] = __builtin_shuffle(a, b, MaskV{Mask((L & d) == 0 ? Mask(L) + d : W + Mask(L))...});
+  }
+}
+template <typename V>
+inline void transpose_square(V* v) {
+  constexpr int W = kLanesOf<V>;
+  const auto lanes = std::make_index_sequence<W>{};
+  swap_blocks<1>(v, lanes);
+  if constexpr (W > 2) swap_blocks<2>(v, lanes);
+  if constexpr (W > 4) swap_blocks<4>(v, lanes);
+  static_assert(W <= 8, "transpose_square: up to 8 lanes");
+}
+// Rows of at least W results leave the lanes in pieces of W: piece k of element l is its scalars
+// kW .. kW + W - 1, contiguous whatever the rows' stride, so component vectors kW .. kW + W - 1
+// are one W x W transpose away from W of them (one store per element and piece, instead of W
+// lane-by-lane extracts). Returns the W (row / W) components it stored.
+template <typename V, typename T>
+inline int64_t store_pieces(const V* in, int64_t row, T* o, int64_t step, int64_t m) {
+  constexpr int W = kLanesOf<V>;
+  const int64_t pieces = row / W;
+  for (int64_t k = 0; k < pieces; ++k) {
+    V t[W];
+    for (int c = 0; c < W; ++c) t[c] = in[k * W + c];
+    transpose_square(t);
+    for (int64_t l = 0; l < m; ++l) std::memcpy(o + l * step + k * W, &t[l], sizeof(V));
+  }
+  return pieces * W;
+}
+
 // The row component vectors of elements i .. i + m - 1 (m <= W), element i's row at p + i * stride:
-// by shuffles for a full block of contiguous rows of 2-4 scalars, else lane by lane.
+// by shuffles for a full block of contiguous rows of 2-4 scalars, else lane by lane. (Rows of W or
+// more scalars, loaded in pieces as store_pieces stores them, were slower: 0.92x for BAL's camera
+// rows of 9, 0.96x for the rotation matrix's incoming gradients.)
 template <typename V, typename T>
 inline void load_block(const T* p, int64_t stride, int64_t row, int64_t m, V* out) {
   if (m == kLanesOf<V> && stride == row && load_rows(p, row, out)) return;
@@ -147,7 +190,8 @@ inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m, st
     return;
   }
   if (step == row && m == W && store_rows(out, row, o)) return;  // rows of 2-4 scalars: shuffled
-  for (int64_t c = 0; c < row; ++c) {
+  const int64_t moved = row >= W ? store_pieces(out, row, o, step, m) : 0;
+  for (int64_t c = moved; c < row; ++c) {
     const V v = out[c];
     if (m == int64_t(sizeof...(L))) {
       ((o[int64_t(L) * step + c] = v[L]), ...);

@@ -833,8 +833,10 @@ template <int K>
 struct ProjectiveOp : OpTraits {
   static constexpr size_t kArity = 2;
   // A dozen flops per element: lanes pay only since rows move by shuffles (load_rows, forward
-  // 0.98-1.39x, forward+backward 0.99-1.13x); the Jacobians' rows of 8 and 24 entries go lane by
-  // lane and lose (0.68-0.99x), so they run one element at a time (benchmarks/profile.md).
+  // 0.98-1.39x, forward+backward 0.99-1.13x). Their Jacobians in lanes lost (0.68-0.99x) with
+  // rows of 8 and 24 entries going out lane by lane, and still do not pay in pieces of W
+  // (store_pieces: float 1.02-1.12x, double 0.79-0.93x), so they run one element at a time
+  // (benchmarks/profile.md).
   static constexpr bool kLanes = true;
   static constexpr bool kLanesJacobians = false;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
