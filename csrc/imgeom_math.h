@@ -392,12 +392,12 @@ inline void left_jacobian_with(const Rodrigues<T>& k, const T* w, T* Jl) {
   Jl[7] += k.b * w[0];
 }
 
-// dehom(R X + t) (out, 2), J_omega and J_t (2x3 each) and, when J_X is not null, J_X = J_t R,
-// from a camera's R and J_l (left_jacobian_with): J_omega row r = (u x D_r)^T J_l, u = R X,
-// D = J_t the dehomogenization Jacobian (eq. 24).
+// dehom(R X + t) (out, 2), Q = J_omega J_l^-1 and J_t (2x3 each) and, when J_X is not null,
+// J_X = J_t R, from a camera's R: Q row r = (u x D_r)^T, u = R X, D = J_t the dehomogenization
+// Jacobian (eq. 24). Q is J_omega before the camera's J_l: a solver that only needs sums of
+// J^T J over a camera's points applies J_l once to the sums (refine_loops.h).
 template <typename T>
-inline void normalized_jacobians_with_Jl(const T* R, const T* Jl, const T* t, const T* X, T* out, T* J_omega, T* J_t,
-                                         T* J_X) {
+inline void normalized_jacobians_before_Jl(const T* R, const T* t, const T* X, T* out, T* Q, T* J_t, T* J_X) {
   T u[3], h[3];
   for (int r = 0; r < 3; ++r) {
     u[r] = R[r * 3] * X[0] + R[r * 3 + 1] * X[1] + R[r * 3 + 2] * X[2];
@@ -407,12 +407,21 @@ inline void normalized_jacobians_with_Jl(const T* R, const T* Jl, const T* t, co
   out[1] = h[1] / h[2];
   dehomogenize_jacobian(h, J_t);
   for (int r = 0; r < 2; ++r) {
-    T q[3];
-    cross3(u, J_t + 3 * r, q);
-    for (int c = 0; c < 3; ++c) J_omega[r * 3 + c] = q[0] * Jl[c] + q[1] * Jl[3 + c] + q[2] * Jl[6 + c];
+    cross3(u, J_t + 3 * r, Q + 3 * r);
     if (J_X)
       for (int c = 0; c < 3; ++c)
         J_X[r * 3 + c] = J_t[r * 3] * R[c] + J_t[r * 3 + 1] * R[3 + c] + J_t[r * 3 + 2] * R[6 + c];
+  }
+}
+// The same with J_omega = Q J_l, from a camera's R and J_l (left_jacobian_with).
+template <typename T>
+inline void normalized_jacobians_with_Jl(const T* R, const T* Jl, const T* t, const T* X, T* out, T* J_omega, T* J_t,
+                                         T* J_X) {
+  T Q[6];
+  normalized_jacobians_before_Jl(R, t, X, out, Q, J_t, J_X);
+  for (int r = 0; r < 2; ++r) {
+    const T* q = Q + 3 * r;
+    for (int c = 0; c < 3; ++c) J_omega[r * 3 + c] = q[0] * Jl[c] + q[1] * Jl[3 + c] + q[2] * Jl[6 + c];
   }
 }
 

@@ -1,7 +1,7 @@
-// SLEEF's AVX2 kernels, exported by libtorch_cpu (the functions torch.sin, torch.cos and
-// torch.log1p run on the CPU), used a block of elements at a time: sin/cos for the Rodrigues
-// coefficients (imgeom_loops.h), log1p for the Cauchy loss (refine_loops.h). Weak symbols,
-// so that a torch without them still loads this library and the scalar libm loops run.
+// SLEEF's AVX2 kernels, exported by libtorch_cpu (the functions torch.sin and torch.cos run on
+// the CPU), used a block of elements at a time: sin/cos for the Rodrigues coefficients
+// (imgeom_loops.h). Weak symbols, so that a torch without them still loads this library and the
+// scalar libm loops run.
 #pragma once
 
 #include <cmath>
@@ -17,7 +17,6 @@ __m256 Sleef_sinf8_u10(__m256) __attribute__((weak));
 __m256 Sleef_cosf8_u10(__m256) __attribute__((weak));
 __m256d Sleef_sind4_u10(__m256d) __attribute__((weak));
 __m256d Sleef_cosd4_u10(__m256d) __attribute__((weak));
-__m256d Sleef_log1pd4_u10(__m256d) __attribute__((weak));
 }
 #endif
 
@@ -78,13 +77,5 @@ inline void trig_block(const T* x, const T* h, T* sx, T* cx, T* sh, bool cos_too
     sh[k] = std::sin(h[k]);
   }
 }
-
-// SLEEF's log1p (1 ulp, torch.log1p's on the CPU) for refine_loops.h's Cauchy loss.
-#ifdef IMGEOM_SLEEF
-inline bool vector_log1p_available() {
-  static const bool ok = avx2_enabled() && Sleef_log1pd4_u10 != nullptr;
-  return ok;
-}
-#endif
 
 }  // namespace imgeom

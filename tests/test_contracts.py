@@ -536,7 +536,7 @@ torch.save(out, sys.argv[1])
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
 def test_the_generic_kernels_agree_with_the_avx2_ones(tmp_path):
     """TORCH_IMGEOM_NO_AVX2=1 runs the copies a CPU without AVX2 gets (refine_pose's lanes, the BA
-    loops, libm's sin/cos/log1p): the same statuses and iteration counts, values within rounding
+    loops, libm's sin/cos): the same statuses and iteration counts, values within rounding
     (FMA contraction and SLEEF's 1-ulp functions are the only differences)."""
     results = {}
     for setting in ("0", "1"):

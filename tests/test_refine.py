@@ -611,6 +611,41 @@ def test_the_raw_pose_solver_op_checks_its_arguments():
         op(x0, X.float(), x, keep, none, 0, 1.0, options)
 
 
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+def test_the_cpp_cauchy_cost_is_torch_s_log1p_over_every_scale():
+    """The C++ solve's Cauchy cost has its own log1p on lanes (refine_loops.h); its initial cost,
+    camera by camera with one point each, against 0.5 a^2 torch.log1p(s / a^2): s / a^2 from 0
+    and subnormals through the sqrt(2) - 1 switch and powers of two to 1e300, then inf and nan.
+    Both log1p are within an ulp of the truth, and the C++ path's s / a^2 is s times 1 / a^2 (half
+    an ulp more): 2.5 ulp apart at most (1.93 measured on 2e5 points)."""
+    a = 1e-2
+    ratio = torch.cat(
+        [
+            10 ** torch.linspace(-40, 300, 20001, dtype=F64),
+            torch.tensor([0.0, 5e-324, 1e-310, 2.0**-53, 2.0**-52, 1.0, 2.0, 3.0, 2.0**52, 2.0**53], dtype=F64),
+            math.sqrt(2) - 1 + torch.linspace(-1e-15, 1e-15, 11, dtype=F64),
+            2.0 ** torch.arange(-60.0, 60.0, dtype=F64) - 1,
+        ]
+    ).clamp_min(0.0)
+    residual = torch.cat([(ratio * a * a).sqrt(), torch.tensor([math.inf, math.nan], dtype=F64)])
+    B = residual.numel()
+    X = torch.zeros(B, 1, 3, dtype=F64)
+    X[..., 2] = 1.0
+    x = torch.zeros(B, 1, 2, dtype=F64)
+    x[:, 0, 0] = residual  # the camera at the origin projects X to (0, 0): r = (-residual, 0)
+    options = [0.0, 1e-6, 1e-10, 1e-8, 1e4, 1e16, 1e-32, 1e-3, 1e-6, 1e32]
+    _, cost, *_ = torch.ops.torch_imgeom.refine_pose_lm(
+        torch.zeros(B, 6, dtype=F64), X, x, torch.ones(B, 1, dtype=F64), torch.empty(0, dtype=torch.bool), 2, a, options
+    )
+    expected = 0.5 * (a * a * torch.log1p(residual * residual / (a * a)))
+    assert torch.equal(cost[-2:].isinf(), torch.tensor([True, False])) and cost[-1].isnan()
+    finite = expected.isfinite()
+    assert bool(finite[:-2].all())
+    ulps = (cost - expected).abs()[finite] / (expected.abs()[finite] * 2.0**-52).clamp_min(2.0**-1074)
+    assert float(ulps.max()) <= 2.5, float(ulps.max())
+    assert bool((cost[finite][expected[finite] == 0] == 0).all())
+
+
 def test_refine_pose_rejects_unknown_options_on_both_paths():
     args, _ = _pose_scenario("noisy")
     for backend in ["torch", *(["cpp"] if torch_imgeom.has_cpp_extension() else [])]:

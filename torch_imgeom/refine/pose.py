@@ -204,6 +204,7 @@ def _refine_pose_cpp(
             float(loss.scale),
             values,
         )
-    status[point_mask.sum(-1) < 3] = Status.TOO_FEW_RESIDUALS
-    status[status == Status.SKIPPED] = Status.POINTS_BEHIND_CAMERA
+    if mask is not None or X.shape[1] < 3:  # without a mask every camera has N points
+        status.masked_fill_(point_mask.sum(-1) < 3, Status.TOO_FEW_RESIDUALS)
+    status.masked_fill_(status == Status.SKIPPED, Status.POINTS_BEHIND_CAMERA)
     return PoseResult(x_out, initial, final, iterations, status, omega=x_out[:, :3], t=x_out[:, 3:])
