@@ -79,6 +79,9 @@ def _extension_setup() -> dict:
         link.append("-fopenmp")
     if _flag("TORCH_IMGEOM_NATIVE"):
         cxx.append("-march=native")
+    # No debug info unless asked for: Python's own CFLAGS carry -g, which made the library 40 MB
+    # and its compile about a third longer (refine_kernels.cpp: 30 s with it, 19 s without).
+    cxx.append("-g" if _flag("TORCH_IMGEOM_DEBUG_INFO") else "-g0")
 
     class OptionalBuildExtension(BuildExtension):
         """Report a failed compilation and go on, unless TORCH_IMGEOM_FORCE_EXT is set."""
