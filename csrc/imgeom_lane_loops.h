@@ -190,7 +190,7 @@ inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m, st
     return;
   }
   if (step == row && m == W && store_rows(out, row, o)) return;  // rows of 2-4 scalars: shuffled
-  const int64_t moved = row >= W ? store_pieces(out, row, o, step, m) : 0;
+  const int64_t moved = store_pieces(out, row, o, step, m);  // rows of W or more: in pieces
   for (int64_t c = moved; c < row; ++c) {
     const V v = out[c];
     if (m == int64_t(sizeof...(L))) {

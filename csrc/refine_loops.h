@@ -62,6 +62,16 @@ struct LaneSums {
 
 // Whether entry c of row r of [Q | D] is zero by construction: D = [[1/z, 0, .], [0, 1/z, .]].
 constexpr bool structural_zero(int r, int c) { return (r == 0 && c == 4) || (r == 1 && c == 3); }
+// Whether row r has entries in columns p and q (q < 0: column p only).
+constexpr bool in_row(int r, int p, int q) { return !structural_zero(r, p) && (q < 0 || !structural_zero(r, q)); }
+constexpr bool has_rows(int p, int q) { return in_row(0, p, q) || in_row(1, p, q); }
+// term(0) + term(1) over the rows with entries in columns p and q: D's structural zeros skipped.
+template <typename F>
+inline Lanes sum_rows(int p, int q, const F& term) {
+  if (!in_row(0, p, q)) return term(1);
+  if (!in_row(1, p, q)) return term(0);
+  return term(0) + term(1);
+}
 
 // R, J_l (3x3 each), t (3) of the camera; X (N, 3), obs (N, 2), keep (N,), mask (N,) or null;
 // loss 0 trivial, 1 huber, 2 cauchy with scale a.
@@ -141,23 +151,11 @@ __attribute__((flatten)) void evaluate_lanes(const double* R, const double* Jl, 
       }
     for (int r = 0; r < 2; ++r)
       for (int c = 0; c < 6; ++c) Jd[r][c] = loss == 0 ? Jw[r][c] : drho * Jw[r][c];
-    // sum over the two rows of x[r] y[r], skipping D's structural zeros
-    auto dot_rows = [](const Lanes (&x)[2][6], int p, const Lanes (&y)[2][6], int q) {
-      if (structural_zero(0, p) || structural_zero(0, q)) return x[1][p] * y[1][q];
-      if (structural_zero(1, p) || structural_zero(1, q)) return x[0][p] * y[0][q];
-      return x[0][p] * y[0][q] + x[1][p] * y[1][q];
-    };
     int e = 0;
     for (int p = 0; p < 6; ++p) {
-      if (structural_zero(0, p))
-        S.g[p] += Jd[1][p] * rr[1];
-      else if (structural_zero(1, p))
-        S.g[p] += Jd[0][p] * rr[0];
-      else
-        S.g[p] += Jd[0][p] * rr[0] + Jd[1][p] * rr[1];
+      S.g[p] += sum_rows(p, -1, [&](int r) { return Jd[r][p] * rr[r]; });
       for (int q = 0; q <= p; ++q, ++e)
-        if (!(structural_zero(0, p) || structural_zero(0, q)) || !(structural_zero(1, p) || structural_zero(1, q)))
-          S.JtJ[e] += dot_rows(Jd, p, Jw, q);
+        if (has_rows(p, q)) S.JtJ[e] += sum_rows(p, q, [&](int r) { return Jd[r][p] * Jw[r][q]; });
     }
   }
   // Back from [Q | D] to [J_omega | J_t] = [Q J_l | D], on the sums.
