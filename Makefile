@@ -47,17 +47,18 @@ test: export TORCH_IMGEOM_FORCE_EXT = 1
 test: ext lint typecheck cxx-warnings
 	$(PY) -m pytest -n 2
 
-# csrc/ compiles without a warning under -Wall -Wextra (torch's own headers as system headers);
+# csrc/ (and benchmarks/layout_floor.cc, which includes its headers) compiles without a warning under -Wall -Wextra (torch's own headers as system headers);
 # one g++ per file, two at a time (xargs fails when any of them does); -Wno-psabi as in setup.py.
 cxx-warnings: venv
-	ls csrc/*.cpp | xargs -P 2 -n 1 g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))")
+	ls csrc/*.cpp benchmarks/layout_floor.cc | xargs -P 2 -n 1 g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))")
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom
 
 # Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
 # benchmarks/bench_refine.py (batched refinement), benchmarks/profile_floors.py (each kernel's
-# floor: lanes vs one element at a time, in L2 vs the traffic bound), then benchmarks/bench_ba.py (bundle
+# floor: lanes vs one element at a time, in L2 vs the traffic bound), benchmarks/layout_floor.cc (rows vs
+# structure-of-arrays planes), then benchmarks/bench_ba.py (bundle
 # adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points);
 # writes benchmarks/results*.md and the plots.
 # roma and pypose (peers of the rotation ops in benchmarks/run.py) go in with --no-deps: both
@@ -79,7 +80,16 @@ bench: export TORCH_IMGEOM_FORCE_EXT = 1
 bench: ext $(VENV)/.bench-installed ceres
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/profile_floors.py
+	$(MAKE) benchmarks/layout_floor
+	benchmarks/layout_floor > benchmarks/results_layout.md
 	$(PY) benchmarks/bench_ba.py
+
+# The lane loops on rows against the same math on structure-of-arrays planes (benchmarks/layout_floor.cc):
+# csrc's headers without torch's, linked to libtorch_cpu for SLEEF (--no-as-needed: only weak references).
+TORCH_LIB = $$($(PY) -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'lib'))")
+benchmarks/layout_floor: benchmarks/layout_floor.cc $(EXT_SOURCES) | venv
+	$(CXX) -std=c++17 -O3 -fno-math-errno -ffp-contract=off -Wall -Wextra -Werror -Wno-psabi -o $@ $< \
+		-Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
 
 # Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ceres_bal.cc;
 # results in benchmarks/ceres_reference.md). Debian's libceres-dev (Ceres 2.1) ships no

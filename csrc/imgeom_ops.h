@@ -22,23 +22,13 @@
 
 #include <ATen/MemoryOverlap.h>
 
+#include "imgeom_lane_inputs.h"
 #include "imgeom_loops.h"
 #include "imgeom_math.h"
 
 namespace imgeom {
 
 // --- the lane loops (imgeom_lane_loops.h): a generic copy and one compiled for AVX2 -----------
-
-// The largest row (of an input, the value, a Jacobian) a lane block holds: 27, d vec(R)/d omega.
-constexpr int64_t kMaxLaneRow = 32;
-
-// Rows of the inputs: element i of input j at base[j] + i * stride[j] (stride 0: shared).
-template <typename T, size_t N>
-struct LaneInputs {
-  std::array<const T*, N> base;
-  std::array<int64_t, N> stride, row;
-  const int64_t* dims;
-};
 
 namespace lanes_generic {
 using VecF = F4;

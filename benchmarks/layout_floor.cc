@@ -1,0 +1,188 @@
+// How far below the op kernels' forwards a structure-of-arrays layout would go: each op's per-element
+// math (csrc/imgeom_math.h, the AVX2 lanes of 8 floats) run on N = 2^20 float elements, 1 thread, as
+//
+//   rows     the extension's own lane loop (value_range, csrc/imgeom_lane_loops.h) on (N, k) rows,
+//            the layout the ops take: rows moved into lanes by shuffles, results back the same way;
+//   planes   the same math on structure-of-arrays planes (k, N): one vector load per input component
+//            and block, one vector store per output component, nothing moved between lanes;
+//
+// against the memory-traffic bound (the bytes read and written over this run's copy bandwidth, as
+// benchmarks/run.py computes it). Matrix arguments (A, P, H) are shared by the batch, as in run.py.
+// planes and rows give the same bits (checked here), so the comparison is of layouts only.
+//
+// Built and run by `make bench` (the Makefile's benchmarks/layout_floor target; it links torch's
+// libtorch_cpu for SLEEF's sin and cos, as the extension does). Prints a markdown table.
+#include <immintrin.h>
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "../csrc/imgeom_lane_inputs.h"
+#include "../csrc/imgeom_math.h"
+
+namespace imgeom {
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+namespace lanes_avx2 {
+using VecF = F8;
+using VecD = D4;
+#include "../csrc/imgeom_lane_loops.h"
+
+constexpr int64_t kW = 8;
+
+// Op's value of elements [0, n) from planes p[j] (component c of element i at p[j][c * n + i]; a shared
+// input's row at p[j]) into planes o.
+template <class Op, size_t N>
+__attribute__((flatten, noinline)) void planes_value(const std::array<const float*, N>& p,
+                                                     const std::array<bool, N>& shared,
+                                                     const std::array<int64_t, N>& row, const int64_t* dims,
+                                                     int64_t n, float* o, int64_t out_row) {
+  F8 in[N][kMaxLaneRow] = {};
+  Elem<F8, N> e;
+  for (size_t j = 0; j < N; ++j) {
+    e.in[j] = in[j];
+    if (shared[j])
+      for (int64_t c = 0; c < row[j]; ++c) in[j][c] = lit<F8>(p[j][c]);
+  }
+  e.dims = dims;
+  e.k = Rodrigues<F8>{};
+  if constexpr (Op::kRodrigues) {
+    if (shared[0]) e.k = rodrigues(e.in[0], false);
+  }
+  F8 out[kMaxLaneRow] = {};
+  for (int64_t i = 0; i < n; i += kW) {
+    for (size_t j = 0; j < N; ++j) {
+      if (shared[j]) continue;
+      for (int64_t c = 0; c < row[j]; ++c) in[j][c] = (F8)_mm256_loadu_ps(p[j] + c * n + i);
+    }
+    if constexpr (Op::kRodrigues) {
+      if (!shared[0]) e.k = rodrigues(e.in[0], false);
+    }
+    Op::value(e, out);
+    for (int64_t c = 0; c < out_row; ++c) _mm256_storeu_ps(o + c * n + i, (__m256)out[c]);
+  }
+}
+
+}  // namespace lanes_avx2
+#pragma GCC pop_options
+}  // namespace imgeom
+
+namespace {
+
+using imgeom::lanes_avx2::planes_value;
+using imgeom::lanes_avx2::value_range;
+
+constexpr int64_t kN = int64_t(1) << 20;
+constexpr int kRounds = 31;
+
+double now_ms() {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+double median(std::vector<double> t) {
+  std::sort(t.begin(), t.end());
+  return t[t.size() / 2];
+}
+
+// Copy bandwidth (bytes read + written per second) of a 64 MB memcpy into a mapped buffer.
+double copy_bandwidth() {
+  const size_t bytes = size_t(64) << 20;
+  std::vector<char> a(bytes, 1), b(bytes, 2);
+  std::vector<double> t;
+  for (int r = 0; r < 11; ++r) {
+    const double t0 = now_ms();
+    std::memcpy(b.data(), a.data(), bytes);
+    t.push_back(now_ms() - t0);
+    a[r] = b[bytes - 1 - r];
+  }
+  return 2.0 * double(bytes) / (median(t) * 1e-3);
+}
+
+struct Row {
+  std::string op;
+  double rows, planes, bound;
+};
+
+template <class Op, size_t N>
+Row measure(const std::array<int64_t, N>& row, const std::array<bool, N>& shared, int64_t out_row,
+            std::vector<int64_t> dims, double bandwidth) {
+  uint32_t state = 12345;
+  auto uniform = [&state] {  // in [-2, 2)
+    state = state * 1103515245u + 12345u;
+    return float((state >> 8) & 0xffff) / 65536.0f * 4.0f - 2.0f;
+  };
+  std::vector<std::vector<float>> aos(N), soa(N);
+  std::array<const float*, N> rows_base{}, planes_base{};
+  std::array<int64_t, N> stride{};
+  double bytes = 4.0 * double(kN * out_row);
+  for (size_t j = 0; j < N; ++j) {
+    const int64_t count = shared[j] ? 1 : kN;
+    aos[j].resize(count * row[j]);
+    soa[j].resize(count * row[j]);
+    for (int64_t i = 0; i < count; ++i)
+      for (int64_t c = 0; c < row[j]; ++c) {
+        const float v = uniform();
+        aos[j][i * row[j] + c] = v;
+        soa[j][shared[j] ? c : c * kN + i] = v;
+      }
+    rows_base[j] = aos[j].data();
+    planes_base[j] = soa[j].data();
+    stride[j] = shared[j] ? 0 : row[j];
+    if (!shared[j]) bytes += 4.0 * double(kN * row[j]);
+  }
+  const imgeom::LaneInputs<float, N> x{rows_base, stride, row, dims.data()};
+  std::vector<float> o_rows(kN * out_row), o_planes(kN * out_row);
+  std::vector<double> t_rows, t_planes;
+  for (int r = 0; r < kRounds; ++r) {  // interleaved
+    double t0 = now_ms();
+    value_range<Op, float, N>(x, o_rows.data(), out_row, 0, kN);
+    t_rows.push_back(now_ms() - t0);
+    t0 = now_ms();
+    planes_value<Op, N>(planes_base, shared, row, dims.data(), kN, o_planes.data(), out_row);
+    t_planes.push_back(now_ms() - t0);
+  }
+  for (int64_t i = 0; i < kN; ++i)
+    for (int64_t c = 0; c < out_row; ++c) {
+      const float a = o_rows[i * out_row + c], b = o_planes[c * kN + i];
+      if (std::memcmp(&a, &b, sizeof a) != 0 && !(a != a && b != b)) {
+        std::fprintf(stderr, "%s: planes and rows differ at element %lld, component %lld: %.9g vs %.9g\n",
+                     Op::kName, (long long)i, (long long)c, double(b), double(a));
+        std::exit(1);
+      }
+    }
+  return {Op::kName, median(t_rows), median(t_planes), bytes / bandwidth * 1e3};
+}
+
+}  // namespace
+
+int main() {
+  using namespace imgeom;
+  const double bw = copy_bandwidth();
+  std::vector<Row> rows;
+  rows.push_back(measure<SincOp, 1>({1}, {false}, 1, {0}, bw));
+  rows.push_back(measure<VectorNormOp, 1>({3}, {false}, 1, {3}, bw));
+  rows.push_back(measure<ParameterizeHomogeneousOp, 1>({4}, {false}, 3, {4}, bw));
+  rows.push_back(measure<DeparameterizeHomogeneousOp, 1>({3}, {false}, 4, {3}, bw));
+  rows.push_back(measure<NormalizeHomogeneousParameterOp, 1>({3}, {false}, 3, {3}, bw));
+  rows.push_back(measure<AffineTransformOp, 3>({9, 3, 3}, {true, false, false}, 3, {3, 3}, bw));
+  rows.push_back(measure<ProjectPointsOp, 2>({12, 4}, {true, false}, 2, {0}, bw));
+  rows.push_back(measure<ApplyHomographyOp, 2>({9, 3}, {true, false}, 2, {0}, bw));
+  rows.push_back(measure<RotateAngleAxisOp, 2>({3, 3}, {false, false}, 3, {0}, bw));
+  rows.push_back(measure<AngleAxisToRotationMatrixOp, 1>({3}, {false}, 9, {0}, bw));
+  rows.push_back(measure<ProjectPointsNormalizedOp, 3>({3, 3, 3}, {false, false, false}, 2, {0}, bw));
+  rows.push_back(measure<ProjectPointsBalOp, 2>({9, 3}, {false, false}, 2, {0}, bw));
+  std::printf("float32, N = 2^20, 1 thread, AVX2 lanes; medians of %d interleaved rounds in ms; copy bandwidth %.2f "
+              "GB/s (read + write). rows: the extension's lane loop on (N, k) rows; planes: the same math on (k, N) "
+              "planes (the same bits, checked). bound: the bytes read and written over the copy bandwidth.\n\n",
+              kRounds, bw * 1e-9);
+  std::printf("| op | rows | planes | bound | rows / bound | planes / bound | rows / planes |\n");
+  std::printf("|---|---|---|---|---|---|---|\n");
+  for (const Row& r : rows)
+    std::printf("| %s | %.2f | %.2f | %.2f | %.1fx | %.1fx | %.2fx |\n", r.op.c_str(), r.rows, r.planes, r.bound,
+                r.rows / r.bound, r.planes / r.bound, r.rows / r.planes);
+  return 0;
+}
