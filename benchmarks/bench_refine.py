@@ -379,7 +379,12 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1_000, 10_000])
     parser.add_argument("--points", type=int, default=100)
-    parser.add_argument("--max-jacrev", type=int, default=10_000, help="largest B for the jacrev variant")
+    parser.add_argument(
+        "--max-jacrev",
+        type=int,
+        default=1_000,
+        help="largest B for the jacrev variant (default %(default)s; B = 10,000 takes 13 minutes and says the same)",
+    )
     parser.add_argument("--quick", action="store_true", help="B = 100 only, one run each (the latency: a median of 21)")
     parser.add_argument("--output", type=pathlib.Path, default=HERE / "results_refine.md")
     parser.add_argument("--targets-json", type=pathlib.Path, help="also write the target rows here (for run.py)")
@@ -407,6 +412,19 @@ def main(argv=None):
             print(MISSING[-1])
             methods.remove(method)
 
+    latency = None
+    if LATENCY_B in sizes:
+        # The latency target on its own timing, first (before the peers and vmap(jacrev) have run in this
+        # process): the median of LATENCY_RUNS solves of one problem set.
+        p = make_pose_problems(LATENCY_B, args.points, outlier_fraction=0.0, seed=LATENCY_B)
+        ours = next(m for m in methods if m.key == "ours")
+        runs = sorted(ours.run(p)[0] for _ in range(LATENCY_RUNS))
+        latency = (runs[len(runs) // 2], runs[0], runs[-1])
+        print(
+            f"B = {LATENCY_B:>6}: {ours.name} latency over {LATENCY_RUNS} runs: median {latency[0] * 1e3:.2f} ms "
+            f"(min {latency[1] * 1e3:.2f}, max {latency[2] * 1e3:.2f})",
+            flush=True,
+        )
     load_start = os.getloadavg()
     cpu_start = cpu_seconds()
     table = {}  # (method key, B) -> (seconds, cost difference, converged, total cost, time ratio)
@@ -439,18 +457,6 @@ def main(argv=None):
                 flush=True,
             )
     loads = (load_start, os.getloadavg(), others_cores(cpu_start))
-    latency = None
-    if LATENCY_B in sizes:
-        # The latency target on its own timing: the median of LATENCY_RUNS solves of one problem set.
-        p = make_pose_problems(LATENCY_B, args.points, outlier_fraction=0.0, seed=LATENCY_B)
-        ours = next(m for m in methods if m.key == "ours")
-        runs = sorted(ours.run(p)[0] for _ in range(LATENCY_RUNS))
-        latency = (runs[len(runs) // 2], runs[0], runs[-1])
-        print(
-            f"B = {LATENCY_B:>6}: {ours.name} latency over {LATENCY_RUNS} runs: median {latency[0] * 1e3:.2f} ms "
-            f"(min {latency[1] * 1e3:.2f}, max {latency[2] * 1e3:.2f})",
-            flush=True,
-        )
     targets = target_rows(table, methods, sizes, args.threads, latency)
     write_results(args.output, table, skipped, methods, sizes, args.points, loads, targets, repeats)
     plot(args.output.parent / "refine_time_vs_B.png", table, methods, sizes)

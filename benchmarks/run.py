@@ -887,7 +887,7 @@ def main() -> None:
     parser.add_argument(
         "--max-jacrev",
         type=int,
-        help="bench_refine.py --max-jacrev: its largest B for the jacrev variant (13 min at 1e4)",
+        help="bench_refine.py --max-jacrev: its largest B for the jacrev variant (default 1e3; 13 min at 1e4)",
     )
     args = parser.parse_args()
     if not torch_imgeom.has_cpp_extension():
