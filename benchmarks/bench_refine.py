@@ -398,6 +398,21 @@ def main(argv=None):
     sizes = [LATENCY_B] if args.quick else args.sizes
     repeats = 1 if args.quick else args.repeats
     methods = available_methods(args.max_jacrev)
+    latency = None
+    if LATENCY_B in sizes:
+        # The latency target on its own timing, first: after one warm-up solve, before any other method
+        # has run in this process (the same build measured 1.28 ms here, 1.40 ms after one scipy solve,
+        # 2.01 ms after every method's warm-up). The median of LATENCY_RUNS solves of one problem set.
+        p = make_pose_problems(LATENCY_B, args.points, outlier_fraction=0.0, seed=LATENCY_B)
+        ours = next(m for m in methods if m.key == "ours")
+        ours.run(make_pose_problems(4, args.points, outlier_fraction=0.0, seed=99))
+        runs = sorted(ours.run(p)[0] for _ in range(LATENCY_RUNS))
+        latency = (runs[len(runs) // 2], runs[0], runs[-1])
+        print(
+            f"B = {LATENCY_B:>6}: {ours.name} latency over {LATENCY_RUNS} runs: median {latency[0] * 1e3:.2f} ms "
+            f"(min {latency[1] * 1e3:.2f}, max {latency[2] * 1e3:.2f})",
+            flush=True,
+        )
     # Warm up every path once (first-call costs: imports, the C++ library, vmap tracing).
     warm = make_pose_problems(4, args.points, outlier_fraction=0.0, seed=99)
     for method in list(methods):
@@ -412,19 +427,6 @@ def main(argv=None):
             print(MISSING[-1])
             methods.remove(method)
 
-    latency = None
-    if LATENCY_B in sizes:
-        # The latency target on its own timing, first (before the peers and vmap(jacrev) have run in this
-        # process): the median of LATENCY_RUNS solves of one problem set.
-        p = make_pose_problems(LATENCY_B, args.points, outlier_fraction=0.0, seed=LATENCY_B)
-        ours = next(m for m in methods if m.key == "ours")
-        runs = sorted(ours.run(p)[0] for _ in range(LATENCY_RUNS))
-        latency = (runs[len(runs) // 2], runs[0], runs[-1])
-        print(
-            f"B = {LATENCY_B:>6}: {ours.name} latency over {LATENCY_RUNS} runs: median {latency[0] * 1e3:.2f} ms "
-            f"(min {latency[1] * 1e3:.2f}, max {latency[2] * 1e3:.2f})",
-            flush=True,
-        )
     load_start = os.getloadavg()
     cpu_start = cpu_seconds()
     table = {}  # (method key, B) -> (seconds, cost difference, converged, total cost, time ratio)
