@@ -618,6 +618,44 @@ def test_the_lane_loops_agree_with_one_element_at_a_time(tmp_path):
             )
 
 
+def _at_offset(x: torch.Tensor, offset: int) -> torch.Tensor:
+    """x's values in a contiguous view that starts `offset` scalars into a fresh buffer."""
+    buffer = torch.full((x.numel() + offset,), float("nan"), dtype=x.dtype)
+    moved = buffer[offset:].view(x.shape)
+    moved.copy_(x)
+    return moved
+
+
+@needs_cpp
+@pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
+@pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
+def test_the_kernels_read_and_write_memory_at_every_offset_of_a_vector(case, dtype):
+    """The lane loops move whole vectors with unaligned loads and stores (load_vector, store_vector):
+    inputs, incoming gradients and out= results starting at every scalar offset of a 32-byte vector
+    give the bits of the aligned ones (a misaligned aligned-load would fault, a wrong one differ)."""
+    ops = torch.ops.torch_imgeom
+    inputs = sample(case, [(37,)] * case.arity, dtype)
+    value = getattr(ops, case.name)(*inputs)
+    grad = torch.linspace(-1, 1, value.numel(), dtype=dtype).reshape(value.shape)
+    grads = getattr(ops, f"{case.name}_backward")(grad, *inputs)
+    grads = grads if isinstance(grads, (tuple, list)) else [grads]
+    jacs = getattr(ops, f"{case.name}_jacobians")(*inputs)
+    for offset in range(1, 32 // dtype.itemsize):
+        moved = [_at_offset(x, offset) for x in inputs]
+        assert all(x.data_ptr() % 32 != 0 for x in moved)
+        assert torch.equal(getattr(ops, case.name)(*moved), value), offset
+        moved_grads = getattr(ops, f"{case.name}_backward")(_at_offset(grad, offset), *moved)
+        moved_grads = moved_grads if isinstance(moved_grads, (tuple, list)) else [moved_grads]
+        for a, b in zip(moved_grads, grads, strict=True):
+            assert torch.equal(a, b), offset
+        for a, b in zip(getattr(ops, f"{case.name}_jacobians")(*moved), jacs, strict=True):
+            assert torch.equal(a, b), offset
+        out = {n: _at_offset(torch.zeros_like(j), offset) for n, j in zip(case.op.result_names, jacs, strict=True)}
+        getattr(ops, f"{case.name}_jacobians_out")(*moved, **out)
+        for a, b in zip(out.values(), jacs, strict=True):
+            assert torch.equal(a, b), offset
+
+
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
 def test_switching_the_lanes_while_kernels_run_on_other_threads():
     """_set_lanes returns the previous setting; a kernel reads it once per call, so flipping it
