@@ -11,19 +11,12 @@
 template <typename T>
 using Vec = std::conditional_t<std::is_same_v<T, float>, VecF, VecD>;
 
-// One vector of W scalars loaded from (stored to) p, unaligned: through a vector type of the
-// scalar's alignment, which GCC moves in one instruction. (memcpy of adjacent vectors merges into
-// one copy that GCC 12 expands 16 bytes at a time, and a vector load of two 16-byte halves just
-// stored stalls on store forwarding: 40 % of project_points' forward, benchmarks/layout_floor.cc.)
+// One vector of W scalars loaded from p, unaligned: through a vector type of the scalar's alignment,
+// which GCC loads in one instruction (load_rows' rows of 4, below).
 template <typename V, typename T>
 inline V load_vector(const T* p) {
   typedef V Unaligned __attribute__((aligned(alignof(T)), may_alias));
   return *reinterpret_cast<const Unaligned*>(p);
-}
-template <typename V, typename T>
-inline void store_vector(T* p, const V& v) {
-  typedef V Unaligned __attribute__((aligned(alignof(T)), may_alias));
-  *reinterpret_cast<Unaligned*>(p) = v;
 }
 
 // The vector of p[l * stride] over the lanes l (lanes past m - 1 repeat element m - 1), built in
@@ -35,7 +28,11 @@ inline V lanes_of(const T* p, int64_t stride, int64_t m, std::index_sequence<L..
 }
 template <typename V, typename T>
 inline V lanes_of(const T* p, int64_t stride, int64_t m) {
-  if (stride == 1 && m == kLanesOf<V>) return load_vector<V>(p);  // consecutive scalars (sinc)
+  if (stride == 1 && m == kLanesOf<V>) {  // consecutive scalars (sinc): one vector load
+    V v;
+    std::memcpy(&v, p, sizeof(V));
+    return v;
+  }
   return lanes_of<V>(p, stride, m, std::make_index_sequence<kLanesOf<V>>{});
 }
 
@@ -101,7 +98,18 @@ inline bool load_rows(const T* p, int64_t row, V* out) {
   return with_small_rows(row, [&](auto rows) {
     constexpr int R = decltype(rows)::value;
     V flat[R];
-    for (int k = 0; k < R; ++k) flat[k] = load_vector<V>(p + k * kLanesOf<V>);
+    for (int k = 0; k < R; ++k) {  // one load each
+      // Rows of 4: GCC 12 merges the four adjacent memcpys into one copy that it moves 16 bytes at a
+      // time, and each vector load of two 16-byte halves just stored stalls on store forwarding
+      // (40 % of project_points' forward). load_vector: 2.3x faster there, parameterize_homogeneous
+      // 1.34x; for rows of 2 and 3 the memcpys are single moves, and load_vector measured 0.89-1.0x
+      // (in one process, benchmarks/layout_floor.cc's way).
+      if constexpr (R == 4) {
+        flat[k] = load_vector<V>(p + k * kLanesOf<V>);
+      } else {
+        std::memcpy(&flat[k], p + k * kLanesOf<V>, sizeof(V));
+      }
+    }
     transpose<R, true>(flat, out);
   });
 }
@@ -112,7 +120,7 @@ inline bool store_rows(const V* in, int64_t row, T* o) {
     constexpr int R = decltype(rows)::value;
     V flat[R];
     transpose<R, false>(in, flat);
-    for (int k = 0; k < R; ++k) store_vector(o + k * kLanesOf<V>, flat[k]);
+    for (int k = 0; k < R; ++k) std::memcpy(o + k * kLanesOf<V>, &flat[k], sizeof(V));  // one store each
   });
 }
 // The W x W transpose of W vectors, in place: for d = 1, 2, .. W / 2, swap the off-diagonal
@@ -151,7 +159,7 @@ inline int64_t store_pieces(const V* in, int64_t row, T* o, int64_t step, int64_
     V t[W];
     for (int c = 0; c < W; ++c) t[c] = in[k * W + c];
     transpose_square(t);
-    for (int64_t l = 0; l < m; ++l) store_vector(o + l * step + k * W, t[l]);
+    for (int64_t l = 0; l < m; ++l) std::memcpy(o + l * step + k * W, &t[l], sizeof(V));
   }
   return pieces * W;
 }
@@ -196,7 +204,10 @@ struct LaneBlock {
 template <typename V, typename T, size_t... L>
 inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m, std::index_sequence<L...>) {
   constexpr int64_t W = sizeof...(L);
-  if (row == 1 && step == 1 && m == W) return store_vector(o, out[0]);
+  if (row == 1 && step == 1 && m == W) {
+    std::memcpy(o, &out[0], sizeof(V));
+    return;
+  }
   if (step == row && m == W && store_rows(out, row, o)) return;  // rows of 2-4 scalars: shuffled
   const int64_t moved = store_pieces(out, row, o, step, m);  // rows of W or more: in pieces
   for (int64_t c = moved; c < row; ++c) {

@@ -630,7 +630,7 @@ def _at_offset(x: torch.Tensor, offset: int) -> torch.Tensor:
 @pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["float32", "float64"])
 @pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
 def test_the_kernels_read_and_write_memory_at_every_offset_of_a_vector(case, dtype):
-    """The lane loops move whole vectors with unaligned loads and stores (load_vector, store_vector):
+    """The lane loops move whole vectors with unaligned loads and stores (load_vector, memcpy):
     inputs, incoming gradients and out= results starting at every scalar offset of a 32-byte vector
     give the bits of the aligned ones (a misaligned aligned-load would fault, a wrong one differ)."""
     ops = torch.ops.torch_imgeom
