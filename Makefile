@@ -6,7 +6,7 @@ PIP := $(PY) -m pip
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
 TORCH_SPEC := torch==2.13.0
 
-.PHONY: venv ext demo test bench lint typecheck cxx-warnings clean ceres
+.PHONY: venv ext demo test bench lint typecheck cxx-warnings clean ceres lane-ab
 
 # The C++ extension torch_imgeom._C is built by the editable install (setup.py). Built
 # with --no-build-isolation against the torch above, never a freshly resolved one.
@@ -51,6 +51,8 @@ test: ext lint typecheck cxx-warnings
 # one g++ per file, two at a time (xargs fails when any of them does); -Wno-psabi as in setup.py.
 cxx-warnings: venv
 	ls csrc/*.cpp benchmarks/layout_floor.cc | xargs -P 2 -n 1 g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))")
+	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi -DIMGEOM_OLD_LANE_LOOPS='"../csrc/imgeom_lane_loops.h"' \
+		benchmarks/layout_floor.cc
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom
@@ -87,9 +89,19 @@ bench: ext $(VENV)/.bench-installed ceres
 # The lane loops on rows against the same math on structure-of-arrays planes (benchmarks/layout_floor.cc):
 # csrc's headers without torch's, linked to libtorch_cpu for SLEEF (--no-as-needed: only weak references).
 TORCH_LIB = $$($(PY) -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'lib'))")
+LAYOUT_FLOOR_FLAGS = -std=c++17 -O3 -fno-math-errno -ffp-contract=off -Wall -Wextra -Werror -Wno-psabi
 benchmarks/layout_floor: benchmarks/layout_floor.cc $(EXT_SOURCES) | venv
-	$(CXX) -std=c++17 -O3 -fno-math-errno -ffp-contract=off -Wall -Wextra -Werror -Wno-psabi -o $@ $< \
-		-Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
+	$(CXX) $(LAYOUT_FLOOR_FLAGS) -o $@ $< -Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
+
+# `make lane-ab OLD=<git revision>`: that revision's csrc/imgeom_lane_loops.h against this checkout's, in
+# one process (benchmarks/layout_floor.cc's second table).
+OLD ?= HEAD
+lane-ab: venv
+	mkdir -p build
+	git show $(OLD):csrc/imgeom_lane_loops.h > build/lane_loops_old.h
+	$(CXX) $(LAYOUT_FLOOR_FLAGS) -DIMGEOM_OLD_LANE_LOOPS='"$(CURDIR)/build/lane_loops_old.h"' -o build/lane_ab \
+		benchmarks/layout_floor.cc -Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
+	build/lane_ab
 
 # Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ceres_bal.cc;
 # results in benchmarks/ceres_reference.md). Debian's libceres-dev (Ceres 2.1) ships no

@@ -12,6 +12,11 @@
 //
 // Built and run by `make bench` (the Makefile's benchmarks/layout_floor target; it links torch's
 // libtorch_cpu for SLEEF's sin and cos, as the extension does). Prints a markdown table.
+//
+// `make lane-ab OLD=<git revision>` builds it with that revision's csrc/imgeom_lane_loops.h as a second
+// copy of the lane loops (IMGEOM_OLD_LANE_LOOPS; the other headers are this checkout's) and times the
+// two in the same rounds: the in-process old-against-new comparison a change to the loops needs on a
+// machine whose runs minutes apart differ by 30 %.
 #include <immintrin.h>
 
 #include <algorithm>
@@ -32,6 +37,15 @@ namespace lanes_avx2 {
 using VecF = F8;
 using VecD = D4;
 #include "../csrc/imgeom_lane_loops.h"
+}  // namespace lanes_avx2
+#ifdef IMGEOM_OLD_LANE_LOOPS
+namespace lanes_old {
+using VecF = F8;
+using VecD = D4;
+#include IMGEOM_OLD_LANE_LOOPS
+}  // namespace lanes_old
+#endif
+namespace lanes_avx2 {
 
 constexpr int64_t kW = 8;
 
@@ -105,6 +119,8 @@ double copy_bandwidth() {
 struct Row {
   std::string op;
   double rows, planes, bound;
+  double old_rows = 0, old_over_new = 0;  // with IMGEOM_OLD_LANE_LOOPS: the old loop, paired ratio
+  bool old_same_bits = true;
 };
 
 template <class Op, size_t N>
@@ -136,7 +152,8 @@ Row measure(const std::array<int64_t, N>& row, const std::array<bool, N>& shared
   }
   const imgeom::LaneInputs<float, N> x{rows_base, stride, row, dims.data()};
   std::vector<float> o_rows(kN * out_row), o_planes(kN * out_row);
-  std::vector<double> t_rows, t_planes;
+  std::vector<double> t_rows, t_planes, t_old, paired;
+  std::vector<float> o_old(kN * out_row);
   for (int r = 0; r < kRounds; ++r) {  // interleaved
     double t0 = now_ms();
     value_range<Op, float, N>(x, o_rows.data(), out_row, 0, kN);
@@ -144,6 +161,12 @@ Row measure(const std::array<int64_t, N>& row, const std::array<bool, N>& shared
     t0 = now_ms();
     planes_value<Op, N>(planes_base, shared, row, dims.data(), kN, o_planes.data(), out_row);
     t_planes.push_back(now_ms() - t0);
+#ifdef IMGEOM_OLD_LANE_LOOPS
+    t0 = now_ms();
+    imgeom::lanes_old::value_range<Op, float, N>(x, o_old.data(), out_row, 0, kN);
+    t_old.push_back(now_ms() - t0);
+    paired.push_back(t_old.back() / t_rows.back());
+#endif
   }
   for (int64_t i = 0; i < kN; ++i)
     for (int64_t c = 0; c < out_row; ++c) {
@@ -154,7 +177,13 @@ Row measure(const std::array<int64_t, N>& row, const std::array<bool, N>& shared
         std::exit(1);
       }
     }
-  return {Op::kName, median(t_rows), median(t_planes), bytes / bandwidth * 1e3};
+  Row result{Op::kName, median(t_rows), median(t_planes), bytes / bandwidth * 1e3};
+  if (!t_old.empty()) {
+    result.old_rows = median(t_old);
+    result.old_over_new = median(paired);
+    result.old_same_bits = std::memcmp(o_old.data(), o_rows.data(), o_rows.size() * sizeof(float)) == 0;
+  }
+  return result;
 }
 
 }  // namespace
@@ -184,5 +213,12 @@ int main() {
   for (const Row& r : rows)
     std::printf("| %s | %.2f | %.2f | %.2f | %.1fx | %.1fx | %.2fx |\n", r.op.c_str(), r.rows, r.planes, r.bound,
                 r.rows / r.bound, r.planes / r.bound, r.rows / r.planes);
+#ifdef IMGEOM_OLD_LANE_LOOPS
+  std::printf("\nThe old lane loops (%s) against these, in the same rounds:\n\n", IMGEOM_OLD_LANE_LOOPS);
+  std::printf("| op | old rows | rows | old / new (median of the rounds' ratios) | same bits |\n|---|---|---|---|---|\n");
+  for (const Row& r : rows)
+    std::printf("| %s | %.2f | %.2f | %.3fx | %s |\n", r.op.c_str(), r.old_rows, r.rows, r.old_over_new,
+                r.old_same_bits ? "yes" : "NO");
+#endif
   return 0;
 }
