@@ -31,15 +31,11 @@
 #include "../csrc/imgeom_math.h"
 
 namespace imgeom {
+#include "../csrc/imgeom_lanes_avx2.h"  // the lane loops' AVX2 copy, as the extension compiles it
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
-namespace lanes_avx2 {
-using VecF = F8;
-using VecD = D4;
-#include "../csrc/imgeom_lane_loops.h"
-}  // namespace lanes_avx2
 #ifdef IMGEOM_OLD_LANE_LOOPS
-namespace lanes_old {
+namespace lanes_old {  // the same copy of another revision's loops
 using VecF = F8;
 using VecD = D4;
 #include IMGEOM_OLD_LANE_LOOPS

@@ -4,9 +4,9 @@
 // lane (an input shared by the batch is splat once), outputs scattered back; a last, partial
 // block repeats its last element in the spare lanes and writes only its own elements.
 //
-// Included twice by imgeom_ops.h, with VecF / VecD the vector types of the copy: 16-byte
-// vectors in the generic copy, 32-byte ones in the copy compiled for AVX2 (`#pragma GCC
-// target`). flatten: the shared math is inlined here and so compiled for this copy's target.
+// Included twice, with VecF / VecD the vector types of the copy: 16-byte vectors in the generic
+// copy (imgeom_ops.h), 32-byte ones in the copy compiled for AVX2 (imgeom_lanes_avx2.h, `#pragma
+// GCC target`). flatten: the shared math is inlined here and so compiled for this copy's target.
 
 template <typename T>
 using Vec = std::conditional_t<std::is_same_v<T, float>, VecF, VecD>;

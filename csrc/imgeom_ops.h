@@ -36,14 +36,7 @@ using VecD = D2;
 #include "imgeom_lane_loops.h"
 }  // namespace lanes_generic
 #ifdef IMGEOM_SLEEF
-#pragma GCC push_options
-#pragma GCC target("avx2,fma")
-namespace lanes_avx2 {
-using VecF = F8;
-using VecD = D4;
-#include "imgeom_lane_loops.h"
-}  // namespace lanes_avx2
-#pragma GCC pop_options
+#include "imgeom_lanes_avx2.h"
 #endif
 
 // Whether kernels of kLanes ops run their lane loops: unless TORCH_IMGEOM_NO_LANES=1 at start
