@@ -90,8 +90,9 @@ bench: ext $(VENV)/.bench-installed ceres
 # csrc's headers without torch's, linked to libtorch_cpu for SLEEF (--no-as-needed: only weak references).
 TORCH_LIB = $$($(PY) -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'lib'))")
 LAYOUT_FLOOR_FLAGS = -std=c++17 -O3 -fno-math-errno -ffp-contract=off -Wall -Wextra -Werror -Wno-psabi
+LAYOUT_FLOOR_LIBS = -Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
 benchmarks/layout_floor: benchmarks/layout_floor.cc $(EXT_SOURCES) | venv
-	$(CXX) $(LAYOUT_FLOOR_FLAGS) -o $@ $< -Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
+	$(CXX) $(LAYOUT_FLOOR_FLAGS) -o $@ $< $(LAYOUT_FLOOR_LIBS)
 
 # `make lane-ab OLD=<git revision>`: that revision's csrc/imgeom_lane_loops.h against this checkout's, in
 # one process (benchmarks/layout_floor.cc's second table).
@@ -100,7 +101,7 @@ lane-ab: venv
 	mkdir -p build
 	git show $(OLD):csrc/imgeom_lane_loops.h > build/lane_loops_old.h
 	$(CXX) $(LAYOUT_FLOOR_FLAGS) -DIMGEOM_OLD_LANE_LOOPS='"$(CURDIR)/build/lane_loops_old.h"' -o build/lane_ab \
-		benchmarks/layout_floor.cc -Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
+		benchmarks/layout_floor.cc $(LAYOUT_FLOOR_LIBS)
 	build/lane_ab
 
 # Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ceres_bal.cc;

@@ -398,6 +398,7 @@ def main(argv=None):
     sizes = [LATENCY_B] if args.quick else args.sizes
     repeats = 1 if args.quick else args.repeats
     methods = available_methods(args.max_jacrev)
+    warm = make_pose_problems(4, args.points, outlier_fraction=0.0, seed=99)  # first-call costs
     latency = None
     if LATENCY_B in sizes:
         # The latency target on its own timing, first: after one warm-up solve, before any other method
@@ -405,7 +406,7 @@ def main(argv=None):
         # 2.01 ms after every method's warm-up). The median of LATENCY_RUNS solves of one problem set.
         p = make_pose_problems(LATENCY_B, args.points, outlier_fraction=0.0, seed=LATENCY_B)
         ours = next(m for m in methods if m.key == "ours")
-        ours.run(make_pose_problems(4, args.points, outlier_fraction=0.0, seed=99))
+        ours.run(warm)
         runs = sorted(ours.run(p)[0] for _ in range(LATENCY_RUNS))
         latency = (runs[len(runs) // 2], runs[0], runs[-1])
         print(
@@ -414,7 +415,6 @@ def main(argv=None):
             flush=True,
         )
     # Warm up every path once (first-call costs: imports, the C++ library, vmap tracing).
-    warm = make_pose_problems(4, args.points, outlier_fraction=0.0, seed=99)
     for method in list(methods):
         if method.key not in PEER_KEYS:
             method.run(warm)  # this solver's own paths: a failure is a bug, not a missing peer

@@ -17,7 +17,6 @@
 // copy of the lane loops (IMGEOM_OLD_LANE_LOOPS; the other headers are this checkout's) and times the
 // two in the same rounds: the in-process old-against-new comparison a change to the loops needs on a
 // machine whose runs minutes apart differ by 30 %.
-#include <immintrin.h>
 
 #include <algorithm>
 #include <array>
@@ -43,38 +42,28 @@ using VecD = D4;
 #endif
 namespace lanes_avx2 {
 
-constexpr int64_t kW = 8;
-
-// Op's value of elements [0, n) from planes p[j] (component c of element i at p[j][c * n + i]; a shared
-// input's row at p[j]) into planes o.
+// Op's value of elements [0, n) from the planes of x (component c of element i at x.base[j][c * n + i];
+// a shared input, stride 0, its row at x.base[j]) into planes o. The block's vectors are the lane
+// loops' own (LaneBlock: shared inputs splat once); only the loads and stores differ.
 template <class Op, size_t N>
-__attribute__((flatten, noinline)) void planes_value(const std::array<const float*, N>& p,
-                                                     const std::array<bool, N>& shared,
-                                                     const std::array<int64_t, N>& row, const int64_t* dims,
-                                                     int64_t n, float* o, int64_t out_row) {
-  F8 in[N][kMaxLaneRow] = {};
-  Elem<F8, N> e;
-  for (size_t j = 0; j < N; ++j) {
-    e.in[j] = in[j];
-    if (shared[j])
-      for (int64_t c = 0; c < row[j]; ++c) in[j][c] = lit<F8>(p[j][c]);
-  }
-  e.dims = dims;
-  e.k = Rodrigues<F8>{};
+__attribute__((flatten, noinline)) void planes_value(const LaneInputs<float, N>& x, int64_t n, float* o,
+                                                     int64_t out_row) {
+  LaneBlock<float, N> b(x);
+  const int64_t W = b.W;
   if constexpr (Op::kRodrigues) {
-    if (shared[0]) e.k = rodrigues(e.in[0], false);
+    if (x.stride[0] == 0) b.e.k = rodrigues(b.e.in[0], false);
   }
   F8 out[kMaxLaneRow] = {};
-  for (int64_t i = 0; i < n; i += kW) {
+  for (int64_t i = 0; i < n; i += W) {
     for (size_t j = 0; j < N; ++j) {
-      if (shared[j]) continue;
-      for (int64_t c = 0; c < row[j]; ++c) in[j][c] = (F8)_mm256_loadu_ps(p[j] + c * n + i);
+      if (x.stride[j] == 0) continue;
+      for (int64_t c = 0; c < x.row[j]; ++c) b.in[j][c] = load_vector<F8>(x.base[j] + c * n + i);
     }
     if constexpr (Op::kRodrigues) {
-      if (!shared[0]) e.k = rodrigues(e.in[0], false);
+      if (x.stride[0] != 0) b.e.k = rodrigues(b.e.in[0], false);
     }
-    Op::value(e, out);
-    for (int64_t c = 0; c < out_row; ++c) _mm256_storeu_ps(o + c * n + i, (__m256)out[c]);
+    Op::value(b.e, out);
+    for (int64_t c = 0; c < out_row; ++c) std::memcpy(o + c * n + i, &out[c], sizeof(F8));
   }
 }
 
@@ -129,7 +118,7 @@ Row measure(const std::array<int64_t, N>& row, const std::array<bool, N>& shared
   };
   std::vector<std::vector<float>> aos(N), soa(N);
   std::array<const float*, N> rows_base{}, planes_base{};
-  std::array<int64_t, N> stride{};
+  std::array<int64_t, N> stride{}, plane_stride{};
   double bytes = 4.0 * double(kN * out_row);
   for (size_t j = 0; j < N; ++j) {
     const int64_t count = shared[j] ? 1 : kN;
@@ -144,9 +133,11 @@ Row measure(const std::array<int64_t, N>& row, const std::array<bool, N>& shared
     rows_base[j] = aos[j].data();
     planes_base[j] = soa[j].data();
     stride[j] = shared[j] ? 0 : row[j];
+    plane_stride[j] = shared[j] ? 0 : 1;
     if (!shared[j]) bytes += 4.0 * double(kN * row[j]);
   }
   const imgeom::LaneInputs<float, N> x{rows_base, stride, row, dims.data()};
+  const imgeom::LaneInputs<float, N> planes{planes_base, plane_stride, row, dims.data()};
   std::vector<float> o_rows(kN * out_row), o_planes(kN * out_row);
   std::vector<double> t_rows, t_planes, t_old, paired;
   std::vector<float> o_old(kN * out_row);
@@ -155,7 +146,7 @@ Row measure(const std::array<int64_t, N>& row, const std::array<bool, N>& shared
     value_range<Op, float, N>(x, o_rows.data(), out_row, 0, kN);
     t_rows.push_back(now_ms() - t0);
     t0 = now_ms();
-    planes_value<Op, N>(planes_base, shared, row, dims.data(), kN, o_planes.data(), out_row);
+    planes_value<Op, N>(planes, kN, o_planes.data(), out_row);
     t_planes.push_back(now_ms() - t0);
 #ifdef IMGEOM_OLD_LANE_LOOPS
     t0 = now_ms();

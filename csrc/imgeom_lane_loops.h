@@ -103,7 +103,7 @@ inline bool load_rows(const T* p, int64_t row, V* out) {
       // time, and each vector load of two 16-byte halves just stored stalls on store forwarding
       // (40 % of project_points' forward). load_vector: 2.3x faster there, parameterize_homogeneous
       // 1.34x; for rows of 2 and 3 the memcpys are single moves, and load_vector measured 0.89-1.0x
-      // (in one process, benchmarks/layout_floor.cc's way).
+      // (old loops against new in one process: make lane-ab).
       if constexpr (R == 4) {
         flat[k] = load_vector<V>(p + k * kLanesOf<V>);
       } else {
@@ -166,8 +166,9 @@ inline int64_t store_pieces(const V* in, int64_t row, T* o, int64_t step, int64_
 
 // The row component vectors of elements i .. i + m - 1 (m <= W), element i's row at p + i * stride:
 // by shuffles for a full block of contiguous rows of 2-4 scalars, else lane by lane. (Rows of W or
-// more scalars, loaded in pieces as store_pieces stores them, were slower: 0.92x for BAL's camera
-// rows of 9, 0.96x for the rotation matrix's incoming gradients.)
+// more scalars loaded in pieces, as store_pieces stores them, measured mixed: 0.92x for BAL's camera
+// rows of 9 with memcpy; with load_vector 1.07-1.11x there but 0.86-0.90x for project_points in
+// double, whose loop compiled differently: benchmarks/profile.md.)
 template <typename V, typename T>
 inline void load_block(const T* p, int64_t stride, int64_t row, int64_t m, V* out) {
   if (m == kLanesOf<V> && stride == row && load_rows(p, row, out)) return;
