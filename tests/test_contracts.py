@@ -6,6 +6,7 @@ declarations and series agree with Python, and the package imports no module in 
 from __future__ import annotations
 
 import ast
+import json
 import os
 import pathlib
 import shutil
@@ -98,33 +99,53 @@ def test_raw_ops_reject_what_the_kernels_cannot_run():
 
 
 _EMPTY = """
-import torch, torch_imgeom
+import json, sys, torch, torch_imgeom
 from torch_imgeom._op import REGISTRY, sample_inputs
-op = REGISTRY[{name!r}]
 ops = torch.ops.torch_imgeom
-for batches in {patterns!r}:
-    inputs = sample_inputs(op, batches, torch.float64)
-    value = getattr(ops, op.name)(*inputs)
-    grads = getattr(ops, op.name + "_backward")(torch.ones_like(value), *inputs)
-    results = getattr(ops, op.name + "_jacobians")(*inputs)
-    with torch_imgeom.use_backend("torch"):
-        expected = op.explicit_jacobians(*inputs)
-    assert value.shape == expected[0].shape, (value.shape, expected[0].shape)
-    for a, b in zip(results, expected):
-        assert a.shape == b.shape, (a.shape, b.shape)
-print("ok")
+for name, patterns in json.loads(sys.argv[1]):
+    op = REGISTRY[name]
+    for batches in patterns:
+        inputs = sample_inputs(op, [tuple(b) for b in batches], torch.float64)
+        value = getattr(ops, op.name)(*inputs)
+        grads = getattr(ops, op.name + "_backward")(torch.ones_like(value), *inputs)
+        results = getattr(ops, op.name + "_jacobians")(*inputs)
+        with torch_imgeom.use_backend("torch"):
+            expected = op.explicit_jacobians(*inputs)
+        assert value.shape == expected[0].shape, (name, value.shape, expected[0].shape)
+        for a, b in zip(results, expected):
+            assert a.shape == b.shape, (name, a.shape, b.shape)
+    print("ok", name, flush=True)
 """
+
+
+def _empty_patterns(arity):
+    return [[(0,)] * arity, [(5, 0)] * arity, [()] * (arity - 1) + [(0,)]]
+
+
+@pytest.fixture(scope="module")
+def empty_input_outcomes():
+    """Every op's empty batches in one subprocess (once a segfault): a crash there is the failure of
+    the op it was running, and the ops after it run in a new subprocess. None: the op passed."""
+    pending = [c.name for c in CPP_CASES]
+    arity = {c.name: c.arity for c in CPP_CASES}
+    outcomes = {}
+    while pending:
+        jobs = json.dumps([[name, _empty_patterns(arity[name])] for name in pending])
+        run = subprocess.run([sys.executable, "-c", _EMPTY, jobs], capture_output=True, text=True, cwd=ROOT)
+        passed = [line.split()[1] for line in run.stdout.splitlines() if line.startswith("ok ")]
+        assert passed == pending[: len(passed)], (passed, pending)
+        outcomes.update(dict.fromkeys(passed))
+        pending = pending[len(passed) :]
+        if pending:
+            outcomes[pending.pop(0)] = f"exit status {run.returncode}: {run.stderr[-2000:]}"
+    return outcomes
 
 
 @needs_cpp
 @pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
-def test_empty_inputs_never_crash_the_raw_ops(case):
-    """Empty batches (once a segfault), in a subprocess so that a crash fails one test only."""
-    k = case.arity
-    patterns = [[(0,)] * k, [(5, 0)] * k, [()] * (k - 1) + [(0,)]]
-    code = _EMPTY.format(name=case.name, patterns=patterns)
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
-    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]
+def test_empty_inputs_never_crash_the_raw_ops(case, empty_input_outcomes):
+    """Empty batches, in a subprocess so that a crash fails one test only."""
+    assert empty_input_outcomes[case.name] is None, empty_input_outcomes[case.name]
 
 
 @needs_cpp

@@ -37,7 +37,7 @@ _REFERENCES: dict[tuple[str, torch.dtype, str], tuple] = {}
 
 
 def _reference(op, comp, dtype, inputs, probes):
-    key = (op.name, dtype, comp.name)
+    key = (op.name, dtype, compositions.reference_composition(comp).name)  # shared by equal results
     if key not in _REFERENCES:
         _REFERENCES[key] = compositions.apply_to_reference(op, comp, inputs, probes)
     return _REFERENCES[key]
@@ -55,6 +55,22 @@ def test_composition_matches_the_reference(case, backend, dtype, comp):
     error = compositions.relative_error(got, expected)
     bound = F64_TOLERANCE if dtype == torch.float64 else F32_EPS * torch.finfo(torch.float32).eps
     assert error <= bound, f"{op.name} {comp.name} on {backend}: relative error {error:.3g} > {bound:.3g}"
+
+
+ALIASED = [c for c in compositions.COMPOSITIONS if c.reference_as is not None]
+
+
+@pytest.mark.parametrize("comp", ALIASED, ids=[c.name for c in ALIASED])
+@pytest.mark.parametrize("name", ["sinc", "project_points"])
+def test_a_composition_computed_as_another_on_the_reference_gives_the_same_tensors(name, comp):
+    """reference_as is only a cheaper route to the same result: both run on the reference agree."""
+    op = next(c.op for c in CASES if c.name == name)
+    inputs = tuple(x.double() for x in sample_inputs(op, (2,), torch.float64, seed=5))
+    probes = compositions.probes_for(op, inputs, seed=6)
+    as_itself = compositions.run(comp, op.reference, compositions.reference_jacobians(op), inputs, probes)
+    as_alias = compositions.apply_to_reference(op, comp, inputs, probes)
+    assert [t.shape for t in as_itself] == [t.shape for t in as_alias]
+    assert compositions.relative_error(as_itself, as_alias) <= 1e-13
 
 
 def test_the_matrix_covers_every_op_backend_dtype_and_composition(request):

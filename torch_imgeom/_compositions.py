@@ -131,6 +131,11 @@ class Composition:
     family: str  # the verify table's column
     apply: Compose
     mode: str = "per_sample"  # or "batch" (vmaps the batch itself) or "native" (autograd on the batch)
+    # On the reference, computed as the composition of this name: the same tensors in the same
+    # layout (a derivative does not depend on the mode that computes it), at a fraction of the cost.
+    # Reverse mode over forward over forward through the reference's matrix_exp took 13-31 s for
+    # BAL's projection (3 samples), forward mode three deep 0.6-1.0 s.
+    reference_as: str | None = None
 
 
 COMPOSITIONS: tuple[Composition, ...] = (
@@ -142,20 +147,24 @@ COMPOSITIONS: tuple[Composition, ...] = (
     Composition("dual", "first", _dual, mode="native"),
     Composition("hessian", "second", _hessian),
     Composition("jacfwd(jacfwd)", "second", _nested(jacfwd, jacfwd)),
-    Composition("jacfwd(jacrev)", "second", _nested(jacfwd, jacrev)),
-    Composition("jacrev(jacfwd)", "second", _nested(jacrev, jacfwd)),
-    Composition("jacrev(jacrev)", "second", _nested(jacrev, jacrev)),
+    Composition("jacfwd(jacrev)", "second", _nested(jacfwd, jacrev), reference_as="jacfwd(jacfwd)"),
+    Composition("jacrev(jacfwd)", "second", _nested(jacrev, jacfwd), reference_as="jacfwd(jacfwd)"),
+    Composition("jacrev(jacrev)", "second", _nested(jacrev, jacrev), reference_as="jacfwd(jacfwd)"),
     Composition("autograd.grad twice", "second", _autograd_twice, mode="native"),
     Composition("vmap(grad)", "vmap", _vmap_of(_grad), mode="batch"),
     Composition("vmap(jacrev)", "vmap", _vmap_of(_jacrev), mode="batch"),
     Composition("vmap(jacfwd)", "vmap", _vmap_of(_jacfwd), mode="batch"),
     Composition("jvp(jacobians)", "jacobians", _jvp_of_jacobians),
     Composition("jacfwd(jacobians)", "jacobians", _jacfwd_of_jacobians),
-    Composition("jacrev(jacobians)", "jacobians", _jacrev_of_jacobians),
+    Composition("jacrev(jacobians)", "jacobians", _jacrev_of_jacobians, reference_as="jacfwd(jacobians)"),
     Composition("grad(jacobians)", "jacobians", _grad_of_jacobians),
     Composition("jacfwd(jacfwd(jacfwd))", "third", _nested(jacfwd, jacfwd, jacfwd)),
-    Composition("jacrev(jacfwd(jacfwd))", "third", _nested(jacrev, jacfwd, jacfwd)),
-    Composition("jacfwd(jacrev(jacfwd))", "third", _nested(jacfwd, jacrev, jacfwd)),
+    Composition(
+        "jacrev(jacfwd(jacfwd))", "third", _nested(jacrev, jacfwd, jacfwd), reference_as="jacfwd(jacfwd(jacfwd))"
+    ),
+    Composition(
+        "jacfwd(jacrev(jacfwd))", "third", _nested(jacfwd, jacrev, jacfwd), reference_as="jacfwd(jacfwd(jacfwd))"
+    ),
 )
 
 FAMILIES = ("first", "second", "vmap", "jacobians", "third")
@@ -220,8 +229,23 @@ def apply_to_op(op: Any, composition: Composition, inputs: Tensors, probes: Prob
     return run(composition, op, op.explicit_jacobians, inputs, probes)
 
 
+def by_name(name: str) -> Composition:
+    """The composition called ``name``."""
+    for composition in COMPOSITIONS:
+        if composition.name == name:
+            return composition
+    raise KeyError(f"no composition named {name!r}")
+
+
+def reference_composition(composition: Composition) -> Composition:
+    """What computes ``composition``'s result on the reference (itself, or its ``reference_as``)."""
+    return composition if composition.reference_as is None else by_name(composition.reference_as)
+
+
 def apply_to_reference(op: Any, composition: Composition, inputs: Tensors, probes: Probes) -> Tensors:
-    """The composition applied to the op's reference, in float64."""
+    """The composition's result on the op's reference, in float64 (computed as
+    ``reference_composition(composition)``: the same tensors)."""
+    composition = reference_composition(composition)
 
     def f64(xs: Tensors) -> Tensors:
         return tuple(x.detach().double() for x in xs)
