@@ -24,8 +24,10 @@ venv: $(VENV)/.ext-built
 
 # Build the extension once, and again when its sources change; with TORCH_IMGEOM_FORCE_EXT=1
 # a failed build fails here, and the import check of `ext` fails when the library does not load.
+# With -Werror (TORCH_IMGEOM_WERROR): csrc/ compiles without a warning under -Wall -Wextra, torch's
+# headers as system headers (setup.py); the stamp is only touched by a build that passed it.
 $(VENV)/.ext-built: $(VENV)/.installed $(EXT_SOURCES)
-	$(PIP) install --quiet --no-build-isolation --no-deps -e .
+	TORCH_IMGEOM_WERROR=1 $(PIP) install --quiet --no-build-isolation --no-deps -e .
 	touch $@
 
 ext: venv
@@ -47,12 +49,12 @@ test: export TORCH_IMGEOM_FORCE_EXT = 1
 test: ext lint typecheck cxx-warnings
 	$(PY) -m pytest -n 2
 
-# csrc/ (and benchmarks/layout_floor.cc, which includes its headers) compiles without a warning under -Wall -Wextra (torch's own headers as system headers);
-# one g++ per file, two at a time (xargs fails when any of them does); -Wno-psabi as in setup.py.
+# csrc/ itself is checked by the extension's build (-Werror above, under venv). benchmarks/layout_floor.cc,
+# which includes csrc's headers without torch, compiles without a warning in both its modes (make lane-ab's
+# too), two at a time (xargs fails when either does); -Wno-psabi as in setup.py.
 cxx-warnings: venv
-	ls csrc/*.cpp benchmarks/layout_floor.cc | xargs -P 2 -n 1 g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi $$($(PY) -c "import sysconfig, torch.utils.cpp_extension as c; print(' '.join(['-isystem ' + p for p in c.include_paths()] + ['-isystem ' + sysconfig.get_paths()['include']]))")
-	g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi -DIMGEOM_OLD_LANE_LOOPS='"../csrc/imgeom_lane_loops.h"' \
-		benchmarks/layout_floor.cc
+	printf '%s\n' -UIMGEOM_OLD_LANE_LOOPS '-DIMGEOM_OLD_LANE_LOOPS="../csrc/imgeom_lane_loops.h"' | xargs -d '\n' -P 2 -I{} \
+		g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi {} benchmarks/layout_floor.cc
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom

@@ -77,6 +77,9 @@ def _extension_setup() -> dict:
     if "ATen parallel backend: OpenMP" in torch.__config__.parallel_info():
         cxx.append("-fopenmp")
         link.append("-fopenmp")
+    # The Makefile's builds (make test, make demo) set it: csrc/ compiles without a warning.
+    if _flag("TORCH_IMGEOM_WERROR"):
+        cxx.append("-Werror")
     if _flag("TORCH_IMGEOM_NATIVE"):
         cxx.append("-march=native")
     # No debug info unless asked for: Python's own CFLAGS carry -g, which made the library 40 MB
