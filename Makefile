@@ -62,7 +62,7 @@ typecheck: venv
 # Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
 # benchmarks/bench_refine.py (batched refinement), benchmarks/profile_floors.py (each kernel's
 # floor: lanes vs one element at a time, in L2 vs the traffic bound), benchmarks/layout_floor.cc (rows vs
-# structure-of-arrays planes), then benchmarks/bench_ba.py (bundle
+# structure-of-arrays planes: forward, backward, Jacobians), then benchmarks/bench_ba.py (bundle
 # adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points);
 # writes benchmarks/results*.md and the plots.
 # roma and pypose (peers of the rotation ops in benchmarks/run.py) go in with --no-deps: both
@@ -97,7 +97,7 @@ benchmarks/layout_floor: benchmarks/layout_floor.cc $(EXT_SOURCES) | venv
 	$(CXX) $(LAYOUT_FLOOR_FLAGS) -o $@ $< $(LAYOUT_FLOOR_LIBS)
 
 # `make lane-ab OLD=<git revision>`: that revision's csrc/imgeom_lane_loops.h against this checkout's, in
-# one process (benchmarks/layout_floor.cc's second table).
+# one process (benchmarks/layout_floor.cc's last table).
 OLD ?= HEAD
 lane-ab: venv
 	mkdir -p build
