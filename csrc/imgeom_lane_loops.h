@@ -262,9 +262,12 @@ __attribute__((flatten)) void vjp_block(const LaneInputs<T, N>& x, const T* g, i
                                         int64_t b0, int64_t m, const std::array<T*, N>& start,
                                         const std::array<int64_t, N>& step) {
   using V = Vec<T>;
-  V grad[kMaxLaneRow], outs[N][kMaxLaneRow] = {};
+  V grad[kMaxLaneRow], outs[N][kMaxLaneRow];
   V* out_ptrs[N];
-  for (size_t j = 0; j < N; ++j) out_ptrs[j] = outs[j];
+  for (size_t j = 0; j < N; ++j) {
+    out_ptrs[j] = outs[j];
+    for (int64_t c = 0; c < x.row[j]; ++c) outs[j][c] = V{};  // the rows scattered: defined if an op leaves one alone
+  }
   for_each_lane_block<Op>(x, b0, b0 + m, true, [&](const Elem<V, N>& e, int64_t i0, int64_t w) {
     load_block(g + i0 * g_stride, g_stride, g_row, w, grad);
     Op::vjp(e, grad, out_ptrs);

@@ -232,12 +232,14 @@ struct GradientSink {
   // block(b0, m, start, step) for consecutive blocks of m <= kTrigBlock elements from b0: the
   // gradient of element b0 + e for input j goes to start[j] + e * step[j].
   //
-  // Without reduced gradients this is a plain parallel loop writing in place. With them,
+  // Without reduced gradients this is a plain parallel loop writing in place, in blocks of at most
+  // in_place_block elements (the lane loops take 4096: their set-up per call, in blocks of
+  // kTrigBlock, cost 1.01x-1.09x of the backwards' time). With them,
   // each chunk writes a block of per-element gradients into its own scratch and adds them,
   // element by element in order, into its own accumulators (thread-local memory: chunks
   // never write to a shared cache line in the loop), stored into acc at the chunk's end.
   template <typename F>
-  void run_blocks(const F& block) {
+  void run_blocks(const F& block, int64_t in_place_block = kTrigBlock) {
     const int64_t n = batch.numel;
     if (n == 0) {
       for (size_t j = 0; j < K; ++j) out[j].zero_();
@@ -252,8 +254,8 @@ struct GradientSink {
     if (reduced_size == 0) {
       ::imgeom::parallel_for(0, n, kGrain, [&](int64_t begin, int64_t end) {
         std::array<T*, K> start;
-        for (int64_t b0 = begin; b0 < end; b0 += kTrigBlock) {
-          const int64_t m = std::min(kTrigBlock, end - b0);
+        for (int64_t b0 = begin; b0 < end; b0 += in_place_block) {
+          const int64_t m = std::min(in_place_block, end - b0);
           for (size_t j = 0; j < K; ++j) start[j] = base[j] + b0 * row[j];
           block(b0, m, start, row);
         }

@@ -431,6 +431,9 @@ struct Kernels<Op, std::index_sequence<I...>> {
     return out;
   }
 
+  // Elements per call of the lane loops' vjp_block when the gradients are written in place.
+  static constexpr int64_t kLaneBackwardBlock = 4096;
+
   static GradTuple backward(const at::Tensor& grad, TensorRef<I>... xs) {
     const std::string fn = std::string(Op::kName) + "_backward";
     const std::vector<at::Tensor> in{xs...};
@@ -460,7 +463,7 @@ struct Kernels<Op, std::index_sequence<I...>> {
           sink.run_blocks([&](int64_t b0, int64_t m, const std::array<scalar_t*, N>& start,
                               const std::array<int64_t, N>& step) {
             IMGEOM_LANES(vjp_block<Op>(x, g, gs, g_row, b0, m, start, step));
-          });
+          }, kLaneBackwardBlock);
           result = sink.finish();
           return;
         }
