@@ -597,6 +597,8 @@ for name, op in REGISTRY.items():
         shared = list(sample_inputs(op, (37,), dtype, seed=6))
         shared[0] = shared[0][:1]
         cases["shared"] = tuple(shared)
+        # 2 x 4096 + 37 elements: several parallel chunks and backward blocks of the lane loops, a partial last one
+        cases["blocks"] = sample_inputs(op, (2 * 4096 + 37,), dtype, seed=7)
         for k, edge in enumerate(op.edges):
             cases["edge%d" % k] = tuple(x.to(dtype).expand(11, *x.shape).contiguous() for x in edge.inputs)
         for label, inputs in cases.items():

@@ -10,6 +10,10 @@ per-sample composition is vmapped over the batch, the ``vmap(...)`` ones take th
 their vmapped dim, and the autograd ones (``dual``, ``autograd.grad twice``) run on the
 batch as it is. ``Probes`` are fixed random tensors of one sample: weights ``W`` scalarize
 (``grad``), tangents ``T`` feed forward mode, cotangents ``U`` a second backward.
+
+On the reference a composition may be computed as another that gives the same tensors
+(``reference_as``: the orders of ``jacrev`` and ``jacfwd`` in one derivative), the cheapest one;
+the op itself always runs the composition as named.
 """
 
 from __future__ import annotations
