@@ -1,4 +1,6 @@
-"""Shared fixtures: backends, dtypes, batch shapes."""
+"""Shared fixtures: backends, dtypes, batch shapes; torch's global generator seeded per test."""
+
+import zlib
 
 import pytest
 import torch
@@ -8,6 +10,13 @@ import torch_imgeom
 BACKENDS = ["torch", *(["cpp"] if torch_imgeom.has_cpp_extension() else [])]
 DTYPES = [torch.float32, torch.float64]
 BATCH_SHAPES = [(), (1,), (7,), (3, 4, 5)]
+
+
+@pytest.fixture(autouse=True)
+def _seeded_global_rng(request):
+    """torch's global generator seeded per test, from its id: a test that draws unseeded inputs sees
+    the same ones in every run and under any worker (an unseeded draw once failed a tolerance by chance)."""
+    torch.manual_seed(zlib.crc32(request.node.nodeid.encode()))
 
 
 @pytest.fixture(params=BACKENDS)

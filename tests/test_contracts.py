@@ -279,12 +279,22 @@ def test_use_backend_is_thread_local():
 
 @needs_cpp
 def test_ops_from_many_threads_agree():
-    omega, v = (torch.randn(2000, 3, dtype=F64) for _ in range(2))
-    expected = torch_imgeom.rotate_angle_axis(omega, v)
+    """Each thread gets its backend's bits, computed alone on the main thread. (Comparing across the
+    backends, as this test once did, is rounding: unseeded inputs failed rtol=1e-14 once in a while.)"""
+    gen = torch.Generator().manual_seed(11)
+    omega, v = (torch.randn(2000, 3, dtype=F64, generator=gen) for _ in range(2))
+    backends = ("cpp", "torch")
+    expected = {}
+    for backend in backends:
+        with torch_imgeom.use_backend(backend):
+            expected[backend] = torch_imgeom.rotate_angle_axis(omega, v)
+    # the two backends round differently: a few ulps of |v| (1.7e-15 the worst of 20 seeds measured)
+    gap = (expected["cpp"] - expected["torch"]).norm(dim=-1) / v.norm(dim=-1)
+    assert float(gap.max()) <= 1e-14
     results = [None] * 8
 
     def work(k):
-        with torch_imgeom.use_backend("cpp" if k % 2 else "torch"):
+        with torch_imgeom.use_backend(backends[k % 2]):
             results[k] = torch_imgeom.rotate_angle_axis(omega, v)
 
     threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
@@ -292,8 +302,8 @@ def test_ops_from_many_threads_agree():
         t.start()
     for t in threads:
         t.join()
-    for r in results:
-        torch.testing.assert_close(r, expected, rtol=1e-14, atol=1e-15)
+    for k, r in enumerate(results):
+        assert torch.equal(r, expected[backends[k % 2]]), f"thread {k} on {backends[k % 2]}"
 
 
 # --- every finite nonzero scale ------------------------------------------------------------------
