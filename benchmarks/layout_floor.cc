@@ -48,6 +48,19 @@ using VecD = D4;
 #endif
 namespace lanes_avx2 {
 
+// The block's inputs from the planes of x, elements i .. i + W - 1 (the shared ones are in b already).
+template <size_t N>
+inline void load_planes(LaneBlock<float, N>& b, const LaneInputs<float, N>& x, int64_t n, int64_t i) {
+  for (size_t j = 0; j < N; ++j) {
+    if (x.stride[j] == 0) continue;
+    for (int64_t c = 0; c < x.row[j]; ++c) b.in[j][c] = load_vector<F8>(x.base[j] + c * n + i);
+  }
+}
+// Vectors v[0 .. k) into the planes at o (k of them), elements i .. i + W - 1.
+inline void store_planes(const F8* v, int64_t k, float* o, int64_t n, int64_t i) {
+  for (int64_t c = 0; c < k; ++c) std::memcpy(o + c * n + i, &v[c], sizeof(F8));
+}
+
 // Op's value of elements [0, n) from the planes of x (component c of element i at x.base[j][c * n + i];
 // a shared input, stride 0, its row at x.base[j]) into planes o. The block's vectors are the lane
 // loops' own (LaneBlock: shared inputs splat once); only the loads and stores differ.
@@ -61,24 +74,12 @@ __attribute__((flatten, noinline)) void planes_value(const LaneInputs<float, N>&
   }
   F8 out[kMaxLaneRow] = {};
   for (int64_t i = 0; i < n; i += W) {
-    for (size_t j = 0; j < N; ++j) {
-      if (x.stride[j] == 0) continue;
-      for (int64_t c = 0; c < x.row[j]; ++c) b.in[j][c] = load_vector<F8>(x.base[j] + c * n + i);
-    }
+    load_planes(b, x, n, i);
     if constexpr (Op::kRodrigues) {
       if (x.stride[0] != 0) b.e.k = rodrigues(b.e.in[0], false);
     }
     Op::value(b.e, out);
-    for (int64_t c = 0; c < out_row; ++c) std::memcpy(o + c * n + i, &out[c], sizeof(F8));
-  }
-}
-
-// The block's inputs from the planes of x, elements i .. i + W - 1 (the shared ones are in b already).
-template <size_t N>
-inline void load_planes(LaneBlock<float, N>& b, const LaneInputs<float, N>& x, int64_t n, int64_t i) {
-  for (size_t j = 0; j < N; ++j) {
-    if (x.stride[j] == 0) continue;
-    for (int64_t c = 0; c < x.row[j]; ++c) b.in[j][c] = load_vector<F8>(x.base[j] + c * n + i);
+    store_planes(out, out_row, o, n, i);
   }
 }
 
@@ -96,8 +97,7 @@ __attribute__((flatten, noinline)) void planes_vjp(const LaneInputs<float, N>& x
     if constexpr (Op::kRodrigues) b.e.k = rodrigues(b.e.in[0], true);
     for (int64_t c = 0; c < g_row; ++c) grad[c] = load_vector<F8>(g + c * n + i);
     Op::vjp(b.e, grad, out_ptrs);
-    for (size_t j = 0; j < N; ++j)
-      for (int64_t c = 0; c < x.row[j]; ++c) std::memcpy(grads[j] + c * n + i, &outs[j][c], sizeof(F8));
+    for (size_t j = 0; j < N; ++j) store_planes(outs[j], x.row[j], grads[j], n, i);
   }
 }
 
@@ -120,9 +120,8 @@ __attribute__((flatten, noinline)) void planes_jacobians(const LaneInputs<float,
       if (x.stride[0] != 0) b.e.k = rodrigues(b.e.in[0], true);
     }
     Op::jacobians(b.e, out, jac_ptrs);
-    for (int64_t c = 0; c < out_row; ++c) std::memcpy(o + c * n + i, &out[c], sizeof(F8));
-    for (size_t j = 0; j < N; ++j)
-      for (int64_t c = 0; c < jac_row[j]; ++c) std::memcpy(jac[j] + c * n + i, &jacs[j][c], sizeof(F8));
+    store_planes(out, out_row, o, n, i);
+    for (size_t j = 0; j < N; ++j) store_planes(jacs[j], jac_row[j], jac[j], n, i);
   }
 }
 
@@ -187,7 +186,7 @@ void check_same_bits(const char* op, const char* what, const std::vector<float>&
     }
 }
 
-// Medians of `rounds` interleaved calls of rows() and planes().
+// Medians of kRounds interleaved calls of rows() and planes().
 template <typename A, typename B>
 std::pair<double, double> interleaved(const A& rows, const B& planes) {
   std::vector<double> t_rows, t_planes;
