@@ -229,12 +229,12 @@ struct GradientSink {
     });
   }
 
-  // block(b0, m, start, step) for consecutive blocks of m <= kTrigBlock elements from b0: the
-  // gradient of element b0 + e for input j goes to start[j] + e * step[j].
+  // block(b0, m, start, step) for consecutive blocks of m elements from b0: the gradient of
+  // element b0 + e for input j goes to start[j] + e * step[j].
   //
   // Without reduced gradients this is a plain parallel loop writing in place, in blocks of at most
   // in_place_block elements (the lane loops take 4096: their set-up per call, in blocks of
-  // kTrigBlock, cost 1.01x-1.09x of the backwards' time). With them,
+  // kTrigBlock, cost 1.01x-1.09x of the backwards' time). With them, in blocks of kTrigBlock,
   // each chunk writes a block of per-element gradients into its own scratch and adds them,
   // element by element in order, into its own accumulators (thread-local memory: chunks
   // never write to a shared cache line in the loop), stored into acc at the chunk's end.
