@@ -16,7 +16,7 @@ from __future__ import annotations
 import pytest
 import torch
 from conftest import BACKENDS, DTYPES
-from op_data import CASES, CPP_CASES
+from op_data import CASES, CASES_BY_NAME, CPP_CASES
 
 import torch_imgeom
 from torch_imgeom import _compositions as compositions
@@ -64,7 +64,7 @@ ALIASED = [c for c in compositions.COMPOSITIONS if c.reference_as is not None]
 @pytest.mark.parametrize("name", ["sinc", "project_points"])
 def test_a_composition_computed_as_another_on_the_reference_gives_the_same_tensors(name, comp):
     """reference_as is only a cheaper route to the same result: both run on the reference agree."""
-    op = next(c.op for c in CASES if c.name == name)
+    op = CASES_BY_NAME[name].op
     inputs = tuple(x.double() for x in sample_inputs(op, (2,), torch.float64, seed=5))
     probes = compositions.probes_for(op, inputs, seed=6)
     as_itself = compositions.run(comp, op.reference, compositions.reference_jacobians(op), inputs, probes)

@@ -207,11 +207,15 @@ def _composition_errors(op: Op, edge: Edge) -> dict[str, float]:
     _, expanded = _expanded(op, edge.inputs)
     probes = _compositions.probes_for(op, tuple(expanded), seed=17)
     worst: dict[str, float] = {}
+    references: dict[str, tuple[torch.Tensor, ...]] = {}  # by the composition that computes them
     for composition in _compositions.COMPOSITIONS:
         if composition.family not in FAMILY_HEADERS:
             continue
         ours = _compositions.apply_to_op(op, composition, tuple(expanded), probes)
-        ref = _compositions.apply_to_reference(op, composition, tuple(expanded), probes)
+        key = _compositions.reference_composition(composition).name
+        if key not in references:
+            references[key] = _compositions.apply_to_reference(op, composition, tuple(expanded), probes)
+        ref = references[key]
         # Where the reference itself is singular (acos at a = 1) there is nothing to compare.
         kept = [(a, b) for a, b in zip(ours, ref, strict=True)]
         error = 0.0
