@@ -399,7 +399,7 @@ def test_bad_inputs_are_clear_errors(change, error, match):
     [
         ({"solver": "qr"}, ValueError, r"'solver' must be one of \('dense_schur', 'iterative_schur'\), got 'qr'"),
         ({"loss": "l1"}, ValueError, r"'loss' must be one of"),
-        ({"loss": "huber", "loss_scale": 0.0}, ValueError, r"'loss_scale' must be a positive number"),
+        ({"loss": "huber", "loss_scale": 0.0}, ValueError, r"'loss_scale' must be a positive finite number"),
         ({"max_iterations": -1}, ValueError, r"'max_iterations' must be a nonnegative int"),
         ({"function_tolerance": "1e-6"}, ValueError, r"'function_tolerance' must be a positive number"),
         ({"tolerance": 1e-3}, TypeError, r"unknown options \['tolerance'\]"),

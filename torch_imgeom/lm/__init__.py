@@ -10,8 +10,17 @@
 """
 
 from .losses import LOSSES, Loss
-from .options import SolverOptions
+from .options import BACKWARD_MODES, BUNDLE_ADJUSTMENT_ONLY, SolverOptions
 from .status import CONVERGED, Status
 from .strategy import LevenbergMarquardtStrategy
 
-__all__ = ["CONVERGED", "LOSSES", "LevenbergMarquardtStrategy", "Loss", "SolverOptions", "Status"]
+__all__ = [
+    "BACKWARD_MODES",
+    "BUNDLE_ADJUSTMENT_ONLY",
+    "CONVERGED",
+    "LOSSES",
+    "LevenbergMarquardtStrategy",
+    "Loss",
+    "SolverOptions",
+    "Status",
+]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -30,22 +31,41 @@ class Loss:
         """Raise a ValueError naming ``fn`` for an unknown loss or a bad scale; return self."""
         if self.name not in LOSSES:
             raise ValueError(f"{fn}: 'loss' must be one of {LOSSES}, got {self.name!r}")
-        if isinstance(self.scale, bool) or not isinstance(self.scale, int | float) or not self.scale > 0:
-            raise ValueError(f"{fn}: 'loss_scale' must be a positive number, got {self.scale!r}")
+        if isinstance(self.scale, bool) or not isinstance(self.scale, int | float) or not 0 < self.scale < math.inf:
+            raise ValueError(f"{fn}: 'loss_scale' must be a positive finite number, got {self.scale!r}")
         return self
+
+    @classmethod
+    def from_arguments(cls, fn: str, name: str, scale: object) -> tuple[Loss, torch.Tensor | None]:
+        """The checked loss of a solver's ``loss`` and ``loss_scale`` arguments, and the scale
+        as a tensor when it is one (a 0-dim real floating tensor: the solution is then
+        differentiable in it), else None."""
+        if isinstance(scale, torch.Tensor):
+            if not scale.dtype.is_floating_point:
+                raise TypeError(f"{fn}: argument 'loss_scale' must be a number or a floating tensor, got {scale.dtype}")
+            if scale.dim() != 0:
+                raise ValueError(f"{fn}: argument 'loss_scale' as a tensor must be 0-dim, got {tuple(scale.shape)}")
+            return cls(name, float(scale.detach())).check(fn), scale
+        return cls(name, scale).check(fn), None  # type: ignore[arg-type]
 
     @property
     def trivial(self) -> bool:
         return self.name == "trivial"
 
-    def rho(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(rho(s), rho'(s))`` of squared block norms ``s``."""
-        a2 = self.scale * self.scale
+    def rho(self, s: torch.Tensor, scale: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(rho(s), rho'(s))`` of squared block norms ``s``.
+
+        ``scale``: a 0-dim tensor to use in place of ``self.scale`` (the same value), so that
+        the loss is differentiable in its scale; both branches of Huber stay finite under
+        autograd (the square root never sees the inner branch's ``s``).
+        """
+        a = self.scale if scale is None else scale
+        a2 = a * a
         if self.name == "huber":
             inside = s <= a2
-            root = torch.sqrt(torch.where(inside, torch.full_like(s, a2), s))
-            rho = torch.where(inside, s, 2.0 * self.scale * root - a2)
-            return rho, torch.where(inside, torch.ones_like(s), self.scale / root)
+            root = torch.sqrt(torch.where(inside, a2 * torch.ones_like(s), s))
+            rho = torch.where(inside, s, 2.0 * a * root - a2)
+            return rho, torch.where(inside, torch.ones_like(s), a / root)
         if self.name == "cauchy":
             return a2 * torch.log1p(s / a2), 1.0 / (1.0 + s / a2)
         return s, torch.ones_like(s)

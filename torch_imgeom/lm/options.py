@@ -2,7 +2,26 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+#: How a solution's gradient is computed (``docs/differentiable_solvers.md``):
+#: ``implicit`` (the implicit function theorem with the full Hessian, exact at a stationary
+#: point), ``gauss_newton`` (the same with ``J^T J`` in place of the Hessian: an approximation,
+#: theseus's IMPLICIT), ``unroll`` (autograd through the iterations) and ``none`` (an explicit
+#: detach: the results carry no gradient).
+BACKWARD_MODES = ("implicit", "gauss_newton", "unroll", "none")
+
+#: Options only the bundle adjuster reads (the batched small-problem solver has no Jacobi
+#: scaling and no iterative linear solver).
+BUNDLE_ADJUSTMENT_ONLY = (
+    "jacobi_scaling",
+    "max_linear_solver_iterations",
+    "eta",
+    "residual_reset_period",
+    "max_consecutive_invalid_steps",
+)
 
 
 @dataclass(frozen=True)
@@ -25,6 +44,8 @@ class SolverOptions:
         residual_reset_period: PCG recomputes its residual from scratch this often.
         max_consecutive_invalid_steps: steps whose linear solve fails or whose model decrease
             is not positive, in a row, before NUMERICAL_FAILURE.
+        backward: how the solution's gradient is computed, one of ``BACKWARD_MODES``
+            (``"implicit"``: exact by the implicit function theorem; ``"none"``: detached).
     """
 
     max_iterations: int = 50
@@ -42,12 +63,16 @@ class SolverOptions:
     eta: float = 0.1
     residual_reset_period: int = 10
     max_consecutive_invalid_steps: int = 5
+    backward: str = "implicit"
 
     def check(self, fn: str) -> SolverOptions:
         """Raise a ValueError naming ``fn`` and the option for any bad value; return self."""
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.type in ("bool", bool):
+            if f.name == "backward":
+                if value not in BACKWARD_MODES:
+                    raise ValueError(f"{fn}: 'backward' must be one of {BACKWARD_MODES}, got {value!r}")
+            elif f.type in ("bool", bool):
                 if not isinstance(value, bool):
                     raise ValueError(f"{fn}: '{f.name}' must be a bool, got {value!r}")
             elif f.type in ("int", int):
@@ -60,6 +85,31 @@ class SolverOptions:
         if self.min_diagonal > self.max_diagonal:
             raise ValueError(f"{fn}: 'min_diagonal' {self.min_diagonal} exceeds 'max_diagonal' {self.max_diagonal}")
         return self
+
+    @classmethod
+    def merged(
+        cls,
+        fn: str,
+        options: SolverOptions | None,
+        overrides: Mapping[str, Any],
+        allowed: tuple[str, ...] | None = None,
+    ) -> SolverOptions:
+        """``options`` (default ``SolverOptions()``) with the keyword ``overrides``, checked.
+
+        Raises a TypeError naming ``fn`` for an ``options`` that is not a ``SolverOptions`` and
+        for an override that is not one of ``allowed`` (default: every field).
+        """
+        if options is None:
+            options = cls()
+        if not isinstance(options, SolverOptions):
+            raise TypeError(f"{fn}: argument 'options' must be a SolverOptions, got {type(options).__name__}")
+        names = cls.names() if allowed is None else allowed
+        unknown = sorted(set(overrides) - set(names))
+        if unknown:
+            raise TypeError(
+                f"{fn}: unexpected keyword argument(s) {', '.join(map(repr, unknown))}; the options are {names}"
+            )
+        return replace(options, **overrides).check(fn)
 
     @classmethod
     def names(cls) -> tuple[str, ...]:

@@ -10,13 +10,15 @@ for convergence. See ``docs/refine.md`` for the exact algorithm.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
 from .._checks import check_same_dtype_device, check_tensor, check_trailing
-from ..lm import CONVERGED, LevenbergMarquardtStrategy, Loss, SolverOptions, Status
+from ..lm import BUNDLE_ADJUSTMENT_ONLY, CONVERGED, LevenbergMarquardtStrategy, Loss, SolverOptions, Status
+from ..lm.implicit import CostModel, differentiable_solution, wants_gradient
 
 ResidualFn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
 UpdateFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -32,6 +34,10 @@ class LMResult:
         final_cost: the same at ``x``, shape ``(B,)``.
         iterations: iterations taken (accepted and rejected steps), shape ``(B,)``, int64.
         status: ``Status`` codes, shape ``(B,)``, int64.
+        gradient_exact: bool ``(B,)`` when the results carry gradients (``backward`` implicit
+            or gauss_newton, an input requiring grad): true where the implicit gradient is
+            exact (converged, Hessian positive definite, Newton step within the parameter
+            tolerance; always false for gauss_newton). None otherwise.
     """
 
     x: torch.Tensor
@@ -39,6 +45,11 @@ class LMResult:
     final_cost: torch.Tensor
     iterations: torch.Tensor
     status: torch.Tensor
+    gradient_exact: torch.Tensor | None = None
+    #: ``(x, index) -> J~^T J~`` at the solver's coordinates (the forward's matrix).
+    _gauss_newton: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = field(
+        default=None, repr=False, compare=False
+    )
 
     @property
     def converged(self) -> torch.Tensor:
@@ -48,6 +59,32 @@ class LMResult:
     def status_names(self) -> list[str]:
         """The status of each problem as a name, e.g. ``'FUNCTION_TOLERANCE'``."""
         return [Status(int(s)).name for s in self.status.tolist()]
+
+    def covariance(self) -> torch.Tensor:
+        """The covariance of each solution, ``(J~^T J~)^-1`` at ``x``, shape ``(B, P, P)``.
+
+        Ceres's ``Covariance`` convention: ``J~`` is the Jacobian of the weighted residuals
+        with the robust loss's correction applied (rows scaled by ``sqrt(rho')``: Ceres's
+        corrector for these losses), evaluated at the solution; no scaling by the residual
+        variance. Coordinates are the solver's own (``refine_pose``: ``[omega, t]``;
+        ``refine_homography``: the 8 sphere parameters). Not differentiable. A problem whose
+        ``J~^T J~`` is not positive definite (rank deficient, non-finite) gets nan.
+        """
+        if self._gauss_newton is None:
+            raise RuntimeError("covariance: this result holds no way to evaluate its problems")
+        x = self.x.detach()
+        B, P = x.shape
+        out = torch.full((B, P, P), torch.nan, dtype=x.dtype, device=x.device)
+        with torch.no_grad():
+            finite = torch.isfinite(x).all(-1).nonzero().squeeze(-1)
+            if finite.numel():
+                A = self._gauss_newton(x[finite], finite)
+                factor, info = torch.linalg.cholesky_ex(A)
+                ok = (info == 0) & torch.isfinite(factor).flatten(1).all(-1)
+                eye = torch.eye(P, dtype=x.dtype, device=x.device).expand_as(A)
+                inverse = torch.cholesky_solve(eye, factor)
+                out[finite] = torch.where(ok[:, None, None], inverse, torch.nan)
+        return out
 
 
 @dataclass
@@ -78,25 +115,18 @@ def levenberg_marquardt(
     residual_fn: ResidualFn,
     x0: torch.Tensor,
     *,
+    params: Sequence[torch.Tensor] = (),
     weights: torch.Tensor | None = None,
     mask: torch.Tensor | None = None,
     loss: str = "trivial",
-    loss_scale: float = 1.0,
+    loss_scale: float | torch.Tensor = 1.0,
     residual_block_size: int = 1,
     update_fn: UpdateFn | None = None,
     indexed: bool = False,
     chunk_size: int | None = 512,
     skip: torch.Tensor | None = None,
-    max_iterations: int = 50,
-    function_tolerance: float = 1e-6,
-    gradient_tolerance: float = 1e-10,
-    parameter_tolerance: float = 1e-8,
-    initial_trust_region_radius: float = 1e4,
-    max_trust_region_radius: float = 1e16,
-    min_trust_region_radius: float = 1e-32,
-    min_relative_decrease: float = 1e-3,
-    min_diagonal: float = 1e-6,
-    max_diagonal: float = 1e32,
+    options: SolverOptions | None = None,
+    **overrides: Any,
 ) -> LMResult:
     """Solve B independent dense least-squares problems ``min_x 0.5 sum rho(|w r(x)|^2)`` at once.
 
@@ -119,6 +149,17 @@ def levenberg_marquardt(
     and are solved by iteratively reweighted least squares: rows scaled by ``sqrt(rho')``
     (Ceres's corrector, exactly, for these losses).
 
+    Gradients (``docs/differentiable_solvers.md``): ``x``, ``initial_cost`` and ``final_cost``
+    are differentiable in ``params``, ``weights`` and a tensor ``loss_scale``. With
+    ``backward="implicit"`` (the default) by the implicit function theorem with the full
+    Hessian, exact at a converged solution (``gradient_exact``); ``"gauss_newton"`` puts
+    ``J^T J`` in place of the Hessian (an approximation); ``"unroll"`` differentiates the
+    iterations by autograd (``residual_fn``'s ``J`` must then be differentiable too);
+    ``"none"`` detaches every result. The residuals are differentiated by autograd, so
+    ``residual_fn`` must compute ``r`` with differentiable torch operations; a tensor that
+    requires grad and reaches ``r`` without being named in ``params`` raises a ValueError
+    (the solver never cuts the graph silently). ``x0`` gets a zero gradient (implicit).
+
     Args:
         residual_fn: ``residual_fn(x) -> (r, J)`` with ``x (K, P)``, residuals ``r (K, M)`` and
             Jacobian ``J = dr/dx (K, M, P)``; with ``indexed=True`` it is called as
@@ -126,71 +167,144 @@ def levenberg_marquardt(
             int64 ``(K,)`` positions of those rows in the batch. Non-finite residuals (where
             not masked) reject a step.
         x0: starting points, shape ``(B, P)``, float32 or float64; any device.
+        params: the tensors ``residual_fn`` depends on whose gradients the solution carries
+            (any shapes; those that do not require grad are ignored).
         weights: per-residual weights multiplying ``r``, shape ``(B, M)``; zero drops a residual.
         mask: boolean ``(B, M)``, false drops a residual (padding of ragged problems).
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"``.
-        loss_scale: the loss's scale ``a`` in units of the weighted residual.
+        loss_scale: the loss's scale ``a`` in units of the weighted residual: a positive
+            finite number, or a 0-dim tensor (differentiable).
         residual_block_size: residuals per loss block (2 for image points); divides ``M``.
         update_fn: ``update_fn(x, dx) -> x_new`` for manifolds, ``x + dx`` by default.
         indexed: call ``residual_fn(x, index)`` on the running problems only.
         chunk_size: with ``indexed``, evaluate at most this many problems per call (``None``:
             all at once). Bounds the memory of ``J`` and keeps it in cache; the result is the same.
         skip: boolean ``(B,)``, problems to leave at ``x0`` with status ``SKIPPED``.
-        max_iterations: iterations per problem, accepted or not.
-        function_tolerance, gradient_tolerance, parameter_tolerance: the tests above.
-        initial_trust_region_radius, max_trust_region_radius, min_trust_region_radius,
-            min_relative_decrease, min_diagonal, max_diagonal: as in Ceres (``SolverOptions``).
+        options: a ``torch_imgeom.lm.SolverOptions`` (Ceres's defaults when None); the
+            bundle-adjustment-only fields (``jacobi_scaling``, the linear solver's) are not used.
+        **overrides: ``SolverOptions`` fields overriding ``options``: ``max_iterations``,
+            ``function_tolerance``, ``gradient_tolerance``, ``parameter_tolerance``,
+            ``initial_trust_region_radius``, ``max_trust_region_radius``,
+            ``min_trust_region_radius``, ``min_relative_decrease``, ``min_diagonal``,
+            ``max_diagonal`` (as in Ceres) and ``backward``.
 
     Returns:
         ``LMResult`` with ``x (B, P)``, ``initial_cost (B,)``, ``final_cost (B,)``,
-        ``iterations (B,)`` and ``status (B,)``. Problems with fewer kept residuals than
-        parameters get ``TOO_FEW_RESIDUALS``, a non-finite cost, Jacobian or gradient at ``x0``
-        ``NUMERICAL_FAILURE``; neither is changed.
+        ``iterations (B,)``, ``status (B,)`` and ``gradient_exact (B,)`` (None without
+        gradients). Problems with fewer kept residuals than parameters get
+        ``TOO_FEW_RESIDUALS``, a non-finite cost, Jacobian or gradient at ``x0``
+        ``NUMERICAL_FAILURE``; neither is changed (and their ``x`` gets a zero gradient).
 
     Example:
         >>> import torch
         >>> from torch_imgeom.refine import levenberg_marquardt
-        >>> targets = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64)
+        >>> targets = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64, requires_grad=True)
         >>> def residual_fn(x):  # r = x^2 - targets, J = diag(2x)
         ...     return x * x - targets, torch.diag_embed(2.0 * x)
-        >>> result = levenberg_marquardt(residual_fn, torch.ones(2, 2, dtype=torch.float64))
+        >>> result = levenberg_marquardt(residual_fn, torch.ones(2, 2, dtype=torch.float64), params=[targets])
         >>> torch.allclose(result.x, targets.sqrt()), result.status_names()
         (True, ['GRADIENT_TOLERANCE', 'GRADIENT_TOLERANCE'])
+        >>> result.x.sum().backward()  # d sqrt(t) / dt = 1 / (2 sqrt(t))
+        >>> torch.allclose(targets.grad, 0.5 / targets.detach().sqrt())
+        True
     """
     fn = "levenberg_marquardt"
     check_tensor(fn, "x0", x0)
     check_trailing(fn, "x0", x0, (None,), ("P",))
     if x0.dim() != 2:
         raise ValueError(f"{fn}: argument 'x0' must have shape (B, P), got {tuple(x0.shape)}")
-    robust = Loss(loss, loss_scale).check(fn)
-    options = SolverOptions(
-        max_iterations=max_iterations,
-        function_tolerance=function_tolerance,
-        gradient_tolerance=gradient_tolerance,
-        parameter_tolerance=parameter_tolerance,
-        initial_trust_region_radius=initial_trust_region_radius,
-        max_trust_region_radius=max_trust_region_radius,
-        min_trust_region_radius=min_trust_region_radius,
-        min_relative_decrease=min_relative_decrease,
-        min_diagonal=min_diagonal,
-        max_diagonal=max_diagonal,
-        jacobi_scaling=False,
-    ).check(fn)
+    settings = SolverOptions.merged(fn, options, overrides, BATCHED_OPTIONS)
+    robust, scale = Loss.from_arguments(fn, loss, loss_scale)
     check_chunk_size(fn, chunk_size)
     if not isinstance(residual_block_size, int) or residual_block_size < 1:
         raise ValueError(f"{fn}: 'residual_block_size' must be a positive int, got {residual_block_size!r}")
+    named = check_params(fn, params)
     B = x0.shape[0]
     if skip is not None and (
         not isinstance(skip, torch.Tensor) or skip.dtype != torch.bool or tuple(skip.shape) != (B,)
     ):
         got = f"{tuple(skip.shape)} {skip.dtype}" if isinstance(skip, torch.Tensor) else type(skip).__name__
         raise ValueError(f"{fn}: argument 'skip' must be a bool tensor of shape ({B},), got {got}")
-    problems = _Problems(
-        fn, residual_fn, x0, _keep_weights(fn, B, weights, mask, x0), robust, residual_block_size, indexed, chunk_size
-    )
+    keep = _keep_weights(fn, B, weights, mask, x0)
+    differentiable = (*named, *([weights] if weights is not None else []), *([scale] if scale is not None else []))
+    grad_wanted = wants_gradient(settings.backward, (x0, *differentiable))
+    problems = _Problems(fn, residual_fn, x0, keep, robust, residual_block_size, indexed, chunk_size, scale=scale)
+    # The first evaluation runs with grad when the caller's grad mode is on, to find tensors
+    # that reach r and require grad without being named (a cut the user would not see).
+    problems.check_graph = named if torch.is_grad_enabled() and settings.backward != "none" else None
     update = update_fn if update_fn is not None else torch.add
+
+    def gauss_newton(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return problems.evaluate(x, index).JtJ
+
+    if settings.backward == "unroll" and grad_wanted:
+        with torch.enable_grad():
+            result = _Minimizer(problems, update, settings, skip, unroll=True).run()
+        result._gauss_newton = gauss_newton
+        return result
     with torch.no_grad():
-        return _Minimizer(problems, update, options, skip).run()
+        result = _Minimizer(problems, update, settings, skip).run()
+    result._gauss_newton = gauss_newton
+    if not grad_wanted:
+        return result
+
+    def residuals(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        if indexed:
+            return residual_fn(x, index)[0]
+        full = result.x.detach().index_put((index,), x)
+        return residual_fn(full)[0][index]
+
+    model = CostModel(residuals, keep, robust, scale, residual_block_size, differentiable)
+    solution = differentiable_solution(
+        fn,
+        settings.backward,
+        model,
+        gauss_newton,
+        result.x,
+        x0,
+        result.initial_cost,
+        result.final_cost,
+        result.status,
+        settings,
+    )
+    result.x, result.initial_cost, result.final_cost = solution.x, solution.initial_cost, solution.final_cost
+    result.gradient_exact = solution.gradient_exact
+    return result
+
+
+#: The ``SolverOptions`` fields the batched solver reads.
+BATCHED_OPTIONS = tuple(name for name in SolverOptions.names() if name not in BUNDLE_ADJUSTMENT_ONLY)
+
+
+def check_params(fn: str, params: object) -> tuple[torch.Tensor, ...]:
+    """``params``: a sequence of floating tensors; the tuple of them."""
+    if isinstance(params, torch.Tensor) or not isinstance(params, Sequence | tuple | list):
+        raise TypeError(f"{fn}: argument 'params' must be a sequence of tensors, got {type(params).__name__}")
+    for i, p in enumerate(params):
+        check_tensor(fn, f"params[{i}]", p)
+    return tuple(params)
+
+
+def unnamed_inputs(output: torch.Tensor, named: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """The leaves requiring grad that ``output``'s graph reaches other than through ``named``."""
+    stops = {id(t.grad_fn) for t in named if t.grad_fn is not None}
+    named_leaves = {id(t) for t in named}
+    found: list[torch.Tensor] = []
+    seen: set[int] = set()
+    stack = [output.grad_fn]
+    while stack:
+        node = stack.pop()
+        if node is None or id(node) in seen or id(node) in stops:
+            continue
+        seen.add(id(node))
+        variable = getattr(node, "variable", None)  # AccumulateGrad: a leaf
+        if variable is not None:
+            if id(variable) not in named_leaves:
+                found.append(variable)
+            continue
+        stack.extend(next_node for next_node, _ in node.next_functions)
+    return found
 
 
 class _Problems:
@@ -206,9 +320,13 @@ class _Problems:
         block: int,
         indexed: bool,
         chunk_size: int | None,
+        scale: torch.Tensor | None = None,
     ) -> None:
         self.fn, self.residual_fn, self.x0, self.keep, self.loss = fn, residual_fn, x0, keep, loss
-        self.block, self.indexed, self.chunk_size = block, indexed, chunk_size
+        self.block, self.indexed, self.chunk_size, self.scale = block, indexed, chunk_size, scale
+        #: Tensors named differentiable: the next evaluation checks that no other tensor
+        #: requiring grad reaches the residuals (then it is cleared).
+        self.check_graph: tuple[torch.Tensor, ...] | None = None
         self.B, self.P = x0.shape
         self.has_dropped = keep is not None and bool((keep == 0).any())
         self.shapes: dict[str, int] = {}
@@ -229,14 +347,30 @@ class _Problems:
             *(torch.cat(items) for items in zip(*((p.cost, p.JtJ, p.gradient) for p in parts), strict=True))
         )
 
-    def _evaluate_chunk(self, x: torch.Tensor, index: torch.Tensor) -> Linearization:
+    def _call(self, x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.indexed:
-            r, J = self.residual_fn(x, index)
+            return self.residual_fn(x, index)  # type: ignore[no-any-return]
+        full = self.x0.detach().clone()
+        full[index] = x
+        r, J = self.residual_fn(full)
+        return r[index], J[index]
+
+    def _evaluate_chunk(self, x: torch.Tensor, index: torch.Tensor) -> Linearization:
+        if self.check_graph is None:
+            r, J = self._call(x, index)
         else:
-            full = self.x0.detach().clone()
-            full[index] = x
-            r, J = self.residual_fn(full)
-            r, J = r[index], J[index]
+            named, self.check_graph = self.check_graph, None
+            with torch.enable_grad():
+                r, J = self._call(x, index)
+            if isinstance(r, torch.Tensor) and r.requires_grad:
+                unnamed = unnamed_inputs(r, named)
+                if unnamed:
+                    t = unnamed[0]
+                    raise ValueError(
+                        f"{self.fn}: residual_fn's residuals depend on a tensor that requires grad but is not in "
+                        f"'params' (shape {tuple(t.shape)}, {t.dtype}): name it in params=[...] for the solution "
+                        "to carry its gradient, or pass backward='none' to detach explicitly"
+                    )
         _check_residuals(self.fn, r, J, x.shape[0], self.P, self.shapes, self.block)
         # Each row of J is scaled once, by its weight times sqrt(rho') (IRLS).
         row_scale = None
@@ -256,7 +390,7 @@ class _Problems:
             block_sq = squares[:, 0 :: self.block]
             for j in range(1, self.block):
                 block_sq = block_sq + squares[:, j :: self.block]
-            rho, drho = self.loss.rho(block_sq)
+            rho, drho = self.loss.rho(block_sq, self.scale)
             cost = 0.5 * rho.sum(-1)
             root = torch.sqrt(drho).unsqueeze(-1).expand(-1, -1, self.block).reshape(r.shape)
             r = r * root
@@ -273,12 +407,18 @@ class _Minimizer:
     """The trust-region loop over the batch, in Ceres's named steps."""
 
     def __init__(
-        self, problems: _Problems, update: UpdateFn, options: SolverOptions, skip: torch.Tensor | None
+        self,
+        problems: _Problems,
+        update: UpdateFn,
+        options: SolverOptions,
+        skip: torch.Tensor | None,
+        unroll: bool = False,
     ) -> None:
         self.problems, self.update, self.options = problems, update, options
         x0 = problems.x0
         B = problems.B
-        self.x = x0.detach().clone()
+        # Unrolled (run under autograd), the iterates stay in x0's graph.
+        self.x = x0.clone() if unroll else x0.detach().clone()
         self.status = torch.zeros(B, dtype=torch.int64, device=x0.device)
         self.iterations = torch.zeros(B, dtype=torch.int64, device=x0.device)
         self.strategy = LevenbergMarquardtStrategy((B,), options, x0.dtype, x0.device)
@@ -322,7 +462,8 @@ class _Minimizer:
         # finite, ends the problem (NUMERICAL_FAILURE) where it was.
         broken = accept & ~trial.finite
         accept = accept & ~broken
-        self.strategy.update(success & ~broken, quality, index)
+        # The radius is the algorithm's state, not a function to differentiate (unroll).
+        self.strategy.update(success & ~broken, quality.detach(), index)
         self.move(index, accept, candidate, trial)
         self.iterations[index] += 1
         self.check_termination(index, accept, small_step & ~broken, small_change & ~broken, trial_cost, broken)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,7 +12,9 @@ from .. import jacobians
 from .._backend import runs_on_cpp
 from .._checks import check_same_dtype_device, check_tensor
 from ..lm import Loss, SolverOptions, Status
-from .minimizer import LMResult, _take, check_chunk_size, levenberg_marquardt
+from ..lm.implicit import CostModel, differentiable_solution, wants_gradient
+from ..projection import project_points_normalized
+from .minimizer import BATCHED_OPTIONS, LMResult, _Problems, _take, check_chunk_size, levenberg_marquardt
 
 
 @dataclass
@@ -53,8 +56,10 @@ def refine_pose(
     mask: torch.Tensor | None = None,
     weights: torch.Tensor | None = None,
     loss: str = "trivial",
-    loss_scale: float = 1.0,
-    **options: Any,
+    loss_scale: float | torch.Tensor = 1.0,
+    chunk_size: int | None = 512,
+    options: SolverOptions | None = None,
+    **overrides: Any,
 ) -> PoseResult:
     """Refine B camera poses ``[R(omega) | t]`` from 3D-2D correspondences (motion only).
 
@@ -67,16 +72,29 @@ def refine_pose(
     costs. Both keep their input pose and leave the rest of the batch alone. Steps that
     would put a kept point behind the camera are rejected.
 
+    Gradients: ``omega``, ``t``, ``x`` and the costs are differentiable in ``X``, ``x``,
+    ``weights`` and a tensor ``loss_scale`` (``docs/differentiable_solvers.md``). The default
+    ``backward="implicit"`` is the implicit function theorem with the full Hessian, exact
+    where ``gradient_exact``; ``"gauss_newton"`` (``J^T J`` for the Hessian) approximates it;
+    ``"unroll"`` differentiates the iterations (torch path); ``"none"`` returns detached
+    results. The starting pose gets a zero gradient; a camera that was not solved (the
+    statuses above, a numerical failure) gets zero gradients. ``covariance()`` gives each
+    pose's ``(6, 6)`` covariance (Ceres's convention).
+
     Args:
-        omega: angle-axis rotations (radians), shape ``(B, 3)``.
-        t: translations, shape ``(B, 3)``.
+        omega: starting angle-axis rotations (radians), shape ``(B, 3)``.
+        t: starting translations, shape ``(B, 3)``.
         X: 3D points in world coordinates, shape ``(B, N, 3)``.
         x: observed normalized image points, shape ``(B, N, 2)``.
         mask: boolean ``(B, N)``: false drops a point (ragged problems).
         weights: per-point weights, shape ``(B, N)``, multiplying both residuals of a point.
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"``, on each point's squared error.
-        loss_scale: the loss's scale, in normalized image units.
-        **options: further keyword options of ``levenberg_marquardt`` (tolerances, ...).
+        loss_scale: the loss's scale, in normalized image units: a positive finite number or
+            a 0-dim tensor.
+        chunk_size: cameras evaluated per call on the torch path (memory only).
+        options: a ``torch_imgeom.lm.SolverOptions`` (Ceres's defaults when None).
+        **overrides: ``SolverOptions`` fields overriding ``options`` (tolerances,
+            ``max_iterations``, ``backward``, ...), as in ``levenberg_marquardt``.
 
     Returns:
         ``PoseResult``: ``LMResult`` with ``x = [omega, t] (B, 6)`` and ``omega``, ``t``, each ``(B, 3)``.
@@ -92,6 +110,12 @@ def refine_pose(
         >>> result = refine_pose(omega + 0.05, t + 0.1, X, x)
         >>> bool(torch.allclose(result.omega, omega, atol=1e-10)), result.final_cost.max() < 1e-20
         (True, tensor(True))
+        >>> x.requires_grad_(True)  # observations from a network, say
+        tensor(...)
+        >>> result = refine_pose(omega + 0.05, t + 0.1, X, x)
+        >>> result.t.sum().backward()
+        >>> x.grad.shape, bool(result.gradient_exact.all())
+        (torch.Size([4, 20, 2]), True)
     """
     fn = "refine_pose"
     for name, value in (("omega", omega), ("t", t)):
@@ -106,55 +130,177 @@ def refine_pose(
     check_same_dtype_device(fn, {"omega": omega, "t": t, "X": X})
     if mask is not None and mask.device != X.device:
         raise ValueError(f"{fn}: argument 'mask' must be on {X.device} like 'X', got {mask.device}")
-    point_mask = mask if mask is not None else torch.ones(B, N, dtype=torch.bool, device=X.device)
-    residual_mask = None if mask is None else mask.repeat_interleave(2, dim=-1)
-    residual_weights = None if weights is None else weights.repeat_interleave(2, dim=-1)
     if weights is not None:
         check_tensor(fn, "weights", weights)
         if tuple(weights.shape) != (B, N):
             raise ValueError(f"{fn}: argument 'weights' must have shape ({B}, {N}), got {tuple(weights.shape)}")
+        check_same_dtype_device(fn, {"X": X, "weights": weights})
+    settings = SolverOptions.merged(fn, options, overrides, BATCHED_OPTIONS)
+    robust, scale = Loss.from_arguments(fn, loss, loss_scale)
+    check_chunk_size(fn, chunk_size)
+    params0 = torch.cat([omega, t], dim=-1)
+    grad_wanted = wants_gradient(settings.backward, (params0, X, x, weights, scale))
+    point_mask = mask if mask is not None else torch.ones(B, N, dtype=torch.bool, device=X.device)
+    # The points that count (weights times mask), per point; live: it carries the weights' gradient.
+    keep = (
+        None
+        if weights is None and mask is None
+        else (
+            (weights if weights is not None else torch.ones(B, N, dtype=X.dtype, device=X.device))
+            * (point_mask if mask is not None else 1.0)
+        )
+    )
+    unroll = grad_wanted and settings.backward == "unroll"
+    # The forward solves on detached data (the gradient is attached after), unless unrolled.
+    data = (X, x, keep) if unroll else (X.detach(), x.detach(), None if keep is None else keep.detach())
+    if not unroll and runs_on_cpp(fn, [params0, X, x], has_kernel=True):
+        result = _refine_pose_cpp(params0.detach(), data[0], data[1], data[2], mask, point_mask, robust, settings)
+    else:
+        result = _refine_pose_torch(
+            fn,
+            params0 if unroll else params0.detach(),
+            *data,
+            point_mask,
+            robust,
+            scale if unroll else None,
+            settings,
+            chunk_size,
+        )
+    result._gauss_newton = _PoseProblems(
+        fn, X.detach(), x.detach(), None if keep is None else keep.detach(), robust, chunk_size
+    ).evaluate_gauss_newton
+    if grad_wanted and not unroll:
+        model = CostModel(
+            _pose_residuals(X, x, keep),
+            _rows_of_points(keep),
+            robust,
+            scale,
+            2,
+            tuple(d for d in (X, x, weights, scale) if d is not None),
+        )
+        solution = differentiable_solution(
+            fn,
+            settings.backward,
+            model,
+            result._gauss_newton,
+            result.x,
+            params0,
+            result.initial_cost,
+            result.final_cost,
+            result.status,
+            settings,
+        )
+        result.x, result.initial_cost, result.final_cost = solution.x, solution.initial_cost, solution.final_cost
+        result.gradient_exact = solution.gradient_exact
+    result.omega, result.t = result.x[:, :3], result.x[:, 3:]
+    return result
 
-    def terms(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+
+def _rows_of_points(keep: torch.Tensor | None) -> torch.Tensor | None:
+    """Per-point weights (B, N) as per-residual ones (B, 2N)."""
+    return None if keep is None else keep.repeat_interleave(2, dim=-1)
+
+
+def _pose_residuals(
+    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None
+) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The residuals (K, 2N) differentiable in the pose, X and x (by the op's analytic backward).
+
+    A dropped point (weight or mask 0) may be anything, nan included; it is replaced by the
+    camera's first kept point, a constant, so that no derivative sees it: its residuals have
+    weight 0, and a nan Jacobian times a zero weight would still be nan.
+    """
+    B = X.shape[0]
+    dropped = None if keep is None or not bool((keep == 0).any()) else keep.detach() == 0
+    first = None if dropped is None else (~dropped).to(torch.uint8).argmax(-1)
+
+    def residuals(params: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        Xi, xi = _take(X, index, B), _take(x, index, B)
+        if dropped is not None and first is not None:
+            d = _take(dropped, index, B).unsqueeze(-1)
+            rows, f = torch.arange(index.numel(), device=X.device), _take(first, index, B)
+            Xi = torch.where(d, Xi.detach()[rows, f].unsqueeze(1), Xi)
+            xi = torch.where(d, xi.detach()[rows, f].unsqueeze(1), xi)
+        return (project_points_normalized(params[:, None, :3], params[:, None, 3:], Xi) - xi).flatten(1)
+
+    return residuals
+
+
+class _PoseProblems:
+    """The pose problems' residuals and Jacobians for the batched minimizer (and J~^T J~)."""
+
+    def __init__(
+        self, fn: str, X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, chunk_size: int | None
+    ) -> None:
+        self.X, self.x, self.B = X, x, X.shape[0]
+        self.point_mask = keep != 0 if keep is not None else None
+        self.problems = _Problems(
+            fn,
+            self.residuals,
+            torch.zeros(self.B, 6, dtype=X.dtype, device=X.device),
+            _rows_of_points(keep),
+            loss,
+            2,
+            True,
+            chunk_size,
+        )
+
+    def terms(self, params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Residuals (K, 2N), Jacobian (K, 2N, 6) and which kept points are at depth <= 0 (K, N)."""
         projected, J_omega, J_t, _ = jacobians.project_points_normalized(
-            params[:, None, :3], params[:, None, 3:], _take(X, index, B)
+            params[:, None, :3], params[:, None, 3:], _take(self.X, index, self.B)
         )
         # J_t is the dehomogenization Jacobian (eq. 24): its (0, 0) entry is 1 / depth.
-        behind = (J_t[..., 0, 0] <= 0) & _take(point_mask, index, B)
+        behind = J_t[..., 0, 0] <= 0
+        if self.point_mask is not None:
+            behind = behind & _take(self.point_mask, index, self.B)
         J = torch.cat([J_omega, J_t], dim=-1)
-        return (projected - _take(x, index, B)).flatten(1), J.flatten(1, 2), behind
+        return (projected - _take(self.x, index, self.B)).flatten(1), J.flatten(1, 2), behind
 
-    def residuals(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        r, J, behind = terms(params, index)
+    def residuals(self, params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r, J, behind = self.terms(params, index)
         # nan rejects the step: a point may not cross to behind the camera.
         return torch.where(behind.repeat_interleave(2, dim=-1), torch.nan, r), J
 
-    params0 = torch.cat([omega, t], dim=-1).detach()
-    if weights is not None:
-        check_same_dtype_device(fn, {"X": X, "weights": weights})
-    if runs_on_cpp(fn, [params0, X, x], has_kernel=True):
-        keep = torch.ones(B, N, dtype=X.dtype) if weights is None else weights.detach()
-        if mask is not None:
-            keep = keep * mask
-        return _refine_pose_cpp(fn, params0, X, x, keep, mask, point_mask, Loss(loss, loss_scale).check(fn), options)
+    def evaluate_gauss_newton(self, params: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.problems.evaluate(params, index).JtJ
+
+
+def _refine_pose_torch(
+    fn: str,
+    params0: torch.Tensor,
+    X: torch.Tensor,
+    x: torch.Tensor,
+    keep: torch.Tensor | None,
+    point_mask: torch.Tensor,
+    loss: Loss,
+    scale: torch.Tensor | None,
+    settings: SolverOptions,
+    chunk_size: int | None,
+) -> PoseResult:
+    """The batched minimizer (``levenberg_marquardt``) on the pose problems."""
+    B = X.shape[0]
+    problems = _PoseProblems(fn, X, x, keep, loss, chunk_size)
     with torch.no_grad():
-        behind0 = terms(params0, torch.arange(B, device=X.device))[2].any(-1)
+        behind0 = problems.terms(params0.detach(), torch.arange(B, device=X.device))[2].any(-1)
     too_few = point_mask.sum(-1) < 3
     result = levenberg_marquardt(
-        residuals,
+        problems.residuals,
         params0,
-        weights=residual_weights,
-        mask=residual_mask,
-        loss=loss,
-        loss_scale=loss_scale,
+        params=[d for d in (X, x) if d.requires_grad],
+        weights=_rows_of_points(keep),
+        loss=loss.name,
+        loss_scale=loss.scale if scale is None else scale,
         residual_block_size=2,
         indexed=True,
+        chunk_size=chunk_size,
         skip=behind0 & ~too_few,
-        **options,
+        options=settings,
     )
     result.status[too_few] = Status.TOO_FEW_RESIDUALS
     result.status[behind0 & ~too_few] = Status.POINTS_BEHIND_CAMERA
-    return PoseResult(**vars(result), omega=result.x[:, :3], t=result.x[:, 3:])
+    return PoseResult(**vars(result))
 
 
 #: The options of ``levenberg_marquardt`` that the C++ solve takes (chunk_size: memory only).
@@ -174,37 +320,32 @@ _LOSS_CODES = {"trivial": 0, "huber": 1, "cauchy": 2}
 
 
 def _refine_pose_cpp(
-    fn: str,
     params0: torch.Tensor,
     X: torch.Tensor,
     x: torch.Tensor,
-    keep: torch.Tensor,
+    keep: torch.Tensor | None,
     mask: torch.Tensor | None,
     point_mask: torch.Tensor,
     loss: Loss,
-    options: dict[str, Any],
+    settings: SolverOptions,
 ) -> PoseResult:
     """Every camera's LM loop in C++ (``csrc/refine_kernels.cpp``): the rules of the batched
     minimizer, one camera at a time, with J never written and no Python per iteration."""
-    unknown = sorted(set(options) - set(_CPP_OPTIONS) - {"chunk_size"})
-    if unknown:
-        raise TypeError(f"{fn}: unexpected keyword argument(s) {', '.join(map(repr, unknown))}")
-    check_chunk_size(fn, options.get("chunk_size"))
-    settings = SolverOptions(**{k: v for k, v in options.items() if k in _CPP_OPTIONS}, jacobi_scaling=False).check(fn)
     values = [float(getattr(settings, name)) for name in _CPP_OPTIONS]
     empty = torch.empty(0, dtype=torch.bool)
+    B, N = X.shape[:2]
     with torch.no_grad():
         x_out, initial, final, iterations, status = torch.ops.torch_imgeom.refine_pose_lm(
             params0,
-            X.detach(),
-            x.detach(),
-            keep,
+            X,
+            x,
+            torch.ones(B, N, dtype=X.dtype) if keep is None else keep,
             empty if mask is None else mask,
             _LOSS_CODES[loss.name],
             float(loss.scale),
             values,
         )
-    if mask is not None or X.shape[1] < 3:  # without a mask every camera has N points
+    if mask is not None or N < 3:  # without a mask every camera has N points
         status.masked_fill_(point_mask.sum(-1) < 3, Status.TOO_FEW_RESIDUALS)
     status.masked_fill_(status == Status.SKIPPED, Status.POINTS_BEHIND_CAMERA)
-    return PoseResult(x_out, initial, final, iterations, status, omega=x_out[:, :3], t=x_out[:, 3:])
+    return PoseResult(x_out, initial, final, iterations, status)

@@ -1,0 +1,289 @@
+"""Gradients of least-squares solutions by the implicit function theorem.
+
+At a local minimum ``x*`` of ``F(x, theta) = 0.5 sum_i rho(|w_i r_i(x, theta)|^2)`` the gradient
+``g(x*, theta) = dF/dx`` is zero, so ``dx*/dtheta = -H^-1 dg/dtheta`` with ``H = d^2F/dx^2``, the
+full Hessian (``J^T J``, the residuals' curvature and the loss's ``rho''`` terms). The backward
+of a solve is then a VJP: solve ``H lambda = x_bar`` per problem and take
+``theta_bar = -d(lambda . g)/dtheta``, one mixed second derivative, here by autograd through the
+residual function. The costs' gradients are ``dF/dtheta`` at the returned point (the envelope
+theorem: no solve). See ``docs/differentiable_solvers.md`` for the derivation, the modes and
+what a problem that is not at a regular minimum gets.
+
+``differentiable_solution`` is the one place every solver attaches its gradient: the forward
+(any solver, any backend) hands it the solution and a ``CostModel`` of its problems.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from .losses import Loss
+from .options import SolverOptions
+from .status import CONVERGED, Status
+
+#: ``residuals(x, index) -> r``: ``x (K, P)`` the solver's coordinates of the problems
+#: ``index (K,)``, ``r (K, M)``; differentiable by autograd in ``x`` and in the data.
+Residuals = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+#: ``gauss_newton(x, index) -> J~^T J~ (K, P, P)``: the reweighted Gauss-Newton matrix the
+#: forward solves with (``J~`` the rows of ``J`` scaled by ``w sqrt(rho')``).
+GaussNewton = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    return values if index.numel() == values.shape[0] else values[index]
+
+
+@dataclass
+class CostModel:
+    """The cost of B problems as a differentiable function of their coordinates and data.
+
+    Attributes:
+        residuals: the problems' residuals, differentiable in ``x`` and the data.
+        keep: per-residual weights ``(B, M)`` (weights times mask), or None; may require grad.
+        loss: the robust loss, applied to blocks of ``block`` consecutive residuals.
+        scale: the loss scale as a 0-dim tensor when it is differentiable, else None.
+        block: residuals per loss block.
+        data: every tensor the cost depends on that requires grad (the ``theta`` of the IFT).
+    """
+
+    residuals: Residuals
+    keep: torch.Tensor | None
+    loss: Loss
+    scale: torch.Tensor | None
+    block: int
+    data: tuple[torch.Tensor, ...]
+
+    def cost(self, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``0.5 sum rho(|w r|^2)`` of the problems ``index`` at ``x``, shape ``(K,)``."""
+        r = self.residuals(x, index)
+        if self.keep is not None:
+            w = _rows(self.keep, index)
+            # A dropped residual may be nan (padding): where, not a product, so that neither
+            # the cost nor its derivatives see it.
+            r = torch.where(w == 0, 0.0, r) * w
+        squares = r * r
+        s = squares[:, 0 :: self.block]
+        for j in range(1, self.block):
+            s = s + squares[:, j :: self.block]
+        rho = s if self.loss.trivial else self.loss.rho(s, self.scale)[0]
+        return 0.5 * rho.sum(-1)
+
+
+def _not_differentiable(fn: str) -> RuntimeError:
+    return RuntimeError(
+        f"{fn}: the solution's gradient differentiates the residuals by autograd, but they do not "
+        "depend on x through autograd (computed under torch.no_grad, detached, or outside torch); "
+        "return differentiable residuals from residual_fn, or pass backward='none' for no gradient"
+    )
+
+
+def gradient_and_hessian(
+    fn: str, model: CostModel, x: torch.Tensor, index: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``g = dF/dx (K, P)`` and the full Hessian ``H = d^2F/dx^2 (K, P, P)`` by double backward
+    (one backward per coordinate: P is small)."""
+    P = x.shape[-1]
+    with torch.enable_grad():
+        leaf = x.detach().requires_grad_(True)
+        cost = model.cost(leaf, index)
+        if not cost.requires_grad:
+            raise _not_differentiable(fn)
+        (g,) = torch.autograd.grad(cost.sum(), leaf, create_graph=True)
+        if not g.requires_grad:  # the cost is linear in x: H = 0
+            return g.detach(), torch.zeros(*x.shape, P, dtype=x.dtype, device=x.device)
+        rows = []
+        for j in range(P):
+            (row,) = torch.autograd.grad(g[:, j].sum(), leaf, retain_graph=j < P - 1, allow_unused=True)
+            rows.append(torch.zeros_like(x) if row is None else row)
+    return g.detach(), torch.stack(rows, dim=-2)
+
+
+@dataclass
+class _State:
+    """What the backward needs: the problems it differentiates and their factorizations."""
+
+    fn: str
+    model: CostModel
+    x: torch.Tensor  # (B, P) the solutions (Newton-polished where the Hessian is regular)
+    x0: torch.Tensor  # (B, P) the starting points
+    index: torch.Tensor  # (K,) the problems whose solution gets the IFT gradient
+    factor: torch.Tensor  # (K, P, P) Cholesky factors of the matrix each of those solves with
+    final_rows: torch.Tensor  # problems whose final cost is finite
+    initial_rows: torch.Tensor  # problems whose initial cost is finite
+
+
+class _DifferentiableSolution(torch.autograd.Function):
+    """Identity on ``(x, initial_cost, final_cost)`` in the forward; the IFT in the backward."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        state: _State,
+        x: torch.Tensor,
+        initial_cost: torch.Tensor,
+        final_cost: torch.Tensor,
+        x0: torch.Tensor,  # noqa: ARG004 (an input so that it gets its zero gradient)
+        *data: torch.Tensor,  # noqa: ARG004 (the inputs the backward differentiates)
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        ctx.state = state
+        ctx.set_materialize_grads(False)
+        return x.clone(), initial_cost.clone(), final_cost.clone()
+
+    @staticmethod
+    @once_differentiable
+    def backward(  # type: ignore[override]
+        ctx: Any, x_bar: torch.Tensor | None, initial_bar: torch.Tensor | None, final_bar: torch.Tensor | None
+    ) -> tuple[torch.Tensor | None, ...]:
+        state: _State = ctx.state
+        model = state.model
+        needs = ctx.needs_input_grad
+        total: torch.Tensor | None = None
+
+        def add(term: torch.Tensor) -> None:
+            nonlocal total
+            total = term if total is None else total + term
+
+        with torch.enable_grad():
+            if x_bar is not None and state.index.numel():
+                # lambda = H^-1 x_bar; theta_bar = -d(lambda . g)/dtheta.
+                lam = torch.cholesky_solve(x_bar[state.index].unsqueeze(-1), state.factor).squeeze(-1)
+                leaf = state.x[state.index].detach().requires_grad_(True)
+                cost = model.cost(leaf, state.index)
+                if not cost.requires_grad:
+                    raise _not_differentiable(state.fn)
+                (g,) = torch.autograd.grad(cost.sum(), leaf, create_graph=True)
+                add(-(lam * g).sum())
+            for bar, rows, at in (
+                (final_bar, state.final_rows, state.x),
+                (initial_bar, state.initial_rows, state.x0),
+            ):
+                if bar is not None and rows.numel():
+                    add((bar[rows] * model.cost(at[rows].detach(), rows)).sum())
+            wanted = [d for d, need in zip(model.data, needs[5:], strict=True) if need]
+            grads: Sequence[torch.Tensor | None] = [None] * len(wanted)
+            if total is not None and total.requires_grad and wanted:
+                grads = torch.autograd.grad(total, wanted, allow_unused=True)
+        it = iter(grads)
+        data_grads: list[torch.Tensor | None] = []
+        for d, need in zip(model.data, needs[5:], strict=True):
+            grad = next(it) if need else None
+            # A datum the cost does not depend on has a zero derivative (exactly).
+            data_grads.append(torch.zeros_like(d) if need and grad is None else grad)
+        # The starting point: a converged solution does not move with it (zero, not None, so
+        # that a graph whose only leaf is x0 still runs backward).
+        x0_grad = torch.zeros_like(state.x0) if needs[4] else None
+        return (None, None, None, None, x0_grad, *data_grads)
+
+
+@dataclass
+class Solution:
+    """A solve's results with their gradients attached.
+
+    Attributes:
+        x: ``(B, P)`` solutions.
+        initial_cost, final_cost: ``(B,)``.
+        gradient_exact: ``(B,)`` bool, or None when no gradient is attached.
+    """
+
+    x: torch.Tensor
+    initial_cost: torch.Tensor
+    final_cost: torch.Tensor
+    gradient_exact: torch.Tensor | None
+
+
+def wants_gradient(backward: str, tensors: Sequence[torch.Tensor | None]) -> bool:
+    """A solve attaches gradients when grad mode is on, ``backward`` is not ``"none"`` and one
+    of ``tensors`` requires grad."""
+    return (
+        backward != "none"
+        and torch.is_grad_enabled()
+        and any(t is not None and isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
+    )
+
+
+def differentiable_solution(
+    fn: str,
+    backward: str,
+    model: CostModel,
+    gauss_newton: GaussNewton,
+    x: torch.Tensor,
+    x0: torch.Tensor,
+    initial_cost: torch.Tensor,
+    final_cost: torch.Tensor,
+    status: torch.Tensor,
+    options: SolverOptions,
+) -> Solution:
+    """Attach the ``backward`` (``"implicit"`` or ``"gauss_newton"``) gradient to a solve's results.
+
+    Problems that stopped on a convergence test or at ``max_iterations``, at a finite point,
+    get ``-H^-1 dg/dtheta``; ``H`` the full Hessian (``implicit``) or ``J~^T J~``
+    (``gauss_newton``). Where that matrix is not positive definite the Marquardt-damped
+    Gauss-Newton matrix ``J~^T J~ + clamp(diag(J~^T J~), min_diagonal, max_diagonal)`` takes its
+    place (finite, and ``gradient_exact`` false). Every other problem (failed, skipped, too
+    few residuals, behind the camera) kept its starting point: its solution gets a zero
+    gradient. ``gradient_exact``: converged, ``H`` positive definite and the Newton step
+    ``|H^-1 g|`` within ``sqrt(eps) * (|x| + 1)``, ``eps`` the dtype's (implicit only): the
+    solution is stationary to half the dtype's digits, and the gradient's error of that order.
+    """
+    B = x.shape[0]
+    exact = torch.zeros(B, dtype=torch.bool, device=x.device)
+    data = tuple(d for d in model.data if d.requires_grad)
+    model = CostModel(model.residuals, model.keep, model.loss, model.scale, model.block, data)
+    converged = torch.isin(status, torch.tensor([int(s) for s in CONVERGED], device=status.device))
+    solved = (converged | (status == Status.MAX_ITERATIONS)) & torch.isfinite(x).all(-1) & torch.isfinite(final_cost)
+    index = solved.nonzero().squeeze(-1) if data else solved.new_zeros(0, dtype=torch.int64)
+    P = x.shape[-1]
+    factor = x.new_zeros(0, P, P)
+    at = x.detach()  # where the backward evaluates the mixed product and the costs' gradients
+    if index.numel():
+        xs = x[index].detach()
+        with torch.no_grad():
+            if backward == "implicit":
+                g, H = gradient_and_hessian(fn, model, xs, index)
+            else:
+                g, H = torch.zeros_like(xs), gauss_newton(xs, index)
+            factor, info = torch.linalg.cholesky_ex(H)
+            regular = (info == 0) & torch.isfinite(factor).flatten(1).all(-1)
+            if not bool(regular.all()):
+                A = gauss_newton(xs, index) if backward == "implicit" else H
+                diagonal = A.diagonal(dim1=-2, dim2=-1).clamp(options.min_diagonal, options.max_diagonal)
+                damped, damped_info = torch.linalg.cholesky_ex(A + torch.diag_embed(diagonal))
+                factor = torch.where(regular[:, None, None], factor, damped)
+                usable = regular | ((damped_info == 0) & torch.isfinite(damped).flatten(1).all(-1))
+                index, factor, regular, g, xs = index[usable], factor[usable], regular[usable], g[usable], xs[usable]
+            if backward == "implicit" and index.numel():
+                newton = torch.cholesky_solve(g.unsqueeze(-1), factor).squeeze(-1)
+                tol = torch.finfo(x.dtype).eps ** 0.5
+                small = torch.linalg.vector_norm(newton, dim=-1) <= tol * (torch.linalg.vector_norm(xs, dim=-1) + 1.0)
+                exact[index] = regular & small & converged[index]
+                # The gradient is the exact minimizer's: taken at x* polished by one Newton step
+                # (the solver stops with x accurate to about sqrt(eps); the Newton step squares
+                # that error, and a poorly conditioned H would amplify it in the gradient).
+                # H is taken again there: its error at x* is amplified by H's conditioning too.
+                polished = torch.where(regular.unsqueeze(-1), xs - newton, xs)
+                H = gradient_and_hessian(fn, model, polished, index)[1]
+                again, again_info = torch.linalg.cholesky_ex(H)
+                keep_first = ~regular | (again_info != 0) | ~torch.isfinite(again).flatten(1).all(-1)
+                factor = torch.where(keep_first[:, None, None], factor, again)
+                at = x.detach().clone()
+                at[index] = torch.where(keep_first.unsqueeze(-1), xs, polished)
+    state = _State(
+        fn=fn,
+        model=model,
+        x=at,
+        x0=x0.detach(),
+        index=index,
+        factor=factor,
+        final_rows=torch.isfinite(final_cost).nonzero().squeeze(-1),
+        initial_rows=torch.isfinite(initial_cost).nonzero().squeeze(-1),
+    )
+    x_out, initial_out, final_out = _DifferentiableSolution.apply(
+        state, x.detach(), initial_cost.detach(), final_cost.detach(), x0, *data
+    )
+    return Solution(x_out, initial_out, final_out, exact)
