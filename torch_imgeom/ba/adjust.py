@@ -11,6 +11,7 @@ import torch
 from .._backend import threads_for_kernels
 from .._checks import check_same_dtype_device, check_tensor
 from ..lm import CONVERGED, Loss, SolverOptions, Status
+from ..lm.implicit import wants_gradient
 from .cameras import CAMERA_MODELS, CameraModel
 from .comm import Communicator, DistributedCommunicator
 from .linear import use_cpp
@@ -146,7 +147,8 @@ def bundle_adjust(
     distributed: bool = False,
     process_group: object | None = None,
     callback: Callable[[IterationSummary], None] | None = None,
-    **options: Any,
+    options: SolverOptions | None = None,
+    **overrides: Any,
 ) -> BundleAdjustmentResult:
     """Refine C cameras and N points from O observations together (bundle adjustment).
 
@@ -179,8 +181,12 @@ def bundle_adjust(
             vector per PCG iteration); the result is the whole problem's on every rank.
         process_group: the group for ``distributed`` (default: the world).
         callback: called with each iteration's ``IterationSummary``.
-        **options: ``torch_imgeom.lm.SolverOptions`` fields (``max_iterations``,
+        options: a ``torch_imgeom.lm.SolverOptions`` (Ceres's defaults when None).
+        **overrides: ``SolverOptions`` fields overriding ``options`` (``max_iterations``,
             ``function_tolerance``, ``jacobi_scaling``, ``max_linear_solver_iterations``, ...).
+            Gradients through bundle adjustment are not implemented yet: with grad mode on and
+            an input that requires grad, ``backward`` must be ``"none"`` (detached results,
+            explicitly); otherwise a NotImplementedError says so (never a silent detach).
 
     Returns:
         ``BundleAdjustmentResult``. A problem with fewer residuals than free parameters is not
@@ -210,10 +216,13 @@ def bundle_adjust(
         raise ValueError(f"{fn}: 'camera_model' must be one of {tuple(CAMERA_MODELS)} or a CameraModel, got {model!r}")
     if solver not in SOLVERS:
         raise ValueError(f"{fn}: 'solver' must be one of {SOLVERS}, got {solver!r}")
-    unknown = set(options) - set(SolverOptions.names())
-    if unknown:
-        raise TypeError(f"{fn}: unknown options {sorted(unknown)}; the options are {SolverOptions.names()}")
-    opts = SolverOptions(**options).check(fn)
+    opts = SolverOptions.merged(fn, options, overrides)
+    if wants_gradient(opts.backward, [cameras, points, observations]):
+        raise NotImplementedError(
+            f"{fn}: an input requires grad, but gradients through bundle adjustment are not implemented "
+            f"yet (backward={opts.backward!r}); pass backward='none' for detached results, or run under "
+            "torch.no_grad()"
+        )
     robust = Loss(loss, loss_scale).check(fn)
     _check_problem(fn, model, cameras, points, camera_index, point_index, observations)
     if fix_intrinsics and model.num_intrinsics == 0:

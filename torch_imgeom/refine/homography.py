@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -10,8 +11,11 @@ import torch
 from .. import jacobians
 from .._checks import check_same_dtype_device, check_tensor
 from ..homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
-from .minimizer import LMResult, _take, levenberg_marquardt
-from .pose import _check_correspondences
+from ..lm import Loss, SolverOptions
+from ..lm.implicit import CostModel, differentiable_solution, wants_gradient
+from ..projection import apply_homography
+from .minimizer import BATCHED_OPTIONS, LMResult, _take, levenberg_marquardt
+from .pose import _check_correspondences, _rows_of_points
 
 
 @dataclass
@@ -92,8 +96,10 @@ def refine_homography(
     mask: torch.Tensor | None = None,
     weights: torch.Tensor | None = None,
     loss: str = "trivial",
-    loss_scale: float = 1.0,
-    **options: Any,
+    loss_scale: float | torch.Tensor = 1.0,
+    chunk_size: int | None = 512,
+    options: SolverOptions | None = None,
+    **overrides: Any,
 ) -> HomographyResult:
     """Refine B homographies by the transfer error ``|dehom(H x1_i) - x2_i|^2``.
 
@@ -109,8 +115,16 @@ def refine_homography(
         mask: boolean ``(B, N)``, false drops a correspondence.
         weights: per-correspondence weights, shape ``(B, N)``.
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"`` on each correspondence's squared error.
-        loss_scale: the loss's scale, in the units of ``x2``.
-        **options: further keyword options of ``levenberg_marquardt``.
+        loss_scale: the loss's scale, in the units of ``x2``: a positive finite number or a
+            0-dim tensor.
+        chunk_size: problems evaluated per call (memory only).
+        options: a ``torch_imgeom.lm.SolverOptions`` (Ceres's defaults when None).
+        **overrides: ``SolverOptions`` fields overriding ``options``, as in ``levenberg_marquardt``.
+
+    Gradients: ``x``, ``H`` and the costs are differentiable in ``x1``, ``x2``, ``weights`` and a
+    tensor ``loss_scale``, by the implicit function theorem in the 8 sphere coordinates (the
+    chain to ``H`` is autograd's); ``backward`` as in ``refine_pose``. The starting ``H`` gets a
+    zero gradient. ``covariance()`` is that of the 8 coordinates.
 
     Returns:
         ``HomographyResult``: ``LMResult`` with ``x`` the parameters ``(B, 8)`` and ``H (B, 3, 3)``
@@ -138,23 +152,95 @@ def refine_homography(
         check_tensor(fn, "weights", weights)
         if tuple(weights.shape) != (B, N):
             raise ValueError(f"{fn}: argument 'weights' must have shape ({B}, {N}), got {tuple(weights.shape)}")
-    x1_h = torch.cat([x1, torch.ones_like(x1[..., :1])], dim=-1)
+    settings = SolverOptions.merged(fn, options, overrides, BATCHED_OPTIONS)
+    robust, scale = Loss.from_arguments(fn, loss, loss_scale)
+    grad_wanted = wants_gradient(settings.backward, (H, x1, x2, weights, scale))
+    unroll = grad_wanted and settings.backward == "unroll"
+    keep = (
+        None
+        if weights is None and mask is None
+        else (
+            (weights if weights is not None else torch.ones(B, N, dtype=x1.dtype, device=x1.device))
+            * (mask if mask is not None else 1.0)
+        )
+    )
+    data = (x1, x2, keep) if unroll else (x1.detach(), x2.detach(), None if keep is None else keep.detach())
+    v0 = parameterize_homogeneous((H if grad_wanted else H.detach()).reshape(B, 9))
+    result = levenberg_marquardt(
+        _homography_terms(*data[:2]),
+        v0 if unroll else v0.detach(),
+        params=[d for d in data[:2] if d.requires_grad],
+        weights=_rows_of_points(data[2]),
+        loss=robust.name,
+        loss_scale=scale if unroll and scale is not None else robust.scale,
+        residual_block_size=2,
+        update_fn=lambda v, dv: normalize_homogeneous_parameter(v + dv),
+        indexed=True,
+        chunk_size=chunk_size,
+        options=replace(settings, backward="unroll" if unroll else "none"),
+    )
+    if grad_wanted and not unroll:
+        model = CostModel(
+            _homography_residuals(x1, x2, keep),
+            _rows_of_points(keep),
+            robust,
+            scale,
+            2,
+            tuple(d for d in (x1, x2, weights, scale) if d is not None),
+        )
+        assert result._gauss_newton is not None
+        solution = differentiable_solution(
+            fn,
+            settings.backward,
+            model,
+            result._gauss_newton,
+            result.x,
+            v0,
+            result.initial_cost,
+            result.final_cost,
+            result.status,
+            settings,
+        )
+        result.x, result.initial_cost, result.final_cost = solution.x, solution.initial_cost, solution.final_cost
+        result.gradient_exact = solution.gradient_exact
+    return HomographyResult(**vars(result), H=deparameterize_homogeneous(result.x).reshape(B, 3, 3))
 
-    def residuals(v: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+
+def _homogeneous(x: torch.Tensor) -> torch.Tensor:
+    return torch.cat([x, torch.ones_like(x[..., :1])], dim=-1)
+
+
+def _homography_terms(
+    x1: torch.Tensor, x2: torch.Tensor
+) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    """Residuals (K, 2N) and their Jacobian (K, 2N, 8) in the sphere coordinates, for the solver."""
+    B, x1_h = x1.shape[0], _homogeneous(x1)
+
+    def terms(v: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h, J_h = jacobians.deparameterize_homogeneous(v)
         mapped, J_H, _ = jacobians.apply_homography(h.reshape(-1, 1, 3, 3), _take(x1_h, index, B))
         return (mapped - _take(x2, index, B)).flatten(1), (J_H @ J_h.unsqueeze(1)).flatten(1, 2)
 
-    result = levenberg_marquardt(
-        residuals,
-        parameterize_homogeneous(H.detach().reshape(B, 9)),
-        weights=None if weights is None else weights.repeat_interleave(2, dim=-1),
-        mask=None if mask is None else mask.repeat_interleave(2, dim=-1),
-        loss=loss,
-        loss_scale=loss_scale,
-        residual_block_size=2,
-        update_fn=lambda v, dv: normalize_homogeneous_parameter(v + dv),
-        indexed=True,
-        **options,
-    )
-    return HomographyResult(**vars(result), H=deparameterize_homogeneous(result.x).reshape(B, 3, 3))
+    return terms
+
+
+def _homography_residuals(
+    x1: torch.Tensor, x2: torch.Tensor, keep: torch.Tensor | None
+) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The residuals (K, 2N) differentiable in v, x1 and x2; a dropped correspondence is
+    replaced by the problem's first kept one (a constant), as in ``refine_pose``."""
+    B = x1.shape[0]
+    dropped = None if keep is None or not bool((keep == 0).any()) else keep.detach() == 0
+    first = None if dropped is None else (~dropped).to(torch.uint8).argmax(-1)
+
+    def residuals(v: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        a, b = _take(x1, index, B), _take(x2, index, B)
+        if dropped is not None and first is not None:
+            d = _take(dropped, index, B).unsqueeze(-1)
+            rows, f = torch.arange(index.numel(), device=x1.device), _take(first, index, B)
+            a = torch.where(d, a.detach()[rows, f].unsqueeze(1), a)
+            b = torch.where(d, b.detach()[rows, f].unsqueeze(1), b)
+        H = deparameterize_homogeneous(v).reshape(-1, 1, 3, 3)
+        return (apply_homography(H, _homogeneous(a)) - b).flatten(1)
+
+    return residuals

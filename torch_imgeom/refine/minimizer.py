@@ -231,7 +231,7 @@ def levenberg_marquardt(
     problems = _Problems(fn, residual_fn, x0, keep, robust, residual_block_size, indexed, chunk_size, scale=scale)
     # The first evaluation runs with grad when the caller's grad mode is on, to find tensors
     # that reach r and require grad without being named (a cut the user would not see).
-    problems.check_graph = named if torch.is_grad_enabled() and settings.backward != "none" else None
+    problems.check_graph = (*named, x0) if torch.is_grad_enabled() and settings.backward != "none" else None
     update = update_fn if update_fn is not None else torch.add
 
     def gauss_newton(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -242,6 +242,8 @@ def levenberg_marquardt(
         with torch.enable_grad():
             result = _Minimizer(problems, update, settings, skip, unroll=True).run()
         result._gauss_newton = gauss_newton
+        # The derivative of the iterations, not of the minimizer: never reported exact.
+        result.gradient_exact = torch.zeros(B, dtype=torch.bool, device=x0.device)
         return result
     with torch.no_grad():
         result = _Minimizer(problems, update, settings, skip).run()
@@ -499,7 +501,8 @@ class _Minimizer:
     def move(self, index: torch.Tensor, accept: torch.Tensor, candidate: torch.Tensor, trial: Linearization) -> None:
         """Take the accepted candidates (and their linearization); keep the rest."""
         a = accept.unsqueeze(-1)
-        self.x[index] = torch.where(a, candidate, self.x[index])
+        # Out of place: under unroll an earlier evaluation may have saved x for its backward.
+        self.x = self.x.index_put((index,), torch.where(a, candidate, self.x[index]))
         self.here.cost[index] = torch.where(accept, trial.cost, self.here.cost[index])
         self.here.JtJ[index] = torch.where(a.unsqueeze(-1), trial.JtJ, self.here.JtJ[index])
         self.here.gradient[index] = torch.where(a, trial.gradient, self.here.gradient[index])
