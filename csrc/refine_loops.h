@@ -141,6 +141,8 @@ __attribute__((flatten)) void evaluate_lanes(const double* R, const double* Jl, 
     } else {
       S.cost += pick(kept, 0.5 * s, splat(0.0));
     }
+    // A dropped point's rho' is nan when its padding is (w * nan): 0 * nan would reach Jd.
+    drho = pick(kept, drho, splat(1.0));
     const Lanes rr[2] = {pick(kept, r0, splat(0.0)), pick(kept, r1, splat(0.0))};
     // J rows [Q | D] times w (Jw) and times w rho' (Jd); zero in the lanes of dropped points (they may be nan)
     Lanes Jw[2][6], Jd[2][6];

@@ -168,7 +168,9 @@ class _DifferentiableSolution(torch.autograd.Function):
             wanted = [d for d, need in zip(model.data, needs[5:], strict=True) if need]
             grads: Sequence[torch.Tensor | None] = [None] * len(wanted)
             if total is not None and total.requires_grad and wanted:
-                grads = torch.autograd.grad(total, wanted, allow_unused=True)
+                # retain_graph: the data's own graph (e.g. weights * mask) is shared with later
+                # backward calls through the same solution; what is built here is freed with it.
+                grads = torch.autograd.grad(total, wanted, allow_unused=True, retain_graph=True)
         it = iter(grads)
         data_grads: list[torch.Tensor | None] = []
         for d, need in zip(model.data, needs[5:], strict=True):

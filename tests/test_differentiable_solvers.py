@@ -1,0 +1,423 @@
+"""Gradients through the solvers (issue 18), generated over solver x loss x backend.
+
+Each solver of ``SOLVERS`` declares its problems once: how to solve them, which inputs are
+differentiable, and its cost as a ``CostModel``, with which the finite differences' solutions
+are polished to machine precision by Newton steps on the full Hessian (the solver itself stops
+with x accurate to about sqrt(eps): a difference quotient of those is noise). A new solver is
+one entry here.
+"""
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+
+import torch_imgeom
+from torch_imgeom.ba import bundle_adjust, synthetic_problem
+from torch_imgeom.lm import Loss, SolverOptions, Status
+from torch_imgeom.lm.implicit import CostModel, gradient_and_hessian
+from torch_imgeom.refine import levenberg_marquardt, refine_homography, refine_pose
+from torch_imgeom.refine.homography import _homography_residuals
+from torch_imgeom.refine.pose import _CPP_OPTIONS, _LOSS_CODES, _pose_residuals, _rows_of_points
+
+F64 = torch.float64
+TIGHT = {"function_tolerance": 1e-300, "gradient_tolerance": 1e-14, "parameter_tolerance": 1e-14, "max_iterations": 100}
+BACKENDS = ["torch", *(["cpp"] if torch_imgeom.has_cpp_extension() else [])]
+LOSSES = ["trivial", "huber", "cauchy"]
+SCALE = 0.012  # the robust losses' scale: about the residuals' size, so both Huber branches are used
+
+
+def polish(model, x, steps=3):
+    """Newton steps on the full Hessian: x to machine precision (from the solver's ~sqrt(eps))."""
+    index = torch.arange(x.shape[0])
+    for _ in range(steps):
+        g, H = gradient_and_hessian("polish", model, x, index)
+        x = x - torch.linalg.solve(H, g)
+    return x
+
+
+def pose_data(B=3, N=10, noise=0.01, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    omega = 0.3 * torch.randn(B, 3, generator=g, dtype=F64)
+    t = 0.5 * torch.randn(B, 3, generator=g, dtype=F64)
+    cam = torch.randn(B, N, 3, generator=g, dtype=F64) * torch.tensor([1.0, 1.0, 0.5], dtype=F64)
+    cam[..., 2] += 5.0
+    R = torch_imgeom.angle_axis_to_rotation_matrix(omega)
+    X = ((cam - t[:, None]).unsqueeze(-2) @ R[:, None]).squeeze(-2)
+    x = cam[..., :2] / cam[..., 2:] + noise * torch.randn(B, N, 2, generator=g, dtype=F64)
+    start = torch.cat([omega + 0.05 * torch.randn(B, 3, generator=g, dtype=F64), t + 0.1], -1)
+    weights = 0.5 + torch.rand(B, N, generator=g, dtype=F64)
+    return start, {"X": X, "x": x, "weights": weights}
+
+
+def homography_data(B=3, N=10, noise=0.01, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    H = torch.eye(3, dtype=F64) + 0.2 * torch.randn(B, 3, 3, generator=g, dtype=F64)
+    H[:, 2, :2] *= 0.2
+    x1 = 2.0 * torch.rand(B, N, 2, generator=g, dtype=F64) - 1.0
+    x2 = torch_imgeom.apply_homography(H[:, None], torch.cat([x1, torch.ones(B, N, 1, dtype=F64)], -1))
+    x2 = x2 + noise * torch.randn(x2.shape, generator=g, dtype=F64)
+    return H + 0.03 * torch.randn(B, 3, 3, generator=g, dtype=F64), {"x1": x1, "x2": x2}
+
+
+def curve_data(B=3, M=12, seed=0):
+    """Fit y = a exp(b s) + c: the user's residual with parameters (the samples s and targets y)."""
+    g = torch.Generator().manual_seed(seed)
+    s = torch.linspace(0.0, 1.0, M, dtype=F64).expand(B, M).contiguous()
+    truth = torch.tensor([1.0, -0.7, 0.3], dtype=F64) + 0.1 * torch.randn(B, 3, generator=g, dtype=F64)
+    y = truth[:, :1] * torch.exp(truth[:, 1:2] * s) + truth[:, 2:] + 0.02 * torch.randn(B, M, generator=g, dtype=F64)
+    return truth + 0.2, {"s": s, "y": y}
+
+
+def curve_residuals(s, y):
+    def residuals(p, index):
+        e = torch.exp(p[:, 1:2] * s[index])
+        r = p[:, :1] * e + p[:, 2:] - y[index]
+        J = torch.stack([e, p[:, :1] * s[index] * e, torch.ones_like(e)], dim=-1)
+        return r, J
+
+    return residuals
+
+
+@dataclass
+class Solver:
+    """One solver under test: solve(start, data, loss, **options) -> (result, output (B, k)) and
+    the cost model (for polishing) of given data; ``output`` is what the gradient is taken of."""
+
+    name: str
+    make: object
+    solve: object
+    model: object
+    coordinates: object  # result -> the solver's coordinates x (B, P)
+    output: object  # coordinates -> the returned tensor whose gradient is checked
+
+
+def _pose_solve(start, d, loss, **kw):
+    return refine_pose(
+        start[:, :3],
+        start[:, 3:],
+        d["X"],
+        d["x"],
+        weights=d["weights"],
+        loss=loss,
+        loss_scale=d.get("loss_scale", SCALE),
+        **kw,
+    )
+
+
+def _pose_model(d, loss):
+    keep = d["weights"]
+    return CostModel(
+        _pose_residuals(d["X"], d["x"], keep), _rows_of_points(keep), Loss(loss, SCALE), d.get("loss_scale"), 2, ()
+    )
+
+
+def _homography_solve(start, d, loss, **kw):
+    return refine_homography(start, d["x1"], d["x2"], loss=loss, loss_scale=SCALE, **kw)
+
+
+def _homography_model(d, loss):
+    return CostModel(_homography_residuals(d["x1"], d["x2"], None), None, Loss(loss, SCALE), None, 2, ())
+
+
+def _curve_solve(start, d, loss, **kw):
+    return levenberg_marquardt(
+        curve_residuals(d["s"], d["y"]), start, params=[d["s"], d["y"]], indexed=True, loss=loss, loss_scale=SCALE, **kw
+    )
+
+
+def _curve_model(d, loss):
+    fn = curve_residuals(d["s"], d["y"])
+    return CostModel(lambda p, index: fn(p, index)[0], None, Loss(loss, SCALE), None, 1, ())
+
+
+SOLVERS = [
+    Solver("refine_pose", pose_data, _pose_solve, _pose_model, lambda r: r.x, lambda x: x),
+    Solver(
+        "refine_homography",
+        homography_data,
+        _homography_solve,
+        _homography_model,
+        lambda r: r.x,
+        lambda v: torch_imgeom.deparameterize_homogeneous(v),
+    ),
+    Solver("levenberg_marquardt", curve_data, _curve_solve, _curve_model, lambda r: r.x, lambda x: x),
+]
+SOLVER_IDS = [s.name for s in SOLVERS]
+
+
+def _cases():
+    for solver in SOLVERS:
+        for backend in BACKENDS if solver.name == "refine_pose" else ["torch"]:
+            for loss in LOSSES:
+                yield pytest.param(solver, backend, loss, id=f"{solver.name}-{backend}-{loss}")
+
+
+@pytest.mark.parametrize(("solver", "backend", "loss"), list(_cases()))
+def test_gradient_equals_finite_differences_of_polished_solutions(solver, backend, loss):
+    start, data = solver.make()
+    if solver.name == "refine_pose" and loss != "trivial":
+        data["loss_scale"] = torch.tensor(SCALE, dtype=F64)
+    live = {k: v.clone().requires_grad_(True) for k, v in data.items()}
+    with torch_imgeom.use_backend(backend):
+        result = solver.solve(start, live, loss, **TIGHT)
+        out = solver.output(solver.coordinates(result))
+        assert result.gradient_exact is not None and bool(result.gradient_exact.all()), result.status_names()
+        v = torch.randn(out.shape, dtype=F64, generator=torch.Generator().manual_seed(1))
+        (out * v).sum().backward()
+
+        def value(d):
+            with torch.no_grad():
+                x = solver.coordinates(solver.solve(start, d, loss, **TIGHT))
+            return (solver.output(polish(solver.model(d, loss), x)) * v).sum()
+
+        eps = 1e-7  # the robust losses bend on the scale of SCALE: a larger step's truncation shows
+        for name, base in data.items():
+            direction = torch.randn(base.shape, dtype=F64, generator=torch.Generator().manual_seed(2))
+            up = value({**data, name: base + eps * direction})
+            down = value({**data, name: base - eps * direction})
+            numeric = (up - down) / (2 * eps)
+            analytic = (live[name].grad * direction).sum()
+            assert abs(float(numeric - analytic)) <= 1e-6 * abs(float(analytic)) + 1e-9, (name, numeric, analytic)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradcheck_through_refine_pose(backend):
+    """gradcheck's own finite differences, of solutions polished to machine precision."""
+    start, data = pose_data(B=2, N=6)
+
+    def solution(x, X, weights):
+        d = {"X": X, "x": x, "weights": weights}
+        r = _pose_solve(start, d, "huber", **TIGHT)
+        with torch.no_grad():
+            polished = polish(_pose_model({k: v.detach() for k, v in d.items()}, "huber"), r.x.detach())
+        return r.x + (polished - r.x.detach())  # the polished value, the solver's gradient
+
+    inputs = tuple(data[k].clone().requires_grad_(True) for k in ("x", "X", "weights"))
+    with torch_imgeom.use_backend(backend):
+        assert torch.autograd.gradcheck(solution, inputs, eps=1e-7, atol=1e-6, rtol=1e-5, fast_mode=True)
+
+
+def test_costs_gradients_are_the_envelope_theorem_s():
+    """d final_cost / d theta = dF/dtheta at x* (finite differences of the polished cost)."""
+    start, data = pose_data()
+    live = {k: v.clone().requires_grad_(True) for k, v in data.items()}
+    result = _pose_solve(start, live, "cauchy", **TIGHT)
+    (result.final_cost.sum() + 2.0 * result.initial_cost.sum()).backward()
+    eps = 1e-7
+    direction = torch.randn(data["x"].shape, dtype=F64, generator=torch.Generator().manual_seed(3))
+
+    def costs(x):
+        d = {**data, "x": x}
+        model = _pose_model(d, "cauchy")
+        with torch.no_grad():
+            solved = polish(model, _pose_solve(start, d, "cauchy", **TIGHT).x)
+        index = torch.arange(start.shape[0])
+        return model.cost(solved, index).sum() + 2.0 * model.cost(start, index).sum()
+
+    numeric = (costs(data["x"] + eps * direction) - costs(data["x"] - eps * direction)) / (2 * eps)
+    analytic = (live["x"].grad * direction).sum()
+    assert abs(float(numeric - analytic)) <= 1e-6 * abs(float(analytic))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_starting_point_gets_a_zero_gradient_and_none_detaches(backend):
+    start, data = pose_data()
+    omega, t = start[:, :3].clone().requires_grad_(True), start[:, 3:].clone().requires_grad_(True)
+    x = data["x"].clone().requires_grad_(True)
+    with torch_imgeom.use_backend(backend):
+        result = refine_pose(omega, t, data["X"], x)
+        result.omega.sum().backward()
+        assert torch.equal(omega.grad, torch.zeros_like(omega)) and torch.equal(t.grad, torch.zeros_like(t))
+        assert x.grad.abs().max() > 0
+        # Only the start requires grad: the graph still runs, and the gradient is zero.
+        omega.grad = None
+        refine_pose(omega, t, data["X"], data["x"]).t.sum().backward()
+        assert torch.equal(omega.grad, torch.zeros_like(omega))
+        detached = refine_pose(omega, t, data["X"], x, backward="none")
+        assert not detached.x.requires_grad and not detached.final_cost.requires_grad
+        assert detached.gradient_exact is None
+        with torch.no_grad():
+            assert not refine_pose(omega, t, data["X"], x).omega.requires_grad
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+def test_gauss_newton_equals_implicit_at_zero_residual_and_differs_otherwise(loss):
+    for noise, same in ((0.0, True), (0.01, False)):
+        start, data = pose_data(noise=noise)
+        grads = {}
+        for mode in ("implicit", "gauss_newton"):
+            x = data["x"].clone().requires_grad_(True)
+            result = refine_pose(
+                start[:, :3], start[:, 3:], data["X"], x, loss=loss, loss_scale=SCALE, backward=mode, **TIGHT
+            )
+            result.x.sum().backward()
+            grads[mode] = x.grad
+            assert result.gradient_exact.all() == (mode == "implicit")
+        difference = float((grads["implicit"] - grads["gauss_newton"]).norm() / grads["implicit"].norm())
+        if same:
+            assert difference < 1e-7
+        else:
+            assert difference > 1e-4
+
+
+def test_unroll_agrees_with_implicit_after_convergence():
+    start, data = homography_data()
+    grads = {}
+    for mode in ("implicit", "unroll"):
+        x2 = data["x2"].clone().requires_grad_(True)
+        result = refine_homography(start, data["x1"], x2, backward=mode, **TIGHT)
+        result.H.square().sum().backward()
+        grads[mode] = x2.grad
+    assert torch.allclose(grads["unroll"], grads["implicit"], rtol=1e-6, atol=1e-9)
+
+
+def test_a_tensor_reaching_the_residuals_unnamed_raises():
+    start, data = curve_data()
+    y = data["y"].clone().requires_grad_(True)
+    with pytest.raises(ValueError, match=r"not in 'params' \(shape \(3, 12\), torch.float64\)"):
+        levenberg_marquardt(curve_residuals(data["s"], y), start, indexed=True)
+    # Named: fine; detached explicitly: fine.
+    assert levenberg_marquardt(curve_residuals(data["s"], y), start, indexed=True, params=[y]).x.requires_grad
+    assert not levenberg_marquardt(curve_residuals(data["s"], y), start, indexed=True, backward="none").x.requires_grad
+
+
+def test_residuals_that_autograd_cannot_differentiate_raise_at_once():
+    start, data = curve_data()
+    y = data["y"].clone().requires_grad_(True)
+    fn = curve_residuals(data["s"], y)
+
+    def detached(p, index):
+        r, J = fn(p.detach(), index)
+        return r.detach(), J
+
+    with pytest.raises(RuntimeError, match="do not depend on x through autograd"):
+        levenberg_marquardt(detached, start, indexed=True, params=[y])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_problems_get_zero_gradients_and_leave_the_batch_alone(backend):
+    start, data = pose_data(B=4)
+    x = data["x"].clone()
+    x[1] = torch.nan  # problem 1: nan observations
+    mask = torch.ones(4, 10, dtype=torch.bool)
+    mask[2] = False  # problem 2: every point removed
+    x[3, 0] = torch.nan  # problem 3: its nan point is masked out: a good problem
+    mask[3, 0] = False
+    x = x.requires_grad_(True)
+    weights = data["weights"].clone().requires_grad_(True)
+    with torch_imgeom.use_backend(backend):
+        result = refine_pose(
+            start[:, :3],
+            start[:, 3:],
+            data["X"],
+            x,
+            mask=mask,
+            weights=weights,
+            loss="huber",
+            loss_scale=SCALE,
+            **TIGHT,
+        )
+        assert result.status[1] == Status.NUMERICAL_FAILURE and result.status[2] == Status.TOO_FEW_RESIDUALS
+        result.x.sum().backward()
+    assert torch.isfinite(x.grad).all() and torch.isfinite(weights.grad).all()
+    assert torch.equal(x.grad[1:3], torch.zeros_like(x.grad[1:3]))
+    assert torch.equal(x.grad[3, 0], torch.zeros(2, dtype=F64)) and float(weights.grad[3, 0]) == 0.0
+    assert result.gradient_exact.tolist() == [True, False, False, True]
+    # The good problems' gradients are those of each alone.
+    for b in (0, 3):
+        xb = data["x"][b : b + 1].clone().requires_grad_(True)
+        alone = refine_pose(
+            start[b : b + 1, :3],
+            start[b : b + 1, 3:],
+            data["X"][b : b + 1],
+            xb,
+            mask=mask[b : b + 1],
+            weights=data["weights"][b : b + 1],
+            loss="huber",
+            loss_scale=SCALE,
+            **TIGHT,
+        )
+        alone.x.sum().backward()
+        kept = mask[b]
+        assert torch.allclose(x.grad[b][kept], xb.grad[0][kept], rtol=1e-7, atol=1e-9)
+
+
+def test_an_unconverged_problem_gets_a_finite_gradient_not_reported_exact():
+    start, data = pose_data()
+    x = data["x"].clone().requires_grad_(True)
+    result = refine_pose(start[:, :3], start[:, 3:], data["X"], x, max_iterations=1)
+    assert (result.status == Status.MAX_ITERATIONS).all()
+    result.x.sum().backward()
+    assert torch.isfinite(x.grad).all() and not result.gradient_exact.any()
+
+
+def test_covariance_is_the_inverse_gauss_newton_matrix_of_the_weighted_jacobian():
+    start, data = pose_data()
+    result = _pose_solve(start, data, "trivial", **TIGHT)
+    cov = result.covariance()
+    for b in range(start.shape[0]):
+
+        def weighted(p, b=b):
+            r = torch_imgeom.project_points_normalized(p[:3], p[3:], data["X"][b]) - data["x"][b]
+            return (r * data["weights"][b, :, None]).flatten()
+
+        J = torch.func.jacrev(weighted)(result.x[b])
+        assert torch.allclose(cov[b], torch.linalg.inv(J.T @ J), rtol=1e-9, atol=1e-12)
+    # A rank-deficient problem (all points at one place) gets nan, the others are unaffected.
+    X = data["X"].clone()
+    X[0] = X[0, :1]
+    cov2 = refine_pose(start[:, :3], start[:, 3:], X, data["x"], max_iterations=5).covariance()
+    assert torch.isnan(cov2[0]).all() and torch.isfinite(cov2[1:]).all()
+
+
+def test_bundle_adjust_refuses_to_cut_the_graph_silently():
+    problem, _ = synthetic_problem(num_cameras=3, num_points=20, seed=0, noise=0.0)
+    obs = problem.observations.clone().requires_grad_(True)
+    args = (problem.cameras, problem.points, problem.camera_index, problem.point_index, obs)
+    with pytest.raises(NotImplementedError, match="backward='none'"):
+        bundle_adjust(*args, fixed_cameras=[0])
+    result = bundle_adjust(*args, fixed_cameras=[0], backward="none")
+    assert not result.points.requires_grad and result.converged
+    assert bundle_adjust(*args, fixed_cameras=[0], options=SolverOptions(backward="none")).converged
+
+
+def test_options_object_and_overrides():
+    start, data = pose_data()
+    base = _pose_solve(start, data, "trivial", options=SolverOptions(max_iterations=2))
+    override = _pose_solve(start, data, "trivial", options=SolverOptions(max_iterations=50), max_iterations=2)
+    assert torch.equal(base.x, override.x) and (base.iterations <= 2).all()
+    with pytest.raises(TypeError, match="'options' must be a SolverOptions"):
+        _pose_solve(start, data, "trivial", options={"max_iterations": 2})
+    with pytest.raises(ValueError, match="'backward' must be one of"):
+        _pose_solve(start, data, "trivial", backward="adjoint")
+    with pytest.raises(TypeError, match="unexpected keyword argument"):
+        _pose_solve(start, data, "trivial", eta=0.5)  # a bundle-adjustment-only option
+    with pytest.raises(ValueError, match="'loss_scale' as a tensor must be 0-dim"):
+        _pose_solve(start, {**data, "loss_scale": torch.ones(3, dtype=F64)}, "huber")
+    with pytest.raises(ValueError, match="positive finite"):
+        _pose_solve(start, {**data, "loss_scale": float("inf")}, "cauchy")
+
+
+def test_the_cpp_solver_s_codes_are_lm_s():
+    """csrc/refine_kernels.cpp keeps Status's codes and the options' order: checked against lm/."""
+    source = (Path(__file__).parents[1] / "csrc" / "refine_kernels.cpp").read_text()
+    enum = source[source.index("// torch_imgeom.lm.Status") :]
+    enum = enum[: enum.index("};")]
+    codes = dict(re.findall(r"(\w+) = (\d+),", enum))
+    assert codes, "the Status enum was not found"
+    for name, value in codes.items():
+        assert Status[name] == int(value), name
+    struct = source[source.index("struct Options {") :]
+    struct = struct[: struct.index("};")]
+    fields = re.findall(r"(\w+)[,;]", struct)
+    aliases = {
+        "initial_radius": "initial_trust_region_radius",
+        "max_radius": "max_trust_region_radius",
+        "min_radius": "min_trust_region_radius",
+    }
+    assert [aliases.get(f, f) for f in fields] == list(_CPP_OPTIONS)
+    assert set(_CPP_OPTIONS) <= set(SolverOptions.names())
+    assert "0 (trivial), 1 (huber) or 2 (cauchy)" in source and _LOSS_CODES == {"trivial": 0, "huber": 1, "cauchy": 2}
