@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch.autograd import forward_ad
@@ -122,7 +122,7 @@ def _jacrev_of_jacobians(_f: Fn, jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
 
 def _grad_of_jacobians(_f: Fn, jac_f: Fn, xs: Tensors, _p: Probes) -> Any:
     def scalar(*ys: torch.Tensor) -> torch.Tensor:
-        return sum((j * j).sum() for j in jac_f(*ys))
+        return cast(torch.Tensor, sum((j * j).sum() for j in jac_f(*ys)))
 
     return grad(scalar, argnums=_all(len(xs)))(*xs)
 

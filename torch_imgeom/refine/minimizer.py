@@ -351,7 +351,7 @@ class _Problems:
 
     def _call(self, x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.indexed:
-            return self.residual_fn(x, index)  # type: ignore[no-any-return]
+            return self.residual_fn(x, index)
         full = self.x0.detach().clone()
         full[index] = x
         r, J = self.residual_fn(full)
