@@ -421,3 +421,19 @@ def test_the_cpp_solver_s_codes_are_lm_s():
     assert [aliases.get(f, f) for f in fields] == list(_CPP_OPTIONS)
     assert set(_CPP_OPTIONS) <= set(SolverOptions.names())
     assert "0 (trivial), 1 (huber) or 2 (cauchy)" in source and _LOSS_CODES == {"trivial": 0, "huber": 1, "cauchy": 2}
+
+
+def test_masked_nan_correspondences_give_finite_homography_gradients():
+    start, data = homography_data(N=12)
+    x1, x2 = data["x1"].clone(), data["x2"].clone()
+    mask = torch.ones(3, 12, dtype=torch.bool)
+    mask[:, -2:] = False
+    x1[:, -2:] = torch.nan
+    x2[:, -1] = torch.inf
+    x1, x2 = x1.requires_grad_(True), x2.requires_grad_(True)
+    result = refine_homography(start, x1, x2, mask=mask, loss="cauchy", loss_scale=SCALE, **TIGHT)
+    result.H.square().sum().backward()
+    assert result.gradient_exact.all()
+    for grad in (x1.grad, x2.grad):
+        assert torch.isfinite(grad).all() and torch.equal(grad[:, -2:], torch.zeros_like(grad[:, -2:]))
+        assert grad[:, :-2].abs().amax() > 0

@@ -12,9 +12,9 @@ from .. import jacobians
 from .._checks import check_same_dtype_device, check_tensor
 from ..homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
 from ..lm import Loss, SolverOptions
-from ..lm.implicit import CostModel, differentiable_solution, wants_gradient
+from ..lm.implicit import CostModel, wants_gradient
 from ..projection import apply_homography
-from .minimizer import BATCHED_OPTIONS, LMResult, _take, levenberg_marquardt
+from .minimizer import BATCHED_OPTIONS, DroppedPoints, LMResult, _take, attach_gradient, levenberg_marquardt
 from .pose import _check_correspondences, _rows_of_points
 
 
@@ -188,21 +188,7 @@ def refine_homography(
             2,
             tuple(d for d in (x1, x2, weights, scale) if d is not None),
         )
-        assert result._gauss_newton is not None
-        solution = differentiable_solution(
-            fn,
-            settings.backward,
-            model,
-            result._gauss_newton,
-            result.x,
-            v0,
-            result.initial_cost,
-            result.final_cost,
-            result.status,
-            settings,
-        )
-        result.x, result.initial_cost, result.final_cost = solution.x, solution.initial_cost, solution.final_cost
-        result.gradient_exact = solution.gradient_exact
+        attach_gradient(fn, result, model, v0, settings)
     return HomographyResult(**vars(result), H=deparameterize_homogeneous(result.x).reshape(B, 3, 3))
 
 
@@ -228,18 +214,11 @@ def _homography_residuals(
     x1: torch.Tensor, x2: torch.Tensor, keep: torch.Tensor | None
 ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """The residuals (K, 2N) differentiable in v, x1 and x2; a dropped correspondence is
-    replaced by the problem's first kept one (a constant), as in ``refine_pose``."""
-    B = x1.shape[0]
-    dropped = None if keep is None or not bool((keep == 0).any()) else keep.detach() == 0
-    first = None if dropped is None else (~dropped).to(torch.uint8).argmax(-1)
+    replaced as ``DroppedPoints`` says."""
+    dropped = DroppedPoints(keep)
 
     def residuals(v: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        a, b = _take(x1, index, B), _take(x2, index, B)
-        if dropped is not None and first is not None:
-            d = _take(dropped, index, B).unsqueeze(-1)
-            rows, f = torch.arange(index.numel(), device=x1.device), _take(first, index, B)
-            a = torch.where(d, a.detach()[rows, f].unsqueeze(1), a)
-            b = torch.where(d, b.detach()[rows, f].unsqueeze(1), b)
+        a, b = dropped.take(index, x1, x2)
         H = deparameterize_homogeneous(v).reshape(-1, 1, 3, 3)
         return (apply_homography(H, _homogeneous(a)) - b).flatten(1)
 

@@ -257,12 +257,20 @@ def levenberg_marquardt(
         full = result.x.detach().index_put((index,), x)
         return residual_fn(full)[0][index]
 
-    model = CostModel(residuals, keep, robust, scale, residual_block_size, differentiable)
+    attach_gradient(
+        fn, result, CostModel(residuals, keep, robust, scale, residual_block_size, differentiable), x0, settings
+    )
+    return result
+
+
+def attach_gradient(fn: str, result: LMResult, model: CostModel, x0: torch.Tensor, settings: SolverOptions) -> None:
+    """Give ``result``'s solution and costs the ``settings.backward`` gradient of ``model``'s data."""
+    assert result._gauss_newton is not None
     solution = differentiable_solution(
         fn,
         settings.backward,
         model,
-        gauss_newton,
+        result._gauss_newton,
         result.x,
         x0,
         result.initial_cost,
@@ -272,7 +280,26 @@ def levenberg_marquardt(
     )
     result.x, result.initial_cost, result.final_cost = solution.x, solution.initial_cost, solution.final_cost
     result.gradient_exact = solution.gradient_exact
-    return result
+
+
+class DroppedPoints:
+    """Per-point data ``(B, N, k)`` of the problems ``index`` with each dropped point (weight or
+    mask 0) replaced by its problem's first kept point, a constant: a dropped point may hold
+    anything, nan included, and a nan Jacobian times a zero weight would still make a nan
+    derivative. Its residuals keep their zero weight, so its gradient is exactly 0."""
+
+    def __init__(self, keep: torch.Tensor | None) -> None:
+        self.dropped = None if keep is None or not bool((keep == 0).any()) else keep.detach() == 0
+        self.first = None if self.dropped is None else (~self.dropped).to(torch.uint8).argmax(-1)
+
+    def take(self, index: torch.Tensor, *tensors: torch.Tensor) -> list[torch.Tensor]:
+        B = tensors[0].shape[0]
+        rows = [_take(t, index, B) for t in tensors]
+        if self.dropped is None or self.first is None:
+            return rows
+        d = _take(self.dropped, index, B).unsqueeze(-1)
+        k, f = torch.arange(index.numel(), device=d.device), _take(self.first, index, B)
+        return [torch.where(d, r.detach()[k, f].unsqueeze(1), r) for r in rows]
 
 
 #: The ``SolverOptions`` fields the batched solver reads.

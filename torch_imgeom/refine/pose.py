@@ -12,9 +12,18 @@ from .. import jacobians
 from .._backend import runs_on_cpp
 from .._checks import check_same_dtype_device, check_tensor
 from ..lm import Loss, SolverOptions, Status
-from ..lm.implicit import CostModel, differentiable_solution, wants_gradient
+from ..lm.implicit import CostModel, wants_gradient
 from ..projection import project_points_normalized
-from .minimizer import BATCHED_OPTIONS, LMResult, _Problems, _take, check_chunk_size, levenberg_marquardt
+from .minimizer import (
+    BATCHED_OPTIONS,
+    DroppedPoints,
+    LMResult,
+    _Problems,
+    _take,
+    attach_gradient,
+    check_chunk_size,
+    levenberg_marquardt,
+)
 
 
 @dataclass
@@ -178,20 +187,7 @@ def refine_pose(
             2,
             tuple(d for d in (X, x, weights, scale) if d is not None),
         )
-        solution = differentiable_solution(
-            fn,
-            settings.backward,
-            model,
-            result._gauss_newton,
-            result.x,
-            params0,
-            result.initial_cost,
-            result.final_cost,
-            result.status,
-            settings,
-        )
-        result.x, result.initial_cost, result.final_cost = solution.x, solution.initial_cost, solution.final_cost
-        result.gradient_exact = solution.gradient_exact
+        attach_gradient(fn, result, model, params0, settings)
     result.omega, result.t = result.x[:, :3], result.x[:, 3:]
     return result
 
@@ -204,23 +200,12 @@ def _rows_of_points(keep: torch.Tensor | None) -> torch.Tensor | None:
 def _pose_residuals(
     X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None
 ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-    """The residuals (K, 2N) differentiable in the pose, X and x (by the op's analytic backward).
-
-    A dropped point (weight or mask 0) may be anything, nan included; it is replaced by the
-    camera's first kept point, a constant, so that no derivative sees it: its residuals have
-    weight 0, and a nan Jacobian times a zero weight would still be nan.
-    """
-    B = X.shape[0]
-    dropped = None if keep is None or not bool((keep == 0).any()) else keep.detach() == 0
-    first = None if dropped is None else (~dropped).to(torch.uint8).argmax(-1)
+    """The residuals (K, 2N) differentiable in the pose, X and x (by the op's analytic backward);
+    dropped points as ``DroppedPoints`` says."""
+    dropped = DroppedPoints(keep)
 
     def residuals(params: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        Xi, xi = _take(X, index, B), _take(x, index, B)
-        if dropped is not None and first is not None:
-            d = _take(dropped, index, B).unsqueeze(-1)
-            rows, f = torch.arange(index.numel(), device=X.device), _take(first, index, B)
-            Xi = torch.where(d, Xi.detach()[rows, f].unsqueeze(1), Xi)
-            xi = torch.where(d, xi.detach()[rows, f].unsqueeze(1), xi)
+        Xi, xi = dropped.take(index, X, x)
         return (project_points_normalized(params[:, None, :3], params[:, None, 3:], Xi) - xi).flatten(1)
 
     return residuals
