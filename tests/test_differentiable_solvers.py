@@ -16,6 +16,9 @@ import torch
 
 import torch_imgeom
 from torch_imgeom.ba import bundle_adjust, synthetic_problem
+from torch_imgeom.ba.cameras import BALCamera
+from torch_imgeom.ba.implicit import Problem as BAProblem
+from torch_imgeom.ba.implicit import Variables
 from torch_imgeom.lm import Loss, SolverOptions, Status
 from torch_imgeom.lm.implicit import CostModel, gradient_and_hessian
 from torch_imgeom.refine import levenberg_marquardt, refine_homography, refine_pose
@@ -373,15 +376,139 @@ def test_covariance_is_the_inverse_gauss_newton_matrix_of_the_weighted_jacobian(
     assert torch.isnan(cov2[0]).all() and torch.isfinite(cov2[1:]).all()
 
 
-def test_bundle_adjust_refuses_to_cut_the_graph_silently():
-    problem, _ = synthetic_problem(num_cameras=3, num_points=20, seed=0, noise=0.0)
+BA_TIGHT = {
+    "function_tolerance": 1e-300,
+    "gradient_tolerance": 1e-300,
+    "parameter_tolerance": 1e-300,
+    "max_iterations": 100,
+}
+
+
+@pytest.fixture(scope="module")
+def ba_problem():
+    problem, _ = synthetic_problem(num_cameras=4, num_points=25, seed=0, noise=0.5)
+    return problem
+
+
+def _ba_polished(problem, observations, cameras, fixed, fix_intrinsics, loss):
+    """A bundle adjustment's solution polished by dense Newton steps (least squares: the gauge)."""
+    with torch.no_grad():
+        result = bundle_adjust(
+            cameras,
+            problem.points,
+            problem.camera_index,
+            problem.point_index,
+            observations,
+            fixed_cameras=fixed,
+            fix_intrinsics=fix_intrinsics,
+            loss=loss,
+            loss_scale=2.0,
+            **BA_TIGHT,
+        )
+    C, N = cameras.shape[0], problem.points.shape[0]
+    free = torch.ones(C, dtype=torch.bool)
+    free[fixed] = False
+    free_c = free.nonzero().squeeze(-1)
+    slot = torch.full((C,), -1)
+    slot[free_c] = torch.arange(free_c.numel())
+    variables = Variables(free_c, torch.arange(N), 6 if fix_intrinsics else 9, slot, torch.arange(N))
+    ba = BAProblem(
+        BALCamera(),
+        variables,
+        problem.camera_index,
+        problem.point_index,
+        Loss(loss, 2.0),
+        None,
+        cameras,
+        problem.points,
+        observations,
+    )
+    xc, xp = variables.extract(result.cameras, result.points)
+    z = torch.cat([xc.flatten(), xp.flatten()])
+
+    def cost(z):
+        return ba.cost(z[: xc.numel()].reshape(xc.shape), z[xc.numel() :].reshape(xp.shape))
+
+    for _ in range(3):
+        g, H = torch.func.grad(cost)(z), torch.func.hessian(cost)(z)
+        z = z - torch.linalg.lstsq(H, g[:, None], rcond=1e-10, driver="gelsd").solution[:, 0]
+    assert torch.func.grad(cost)(z).abs().max() < 1e-9
+    return variables.assemble(
+        z[: xc.numel()].reshape(xc.shape), z[xc.numel() :].reshape(xp.shape), cameras, problem.points
+    )
+
+
+@pytest.mark.parametrize("loss", ["trivial", "huber"])
+@pytest.mark.parametrize(("fixed", "fix_intrinsics", "gauge"), [([0, 1], True, 0), ([], False, 7)])
+def test_bundle_adjust_gradient_equals_finite_differences(ba_problem, loss, fixed, fix_intrinsics, gauge):
+    """Two fixed cameras: a regular system, wrt observations and the (fixed) intrinsics. None fixed:
+    the 7-dimensional gauge, for a gauge-invariant loss (the solution's reprojections)."""
+    problem = ba_problem
+    weights = torch.randn(problem.observations.shape, dtype=F64, generator=torch.Generator().manual_seed(5))
+
+    def reprojections(cameras, points):
+        return (BALCamera().project(cameras[problem.camera_index], points[problem.point_index]) * weights).sum()
+
     obs = problem.observations.clone().requires_grad_(True)
-    args = (problem.cameras, problem.points, problem.camera_index, problem.point_index, obs)
-    with pytest.raises(NotImplementedError, match="backward='none'"):
-        bundle_adjust(*args, fixed_cameras=[0])
-    result = bundle_adjust(*args, fixed_cameras=[0], backward="none")
-    assert not result.points.requires_grad and result.converged
-    assert bundle_adjust(*args, fixed_cameras=[0], options=SolverOptions(backward="none")).converged
+    cams = problem.cameras.clone().requires_grad_(True)
+    result = bundle_adjust(
+        cams,
+        problem.points,
+        problem.camera_index,
+        problem.point_index,
+        obs,
+        fixed_cameras=fixed,
+        fix_intrinsics=fix_intrinsics,
+        loss=loss,
+        loss_scale=2.0,
+        **BA_TIGHT,
+    )
+    assert result.gradient_exact and result.gauge_dimension == gauge
+    reprojections(result.cameras, result.points).backward()
+    eps = 1e-6
+    g = torch.Generator().manual_seed(6)
+    directions = {"observations": torch.randn(obs.shape, dtype=F64, generator=g)}
+    if fix_intrinsics:
+        d = torch.zeros_like(cams)
+        d[:, 6:] = torch.randn(cams.shape[0], 3, dtype=F64, generator=g) * torch.tensor([1.0, 1e-3, 1e-5], dtype=F64)
+        directions["cameras"] = d
+    for name, d in directions.items():
+        base = {"observations": problem.observations, "cameras": problem.cameras}
+
+        def value(sign, name=name, d=d, base=base):
+            data = {**base, name: base[name] + sign * eps * d}
+            return reprojections(
+                *_ba_polished(problem, data["observations"], data["cameras"], fixed, fix_intrinsics, loss)
+            )
+
+        numeric = (value(1) - value(-1)) / (2 * eps)
+        analytic = ((obs if name == "observations" else cams).grad * d).sum()
+        assert abs(float(numeric - analytic)) <= 1e-6 * abs(float(analytic)), (name, numeric, analytic)
+    # The free cameras' starting values (and the points') get zero gradients.
+    free = torch.ones(cams.shape[0], dtype=torch.bool)
+    free[fixed] = False
+    assert torch.equal(
+        cams.grad[free, : (6 if fix_intrinsics else 9)], torch.zeros_like(cams.grad[free, : 6 if fix_intrinsics else 9])
+    )
+
+
+def test_bundle_adjust_modes(ba_problem):
+    problem = ba_problem
+    args = (problem.cameras, problem.points, problem.camera_index, problem.point_index)
+    grads = {}
+    for mode in ("implicit", "gauss_newton"):
+        obs = problem.observations.clone().requires_grad_(True)
+        result = bundle_adjust(*args, obs, fixed_cameras=[0, 1], backward=mode, **BA_TIGHT)
+        assert result.gradient_exact == (mode == "implicit")
+        result.points.sum().backward()
+        grads[mode] = obs.grad
+    assert float((grads["implicit"] - grads["gauss_newton"]).norm() / grads["implicit"].norm()) > 1e-4
+    obs = problem.observations.clone().requires_grad_(True)
+    with pytest.raises(NotImplementedError, match="backward='unroll'"):
+        bundle_adjust(*args, obs, fixed_cameras=[0], backward="unroll")
+    result = bundle_adjust(*args, obs, fixed_cameras=[0], backward="none")
+    assert not result.points.requires_grad and result.converged and result.gradient_exact is None
+    assert not bundle_adjust(*args, obs, fixed_cameras=[0], options=SolverOptions(backward="none")).points.requires_grad
 
 
 def test_options_object_and_overrides():

@@ -14,6 +14,7 @@ from ..lm import CONVERGED, Loss, SolverOptions, Status
 from ..lm.implicit import wants_gradient
 from .cameras import CAMERA_MODELS, CameraModel
 from .comm import Communicator, DistributedCommunicator
+from .implicit import Variables, differentiable_adjustment
 from .linear import use_cpp
 from .minimizer import Evaluator, IterationSummary, TrustRegionMinimizer
 from .problem import build_structure
@@ -41,6 +42,10 @@ class BundleAdjustmentResult:
         behind_camera: observations whose point is behind its camera at the start (not masked,
             as Ceres).
         solver: the linear solver used. time: seconds of the solve (structure to result).
+        gradient_exact: with gradients attached: converged at a minimum whose every point block
+            is regular (then exact for gauge-invariant losses); None without gradients.
+        gauge_dimension: with gradients: the directions the backward's Schur solve left out (its
+            null space: 7 without fixed cameras, the scale with one fixed camera, 0 with two).
     """
 
     cameras: torch.Tensor
@@ -59,6 +64,8 @@ class BundleAdjustmentResult:
     behind_camera: int = 0
     solver: str = "dense_schur"
     time: float = 0.0
+    gradient_exact: bool | None = None
+    gauge_dimension: int | None = None
 
     @property
     def converged(self) -> bool:
@@ -184,9 +191,15 @@ def bundle_adjust(
         options: a ``torch_imgeom.lm.SolverOptions`` (Ceres's defaults when None).
         **overrides: ``SolverOptions`` fields overriding ``options`` (``max_iterations``,
             ``function_tolerance``, ``jacobi_scaling``, ``max_linear_solver_iterations``, ...).
-            Gradients through bundle adjustment are not implemented yet: with grad mode on and
-            an input that requires grad, ``backward`` must be ``"none"`` (detached results,
-            explicitly); otherwise a NotImplementedError says so (never a silent detach).
+            ``backward``: the returned ``cameras`` and ``points`` carry gradients with respect to
+            ``observations``, ``cameras`` and ``points`` (their fixed entries: fixed cameras,
+            fixed intrinsics, fixed points) and a tensor ``loss_scale``, by the implicit
+            function theorem through the Schur complement (``"implicit"``, default, full
+            Hessian; ``"gauss_newton"``: ``J^T J``); ``"none"`` detaches. Without enough fixed
+            cameras the gauge makes the Hessian singular: the pseudo-inverse is used, exact for
+            gauge-invariant losses (reprojections, relative poses; ``gauge_dimension``).
+            ``"unroll"`` and ``distributed`` gradients raise NotImplementedError. The free
+            parameters' starting values get zero gradients. The costs are floats (no gradient).
 
     Returns:
         ``BundleAdjustmentResult``. A problem with fewer residuals than free parameters is not
@@ -217,13 +230,14 @@ def bundle_adjust(
     if solver not in SOLVERS:
         raise ValueError(f"{fn}: 'solver' must be one of {SOLVERS}, got {solver!r}")
     opts = SolverOptions.merged(fn, options, overrides)
-    if wants_gradient(opts.backward, [cameras, points, observations]):
+    robust, scale = Loss.from_arguments(fn, loss, loss_scale)
+    grad_wanted = wants_gradient(opts.backward, [cameras, points, observations, scale])
+    if grad_wanted and (opts.backward == "unroll" or distributed):
         raise NotImplementedError(
-            f"{fn}: an input requires grad, but gradients through bundle adjustment are not implemented "
-            f"yet (backward={opts.backward!r}); pass backward='none' for detached results, or run under "
-            "torch.no_grad()"
+            f"{fn}: an input requires grad, but backward={opts.backward!r}"
+            f"{' with distributed=True' if distributed else ''} is not implemented for bundle adjustment; "
+            "use backward='implicit' or 'gauss_newton' (one process), or backward='none' for detached results"
         )
-    robust = Loss(loss, loss_scale).check(fn)
     _check_problem(fn, model, cameras, points, camera_index, point_index, observations)
     if fix_intrinsics and model.num_intrinsics == 0:
         raise ValueError(f"{fn}: fix_intrinsics=True, but the {model.name} has no intrinsics")
@@ -283,6 +297,31 @@ def bundle_adjust(
         if comm.world_size > 1:  # every rank returns the whole problem
             final_points = comm.sum(torch.where(owned.unsqueeze(-1), outcome.points, torch.zeros_like(points)))
     result.cameras, result.points = outcome.cameras, final_points
+    if grad_wanted and result.status != Status.TOO_FEW_RESIDUALS:
+        seen_points = torch.bincount(point_index, minlength=N) > 0
+        free_c = (~camera_fixed & seen_cameras).nonzero().squeeze(-1)
+        free_p = (~point_fixed & seen_points).nonzero().squeeze(-1)
+        slot_c = torch.full((C,), -1, dtype=torch.int64, device=device)
+        slot_c[free_c] = torch.arange(free_c.numel(), device=device)
+        slot_p = torch.full((N,), -1, dtype=torch.int64, device=device)
+        slot_p[free_p] = torch.arange(free_p.numel(), device=device)
+        solution = differentiable_adjustment(
+            model,
+            opts.backward,
+            Variables(free_c, free_p, tangent, slot_c, slot_p),
+            camera_index,
+            point_index,
+            robust,
+            scale,
+            cameras,
+            points,
+            observations,
+            result.cameras,
+            result.points,
+            outcome.status in CONVERGED,
+        )
+        result.cameras, result.points = solution.cameras, solution.points
+        result.gradient_exact, result.gauge_dimension = solution.gradient_exact, solution.gauge_dimension
     result.initial_cost, result.final_cost = outcome.initial_cost, outcome.final_cost
     result.status, result.message, result.history = outcome.status, outcome.message, outcome.history
     result.iterations = len(outcome.history)
