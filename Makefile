@@ -34,15 +34,17 @@ ext: venv
 	$(PY) -c "import torch_imgeom as t; assert t.has_cpp_extension(), t.cpp_extension_error(); print('torch_imgeom._C loaded')"
 
 demo: venv
-	@echo '--- [1/4] every op and Jacobian checked against autograd, finite differences, compositions (torch_imgeom.verify) ---'
+	@echo '--- [1/5] every op and Jacobian checked against autograd, finite differences, compositions (torch_imgeom.verify) ---'
 	$(PY) -m torch_imgeom.verify
-	@echo '--- [2/4] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
+	@echo '--- [2/5] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
 	$(PY) -u examples/pose_refinement.py --jacrev-cameras 200
-	@echo '--- [3/4] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
+	@echo '--- [3/5] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
 	$(PY) -u examples/bal_pose_refinement.py
-	@echo '--- [4/4] BAL Ladybug full bundle adjustment, Ceres'"'"'s algorithm (examples/bal_bundle_adjustment.py) ---'
+	@echo '--- [4/5] BAL Ladybug full bundle adjustment, Ceres'"'"'s algorithm (examples/bal_bundle_adjustment.py) ---'
 	@echo '    Ceres 2.2 DENSE_SCHUR: initial 8.509124607e+05, final 1.334431840e+04 in 32 iterations'
 	$(PY) -u examples/bal_bundle_adjustment.py --plot bal_bundle_adjustment.png
+	@echo '--- [5/5] a network trained end to end through refine_pose: exact vs Gauss-Newton vs no gradient (examples/learn_through_refinement.py) ---'
+	$(PY) -u examples/learn_through_refinement.py --plot learn_through_refinement.png
 
 # CI and `make test` always build and test the C++ path (both backends run in pytest).
 test: export TORCH_IMGEOM_FORCE_EXT = 1

@@ -9,6 +9,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "examples"))
 
 import homography_refinement
+import learn_through_refinement
 import pose_refinement
 import training_pose_loss
 
@@ -47,3 +48,12 @@ def test_training_loss_falls(capsys, steps):
     finally:
         torch.set_num_threads(threads)
     assert "lower" in capsys.readouterr().out
+
+
+def test_learning_through_refinement_trains_only_with_a_gradient():
+    data = learn_through_refinement.make_data(16, 30, 1 / 3, seed=0)
+    test = learn_through_refinement.make_data(16, 30, 1 / 3, seed=1)
+    implicit = learn_through_refinement.train("implicit", data, test, epochs=6)
+    detached = learn_through_refinement.train("none", data, test, epochs=6)
+    assert implicit[-1] < 0.1 * implicit[0]  # the weights learn to drop the outliers
+    assert detached[-1] == detached[0]  # no gradient through the solver: nothing to learn
