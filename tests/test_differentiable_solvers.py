@@ -23,7 +23,7 @@ from torch_imgeom.lm import Loss, SolverOptions, Status
 from torch_imgeom.lm.implicit import CostModel, gradient_and_hessian
 from torch_imgeom.refine import levenberg_marquardt, refine_homography, refine_pose
 from torch_imgeom.refine.homography import _homography_residuals
-from torch_imgeom.refine.pose import _CPP_OPTIONS, _LOSS_CODES, _pose_residuals, _rows_of_points
+from torch_imgeom.refine.pose import _CPP_OPTIONS, _LOSS_CODES, _pose_hessian, _pose_residuals, _rows_of_points
 
 F64 = torch.float64
 TIGHT = {"function_tolerance": 1e-300, "gradient_tolerance": 1e-14, "parameter_tolerance": 1e-14, "max_iterations": 100}
@@ -564,3 +564,24 @@ def test_masked_nan_correspondences_give_finite_homography_gradients():
     for grad in (x1.grad, x2.grad):
         assert torch.isfinite(grad).all() and torch.equal(grad[:, -2:], torch.zeros_like(grad[:, -2:]))
         assert grad[:, :-2].abs().amax() > 0
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+def test_refine_pose_closed_form_hessian_is_autograd_s_at_the_solution(loss):
+    """The pose's closed-form Hessian (left perturbation, then J_l) against double backward, with
+    weights and dropped nan points; it leaves out a term of the size of g, so at a solution."""
+    start, data = pose_data()
+    keep, x = data["weights"].clone(), data["x"].clone()
+    keep[1, :3] = 0.0
+    x[1, :3] = torch.nan
+    model = CostModel(_pose_residuals(data["X"], x, keep), _rows_of_points(keep), Loss(loss, SCALE), None, 2, ())
+    with torch.no_grad():
+        solution = refine_pose(
+            start[:, :3], start[:, 3:], data["X"], x, weights=keep, loss=loss, loss_scale=SCALE, **TIGHT
+        ).x
+    solution = polish(model, solution)
+    index = torch.arange(start.shape[0])
+    g_auto, H_auto = gradient_and_hessian("test", model, solution, index)
+    g, H = _pose_hessian(data["X"], x, keep, Loss(loss, SCALE), None)(solution, index)
+    assert torch.allclose(g, g_auto, rtol=0, atol=1e-14)
+    assert torch.allclose(H, H_auto, rtol=1e-12, atol=1e-12 * float(H_auto.abs().max()))

@@ -58,6 +58,9 @@ class CostModel:
     scale: torch.Tensor | None
     block: int
     data: tuple[torch.Tensor, ...]
+    #: ``(x, index) -> (g, H)`` in closed form, when the problem has one (``refine_pose``);
+    #: else both come from autograd (double backward through the residuals).
+    hessian: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None
 
     def cost(self, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """``0.5 sum rho(|w r|^2)`` of the problems ``index`` at ``x``, shape ``(K,)``."""
@@ -86,8 +89,10 @@ def _not_differentiable(fn: str) -> RuntimeError:
 def gradient_and_hessian(
     fn: str, model: CostModel, x: torch.Tensor, index: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``g = dF/dx (K, P)`` and the full Hessian ``H = d^2F/dx^2 (K, P, P)`` by double backward
-    (one backward per coordinate: P is small)."""
+    """``g = dF/dx (K, P)`` and the full Hessian ``H = d^2F/dx^2 (K, P, P)``: the model's closed
+    form, else by double backward (all P rows in one vmapped backward, or one per row)."""
+    if model.hessian is not None:
+        return model.hessian(x.detach(), index)
     P = x.shape[-1]
     with torch.enable_grad():
         leaf = x.detach().requires_grad_(True)
@@ -244,7 +249,7 @@ def differentiable_solution(
     B = x.shape[0]
     exact = torch.zeros(B, dtype=torch.bool, device=x.device)
     data = tuple(d for d in model.data if d.requires_grad)
-    model = CostModel(model.residuals, model.keep, model.loss, model.scale, model.block, data)
+    model = CostModel(model.residuals, model.keep, model.loss, model.scale, model.block, data, model.hessian)
     converged = torch.isin(status, torch.tensor([int(s) for s in CONVERGED], device=status.device))
     solved = (converged | (status == Status.MAX_ITERATIONS)) & torch.isfinite(x).all(-1) & torch.isfinite(final_cost)
     index = solved.nonzero().squeeze(-1) if data else solved.new_zeros(0, dtype=torch.int64)

@@ -35,6 +35,20 @@ class Loss:
             raise ValueError(f"{fn}: 'loss_scale' must be a positive finite number, got {self.scale!r}")
         return self
 
+    def rho_second(self, s: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+        """``rho''(s)`` (the curvature the full Hessian of a robust cost needs): 0 for trivial and
+        for Huber inside its threshold, ``-a / (2 s^1.5)`` beyond; ``-1 / (a^2 (1 + s/a^2)^2)`` for Cauchy."""
+        a = self.scale if scale is None else scale
+        a2 = a * a
+        if self.name == "huber":
+            inside = s <= a2
+            outer = torch.where(inside, a2 * torch.ones_like(s), s)
+            return torch.where(inside, torch.zeros_like(s), -0.5 * a / (outer * torch.sqrt(outer)))
+        if self.name == "cauchy":
+            q = 1.0 + s / a2
+            return -1.0 / (a2 * q * q)
+        return torch.zeros_like(s)
+
     @classmethod
     def from_arguments(cls, fn: str, name: str, scale: object) -> tuple[Loss, torch.Tensor | None]:
         """The checked loss of a solver's ``loss`` and ``loss_scale`` arguments, and the scale

@@ -14,6 +14,7 @@ from .._checks import check_same_dtype_device, check_tensor
 from ..lm import Loss, SolverOptions, Status
 from ..lm.implicit import CostModel, wants_gradient
 from ..projection import project_points_normalized
+from ..rotation import rotation_and_left_jacobian
 from .minimizer import (
     BATCHED_OPTIONS,
     DroppedPoints,
@@ -186,6 +187,7 @@ def refine_pose(
             scale,
             2,
             tuple(d for d in (X, x, weights, scale) if d is not None),
+            _pose_hessian(X.detach(), x.detach(), None if keep is None else keep.detach(), robust, scale),
         )
         attach_gradient(fn, result, model, params0, settings)
     result.omega, result.t = result.x[:, :3], result.x[:, 3:]
@@ -209,6 +211,76 @@ def _pose_residuals(
         return (project_points_normalized(params[:, None, :3], params[:, None, 3:], Xi) - xi).flatten(1)
 
     return residuals
+
+
+def _pose_hessian(
+    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None
+) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    """The cost's gradient and full Hessian in ``[omega, t]``, in closed form (no autograd).
+
+    In the left perturbation ``R = exp([a]_x) R(omega)``, ``t + b`` of the pose, with ``Y = R X``,
+    ``P = Y + t``, ``r = pi(P) - x``, ``D = dpi/dP``: ``dP/d(a, b) = G = [-[Y]_x, I]``,
+    ``d^2 P/da_j da_k = (e_k Y_j + e_j Y_k) / 2 - delta_jk Y`` (the ``A^2 / 2`` of ``exp(A)``), and
+    for ``F = 0.5 rho(w^2 |r|^2)`` with ``u = rho' w^2 r``:
+    ``H = sum rho' w^2 J^T J + 2 rho'' w^4 (J^T r)(J^T r)^T + G^T T G + [(c Y^T + Y c^T)/2 - (c.Y) I]_aa``,
+    ``J = D G``, ``T = sum_k u_k d^2 pi_k/dP^2``, ``c = D^T u``. Then ``(a, b) = (J_l(omega) domega, dt)``
+    gives ``g = M^T g_ab``, ``H = M^T H_ab M`` with ``M = diag(J_l, I)`` (the term ``g . d^2(a)/domega^2``
+    is dropped: it is of the size of ``g``, which the implicit gradient takes where it is ~0).
+    Checked against autograd's double backward in the tests.
+    """
+    dropped = DroppedPoints(keep)
+    B = X.shape[0]
+
+    def hessian(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            Xi, xi = dropped.take(index, X, x)
+            R, Jl = rotation_and_left_jacobian(params[:, :3])
+            Y = (R.unsqueeze(1) @ Xi.unsqueeze(-1)).squeeze(-1)  # (K, N, 3)
+            P = Y + params[:, None, 3:]
+            iz = 1.0 / P[..., 2]
+            r = P[..., :2] * iz.unsqueeze(-1) - xi
+            w2 = torch.ones_like(iz) if keep is None else _take(keep, index, B).square()
+            s = w2 * (r * r).sum(-1)
+            if loss.trivial:
+                rho1, rho2 = torch.ones_like(s), torch.zeros_like(s)
+            else:
+                rho1, rho2 = loss.rho(s, scale)[1], loss.rho_second(s, scale)
+            # Per point everything is a cross product: G^T v = [Y x v; v] for G = [-[Y]_x, I], so
+            # the rows of J = D G are [Y x D_k, D_k]; sums over points are one matmul per camera.
+            D0 = torch.stack([iz, torch.zeros_like(iz), -P[..., 0] * iz * iz], dim=-1)
+            D1 = torch.stack([torch.zeros_like(iz), iz, -P[..., 1] * iz * iz], dim=-1)
+
+            def G_t(v: torch.Tensor) -> torch.Tensor:
+                return torch.cat([torch.linalg.cross(Y, v), v], dim=-1)
+
+            J = torch.stack([G_t(D0), G_t(D1)], dim=2).flatten(1, 2)  # (K, 2N, 6)
+            alpha = rho1 * w2
+            Dr = D0 * r[..., :1] + D1 * r[..., 1:]  # D^T r, (K, N, 3)
+            Jr = G_t(Dr)  # J^T r, (K, N, 6)
+            g = (alpha.unsqueeze(-1) * Jr).sum(1)
+            u0, u1 = alpha * r[..., 0], alpha * r[..., 1]
+            # T = sum_k u_k d^2 pi_k / dP^2 = e3 tau^T + tau e3^T
+            tau = torch.stack([-u0 * iz * iz, -u1 * iz * iz, (u0 * P[..., 0] + u1 * P[..., 1]) * iz * iz * iz], dim=-1)
+            q, p = G_t(torch.zeros_like(tau).index_fill_(-1, torch.tensor([2], device=X.device), 1.0)), G_t(tau)
+            qp = q.transpose(-1, -2) @ p
+            beta = 2.0 * rho2 * w2 * w2
+            H = (
+                J.transpose(-1, -2) @ (alpha.repeat_interleave(2, dim=-1).unsqueeze(-1) * J)
+                + Jr.transpose(-1, -2) @ (beta.unsqueeze(-1) * Jr)
+                + qp
+                + qp.transpose(-1, -2)
+            )
+            c = alpha.unsqueeze(-1) * Dr  # D^T u
+            cY = c.transpose(-1, -2) @ Y  # sum c Y^T, (K, 3, 3)
+            eye = torch.eye(3, dtype=X.dtype, device=X.device)
+            H[:, :3, :3] += 0.5 * (cY + cY.transpose(-1, -2)) - (c * Y).sum((1, 2))[:, None, None] * eye
+            M = torch.zeros_like(H)
+            M[:, :3, :3] = Jl
+            M[:, 3:, 3:] = torch.eye(3, dtype=X.dtype, device=X.device)
+            Mt = M.transpose(-1, -2)
+            return (Mt @ g.unsqueeze(-1)).squeeze(-1), Mt @ H @ M
+
+    return hessian
 
 
 class _PoseProblems:
