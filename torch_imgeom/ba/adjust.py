@@ -336,13 +336,8 @@ def _behind(
     camera_index: torch.Tensor,
     point_index: torch.Tensor,
 ) -> int:
-    """Observations whose point is behind its camera (depth along the model's viewing axis)."""
-    from ..rotation import rotate_angle_axis
-
-    cam = cameras[camera_index]
-    depth = (rotate_angle_axis(cam[:, 0:3], points[point_index]) + cam[:, 3:6])[:, 2]
-    # The BAL camera looks down -z, the normalized one down +z.
-    return int((depth >= 0).sum()) if model.num_params == 9 else int((depth <= 0).sum())
+    """Observations whose point is behind its camera (the model's own depth, ``<= 0``)."""
+    return int((model.depth(cameras[camera_index], points[point_index]) <= 0).sum())
 
 
 def bundle_adjust_bal(problem: Any, **kwargs: Any) -> BundleAdjustmentResult:

@@ -14,6 +14,7 @@ import torch
 
 from .. import jacobians
 from ..projection import project_points_bal, project_points_normalized
+from ..rotation import rotate_angle_axis
 
 
 class CameraModel(Protocol):
@@ -39,6 +40,15 @@ class CameraModel(Protocol):
         """``(predicted (O, 2), J_camera (O, 2, num_params), J_point (O, 2, 3))``."""
         ...
 
+    def depth(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """``(O,)`` each point's depth along its camera's viewing axis: positive in front."""
+        ...
+
+
+def _camera_frame(cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """``R(w) X + t`` for cameras whose first 6 parameters are ``w, t``."""
+    return rotate_angle_axis(cameras[..., 0:3], points) + cameras[..., 3:6]
+
 
 class BALCamera:
     """The BAL (Bundler, Snavely) camera of Ceres's BAL example: ``w (3), t (3), f, k1, k2``.
@@ -59,6 +69,9 @@ class BALCamera:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x, J_camera, J_X = jacobians.project_points_bal(cameras, points)
         return x, J_camera, J_X
+
+    def depth(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return -_camera_frame(cameras, points)[..., 2]  # the BAL camera looks down -z
 
 
 class NormalizedCamera:
@@ -81,6 +94,9 @@ class NormalizedCamera:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x, J_omega, J_t, J_X = jacobians.project_points_normalized(cameras[..., 0:3], cameras[..., 3:6], points)
         return x, torch.cat([J_omega, J_t], dim=-1), J_X
+
+    def depth(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return _camera_frame(cameras, points)[..., 2]
 
 
 CAMERA_MODELS: dict[str, type] = {"bal": BALCamera, "normalized": NormalizedCamera}

@@ -20,16 +20,14 @@ from dataclasses import dataclass
 
 import torch
 
-from .._backend import LOADED, current_backend
+from .._backend import runs_on_cpp
 from .problem import Structure
 
 
 def use_cpp(x: torch.Tensor) -> bool:
-    """The C++ kernels run CPU float32/float64 when built, unless the torch backend is asked for."""
-    backend = current_backend()
-    if backend == "torch" or not LOADED:
-        return False
-    return x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+    """Whether bundle adjustment's kernels run in C++ for tensors like ``x``: the library's one
+    backend rule (``_backend.runs_on_cpp``: 'cpp' asked for with inputs it cannot run raises)."""
+    return runs_on_cpp("bundle_adjust", [x], has_kernel=True)
 
 
 @dataclass
