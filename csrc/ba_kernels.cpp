@@ -61,6 +61,32 @@ void check_inputs(const Tensor& Jc, const Tensor& Jp, const Tensor& obs_camera, 
         "point_offsets must be int64 (Nf + 1,)");
   check(Jc.device().is_cpu() && Jp.scalar_type() == Jc.scalar_type(), "CPU tensors of one dtype");
   check(Jc.is_contiguous() && Jp.is_contiguous(), "contiguous Jacobians");
+  check(obs_camera.is_contiguous() && point_order.is_contiguous() && point_offsets.is_contiguous(),
+        "contiguous index tensors (obs_camera, point_order, point_offsets)");
+  check(obs_camera.device().is_cpu() && point_order.device().is_cpu() && point_offsets.device().is_cpu(),
+        "CPU index tensors");
+}
+
+// Every index in range, one pass each: the ops are public (torch.ops.torch_imgeom), and an index
+// out of range would read or write outside the arrays. obs_camera: -1 (a fixed camera) or a free
+// camera's slot; point_order: observations; point_offsets: 0, nondecreasing, ending at K.
+void check_indices(const Tensor& obs_camera, const Tensor& point_order, const Tensor& point_offsets,
+                   int64_t num_cameras) {
+  const int64_t O = obs_camera.size(0), K = point_order.size(0), P = point_offsets.size(0);
+  const int64_t* cam = obs_camera.const_data_ptr<int64_t>();
+  for (int64_t i = 0; i < O; ++i)
+    TORCH_CHECK_VALUE(cam[i] >= -1 && cam[i] < num_cameras, "torch_imgeom.ba kernels: obs_camera[", i, "] is ",
+                      cam[i], ", expected -1 (fixed) or 0..", num_cameras - 1);
+  const int64_t* order = point_order.const_data_ptr<int64_t>();
+  for (int64_t i = 0; i < K; ++i)
+    TORCH_CHECK_VALUE(order[i] >= 0 && order[i] < O, "torch_imgeom.ba kernels: point_order[", i, "] is ", order[i],
+                      ", expected an observation 0..", O - 1);
+  const int64_t* off = point_offsets.const_data_ptr<int64_t>();
+  TORCH_CHECK_VALUE(off[0] == 0 && off[P - 1] == K, "torch_imgeom.ba kernels: point_offsets must run from 0 to ", K,
+                    " (the length of point_order), got ", off[0], "..", off[P - 1]);
+  for (int64_t i = 1; i < P; ++i)
+    TORCH_CHECK_VALUE(off[i] >= off[i - 1], "torch_imgeom.ba kernels: point_offsets must be nondecreasing, got ",
+                      off[i - 1], " then ", off[i], " at ", i);
 }
 
 template <typename F>
@@ -77,6 +103,8 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
   check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
   const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
+  check(Cf >= 0, "num_cameras must be nonnegative");
+  check_indices(obs_camera, point_order, point_offsets, Cf);
   check(camera_damping.sizes() == at::IntArrayRef({Cf, nc}), "camera_damping must have shape (Cf, nc)");
   check(point_damping.sizes() == at::IntArrayRef({Nf, 3}), "point_damping must have shape (Nf, 3)");
   check(r.sizes() == at::IntArrayRef({O, 2}), "residuals must have shape (O, 2)");
@@ -117,6 +145,12 @@ std::tuple<Tensor, double> ba_back_substitute(const Tensor& Jc_in, const Tensor&
   const int64_t Nf = point_offsets.size(0) - 1, nc = Jc.size(2);
   check(point_inverse.sizes() == at::IntArrayRef({Nf, 3, 3}) && etr.sizes() == at::IntArrayRef({Nf, 3}),
         "point_inverse (Nf, 3, 3) and etr (Nf, 3)");
+  check(nc > 0 && y_cameras.numel() % nc == 0, "y_cameras must have Cf * nc entries");
+  check_indices(obs_camera, point_order, point_offsets, y_cameras.numel() / nc);
+  check(y_cameras.scalar_type() == Jc.scalar_type() && point_inverse.scalar_type() == Jc.scalar_type() &&
+            etr.scalar_type() == Jc.scalar_type() && r.scalar_type() == Jc.scalar_type() &&
+            r.sizes() == at::IntArrayRef({Jc.size(0), 2}),
+        "residuals (O, 2), point_inverse, etr and y_cameras of J_camera's dtype");
   const Tensor inv = point_inverse.contiguous(), e = etr.contiguous(), y = y_cameras.contiguous();
   Tensor out = at::empty({Nf, 3}, Jc.options());
   double model = 0;
@@ -187,6 +221,11 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
   check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
   const int64_t Nf = point_offsets.size(0) - 1, nc = Jc.size(2), Cf = ftf.size(0);
   check(ftf.sizes() == at::IntArrayRef({Cf, nc, nc}) && x_in.numel() == Cf * nc, "ftf (Cf, nc, nc) and x (Cf * nc)");
+  check(point_inverse.sizes() == at::IntArrayRef({Nf, 3, 3}), "point_inverse must have shape (Nf, 3, 3)");
+  check(ftf.scalar_type() == Jc.scalar_type() && x_in.scalar_type() == Jc.scalar_type() &&
+            point_inverse.scalar_type() == Jc.scalar_type(),
+        "point_inverse, ftf and x of J_camera's dtype");
+  check_indices(obs_camera, point_order, point_offsets, Cf);
   const Tensor inv = point_inverse.contiguous(), F = ftf.contiguous(), x = x_in.contiguous();
   Tensor out = at::empty({Cf * nc}, Jc.options());
   AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_schur_matvec", [&] {
@@ -253,6 +292,10 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool> ba_scale(
   const int64_t Cf = camera_scale_in.size(0);
   check(camera_scale_in.sizes() == at::IntArrayRef({Cf, nc}) && point_scale_in.sizes() == at::IntArrayRef({Nf, 3}),
         "camera_scale (Cf, nc) and point_scale (Nf, 3)");
+  check(r.sizes() == at::IntArrayRef({O, 2}) && r.scalar_type() == Jc.scalar_type() &&
+            camera_scale_in.scalar_type() == Jc.scalar_type() && point_scale_in.scalar_type() == Jc.scalar_type(),
+        "residuals (O, 2), camera_scale and point_scale of J_camera's dtype");
+  check_indices(obs_camera, point_order, point_offsets, Cf);
   const Tensor cs = camera_scale_in.contiguous(), ps = point_scale_in.contiguous();
   Tensor Jcs = at::empty_like(Jc), Jps = at::empty_like(Jp);
   Tensor cnorm = at::zeros({Cf, nc}, Jc.options()), pnorm = at::zeros({Nf, 3}, Jc.options());

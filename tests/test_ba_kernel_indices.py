@@ -1,0 +1,75 @@
+"""The raw bundle-adjustment kernels (torch.ops.torch_imgeom.ba_*) check every index they read.
+
+Each bad call runs in one child process: a crash (an index read outside its array) fails this
+test instead of killing the suite, and every call must raise a ValueError naming the index.
+"""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+import torch_imgeom
+
+pytestmark = pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="the C++ extension is not built")
+
+CHILD = textwrap.dedent(
+    """
+    import json, torch
+    import torch_imgeom  # registers the ops
+    ops = torch.ops.torch_imgeom
+    O, Cf, Nf, nc = 6, 2, 3, 9
+    g = torch.Generator().manual_seed(0)
+    Jc, Jp, r = (torch.randn(O, 2, k, generator=g, dtype=torch.float64) for k in (nc, 3, 1))
+    r = r[..., 0]
+    f64 = {"dtype": torch.float64}
+    V, Z, F = torch.eye(3, **f64).repeat(Nf, 1, 1), torch.zeros(Nf, 3, **f64), torch.eye(nc, **f64).repeat(Cf, 1, 1)
+    cam = torch.tensor([0, 1, -1, 0, 1, 0])
+    order = torch.tensor([0, 1, 2, 3, 4, 5])
+    offsets = torch.tensor([0, 2, 4, 6])
+    def call(op, cam, order, offsets):
+        if op == "eliminate":
+            return ops.ba_eliminate(Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, dtype=torch.float64),
+                                    torch.ones(Nf, 3, dtype=torch.float64), Cf, True)
+        if op == "back_substitute":
+            return ops.ba_back_substitute(Jc, Jp, r, cam, order, offsets, V, Z, torch.zeros(Cf * nc, **f64))
+        if op == "schur_matvec":
+            return ops.ba_schur_matvec(Jc, Jp, cam, order, offsets, V, F, torch.ones(Cf * nc, **f64))
+        return ops.ba_scale(Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, dtype=torch.float64),
+                            torch.ones(Nf, 3, dtype=torch.float64))
+    bad = {
+        "camera 1e9": (torch.tensor([0, 1, -1, 0, 10**9, 0]), order, offsets),
+        "camera -5": (torch.tensor([0, 1, -5, 0, 1, 0]), order, offsets),
+        "order 99": (cam, torch.tensor([0, 1, 2, 3, 99, 5]), offsets),
+        "order -1": (cam, torch.tensor([0, -1, 2, 3, 4, 5]), offsets),
+        "offsets past the end": (cam, order, torch.tensor([0, 2, 4, 7])),
+        "offsets decreasing": (cam, order, torch.tensor([0, 4, 2, 6])),
+        "offsets from 1": (cam, order, torch.tensor([1, 2, 4, 6])),
+        "strided cameras": (torch.tensor([0, 0, 1, 1, -1, -1, 0, 0, 1, 1, 0, 0])[::2], order, offsets),
+    }
+    out = {}
+    for op in ("eliminate", "back_substitute", "schur_matvec", "scale"):
+        call(op, cam, order, offsets)  # the good call runs
+        for name, args in bad.items():
+            try:
+                call(op, *args)
+                out[f"{op}: {name}"] = "no error"
+            except Exception as e:
+                out[f"{op}: {name}"] = f"{type(e).__name__}: {e}".splitlines()[0]
+    print(json.dumps(out))
+    """
+)
+
+
+def test_every_index_of_every_ba_kernel_is_checked():
+    run = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, f"the child crashed ({run.returncode}): {run.stderr[-2000:]}"
+    results = json.loads(run.stdout.strip().splitlines()[-1])
+    assert len(results) == 32
+    for case, outcome in results.items():
+        assert outcome.startswith("ValueError: torch_imgeom.ba kernels:"), (case, outcome)
+        name = case.split(": ", 1)[1].split()[0]
+        expected = {"camera": "obs_camera", "order": "point_order", "offsets": "point_offsets", "strided": "contiguous"}
+        assert expected[name] in outcome, (case, outcome)
