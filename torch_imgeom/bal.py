@@ -101,6 +101,25 @@ def _tokenize(text: str) -> list[str]:
     return _C_TOKEN.findall(text)
 
 
+_EXPONENT_FORMAT = re.compile(r"[+-]?\d*\.(\d*)[eE][+-](\d+)")
+
+
+def _check_last_token(tokens: list[str], source: str) -> None:
+    """A file cut inside its last number still parses (``...e+01`` cut to ``...e+0``). BAL writers
+    print every number in one exponent format and end with a newline: without the newline, a last
+    number with fewer fraction or exponent digits than the one before it is a truncation."""
+    if len(tokens) < 2:
+        return
+    before, last = _EXPONENT_FORMAT.fullmatch(tokens[-2]), _EXPONENT_FORMAT.fullmatch(tokens[-1])
+    if before is None:
+        return  # hand-written numbers: no format to compare with
+    if last is None or len(last.group(1)) < len(before.group(1)) or len(last.group(2)) < len(before.group(2)):
+        raise ValueError(
+            f"{source}: truncated: the file does not end with a newline and its last number {tokens[-1]!r} is "
+            f"shorter than the format of the one before it ({tokens[-2]!r}): cut inside its last number?"
+        )
+
+
 #: Where token ``i`` of a list sits in the file (counted from 0), for the messages.
 Positions = Callable[[int], int]
 
@@ -176,7 +195,9 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
         ValueError: on a malformed file, naming ``source``: bad header, a truncated file or trailing
             data, a token that is not an ASCII decimal number (naming the token and its position,
             counted from 0), indices out of range, non-finite values (``nan``, ``inf``, or values that
-            overflow float64 or ``dtype``).
+            overflow float64 or ``dtype``); a text without a final newline whose last number is
+            written shorter than the one before it in exponent notation (``1.2345e+01`` then
+            ``6.7890e+0``: a file cut inside its last number).
 
     Example:
         >>> from torch_imgeom.bal import parse_bal
@@ -213,6 +234,8 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
         raise ValueError(
             f"{source}: truncated: header {n_cam} {n_pt} {n_obs} needs {expected} tokens, got {got} (ends in {where})"
         )
+    if text and not text[-1].isspace():
+        _check_last_token(tokens, source)
     if len(tokens) > expected:
         raise ValueError(
             f"{source}: {len(tokens) - expected} tokens of trailing data after the {expected} that header "

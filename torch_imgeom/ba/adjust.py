@@ -9,9 +9,10 @@ from typing import Any
 import torch
 
 from .._backend import threads_for_kernels
-from .._checks import check_same_dtype_device, check_tensor
+from .._checks import check_same_dtype_device
 from ..lm import CONVERGED, Loss, SolverOptions, Status
 from ..lm.implicit import wants_gradient
+from ..refine.minimizer import check_solver_dtype
 from .cameras import CAMERA_MODELS, CameraModel
 from .comm import Communicator, DistributedCommunicator
 from .implicit import Variables, differentiable_adjustment
@@ -88,7 +89,18 @@ def _index_mask(
         if tuple(value.shape) != (size,):
             raise ValueError(f"{fn}: argument '{name}' as a mask must have shape ({size},), got {tuple(value.shape)}")
         return value.to(device)
-    indices = torch.as_tensor(list(value) if not isinstance(value, torch.Tensor) else value, dtype=torch.int64)
+    if isinstance(value, torch.Tensor):
+        if value.dtype.is_floating_point or value.dtype.is_complex:
+            raise TypeError(f"{fn}: argument '{name}' must be indices or a bool mask, got a {value.dtype} tensor")
+        if value.dim() != 1:
+            raise ValueError(f"{fn}: argument '{name}' must be 1-D, got shape {tuple(value.shape)}")
+    elif isinstance(value, str | bytes) or not isinstance(value, Iterable):
+        raise TypeError(f"{fn}: argument '{name}' must be a sequence of indices or a bool mask, got {value!r}")
+    else:
+        value = list(value)
+        if not all(isinstance(i, int) and not isinstance(i, bool) for i in value):
+            raise TypeError(f"{fn}: argument '{name}' must hold int indices, got {value[:10]!r}")
+    indices = torch.as_tensor(value, dtype=torch.int64)
     if indices.numel() and (int(indices.min()) < 0 or int(indices.max()) >= size):
         raise ValueError(f"{fn}: argument '{name}' has indices outside 0..{size - 1}: {indices.tolist()[:10]}")
     mask[indices.to(device)] = True
@@ -109,7 +121,7 @@ def _check_problem(
         ("points", points, 3),
         ("observations", observations, 2),
     ):
-        check_tensor(fn, name, value)
+        check_solver_dtype(fn, name, value)
         if value.dim() != 2 or value.shape[-1] != cols:
             raise ValueError(f"{fn}: argument '{name}' must have shape (*, {cols}), got {tuple(value.shape)}")
     check_same_dtype_device(fn, {"cameras": cameras, "points": points, "observations": observations})
@@ -350,6 +362,13 @@ def bundle_adjust_bal(problem: Any, **kwargs: Any) -> BundleAdjustmentResult:
     Returns:
         The ``BundleAdjustmentResult``.
     """
+    from ..bal import BALProblem
+
+    if not isinstance(problem, BALProblem):
+        hint = " (a path: load it with torch_imgeom.bal.load_bal first)" if isinstance(problem, str) else ""
+        raise TypeError(
+            f"bundle_adjust_bal: argument 'problem' must be a BALProblem, got {type(problem).__name__}{hint}"
+        )
     return bundle_adjust(
         problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations, **kwargs
     )

@@ -14,7 +14,15 @@ from ..homogeneous import deparameterize_homogeneous, normalize_homogeneous_para
 from ..lm import Loss, SolverOptions
 from ..lm.implicit import CostModel, wants_gradient
 from ..projection import apply_homography
-from .minimizer import BATCHED_OPTIONS, DroppedPoints, LMResult, _take, attach_gradient, levenberg_marquardt
+from .minimizer import (
+    BATCHED_OPTIONS,
+    DroppedPoints,
+    LMResult,
+    _take,
+    attach_gradient,
+    check_solver_dtype,
+    levenberg_marquardt,
+)
 from .pose import _check_correspondences, _rows_of_points
 
 
@@ -141,7 +149,8 @@ def refine_homography(
         True
     """
     fn = "refine_homography"
-    check_tensor(fn, "H", H)
+    for name, value in (("H", H), ("x1", x1), ("x2", x2)):
+        check_solver_dtype(fn, name, value)
     if H.dim() != 3 or H.shape[1:] != (3, 3):
         raise ValueError(f"{fn}: argument 'H' must have shape (B, 3, 3), got {tuple(H.shape)}")
     B, N = _check_correspondences(fn, {"x1": (x1, 2), "x2": (x2, 2)}, mask)

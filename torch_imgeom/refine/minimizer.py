@@ -209,7 +209,7 @@ def levenberg_marquardt(
         True
     """
     fn = "levenberg_marquardt"
-    check_tensor(fn, "x0", x0)
+    check_solver_dtype(fn, "x0", x0)
     check_trailing(fn, "x0", x0, (None,), ("P",))
     if x0.dim() != 2:
         raise ValueError(f"{fn}: argument 'x0' must have shape (B, P), got {tuple(x0.shape)}")
@@ -306,6 +306,20 @@ class DroppedPoints:
 BATCHED_OPTIONS = tuple(name for name in SolverOptions.names() if name not in BUNDLE_ADJUSTMENT_ONLY)
 
 
+#: The dtypes the solvers run: their Cholesky factorizations and tolerances need float32 at least.
+SOLVER_DTYPES = (torch.float32, torch.float64)
+
+
+def check_solver_dtype(fn: str, name: str, x: object) -> torch.Tensor:
+    """A tensor the solvers can run: float32 or float64 (float16 and bfloat16 are rejected here,
+    not deep inside a factorization)."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{fn}: argument '{name}' must be a torch.Tensor, got {type(x).__name__}")
+    if x.dtype not in SOLVER_DTYPES:
+        raise TypeError(f"{fn}: argument '{name}' must be float32 or float64 (the solvers' dtypes), got {x.dtype}")
+    return x
+
+
 def check_params(fn: str, params: object) -> tuple[torch.Tensor, ...]:
     """``params``: a sequence of floating tensors; the tuple of them."""
     if isinstance(params, torch.Tensor) or not isinstance(params, Sequence | tuple | list):
@@ -378,10 +392,18 @@ class _Problems:
 
     def _call(self, x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.indexed:
-            return self.residual_fn(x, index)
+            out = self.residual_fn(x, index)
+            if not (isinstance(out, tuple) and len(out) == 2):
+                raise TypeError(f"{self.fn}: residual_fn must return a tuple (r, J), got {type(out).__name__}")
+            return out
         full = self.x0.detach().clone()
         full[index] = x
-        r, J = self.residual_fn(full)
+        out = self.residual_fn(full)
+        if not (isinstance(out, tuple) and len(out) == 2):
+            raise TypeError(f"{self.fn}: residual_fn must return a tuple (r, J), got {type(out).__name__}")
+        r, J = out
+        # Called with the whole batch, it must answer for the whole batch (more rows were cut silently).
+        _check_residuals(self.fn, r, J, self.B, self.P, self.shapes, self.block, self.x0.dtype)
         return r[index], J[index]
 
     def _evaluate_chunk(self, x: torch.Tensor, index: torch.Tensor) -> Linearization:
@@ -400,7 +422,12 @@ class _Problems:
                         f"'params' (shape {tuple(t.shape)}, {t.dtype}): name it in params=[...] for the solution "
                         "to carry its gradient, or pass backward='none' to detach explicitly"
                     )
-        _check_residuals(self.fn, r, J, x.shape[0], self.P, self.shapes, self.block)
+        _check_residuals(self.fn, r, J, x.shape[0], self.P, self.shapes, self.block, self.x0.dtype)
+        if self.keep is not None and self.keep.shape[-1] != r.shape[-1]:
+            raise ValueError(
+                f"{self.fn}: arguments 'weights' and 'mask' must have shape ({self.B}, {r.shape[-1]}) for the "
+                f"{r.shape[-1]} residuals residual_fn returns, got {tuple(self.keep.shape)}"
+            )
         # Each row of J is scaled once, by its weight times sqrt(rho') (IRLS).
         row_scale = None
         w = None
@@ -483,6 +510,15 @@ class _Minimizer:
         x = self.x[index]
         step, valid = self.compute_step(here, index)
         candidate = self.update(x, step)
+        if not isinstance(candidate, torch.Tensor) or candidate.shape != x.shape or candidate.dtype != x.dtype:
+            got = (
+                f"{tuple(candidate.shape)} {candidate.dtype}"
+                if isinstance(candidate, torch.Tensor)
+                else type(candidate)
+            )
+            raise ValueError(
+                f"{self.problems.fn}: update_fn returned {got}, expected {tuple(x.shape)} {x.dtype} like x"
+            )
         trial = self.problems.evaluate(candidate, index)
         trial_cost = torch.where(valid & torch.isfinite(trial.cost), trial.cost, torch.inf)
         success, quality, small_step, small_change = self.judge_step(here, x, step, valid, trial_cost)
@@ -597,11 +633,15 @@ def _keep_weights(
 
 
 def _check_residuals(
-    fn: str, r: torch.Tensor, J: torch.Tensor, K: int, P: int, shapes: dict[str, int], block: int
+    fn: str, r: torch.Tensor, J: torch.Tensor, K: int, P: int, shapes: dict[str, int], block: int, dtype: torch.dtype
 ) -> None:
-    """The residual function returned (K, M) and (K, M, P), with one M throughout."""
+    """The residual function returned (K, M) and (K, M, P) of x0's dtype, with one M throughout."""
     if not (isinstance(r, torch.Tensor) and isinstance(J, torch.Tensor)):
         raise TypeError(f"{fn}: residual_fn must return two tensors (r, J), got {type(r).__name__}, {type(J).__name__}")
+    if r.dtype != dtype or J.dtype != dtype:
+        raise TypeError(
+            f"{fn}: residual_fn returned {r.dtype} residuals and a {J.dtype} Jacobian, expected {dtype} like x0"
+        )
     M = shapes.setdefault("M", r.shape[-1] if r.dim() == 2 else -1)
     if r.dim() != 2 or r.shape != (K, M):
         raise ValueError(f"{fn}: residual_fn returned residuals of shape {tuple(r.shape)}, expected ({K}, {M})")

@@ -23,6 +23,7 @@ from .minimizer import (
     _take,
     attach_gradient,
     check_chunk_size,
+    check_solver_dtype,
     levenberg_marquardt,
 )
 
@@ -128,8 +129,9 @@ def refine_pose(
         (torch.Size([4, 20, 2]), True)
     """
     fn = "refine_pose"
+    for name, value in (("omega", omega), ("t", t), ("X", X), ("x", x)):
+        check_solver_dtype(fn, name, value)
     for name, value in (("omega", omega), ("t", t)):
-        check_tensor(fn, name, value)
         if value.dim() != 2 or value.shape[-1] != 3:
             raise ValueError(f"{fn}: argument '{name}' must have shape (B, 3), got {tuple(value.shape)}")
     B, N = _check_correspondences(fn, {"X": (X, 3), "x": (x, 2)}, mask)
