@@ -198,7 +198,11 @@ def test_update_fn_is_used():
     ("kwargs", "error", "match"),
     [
         ({"x0": torch.zeros(3, dtype=F64)}, ValueError, r"'x0' must have shape \(B, P\), got \(3,\)"),
-        ({"x0": torch.zeros(2, 2, dtype=torch.int64)}, TypeError, r"'x0' must have a real floating dtype"),
+        (
+            {"x0": torch.zeros(2, 2, dtype=torch.int64)},
+            TypeError,
+            r"'x0' must be float32 or float64 \(the solvers' dtypes\), got torch.int64",
+        ),
         ({"mask": torch.ones(2, 2)}, TypeError, r"'mask' must be a torch.bool tensor, got torch.float32"),
         ({"mask": torch.ones(3, 2, dtype=torch.bool)}, ValueError, r"'mask' must have shape \(2, M\), got \(3, 2\)"),
         ({"weights": torch.ones(2, 2)}, TypeError, r"must share one dtype"),
