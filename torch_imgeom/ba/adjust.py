@@ -212,6 +212,8 @@ def bundle_adjust(
             gauge-invariant losses (reprojections, relative poses; ``gauge_dimension``).
             ``"unroll"`` and ``distributed`` gradients raise NotImplementedError. The free
             parameters' starting values get zero gradients. The costs are floats (no gradient).
+            With the implicit gradient the solution is polished by one Newton step (as in
+            ``levenberg_marquardt``) and ``final_cost`` is evaluated there.
 
     Returns:
         ``BundleAdjustmentResult``. A problem with fewer residuals than free parameters is not
@@ -334,6 +336,8 @@ def bundle_adjust(
         )
         result.cameras, result.points = solution.cameras, solution.points
         result.gradient_exact, result.gauge_dimension = solution.gradient_exact, solution.gauge_dimension
+        if opts.backward == "implicit":
+            result.final_cost = solution.final_cost
     result.initial_cost, result.final_cost = outcome.initial_cost, outcome.final_cost
     result.status, result.message, result.history = outcome.status, outcome.message, outcome.history
     result.iterations = len(outcome.history)

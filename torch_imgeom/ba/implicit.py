@@ -209,6 +209,7 @@ class AdjustedSolution:
     points: torch.Tensor
     gradient_exact: bool
     gauge_dimension: int
+    final_cost: float  # at the returned (polished) point
 
 
 def differentiable_adjustment(
@@ -237,16 +238,21 @@ def differentiable_adjustment(
         # One Newton step (pseudo-inverse: along no gauge direction) polishes x*, as in the batched solver.
         gc, gp = gradient(problem, xc, xp)
         dc, dp = solver.solve(gc, gp)
-        xc, xp = xc - dc, xp - dp
-        solver = SchurSolver.build(problem, xc, xp)
+        with torch.no_grad():
+            before, after = problem.cost(xc, xp), problem.cost(xc - dc, xp - dp)
+        # Returned, like the batched solvers' polished point, unless the cost rose beyond rounding.
+        tol = torch.finfo(xc.dtype).eps ** 0.5
+        if bool(torch.isfinite(after)) and float(after) <= float(before) + tol * abs(float(before)):
+            xc, xp = xc - dc, xp - dp
+            solver = SchurSolver.build(problem, xc, xp)
     state = _State(problem, solver, xc, xp)
     data = (cameras_in, points_in, observations, scale)
-    xc_out, xp_out = _AdjustedVariables.apply(
-        state, *variables.extract(cameras_out.detach(), points_out.detach()), *data
-    )
+    xc_out, xp_out = _AdjustedVariables.apply(state, xc, xp, *data)
     cameras, points = variables.assemble(xc_out, xp_out, cameras_in, points_in)
     exact = backward == "implicit" and converged and solver.null_points == 0 and not solver.indefinite
-    return AdjustedSolution(cameras, points, exact, solver.null_cameras + 3 * solver.null_points)
+    with torch.no_grad():
+        cost = float(problem.cost(xc, xp))
+    return AdjustedSolution(cameras, points, exact, solver.null_cameras + 3 * solver.null_points, cost)
 
 
 class _GaussNewtonProblem(Problem):

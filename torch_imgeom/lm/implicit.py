@@ -240,9 +240,12 @@ def differentiable_solution(
     Gauss-Newton matrix ``J~^T J~ + clamp(diag(J~^T J~), min_diagonal, max_diagonal)`` takes its
     place (finite, and ``gradient_exact`` false). Every other problem (failed, skipped, too
     few residuals, behind the camera) kept its starting point: its solution gets a zero
-    gradient. With ``implicit`` the gradient is taken at ``x*`` polished by one Newton step (the
+    gradient. With ``implicit``, ``x*`` is polished by one Newton step on the full Hessian (the
     solver stops with ``x`` accurate to about ``sqrt(eps)``, which a poorly conditioned ``H``
-    would amplify in the gradient), ``H`` evaluated again there. ``gradient_exact``: converged,
+    would amplify in the gradient), ``H`` evaluated again there, and that point is returned
+    (with its cost) where ``H`` is regular at both points and the cost did not rise (beyond
+    ``sqrt(eps)`` relative): the
+    solution and its gradient then agree to machine precision. ``gradient_exact``: converged,
     ``H`` positive definite at both points and the next Newton step ``|H^-1 g|`` within
     ``sqrt(eps) * (|x| + 1)``, ``eps`` the dtype's (never for ``gauss_newton``).
     """
@@ -282,16 +285,30 @@ def differentiable_solution(
                 polished = torch.where(regular.unsqueeze(-1), xs - newton, xs)
                 g2, H = gradient_and_hessian(fn, model, polished, index)
                 again, again_info = torch.linalg.cholesky_ex(H)
-                keep_first = ~regular | (again_info != 0) | ~torch.isfinite(again).flatten(1).all(-1)
-                factor = torch.where(keep_first[:, None, None], factor, again)
+                # The polished point is returned (the point the gradient is exact for: the user's
+                # loss is evaluated there too) where H is regular at both points and the cost did
+                # not rise (to rounding); elsewhere the solver's x* stays.
+                cost_polished = model.cost(polished, index)
+                before = model.cost(xs, index)  # in the same arithmetic (the solver's may round apart)
+                polish = (
+                    regular
+                    & (again_info == 0)
+                    & torch.isfinite(again).flatten(1).all(-1)
+                    & torch.isfinite(cost_polished)
+                    # "did not rise": beyond rounding, a sum of many terms' (sqrt(eps) relative)
+                    & (cost_polished <= before + tol * before.abs())
+                )
+                factor = torch.where(polish[:, None, None], again, factor)
                 at = x.detach().clone()
-                at[index] = torch.where(keep_first.unsqueeze(-1), xs, polished)
+                at[index] = torch.where(polish.unsqueeze(-1), polished, xs)
+                final_cost = final_cost.detach().clone()
+                final_cost[index] = torch.where(polish, cost_polished, final_cost[index])
                 # Exact: the point the gradient is taken at is stationary to sqrt(eps).
                 second = torch.cholesky_solve(g2.unsqueeze(-1), factor).squeeze(-1)
                 small = torch.linalg.vector_norm(second, dim=-1) <= tol * (
                     torch.linalg.vector_norm(polished, dim=-1) + 1
                 )
-                exact[index] = regular & ~keep_first & small & converged[index]
+                exact[index] = polish & small & converged[index]
     state = _State(
         fn=fn,
         model=model,
@@ -303,6 +320,6 @@ def differentiable_solution(
         initial_rows=torch.isfinite(initial_cost).nonzero().squeeze(-1),
     )
     x_out, initial_out, final_out = _DifferentiableSolution.apply(
-        state, x.detach(), initial_cost.detach(), final_cost.detach(), x0, *data
+        state, at, initial_cost.detach(), final_cost.detach(), x0, *data
     )
     return Solution(x_out, initial_out, final_out, exact)

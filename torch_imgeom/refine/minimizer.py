@@ -158,7 +158,11 @@ def levenberg_marquardt(
     ``"none"`` detaches every result. The residuals are differentiated by autograd, so
     ``residual_fn`` must compute ``r`` with differentiable torch operations; a tensor that
     requires grad and reaches ``r`` without being named in ``params`` raises a ValueError
-    (the solver never cuts the graph silently). ``x0`` gets a zero gradient (implicit).
+    (the solver never cuts the graph silently). ``x0`` gets a zero gradient (implicit). With the
+    implicit gradient attached, a converged ``x`` is the solver's polished by one Newton step on
+    the full Hessian (and ``final_cost`` re-evaluated there) where that is regular and does not
+    raise the cost: the point the gradient is exact for, closer to the minimum than the
+    tolerances alone make it.
 
     Args:
         residual_fn: ``residual_fn(x) -> (r, J)`` with ``x (K, P)``, residuals ``r (K, M)`` and

@@ -1,0 +1,205 @@
+"""Gradients through pose refinement, side by side: torch_imgeom's backward modes against theseus's.
+
+B noisy pose problems (N points each, float64, 1 thread). The quantity differentiated is
+``L = sum(v_R * R*) + sum(v_t * t*)`` of the refined pose (rotation matrix and translation: the
+same in both libraries' parameterizations), with respect to the observations ``x (B, N, 2)``.
+The reference is torch_imgeom's implicit gradient at tight tolerances (the tests check it
+against central differences of Newton-polished solutions to 1e-6, measured 1e-9). Each method
+runs at its own default tolerances (ours: Ceres's; theseus: its defaults, 50 iterations); the
+error is per problem, ``|g - g_ref| / |g_ref|``, reported as median and max.
+
+    python benchmarks/bench_solver_gradients.py [--batch 256] [--points 25] [--out FILE.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import math
+import pathlib
+import time
+
+import torch
+
+import torch_imgeom
+from torch_imgeom.refine import refine_pose
+
+F64 = torch.float64
+TIGHT = {"function_tolerance": 1e-300, "gradient_tolerance": 1e-14, "parameter_tolerance": 1e-14, "max_iterations": 100}
+LOSSES = {"trivial": None, "huber": 3e-3}
+
+
+def problems(B: int, N: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    omega = 0.3 * torch.randn(B, 3, generator=g, dtype=F64)
+    t = 0.5 * torch.randn(B, 3, generator=g, dtype=F64)
+    cam = torch.randn(B, N, 3, generator=g, dtype=F64) * torch.tensor([1.0, 1.0, 0.5], dtype=F64)
+    cam[..., 2] += 5.0
+    R = torch_imgeom.angle_axis_to_rotation_matrix(omega)
+    X = ((cam - t[:, None]).unsqueeze(-2) @ R[:, None]).squeeze(-2)
+    x = cam[..., :2] / cam[..., 2:] + 2e-3 * torch.randn(B, N, 2, generator=g, dtype=F64)
+    outliers = torch.rand(B, N, generator=g) < 0.1
+    x = torch.where(outliers[..., None], x + 0.03 * torch.randn(B, N, 2, generator=g, dtype=F64), x)
+    return {
+        "X": X,
+        "x": x,
+        "omega0": omega + 0.03 * torch.randn(B, 3, generator=g, dtype=F64),
+        "t0": t + 0.05 * torch.randn(B, 3, generator=g, dtype=F64),
+        "v_R": torch.randn(B, 3, 3, generator=g, dtype=F64),
+        "v_t": torch.randn(B, 3, generator=g, dtype=F64),
+    }
+
+
+def objective(p: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    return (p["v_R"] * R).sum() + (p["v_t"] * t).sum()
+
+
+def ours(
+    p: dict[str, torch.Tensor], loss: str, mode: str, **options: float
+) -> tuple[torch.Tensor, float, float, torch.Tensor | None]:
+    x = p["x"].clone().requires_grad_(True)
+    kwargs = {} if LOSSES[loss] is None else {"loss": loss, "loss_scale": LOSSES[loss]}
+    start = time.perf_counter()
+    result = refine_pose(p["omega0"], p["t0"], p["X"], x, backward=mode, **kwargs, **options)
+    forward = time.perf_counter() - start
+    L = objective(p, torch_imgeom.angle_axis_to_rotation_matrix(result.omega), result.t)
+    (grad,) = torch.autograd.grad(L, x)
+    return grad, forward, time.perf_counter() - start, result.gradient_exact
+
+
+def theseus_method(th, loss: str, mode: str):
+    backward_mode = {
+        "IMPLICIT": th.BackwardMode.IMPLICIT,
+        "UNROLL": th.BackwardMode.UNROLL,
+        "TRUNCATED": th.BackwardMode.TRUNCATED,
+        "DLM": th.BackwardMode.DLM,
+    }[mode]
+
+    class Huber(th.RobustLoss):
+        """Ceres's Huber on the squared norm s, radius = a^2."""
+
+        @staticmethod
+        def _evaluate_impl(s, radius):
+            return torch.where(s <= radius, s, 2.0 * torch.sqrt(s * radius) - radius)
+
+        @staticmethod
+        def _linearize_impl(s, radius):
+            return torch.where(s <= radius, torch.ones_like(s), torch.sqrt(radius / s))
+
+    class Reprojection(th.CostFunction):
+        def __init__(self, pose, point, observed, name=None):
+            super().__init__(th.ScaleCostWeight(torch.tensor(1.0, dtype=pose.dtype)), name=name)
+            self.pose, self.point, self.observed = pose, point, observed
+            self.register_optim_vars(["pose"])
+            self.register_aux_vars(["point", "observed"])
+
+        def error(self):
+            P = self.pose.transform_from(self.point).tensor
+            return P[:, :2] / P[:, 2:] - self.observed.tensor
+
+        def jacobians(self):
+            J: list[torch.Tensor] = []
+            P = self.pose.transform_from(self.point, jacobians=J).tensor
+            inv_z = 1.0 / P[:, 2:]
+            projected = P[:, :2] * inv_z
+            return [(J[0][:, :2] - projected.unsqueeze(2) * J[0][:, 2:3]) * inv_z.unsqueeze(2)], (
+                projected - self.observed.tensor
+            )
+
+        def dim(self):
+            return 2
+
+        def _copy_impl(self, new_name=None):
+            return Reprojection(self.pose.copy(), self.point.copy(), self.observed.copy(), name=new_name)
+
+    def run(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, float, float]:
+        N = p["X"].shape[1]
+        x = p["x"].clone().requires_grad_(True)
+        start = time.perf_counter()
+        pose = th.SE3(tensor=torch.cat([th.SO3.exp_map(p["omega0"]).tensor, p["t0"].unsqueeze(-1)], -1), name="pose")
+        objective_ = th.Objective(dtype=F64)
+        log_radius = th.Variable(torch.full((1, 1), math.log((LOSSES[loss] or 1.0) ** 2), dtype=F64), name="lr")
+        for i in range(N):
+            cost = Reprojection(
+                pose,
+                th.Point3(tensor=p["X"][:, i].contiguous(), name=f"X{i}"),
+                th.Point2(tensor=x[:, i], name=f"x{i}"),
+                name=f"r{i}",
+            )
+            objective_.add(
+                cost if LOSSES[loss] is None else th.RobustCostFunction(cost, Huber, log_radius, name=f"h{i}")
+            )
+        optimizer = th.LevenbergMarquardt(
+            objective_, linear_solver_cls=th.CholeskyDenseSolver, vectorize=True, max_iterations=50
+        )
+        layer = th.TheseusLayer(optimizer)
+        inputs = {"pose": pose.tensor, **{f"x{i}": x[:, i] for i in range(N)}}
+        kwargs = {"backward_mode": backward_mode, "damping": 1e-3, "adaptive_damping": True}
+        if mode == "TRUNCATED":
+            kwargs["backward_num_iterations"] = 5
+        solution, _ = layer.forward(inputs, optimizer_kwargs=kwargs)
+        forward = time.perf_counter() - start
+        T = solution["pose"]
+        (grad,) = torch.autograd.grad(objective(p, T[:, :, :3], T[:, :, 3]), x)
+        return grad, forward, time.perf_counter() - start, None
+
+    return run
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--points", type=int, default=25)
+    parser.add_argument("--out", default=str(pathlib.Path(__file__).with_name("results_solver_gradients.md")))
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    p = problems(args.batch, args.points)
+    rows = []
+    methods: list[tuple[str, object]] = []
+    for mode in ("implicit", "gauss_newton", "unroll"):
+        methods.append((f"torch_imgeom {mode}", lambda p, loss, mode=mode: ours(p, loss, mode)))
+    try:
+        import theseus as th
+
+        version = importlib.metadata.version("theseus-ai")
+        for mode in ("IMPLICIT", "UNROLL", "TRUNCATED", "DLM"):
+            methods.append((f"theseus {version} {mode}", lambda p, loss, mode=mode: theseus_method(th, loss, mode)(p)))
+    except Exception as error:  # theseus's import pulls optional native pieces
+        rows.append(f"| theseus not available: {type(error).__name__}: {error} | | | | | | |")
+    for loss in LOSSES:
+        reference = ours(p, loss, "implicit", **TIGHT)[0]
+        ref_norm = reference.flatten(1).norm(dim=-1)
+        for name, run in methods:
+            ours(p, loss, "implicit")  # warm-up (first-call costs)
+            grad, forward, total, exact = run(p, loss)
+            error = (grad - reference).flatten(1).norm(dim=-1) / ref_norm
+            flagged = "" if exact is None else f"{int(exact.sum())}/{len(exact)}"
+            if exact is not None and bool(exact.any()):
+                flagged += f" (max {float(error[exact].max()):.1e})"
+            rows.append(
+                f"| {name} | {loss} | {float(error.median()):.1e} | {float(error.max()):.1e} | {flagged} | "
+                f"{forward:.3f} | {total - forward:.3f} |"
+            )
+            print(rows[-1], flush=True)
+    header = [
+        "# Gradients through pose refinement: torch_imgeom vs theseus",
+        "",
+        f"`python benchmarks/bench_solver_gradients.py --batch {args.batch} --points {args.points}`: "
+        f"B = {args.batch} noisy pose problems (10 % outliers), N = {args.points}, float64, 1 thread, torch "
+        f"{torch.__version__}. Gradient of `sum(v_R * R) + sum(v_t * t)` of the refined pose with respect to the "
+        "observations; error per problem against torch_imgeom's implicit gradient at tight tolerances (itself "
+        "equal to finite differences of Newton-polished solutions, tests/test_differentiable_solvers.py). Each "
+        "method at its default tolerances. Times in seconds: forward (the solve, with whatever the backward "
+        "mode needs), backward (autograd.grad of the quantity). A shared 2-core machine: compare within a run. "
+        "`gradient_exact`: the problems torch_imgeom reports exact, and the largest error among them.",
+        "",
+        "| method | loss | error median | error max | `gradient_exact` (their max error) | forward s | backward s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    pathlib.Path(args.out).write_text("\n".join(header + rows) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
