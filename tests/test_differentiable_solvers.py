@@ -585,3 +585,56 @@ def test_refine_pose_closed_form_hessian_is_autograd_s_at_the_solution(loss):
     g, H = _pose_hessian(data["X"], x, keep, Loss(loss, SCALE), None)(solution, index)
     assert torch.allclose(g, g_auto, rtol=0, atol=1e-14)
     assert torch.allclose(H, H_auto, rtol=1e-12, atol=1e-12 * float(H_auto.abs().max()))
+
+
+@pytest.mark.parametrize("loss", ["trivial", "huber"])
+def test_bundle_adjust_covariance_is_the_dense_inverse(ba_problem, loss):
+    problem = ba_problem
+    result = bundle_adjust(
+        problem.cameras,
+        problem.points,
+        problem.camera_index,
+        problem.point_index,
+        problem.observations,
+        fixed_cameras=[0, 1],
+        loss=loss,
+        loss_scale=2.0,
+        **BA_TIGHT,
+    )
+    camera_cov, point_cov = result.covariance(cameras=[3, 2], points=[0, 5, 7])
+    # Dense: J~ of every free parameter (cameras 2, 3: 9 each; all points), rows scaled by sqrt(rho').
+    C, N = problem.cameras.shape[0], problem.points.shape[0]
+    free = torch.tensor([2, 3])
+    slot = torch.full((C,), -1)
+    slot[free] = torch.arange(2)
+    variables = Variables(free, torch.arange(N), 9, slot, torch.arange(N))
+    xc, xp = variables.extract(result.cameras, result.points)
+
+    def residuals(z):
+        cams, pts = variables.assemble(z[:18].reshape(2, 9), z[18:].reshape(N, 3), problem.cameras, problem.points)
+        return BALCamera().project(cams[problem.camera_index], pts[problem.point_index]) - problem.observations
+
+    z = torch.cat([xc.flatten(), xp.flatten()])
+    J = torch.func.jacrev(residuals)(z)  # (O, 2, P)
+    r = residuals(z)
+    s = (r * r).sum(-1)
+    root = Loss(loss, 2.0).rho(s)[1].sqrt()
+    J = (J * root[:, None, None]).flatten(0, 1)
+    dense = torch.linalg.inv(J.T @ J)
+    for k, c in enumerate([3, 2]):
+        i = 9 * int(slot[c])
+        assert torch.allclose(
+            camera_cov[k], dense[i : i + 9, i : i + 9], rtol=1e-8, atol=1e-12 * float(dense.abs().max())
+        )
+    for k, p in enumerate([0, 5, 7]):
+        i = 18 + 3 * p
+        assert torch.allclose(
+            point_cov[k], dense[i : i + 3, i : i + 3], rtol=1e-8, atol=1e-12 * float(dense.abs().max())
+        )
+    with pytest.raises(ValueError, match=r"camera \[0\] are fixed or unobserved"):
+        result.covariance(cameras=[0])
+    gauge = bundle_adjust(
+        problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations, **BA_TIGHT
+    )
+    with pytest.raises(ValueError, match="the gauge is not fixed"):
+        gauge.covariance()

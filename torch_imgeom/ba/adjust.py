@@ -15,7 +15,7 @@ from ..lm.implicit import wants_gradient
 from ..refine.minimizer import check_solver_dtype
 from .cameras import CAMERA_MODELS, CameraModel
 from .comm import Communicator, DistributedCommunicator
-from .implicit import Variables, differentiable_adjustment
+from .implicit import CovarianceProblem, Variables, differentiable_adjustment
 from .linear import use_cpp
 from .minimizer import Evaluator, IterationSummary, TrustRegionMinimizer
 from .problem import build_structure
@@ -67,6 +67,30 @@ class BundleAdjustmentResult:
     time: float = 0.0
     gradient_exact: bool | None = None
     gauge_dimension: int | None = None
+    _covariance: CovarianceProblem | None = field(default=None, repr=False, compare=False)
+
+    def covariance(
+        self, cameras: Iterable[int] | torch.Tensor | None = None, points: Iterable[int] | torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Covariances of the chosen free cameras and points at the solution: ``(J~^T J~)^-1``'s
+        diagonal blocks, Ceres's ``Covariance`` convention (``J~`` the Jacobian with the robust
+        loss's correction, no residual-variance scaling), by the Schur complement.
+
+        Args:
+            cameras: indices of free, observed cameras (default: every one).
+            points: indices of free, observed points (default: none).
+
+        Returns:
+            ``(camera_covariances (k, t, t), point_covariances (m, 3, 3))``, ``t`` the cameras'
+            free parameters (fixed intrinsics excluded), in the order asked.
+
+        Raises:
+            ValueError: a camera or point that is fixed or unobserved, or a gauge that the fixed
+                cameras do not fix (``J~^T J~`` singular: fix two cameras, or one and the scale).
+        """
+        if self._covariance is None:
+            raise ValueError("covariance: this result was not solved (too few residuals)")
+        return self._covariance.blocks(self.cameras.detach(), self.points.detach(), cameras, points)
 
     @property
     def converged(self) -> bool:
@@ -311,18 +335,18 @@ def bundle_adjust(
         if comm.world_size > 1:  # every rank returns the whole problem
             final_points = comm.sum(torch.where(owned.unsqueeze(-1), outcome.points, torch.zeros_like(points)))
     result.cameras, result.points = outcome.cameras, final_points
+    result.initial_cost, result.final_cost = outcome.initial_cost, outcome.final_cost
+    result.status, result.message, result.history = outcome.status, outcome.message, outcome.history
+    result.iterations = len(outcome.history)
+    variables = Variables.of(camera_fixed, point_fixed, camera_index, point_index, tangent)
+    result._covariance = CovarianceProblem(
+        model, variables, camera_index, point_index, robust, cameras.detach(), points.detach(), observations.detach()
+    )
     if grad_wanted and result.status != Status.TOO_FEW_RESIDUALS:
-        seen_points = torch.bincount(point_index, minlength=N) > 0
-        free_c = (~camera_fixed & seen_cameras).nonzero().squeeze(-1)
-        free_p = (~point_fixed & seen_points).nonzero().squeeze(-1)
-        slot_c = torch.full((C,), -1, dtype=torch.int64, device=device)
-        slot_c[free_c] = torch.arange(free_c.numel(), device=device)
-        slot_p = torch.full((N,), -1, dtype=torch.int64, device=device)
-        slot_p[free_p] = torch.arange(free_p.numel(), device=device)
         solution = differentiable_adjustment(
             model,
             opts.backward,
-            Variables(free_c, free_p, tangent, slot_c, slot_p),
+            variables,
             camera_index,
             point_index,
             robust,
@@ -338,9 +362,6 @@ def bundle_adjust(
         result.gradient_exact, result.gauge_dimension = solution.gradient_exact, solution.gauge_dimension
         if opts.backward == "implicit":
             result.final_cost = solution.final_cost
-    result.initial_cost, result.final_cost = outcome.initial_cost, outcome.final_cost
-    result.status, result.message, result.history = outcome.status, outcome.message, outcome.history
-    result.iterations = len(outcome.history)
     result.time = time.perf_counter() - start
     return result
 

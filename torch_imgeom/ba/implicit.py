@@ -38,6 +38,27 @@ class Variables:
     camera_slot: torch.Tensor  # (C,) row in x_c, -1 if not a variable
     point_slot: torch.Tensor  # (N,)
 
+    @classmethod
+    def of(
+        cls,
+        camera_fixed: torch.Tensor,
+        point_fixed: torch.Tensor,
+        camera_index: torch.Tensor,
+        point_index: torch.Tensor,
+        tangent: int,
+    ) -> Variables:
+        """The free cameras and points that some observation sees."""
+        C, N = camera_fixed.numel(), point_fixed.numel()
+        seen_c = torch.bincount(camera_index, minlength=C) > 0
+        seen_p = torch.bincount(point_index, minlength=N) > 0
+        free_c = (~camera_fixed & seen_c).nonzero().squeeze(-1)
+        free_p = (~point_fixed & seen_p).nonzero().squeeze(-1)
+        slot_c = torch.full((C,), -1, dtype=torch.int64, device=camera_fixed.device)
+        slot_c[free_c] = torch.arange(free_c.numel(), device=camera_fixed.device)
+        slot_p = torch.full((N,), -1, dtype=torch.int64, device=camera_fixed.device)
+        slot_p[free_p] = torch.arange(free_p.numel(), device=camera_fixed.device)
+        return cls(free_c, free_p, tangent, slot_c, slot_p)
+
     def assemble(
         self, xc: torch.Tensor, xp: torch.Tensor, cameras: torch.Tensor, points: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -272,3 +293,75 @@ class _GaussNewtonProblem(Problem):
                 root = drho.sqrt()[:, None, None]
                 Jc, Jp = Jc * root, Jp * root
             return Jc.transpose(-1, -2) @ Jc, Jc.transpose(-1, -2) @ Jp, Jp.transpose(-1, -2) @ Jp
+
+
+@dataclass
+class CovarianceProblem:
+    """What ``BundleAdjustmentResult.covariance`` evaluates: the problem, without gradients."""
+
+    model: CameraModel
+    variables: Variables
+    camera_index: torch.Tensor
+    point_index: torch.Tensor
+    loss: Loss
+    cameras: torch.Tensor
+    points: torch.Tensor
+    observations: torch.Tensor
+
+    def blocks(
+        self,
+        cameras: torch.Tensor,
+        points: torch.Tensor,
+        chosen_cameras: Any = None,
+        chosen_points: Any = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        v = self.variables
+        problem = _GaussNewtonProblem(
+            Problem(
+                self.model,
+                v,
+                self.camera_index,
+                self.point_index,
+                self.loss,
+                None,
+                self.cameras,
+                self.points,
+                self.observations,
+            )
+        )
+        xc, xp = v.extract(cameras, points)
+
+        def slots(chosen: Any, slot: torch.Tensor, default: torch.Tensor, what: str) -> torch.Tensor:
+            rows = default if chosen is None else torch.as_tensor(chosen, dtype=torch.int64).reshape(-1)
+            if rows.numel() and (int(rows.min()) < 0 or int(rows.max()) >= slot.numel()):
+                raise ValueError(
+                    f"covariance: {what} indices must be in 0..{slot.numel() - 1}, got {rows.tolist()[:10]}"
+                )
+            picked = slot[rows]
+            if bool((picked < 0).any()):
+                bad = rows[picked < 0].tolist()[:10]
+                raise ValueError(f"covariance: {what} {bad} are fixed or unobserved: they have no covariance")
+            return picked
+
+        cs = slots(chosen_cameras, v.camera_slot, v.cameras, "camera")
+        ps = slots(chosen_points, v.point_slot, v.points[:0], "point")
+        with torch.no_grad():
+            solver = SchurSolver.build(problem, xc, xp)
+        if solver.null_cameras or solver.null_points:
+            raise ValueError(
+                f"covariance: J~^T J~ is singular ({solver.null_cameras} camera directions, {solver.null_points} "
+                "points): the gauge is not fixed (fix two cameras, or one and the scale) or a point is seen once"
+            )
+        t = v.tangent
+        Sinv = solver.S_inverse.reshape(xc.shape[0], t, xc.shape[0], t)
+        camera_cov = Sinv[cs, :, cs, :] if cs.numel() else xc.new_zeros(0, t, t)
+        # A point's block: W + W Z S^-1 Z^T W, Z its H_pc stacked over the cameras that see it.
+        Cf = xc.shape[0]
+        point_cov = xp.new_zeros(ps.numel(), 3, 3)
+        for k, p in enumerate(ps.tolist()):
+            rows = (solver.obs_point == p).nonzero().squeeze(-1)
+            Z = xc.new_zeros(3, Cf, t).index_add_(1, solver.obs_camera[rows], solver.E[rows].permute(2, 0, 1))
+            Z = Z.reshape(3, Cf * t)
+            W = solver.W[p]
+            point_cov[k] = W + W @ Z @ solver.S_inverse @ Z.T @ W
+        return camera_cov, point_cov
