@@ -16,11 +16,11 @@ from ..refine.minimizer import check_solver_dtype
 from .cameras import CAMERA_MODELS, CameraModel
 from .comm import Communicator, DistributedCommunicator
 from .implicit import CovarianceProblem, Variables, differentiable_adjustment
-from .linear import use_cpp
+from .linear import LINEAR_SOLVERS, use_cpp
 from .minimizer import Evaluator, IterationSummary, TrustRegionMinimizer
 from .problem import build_structure
 
-SOLVERS = ("dense_schur", "iterative_schur")
+SOLVERS = tuple(LINEAR_SOLVERS)
 
 
 @dataclass

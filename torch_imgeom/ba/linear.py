@@ -16,11 +16,14 @@ parallel over points) and a torch twin (any device); ``Normals.cpp`` says which 
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
 from .._backend import runs_on_cpp
+from ..lm import SolverOptions
 from .problem import Structure
 
 
@@ -248,3 +251,94 @@ def schur_matvec(Jc: torch.Tensor, Jp: torch.Tensor, s: Structure, normals: Norm
     back = (Jc[both].transpose(-1, -2) @ (Jp[both] @ w[s.obs_point[both]].unsqueeze(-1))).squeeze(-1)
     out.index_add_(0, s.obs_camera[both], -back)
     return out.reshape(-1)
+
+
+MatVec = Callable[[torch.Tensor], torch.Tensor]
+
+
+class DenseSchur:
+    """The reduced camera system ``S y = b`` by dense Cholesky of ``S`` (its lower triangle):
+    Ceres's DENSE_SCHUR, up to a few hundred cameras."""
+
+    dense = True  # ``eliminate`` builds S
+
+    def __init__(self, options: SolverOptions, tangent: int) -> None:
+        self.options, self.tangent = options, tangent
+
+    def solve(self, normals: Normals, matvec: MatVec) -> tuple[torch.Tensor | None, int]:  # noqa: ARG002
+        """``(y, iterations)``; y None when S is not positive definite."""
+        assert normals.S is not None
+        if normals.S.numel() == 0:
+            return normals.rhs.clone(), 1
+        factor, info = torch.linalg.cholesky_ex(normals.S)
+        if int(info) != 0:
+            return None, 1
+        return torch.cholesky_solve(normals.rhs.unsqueeze(-1), factor).squeeze(-1), 1
+
+
+class IterativeSchur:
+    """Ceres's ITERATIVE_SCHUR: conjugate gradients on the implicit ``S`` (``matvec``), the
+    Schur-Jacobi preconditioner, and Ceres's quadratic-model stopping rule (``eta``)."""
+
+    dense = False
+
+    def __init__(self, options: SolverOptions, tangent: int) -> None:
+        self.options, self.tangent = options, tangent
+
+    def solve(self, normals: Normals, matvec: MatVec) -> tuple[torch.Tensor | None, int]:
+        """``(y, iterations)``; y None on a breakdown (a singular preconditioner, rho or beta 0 or inf)."""
+        o = self.options
+        b = normals.rhs
+        x = torch.zeros_like(b)
+        if float(torch.linalg.vector_norm(b)) == 0.0:
+            return x, 0
+        nc = self.tangent
+        block_factor, info = torch.linalg.cholesky_ex(normals.camera_blocks)
+        if bool((info != 0).any()):
+            return None, 0
+        block_inverse = torch.cholesky_inverse(block_factor)
+
+        def precondition(v: torch.Tensor) -> torch.Tensor:
+            return (block_inverse @ v.reshape(-1, nc, 1)).reshape(-1)
+
+        r = b.clone()  # b - A x with x = 0
+        p = torch.zeros_like(b)
+        rho = 1.0
+        Q0 = 0.0  # -x'(b + r)
+        iterations = 0
+        for iterations in range(1, o.max_linear_solver_iterations + 1):
+            z = precondition(r)
+            last_rho = rho
+            rho = float(r @ z)
+            if rho == 0.0 or math.isinf(rho):
+                return None, iterations
+            if iterations == 1:
+                p = z
+            else:
+                beta = rho / last_rho
+                if beta == 0.0 or math.isinf(beta):
+                    return None, iterations
+                p = z + beta * p
+            q = matvec(p)
+            pq = float(p @ q)
+            if pq <= 0 or math.isinf(pq):
+                break  # indefinite: no more progress (Ceres: NO_CONVERGENCE, the step is used)
+            alpha = rho / pq
+            if math.isinf(alpha):
+                return None, iterations
+            x = x + alpha * p
+            # every residual_reset_period iterations from scratch: the recurrence drifts
+            r = b - matvec(x) if iterations % o.residual_reset_period == 0 else r - alpha * q
+            Q1 = -float(x @ (b + r))
+            zeta = iterations * (Q1 - Q0) / Q1
+            if zeta < o.eta:
+                break
+            Q0 = Q1
+        return x, iterations
+
+
+#: The reduced-camera solvers by name (``bundle_adjust``'s ``solver``).
+LINEAR_SOLVERS: dict[str, type[DenseSchur] | type[IterativeSchur]] = {
+    "dense_schur": DenseSchur,
+    "iterative_schur": IterativeSchur,
+}

@@ -156,6 +156,7 @@ class TrustRegionMinimizer:
         callback: Callable[[IterationSummary], None] | None = None,
     ) -> None:
         self.e, self.options, self.solver, self.callback = evaluator, options, solver, callback
+        self.linear_solver = linear.LINEAR_SOLVERS[solver](options, evaluator.tangent)
         self.history: list[IterationSummary] = []
 
     # --- the loop --------------------------------------------------------------------------
@@ -251,8 +252,7 @@ class TrustRegionMinimizer:
         if comm.rank > 0:  # the camera blocks are summed over ranks: D^2 once, from rank 0
             camera_damping = torch.zeros_like(camera_damping)
         point_damping = self.strategy.damping(sc.point_norms)
-        dense = self.solver == "dense_schur"
-        normals = linear.eliminate(Jc, Jp, r, s, camera_damping, point_damping, dense)
+        normals = linear.eliminate(Jc, Jp, r, s, camera_damping, point_damping, self.linear_solver.dense)
         # Camera quantities are sums over every rank's observations. ftf stays this rank's own
         # part: the PCG mat-vec adds it to this rank's point terms, then sums over ranks.
         normals.rhs = comm.sum(normals.rhs)
@@ -260,10 +260,11 @@ class TrustRegionMinimizer:
         if normals.S is not None:
             normals.S = comm.sum(normals.S)
         nc = self.e.tangent
-        if dense:
-            y_cameras, iterations = self.solve_dense(normals)
-        else:
-            y_cameras, iterations = self.solve_pcg(Jc, Jp, normals)
+
+        def matvec(v: torch.Tensor) -> torch.Tensor:
+            return comm.sum(linear.schur_matvec(Jc, Jp, s, normals, v))
+
+        y_cameras, iterations = self.linear_solver.solve(normals, matvec)
         if y_cameras is None or not bool(torch.isfinite(y_cameras).all()):
             return None
         y_points, model_part = linear.back_substitute(Jc, Jp, r, s, normals, y_cameras)
@@ -273,71 +274,6 @@ class TrustRegionMinimizer:
             return None
         step_cameras, step_points = -y_cameras.reshape(-1, nc), -y_points
         return step_cameras * self.camera_scale, step_points * self.point_scale, model_cost_change, iterations
-
-    def solve_dense(self, normals: linear.Normals) -> tuple[torch.Tensor | None, int]:
-        """Cholesky of the reduced camera system (its lower triangle)."""
-        assert normals.S is not None
-        if normals.S.numel() == 0:
-            return normals.rhs.clone(), 1
-        factor, info = torch.linalg.cholesky_ex(normals.S)
-        if int(info) != 0:
-            return None, 1
-        return torch.cholesky_solve(normals.rhs.unsqueeze(-1), factor).squeeze(-1), 1
-
-    def solve_pcg(self, Jc: torch.Tensor, Jp: torch.Tensor, normals: linear.Normals) -> tuple[torch.Tensor | None, int]:
-        """Ceres's conjugate gradients on S, Schur-Jacobi preconditioned, quadratic-model stopping rule."""
-        o = self.options
-        comm = self.e.comm
-        b = normals.rhs
-        x = torch.zeros_like(b)
-        if float(torch.linalg.vector_norm(b)) == 0.0:
-            return x, 0
-        nc = self.e.tangent
-        block_factor, info = torch.linalg.cholesky_ex(normals.camera_blocks)
-        if bool((info != 0).any()):
-            return None, 0
-        block_inverse = torch.cholesky_inverse(block_factor)
-
-        def matvec(v: torch.Tensor) -> torch.Tensor:
-            return comm.sum(linear.schur_matvec(Jc, Jp, self.e.s, normals, v))
-
-        def precondition(v: torch.Tensor) -> torch.Tensor:
-            return (block_inverse @ v.reshape(-1, nc, 1)).reshape(-1)
-
-        r = b.clone()  # b - A x with x = 0
-        p = torch.zeros_like(b)
-        rho = 1.0
-        Q0 = 0.0  # -x'(b + r)
-        iterations = 0
-        for iterations in range(1, o.max_linear_solver_iterations + 1):
-            z = precondition(r)
-            last_rho = rho
-            rho = float(r @ z)
-            if rho == 0.0 or math.isinf(rho):
-                return None, iterations
-            if iterations == 1:
-                p = z
-            else:
-                beta = rho / last_rho
-                if beta == 0.0 or math.isinf(beta):
-                    return None, iterations
-                p = z + beta * p
-            q = matvec(p)
-            pq = float(p @ q)
-            if pq <= 0 or math.isinf(pq):
-                break  # indefinite: no more progress (Ceres: NO_CONVERGENCE, the step is used)
-            alpha = rho / pq
-            if math.isinf(alpha):
-                return None, iterations
-            x = x + alpha * p
-            # every residual_reset_period iterations from scratch: the recurrence drifts
-            r = b - matvec(x) if iterations % o.residual_reset_period == 0 else r - alpha * q
-            Q1 = -float(x @ (b + r))
-            zeta = iterations * (Q1 - Q0) / Q1
-            if zeta < o.eta:
-                break
-            Q0 = Q1
-        return x, iterations
 
     def handle_invalid_step(self, iteration: int) -> tuple[Status, str] | None:
         self.invalid_in_a_row += 1
