@@ -135,7 +135,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
 
 // y_p = V_p^-1 (E_p^T r - sum_o W_o^T y_F) and, for the step s = -y, the model cost change
 // -sum_o m_o . (r_o + m_o / 2) with m_o = J_o s (its point part zero for a fixed point).
-std::tuple<Tensor, double> ba_back_substitute(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in,
+std::tuple<Tensor, Tensor> ba_back_substitute(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in,
                                               const Tensor& obs_camera, const Tensor& point_order,
                                               const Tensor& point_offsets, const Tensor& point_inverse,
                                               const Tensor& etr, const Tensor& y_cameras) {
@@ -212,7 +212,8 @@ std::tuple<Tensor, double> ba_back_substitute(const Tensor& Jc_in, const Tensor&
       model += (-double(z0)) * (rv[2 * ob] - 0.5 * z0) + (-double(z1)) * (rv[2 * ob + 1] - 0.5 * z1);
     }
   });
-  return {out, -model};
+  // A 0-dim tensor, not a float: a float output would be a constant under torch.compile.
+  return {out, at::scalar_tensor(-model, at::kDouble)};
 }
 
 Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& obs_camera, const Tensor& point_order,
@@ -283,7 +284,7 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
 
 // Scaled Jacobians (columns times camera_scale / point_scale), the squared column norms of the
 // scaled Jacobian, the gradient J^T r of the unscaled one, and whether everything is finite.
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool> ba_scale(
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
     const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera, const Tensor& point_order,
     const Tensor& point_offsets, const Tensor& camera_scale_in, const Tensor& point_scale_in) {
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
@@ -365,7 +366,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool> ba_scale(
     for (int64_t o = 0; o < O; ++o)
       if (!in_points[o]) std::fill(Es + o * 6, Es + o * 6 + 6, scalar_t(0));
   });
-  return {Jcs, Jps, cnorm, pnorm, cgrad, pgrad, finite};
+  return {Jcs, Jps, cnorm, pnorm, cgrad, pgrad, at::scalar_tensor(finite, at::kBool)};
 }
 
 }  // namespace
@@ -379,11 +380,11 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
       "(Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def(
       "ba_back_substitute(Tensor J_camera, Tensor J_point, Tensor residuals, Tensor obs_camera, Tensor point_order, "
-      "Tensor point_offsets, Tensor point_inverse, Tensor etr, Tensor y_cameras) -> (Tensor, float)");
+      "Tensor point_offsets, Tensor point_inverse, Tensor etr, Tensor y_cameras) -> (Tensor, Tensor)");
   m.def(
       "ba_scale(Tensor J_camera, Tensor J_point, Tensor residuals, Tensor obs_camera, Tensor point_order, "
       "Tensor point_offsets, Tensor camera_scale, Tensor point_scale) -> "
-      "(Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool)");
+      "(Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def(
       "ba_schur_matvec(Tensor J_camera, Tensor J_point, Tensor obs_camera, Tensor point_order, "
       "Tensor point_offsets, Tensor point_inverse, Tensor ftf, Tensor x) -> Tensor");

@@ -10,6 +10,7 @@ import sys
 import textwrap
 
 import pytest
+import torch
 
 import torch_imgeom
 
@@ -73,3 +74,45 @@ def test_every_index_of_every_ba_kernel_is_checked():
         name = case.split(": ", 1)[1].split()[0]
         expected = {"camera": "obs_camera", "order": "point_order", "offsets": "point_offsets", "strided": "contiguous"}
         assert expected[name] in outcome, (case, outcome)
+
+
+def _kernel_inputs():
+    n_obs, Cf, Nf, nc = 6, 2, 3, 9
+    g = torch.Generator().manual_seed(0)
+    f64 = {"dtype": torch.float64}
+    Jc, Jp = torch.randn(n_obs, 2, nc, generator=g, **f64), torch.randn(n_obs, 2, 3, generator=g, **f64)
+    r = torch.randn(n_obs, 2, generator=g, **f64)
+    cam, order, offsets = torch.tensor([0, 1, -1, 0, 1, 0]), torch.arange(6), torch.tensor([0, 2, 4, 6])
+    V = torch.eye(3, **f64).repeat(Nf, 1, 1)
+    return {
+        "ba_eliminate": (Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, **f64), torch.ones(Nf, 3, **f64), Cf, True),
+        "ba_back_substitute": (
+            Jc,
+            Jp,
+            r,
+            cam,
+            order,
+            offsets,
+            V,
+            torch.zeros(Nf, 3, **f64),
+            torch.ones(Cf * nc, **f64),
+        ),
+        "ba_schur_matvec": (
+            Jc,
+            Jp,
+            cam,
+            order,
+            offsets,
+            V,
+            torch.eye(nc, **f64).repeat(Cf, 1, 1),
+            torch.ones(Cf * nc, **f64),
+        ),
+        "ba_scale": (Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, **f64), torch.ones(Nf, 3, **f64)),
+    }
+
+
+@pytest.mark.parametrize("name", ["ba_eliminate", "ba_back_substitute", "ba_schur_matvec", "ba_scale"])
+def test_ba_kernels_pass_opcheck(name):
+    """Their fake kernels (torch_imgeom/ba/linear.py) give the real outputs' shapes: torch.compile
+    and opcheck cover them like the geometry ops."""
+    torch.library.opcheck(getattr(torch.ops.torch_imgeom, name).default, _kernel_inputs()[name])

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from ._backend import LOADED
 from ._function import fold_vmap, functorch_jvp, in_functorch_transform
 from ._linalg import sum_to
 
@@ -216,3 +217,50 @@ def _vmap_rule(kernel: Callable, tail_dims: Sequence[int], backward: bool) -> Ca
         return tuple(grads), (0,) * len(grads)
 
     return rule
+
+
+def register_bundle_adjustment_fakes() -> None:
+    """Fake kernels of the ``ba_*`` ops (their output shapes), so that ``torch.compile`` and
+    ``torch.library.opcheck`` cover them as they cover the geometry ops."""
+
+    def eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras, dense):  # noqa: ANN001, ANN202, ARG001
+        nc, Nf = Jc.shape[2], point_offsets.shape[0] - 1
+        n = num_cameras * nc
+        S = Jc.new_empty(n, n) if dense else Jc.new_empty(0, 0)
+        return (
+            S,
+            Jc.new_empty(n),
+            Jc.new_empty(num_cameras, nc, nc),
+            Jc.new_empty(num_cameras, nc, nc),
+            Jc.new_empty(Nf, 3, 3),
+            Jc.new_empty(Nf, 3),
+        )
+
+    def back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras):  # noqa: ANN001, ANN202, ARG001
+        return Jc.new_empty(point_offsets.shape[0] - 1, 3), torch.empty((), dtype=torch.float64, device=Jc.device)
+
+    def schur_matvec(Jc, Jp, obs_camera, point_order, point_offsets, point_inverse, ftf, x):  # noqa: ANN001, ANN202, ARG001
+        return Jc.new_empty(ftf.shape[0] * Jc.shape[2])
+
+    def scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale):  # noqa: ANN001, ANN202, ARG001
+        return (
+            torch.empty_like(Jc),
+            torch.empty_like(Jp),
+            torch.empty_like(camera_scale),
+            torch.empty_like(point_scale),
+            torch.empty_like(camera_scale),
+            torch.empty_like(point_scale),
+            torch.empty((), dtype=torch.bool, device=Jc.device),
+        )
+
+    for name, fake in (
+        ("eliminate", eliminate),
+        ("back_substitute", back_substitute),
+        ("schur_matvec", schur_matvec),
+        ("scale", scale),
+    ):
+        torch.library.register_fake(f"torch_imgeom::ba_{name}", fake)
+
+
+if LOADED:
+    register_bundle_adjustment_fakes()

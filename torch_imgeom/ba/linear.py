@@ -203,11 +203,10 @@ def scale(
 ) -> Scaled:
     """Scale the Jacobian's columns; their squared norms and the gradient, in one pass."""
     if use_cpp(Jc):
-        return Scaled(
-            *_kernels().ba_scale(  # type: ignore[attr-defined]
-                Jc, Jp, r, s.obs_camera, s.point_order, s.point_offsets, camera_scale, point_scale
-            )
+        Jcs, Jps, camera_norms, point_norms, camera_gradient, point_gradient, finite = _kernels().ba_scale(  # type: ignore[attr-defined]
+            Jc, Jp, r, s.obs_camera, s.point_order, s.point_offsets, camera_scale, point_scale
         )
+        return Scaled(Jcs, Jps, camera_norms, point_norms, camera_gradient, point_gradient, bool(finite))
     Cf = camera_scale.shape[0]
     Nf = point_scale.shape[0]
     finite = bool(torch.isfinite(r).all() & torch.isfinite(Jc).all() & torch.isfinite(Jp).all())
