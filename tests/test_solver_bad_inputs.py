@@ -5,6 +5,7 @@ import torch
 
 from torch_imgeom.ba import bundle_adjust, bundle_adjust_bal, synthetic_problem
 from torch_imgeom.bal import parse_bal
+from torch_imgeom.lm import Status
 from torch_imgeom.refine import levenberg_marquardt, refine_homography, refine_pose
 
 F64 = torch.float64
@@ -121,3 +122,143 @@ def test_a_bal_file_cut_inside_its_last_number_is_reported():
             parse_bal(text[:-cut])
     # Hand-written numbers without a final newline are not judged.
     assert parse_bal("1 1 1\n0 0 -1.5 2.0\n0 0 0 0 0 0 1 0 0\n0 0 -1").num_points == 1
+
+
+# --- the table: argument class x solver argument -> a clear error naming the argument -------------
+
+_G = torch.Generator().manual_seed(3)
+_X = torch.randn(2, 6, 3, generator=_G, dtype=F64) + torch.tensor([0.0, 0.0, 5.0], dtype=F64)
+_POSE = {
+    "omega": torch.zeros(2, 3, dtype=F64),
+    "t": torch.zeros(2, 3, dtype=F64),
+    "X": _X,
+    "x": _X[..., :2] / _X[..., 2:],
+}
+_BA, _ = synthetic_problem(num_cameras=3, num_points=10, seed=0)
+_BA_ARGS = {
+    "cameras": _BA.cameras,
+    "points": _BA.points,
+    "camera_index": _BA.camera_index,
+    "point_index": _BA.point_index,
+    "observations": _BA.observations,
+}
+
+SOLVERS = {
+    "levenberg_marquardt": (
+        lambda **a: levenberg_marquardt(**a),
+        {"residual_fn": linear, "x0": torch.zeros(B, 2, dtype=F64)},
+    ),
+    "refine_pose": (lambda **a: refine_pose(**a), _POSE),
+    "refine_homography": (
+        lambda **a: refine_homography(**a),
+        {"H": torch.eye(3, dtype=F64)[None].repeat(2, 1, 1), "x1": _POSE["x"], "x2": _POSE["x"] + 0.01},
+    ),
+    "bundle_adjust": (lambda **a: bundle_adjust(**a), _BA_ARGS),
+    "synthetic_problem": (lambda **a: synthetic_problem(**a), {"num_cameras": 3, "num_points": 5}),
+}
+
+# (solver, argument, bad value, error, what the message must say)
+TABLE = [
+    ("levenberg_marquardt", "residual_fn", 3, TypeError, "'residual_fn' must be callable, got int"),
+    ("levenberg_marquardt", "update_fn", "x + dx", TypeError, "'update_fn' must be callable, got str"),
+    ("levenberg_marquardt", "indexed", "yes", TypeError, "'indexed' must be a bool"),
+    (
+        "levenberg_marquardt",
+        "x0",
+        torch.zeros(B, 0, dtype=F64),
+        ValueError,
+        r"'x0' must have shape \(B, P\) with P >= 1",
+    ),
+    ("levenberg_marquardt", "x0", [[0.0, 0.0]], TypeError, "'x0' must be a torch.Tensor, got list"),
+    ("levenberg_marquardt", "residual_block_size", True, ValueError, "'residual_block_size' must be a positive int"),
+    ("levenberg_marquardt", "chunk_size", True, ValueError, "'chunk_size' must be a positive int or None"),
+    ("levenberg_marquardt", "weights", torch.ones(B, M, dtype=torch.int64), TypeError, "'weights' must have a real"),
+    ("levenberg_marquardt", "mask", torch.ones(B, M), TypeError, "'mask' must be a torch.bool tensor"),
+    ("levenberg_marquardt", "skip", [True] * B, ValueError, "'skip' must be a bool tensor"),
+    ("levenberg_marquardt", "max_iterations", 1.5, ValueError, "'max_iterations' must be a nonnegative int"),
+    ("levenberg_marquardt", "function_tolerance", float("inf"), ValueError, "'function_tolerance' must be a positive"),
+    ("levenberg_marquardt", "min_diagonal", float("nan"), ValueError, "'min_diagonal' must be a positive"),
+    ("levenberg_marquardt", "options", {"max_iterations": 3}, TypeError, "'options' must be a SolverOptions"),
+    ("refine_pose", "omega", torch.zeros(2, 3, dtype=torch.float16), TypeError, "'omega' must be float32 or float64"),
+    ("refine_pose", "t", torch.zeros(3, 3, dtype=F64), ValueError, r"'t' \(3, 3\) must have B = 2 rows"),
+    ("refine_pose", "X", _X[:, :, :2], ValueError, r"'X' must have shape \(B, N, 3\)"),
+    ("refine_pose", "x", _POSE["x"][:, :5], ValueError, r"'x' must have shape \(2, 6, 2\)"),
+    ("refine_pose", "x", _POSE["x"].float(), TypeError, "must share one dtype"),
+    ("refine_pose", "mask", torch.ones(2, 5, dtype=torch.bool), ValueError, r"'mask' must have shape \(2, 6\)"),
+    ("refine_pose", "weights", torch.ones(2, 6, 1, dtype=F64), ValueError, r"'weights' must have shape \(2, 6\)"),
+    ("refine_pose", "loss", "l2", ValueError, "'loss' must be one of"),
+    ("refine_pose", "loss_scale", -1.0, ValueError, "'loss_scale' must be a positive finite"),
+    ("refine_pose", "chunk_size", 0, ValueError, "'chunk_size' must be a positive int"),
+    ("refine_pose", "backward", "adjoint", ValueError, "'backward' must be one of"),
+    ("refine_homography", "H", torch.eye(3, dtype=F64), ValueError, r"'H' must have shape \(B, 3, 3\)"),
+    ("refine_homography", "x2", torch.zeros(2, 6, 3, dtype=F64), ValueError, r"'x2' must have shape \(2, 6, 2\)"),
+    ("refine_homography", "H", torch.eye(3, dtype=torch.bfloat16)[None], TypeError, "'H' must be float32 or float64"),
+    ("bundle_adjust", "camera_model", 3, TypeError, "'camera_model' must be one of"),
+    ("bundle_adjust", "camera_model", "pinhole", ValueError, "'camera_model' must be one of"),
+    ("bundle_adjust", "fix_intrinsics", "no", TypeError, "'fix_intrinsics' must be a bool"),
+    ("bundle_adjust", "distributed", 1, TypeError, "'distributed' must be a bool"),
+    ("bundle_adjust", "callback", 3, TypeError, "'callback' must be callable"),
+    ("bundle_adjust", "solver", "sparse_schur", ValueError, "'solver' must be one of"),
+    ("bundle_adjust", "camera_index", _BA.camera_index.int(), TypeError, "'camera_index' must be an int64 tensor"),
+    ("bundle_adjust", "point_index", _BA.point_index + 100, ValueError, "has point_index 1"),
+    ("bundle_adjust", "observations", _BA.observations[:-1], ValueError, r"'camera_index' must have shape"),
+    ("bundle_adjust", "points", _BA.points.clone().fill_(float("nan")), ValueError, "points row 0 is not finite"),
+    ("bundle_adjust", "cameras", _BA.cameras[:, :8], ValueError, r"'cameras' must have shape \(\*, 9\)"),
+    ("bundle_adjust", "fixed_cameras", 2, TypeError, "'fixed_cameras' must be a sequence of indices"),
+    ("bundle_adjust", "fixed_points", [True, 2], TypeError, "'fixed_points' must hold int indices"),
+    ("bundle_adjust", "loss_scale", float("inf"), ValueError, "'loss_scale' must be a positive finite"),
+    (
+        "bundle_adjust",
+        "max_linear_solver_iterations",
+        0,
+        ValueError,
+        "'max_linear_solver_iterations' must be a positive",
+    ),
+    ("synthetic_problem", "num_cameras", 0, ValueError, "'num_cameras' must be at least 2"),
+    ("synthetic_problem", "num_points", 2.5, TypeError, "'num_points' must be an int"),
+    ("synthetic_problem", "noise", float("nan"), ValueError, "'noise' must be a finite number"),
+    ("synthetic_problem", "views_per_point", (3, 2), ValueError, "'views_per_point' must be"),
+    ("synthetic_problem", "dtype", torch.int64, TypeError, "'dtype' must be torch.float32 or torch.float64"),
+]
+
+
+@pytest.mark.parametrize(
+    ("solver", "argument", "value", "error", "match"),
+    TABLE,
+    ids=[f"{s}-{a}-{i}" for i, (s, a, *_rest) in enumerate(TABLE)],
+)
+def test_every_bad_argument_gets_a_clear_error(solver, argument, value, error, match):
+    call, good = SOLVERS[solver]
+    with pytest.raises(error, match=match) as raised:
+        call(**{**good, argument: value})
+    assert str(raised.value).startswith(f"{solver}:"), raised.value  # names the function too
+
+
+@pytest.mark.parametrize("solver", list(SOLVERS))
+def test_the_table_s_good_calls_run(solver):
+    call, good = SOLVERS[solver]
+    call(**good)
+
+
+@pytest.mark.parametrize(
+    ("loss", "scale", "dtype"),
+    [("cauchy", 1e-300, F64), ("cauchy", 1e300, F64), ("huber", 1e-25, torch.float32), ("cauchy", 1e30, torch.float32)],
+)
+def test_a_loss_scale_whose_square_leaves_the_dtype_is_rejected(loss, scale, dtype):
+    with pytest.raises(ValueError, match=rf"'loss_scale' must be within .* for {dtype}"):
+        refine_pose(*(t.to(dtype) for t in _POSE.values()), loss=loss, loss_scale=scale)
+    # The extremes of the range still solve.
+    tiny = torch.finfo(dtype).tiny ** 0.5 * 1.01
+    result = refine_pose(*(t.to(dtype) for t in _POSE.values()), loss=loss, loss_scale=tiny)
+    assert result.status.ne(int(Status.NUMERICAL_FAILURE)).all()
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf"])
+def test_a_non_finite_problem_is_a_numerical_failure_and_leaves_the_batch_alone(bad):
+    good = refine_pose(*_POSE.values(), max_iterations=20)
+    x = _POSE["x"].clone()
+    x[1, 2, 0] = float(bad)
+    mixed = refine_pose(_POSE["omega"], _POSE["t"], _POSE["X"], x, max_iterations=20)
+    assert int(mixed.status[1]) == Status.NUMERICAL_FAILURE
+    assert torch.equal(mixed.x[0], good.x[0]) and int(mixed.status[0]) == int(good.status[0])
+    assert torch.equal(mixed.x[1], torch.cat([_POSE["omega"][1], _POSE["t"][1]]))  # left where it started

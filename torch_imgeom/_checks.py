@@ -173,3 +173,27 @@ def validate(signature: Signature, inputs: Sequence[object]) -> tuple[torch.Size
         arg.name: tuple(x.shape[: x.dim() - len(arg.tail)]) for arg, x in zip(signature.args, tensors, strict=True)
     }
     return broadcast_batch(fn, batches), sizes
+
+
+def check_bool(fn: str, name: str, value: object) -> bool:
+    """A bool argument (not a truthy string or an int)."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{fn}: argument '{name}' must be a bool, got {value!r}")
+    return value
+
+
+def check_callable(fn: str, name: str, value: object, optional: bool = False) -> None:
+    """A function argument (``None`` allowed when ``optional``)."""
+    if value is None and optional:
+        return
+    if not callable(value):
+        raise TypeError(f"{fn}: argument '{name}' must be callable, got {type(value).__name__}")
+
+
+def check_int(fn: str, name: str, value: object, least: int) -> int:
+    """An int argument (a bool is not one) of at least ``least``."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{fn}: argument '{name}' must be an int, got {value!r}")
+    if value < least:
+        raise ValueError(f"{fn}: argument '{name}' must be at least {least}, got {value}")
+    return value

@@ -9,7 +9,7 @@ from typing import Any
 import torch
 
 from .._backend import threads_for_kernels
-from .._checks import check_same_dtype_device
+from .._checks import check_bool, check_callable, check_same_dtype_device
 from ..lm import CONVERGED, Loss, SolverOptions, Status
 from ..lm.implicit import wants_gradient
 from ..refine.minimizer import check_solver_dtype
@@ -258,6 +258,16 @@ def bundle_adjust(
         (True, True)
     """
     fn = "bundle_adjust"
+    check_bool(fn, "fix_intrinsics", fix_intrinsics)
+    check_bool(fn, "distributed", distributed)
+    check_callable(fn, "callback", callback, optional=True)
+    if not isinstance(camera_model, str) and not all(
+        hasattr(camera_model, attribute) for attribute in ("num_params", "num_intrinsics", "project", "depth")
+    ):
+        raise TypeError(
+            f"{fn}: 'camera_model' must be one of {tuple(CAMERA_MODELS)} or a CameraModel, "
+            f"got {type(camera_model).__name__}"
+        )
     model = (
         CAMERA_MODELS[camera_model]()
         if isinstance(camera_model, str) and camera_model in CAMERA_MODELS
@@ -269,6 +279,8 @@ def bundle_adjust(
         raise ValueError(f"{fn}: 'solver' must be one of {SOLVERS}, got {solver!r}")
     opts = SolverOptions.merged(fn, options, overrides)
     robust, scale = Loss.from_arguments(fn, loss, loss_scale)
+    if isinstance(cameras, torch.Tensor) and cameras.dtype in (torch.float32, torch.float64):
+        robust.check_range(fn, cameras.dtype)
     grad_wanted = wants_gradient(opts.backward, [cameras, points, observations, scale])
     if grad_wanted and (opts.backward == "unroll" or distributed):
         raise NotImplementedError(

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .._checks import check_int
 from ..bal import BALProblem
 from ..projection import project_points_bal
 
@@ -73,6 +74,24 @@ def synthetic_problem(
         >>> problem.num_cameras, problem.num_points, problem.num_observations >= 200
         (5, 100, True)
     """
+    fn = "synthetic_problem"
+    check_int(fn, "num_cameras", num_cameras, 2)
+    check_int(fn, "num_points", num_points, 1)
+    check_int(fn, "seed", seed, 0)
+    if (
+        not isinstance(views_per_point, tuple | list)
+        or len(views_per_point) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in views_per_point)
+        or not 1 <= views_per_point[0] <= views_per_point[1]
+    ):
+        raise ValueError(
+            f"{fn}: 'views_per_point' must be (low, high) ints with 1 <= low <= high, got {views_per_point!r}"
+        )
+    for name, value in (("noise", noise), ("perturbation", perturbation)):
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
+            raise ValueError(f"{fn}: '{name}' must be a finite number >= 0, got {value!r}")
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{fn}: 'dtype' must be torch.float32 or torch.float64 (the solver's dtypes), got {dtype!r}")
     g = torch.Generator().manual_seed(seed)
     f64 = torch.float64
     angles = torch.arange(num_cameras, dtype=f64) * (2 * math.pi / max(num_cameras, 1))

@@ -49,6 +49,20 @@ class Loss:
             return -1.0 / (a2 * q * q)
         return torch.zeros_like(s)
 
+    def check_range(self, fn: str, dtype: torch.dtype) -> Loss:
+        """A robust loss's ``a^2`` must be a normal number of the solve's dtype: a smaller or larger
+        scale would underflow to 0 or overflow to inf in ``s / a^2`` (and every problem fail)."""
+        if self.trivial:
+            return self
+        info = torch.finfo(dtype)
+        lowest, highest = math.sqrt(info.tiny), math.sqrt(info.max)
+        if not lowest <= self.scale <= highest:
+            raise ValueError(
+                f"{fn}: 'loss_scale' must be within {lowest:.3g}..{highest:.3g} for {dtype} (its square a normal "
+                f"number), got {self.scale!r}"
+            )
+        return self
+
     @classmethod
     def from_arguments(cls, fn: str, name: str, scale: object) -> tuple[Loss, torch.Tensor | None]:
         """The checked loss of a solver's ``loss`` and ``loss_scale`` arguments, and the scale

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any
@@ -80,8 +81,8 @@ class SolverOptions:
                 if isinstance(value, bool) or not isinstance(value, int) or value < least:
                     kind = "nonnegative" if least == 0 else "positive"
                     raise ValueError(f"{fn}: '{f.name}' must be a {kind} int, got {value!r}")
-            elif isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-                raise ValueError(f"{fn}: '{f.name}' must be a positive number, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+                raise ValueError(f"{fn}: '{f.name}' must be a positive number (finite), got {value!r}")
         if self.min_diagonal > self.max_diagonal:
             raise ValueError(f"{fn}: 'min_diagonal' {self.min_diagonal} exceeds 'max_diagonal' {self.max_diagonal}")
         return self

@@ -163,6 +163,7 @@ def refine_homography(
             raise ValueError(f"{fn}: argument 'weights' must have shape ({B}, {N}), got {tuple(weights.shape)}")
     settings = SolverOptions.merged(fn, options, overrides, BATCHED_OPTIONS)
     robust, scale = Loss.from_arguments(fn, loss, loss_scale)
+    robust.check_range(fn, x1.dtype)
     grad_wanted = wants_gradient(settings.backward, (H, x1, x2, weights, scale))
     unroll = grad_wanted and settings.backward == "unroll"
     keep = (

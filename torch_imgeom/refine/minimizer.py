@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from .._checks import check_same_dtype_device, check_tensor, check_trailing
+from .._checks import check_bool, check_callable, check_same_dtype_device, check_tensor, check_trailing
 from ..lm import BUNDLE_ADJUSTMENT_ONLY, CONVERGED, LevenbergMarquardtStrategy, Loss, SolverOptions, Status
 from ..lm.implicit import CostModel, differentiable_solution, wants_gradient
 
@@ -107,7 +107,7 @@ class Linearization:
 
 def check_chunk_size(fn: str, chunk_size: object) -> None:
     """``chunk_size``: a positive int or None (evaluate the whole batch at once)."""
-    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"{fn}: 'chunk_size' must be a positive int or None, got {chunk_size!r}")
 
 
@@ -213,14 +213,18 @@ def levenberg_marquardt(
         True
     """
     fn = "levenberg_marquardt"
+    check_callable(fn, "residual_fn", residual_fn)
+    check_callable(fn, "update_fn", update_fn, optional=True)
+    check_bool(fn, "indexed", indexed)
     check_solver_dtype(fn, "x0", x0)
     check_trailing(fn, "x0", x0, (None,), ("P",))
-    if x0.dim() != 2:
-        raise ValueError(f"{fn}: argument 'x0' must have shape (B, P), got {tuple(x0.shape)}")
+    if x0.dim() != 2 or x0.shape[1] < 1:
+        raise ValueError(f"{fn}: argument 'x0' must have shape (B, P) with P >= 1, got {tuple(x0.shape)}")
     settings = SolverOptions.merged(fn, options, overrides, BATCHED_OPTIONS)
     robust, scale = Loss.from_arguments(fn, loss, loss_scale)
+    robust.check_range(fn, x0.dtype)
     check_chunk_size(fn, chunk_size)
-    if not isinstance(residual_block_size, int) or residual_block_size < 1:
+    if isinstance(residual_block_size, bool) or not isinstance(residual_block_size, int) or residual_block_size < 1:
         raise ValueError(f"{fn}: 'residual_block_size' must be a positive int, got {residual_block_size!r}")
     named = check_params(fn, params)
     B = x0.shape[0]

@@ -149,6 +149,7 @@ def refine_pose(
         check_same_dtype_device(fn, {"X": X, "weights": weights})
     settings = SolverOptions.merged(fn, options, overrides, BATCHED_OPTIONS)
     robust, scale = Loss.from_arguments(fn, loss, loss_scale)
+    robust.check_range(fn, X.dtype)
     check_chunk_size(fn, chunk_size)
     params0 = torch.cat([omega, t], dim=-1)
     grad_wanted = wants_gradient(settings.backward, (params0, X, x, weights, scale))
