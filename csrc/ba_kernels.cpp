@@ -108,6 +108,9 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
   check(camera_damping.sizes() == at::IntArrayRef({Cf, nc}), "camera_damping must have shape (Cf, nc)");
   check(point_damping.sizes() == at::IntArrayRef({Nf, 3}), "point_damping must have shape (Nf, 3)");
   check(r.sizes() == at::IntArrayRef({O, 2}), "residuals must have shape (O, 2)");
+  check(r.scalar_type() == Jc.scalar_type() && camera_damping.scalar_type() == Jc.scalar_type() &&
+            point_damping.scalar_type() == Jc.scalar_type(),
+        "residuals, camera_damping and point_damping of J_camera's dtype");
   const auto opts = Jc.options();
   Tensor S = dense ? at::empty({Cf * nc, Cf * nc}, opts) : at::empty({0, 0}, opts);
   Tensor rhs = at::empty({Cf * nc}, opts), blocks = at::empty({Cf, nc, nc}, opts), ftf = at::empty({Cf, nc, nc}, opts);

@@ -116,3 +116,15 @@ def test_ba_kernels_pass_opcheck(name):
     """Their fake kernels (torch_imgeom/ba/linear.py) give the real outputs' shapes: torch.compile
     and opcheck cover them like the geometry ops."""
     torch.library.opcheck(getattr(torch.ops.torch_imgeom, name).default, _kernel_inputs()[name])
+
+
+@pytest.mark.parametrize("name", ["ba_eliminate", "ba_back_substitute", "ba_schur_matvec", "ba_scale"])
+def test_ba_kernels_name_a_wrong_dtype(name):
+    """Every floating input but J_camera in float32 against float64 Jacobians: a ValueError, not a raw
+    dtype error from inside the kernel."""
+    for i, arg in enumerate(_kernel_inputs()[name]):
+        if isinstance(arg, torch.Tensor) and arg.dtype == torch.float64 and i > 0:
+            args = list(_kernel_inputs()[name])
+            args[i] = arg.float()
+            with pytest.raises(ValueError, match="torch_imgeom.ba kernels:"):
+                getattr(torch.ops.torch_imgeom, name)(*args)

@@ -197,7 +197,7 @@ def test_update_fn_is_used():
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
-        ({"x0": torch.zeros(3, dtype=F64)}, ValueError, r"'x0' must have shape \(B, P\), got \(3,\)"),
+        ({"x0": torch.zeros(3, dtype=F64)}, ValueError, r"'x0' must have shape \(B, P\) with P >= 1, got \(3,\)"),
         (
             {"x0": torch.zeros(2, 2, dtype=torch.int64)},
             TypeError,

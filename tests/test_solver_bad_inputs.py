@@ -1,5 +1,7 @@
 """Bad inputs to the solvers get a TypeError/ValueError naming the argument (issue 21's cases)."""
 
+import pathlib
+
 import pytest
 import torch
 
@@ -262,3 +264,37 @@ def test_a_non_finite_problem_is_a_numerical_failure_and_leaves_the_batch_alone(
     assert int(mixed.status[1]) == Status.NUMERICAL_FAILURE
     assert torch.equal(mixed.x[0], good.x[0]) and int(mixed.status[0]) == int(good.status[0])
     assert torch.equal(mixed.x[1], torch.cat([_POSE["omega"][1], _POSE["t"][1]]))  # left where it started
+
+
+# --- docs/bad_input.md's table is this file's TABLE -----------------------------------------------
+
+DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "bad_input.md"
+BEGIN, END = "<!-- table: tests/test_solver_bad_inputs.py -->", "<!-- end of table -->"
+
+
+def _describe(value):
+    if isinstance(value, torch.Tensor):
+        return f"tensor {tuple(value.shape)} {str(value.dtype).replace('torch.', '')}"
+    if callable(value):
+        return "a function"
+    return repr(value)
+
+
+def render_table():
+    lines = ["| solver | argument | given | error | the message says |", "|---|---|---|---|---|"]
+    for solver, argument, value, error, match in TABLE:
+        said = match.replace("\\", "").replace("|", "\\|")
+        lines.append(f"| `{solver}` | `{argument}` | {_describe(value)} | {error.__name__} | {said} |")
+    return "\n".join(lines)
+
+
+def test_the_bad_input_doc_lists_the_table():
+    text = DOC.read_text()
+    table = text[text.index(BEGIN) + len(BEGIN) : text.index(END)].strip()
+    assert table == render_table(), "docs/bad_input.md is stale: run python tests/test_solver_bad_inputs.py"
+
+
+if __name__ == "__main__":
+    text = DOC.read_text()
+    DOC.write_text(text[: text.index(BEGIN) + len(BEGIN)] + "\n" + render_table() + "\n" + text[text.index(END) :])
+    print(f"wrote {DOC}")
