@@ -20,6 +20,7 @@ import pathlib
 import time
 
 import torch
+from bench_refine import _theseus_classes
 
 import torch_imgeom
 from torch_imgeom.refine import refine_pose
@@ -86,31 +87,8 @@ def theseus_method(th, loss: str, mode: str):
         def _linearize_impl(s, radius):
             return torch.where(s <= radius, torch.ones_like(s), torch.sqrt(radius / s))
 
-    class Reprojection(th.CostFunction):
-        def __init__(self, pose, point, observed, name=None):
-            super().__init__(th.ScaleCostWeight(torch.tensor(1.0, dtype=pose.dtype)), name=name)
-            self.pose, self.point, self.observed = pose, point, observed
-            self.register_optim_vars(["pose"])
-            self.register_aux_vars(["point", "observed"])
-
-        def error(self):
-            P = self.pose.transform_from(self.point).tensor
-            return P[:, :2] / P[:, 2:] - self.observed.tensor
-
-        def jacobians(self):
-            J: list[torch.Tensor] = []
-            P = self.pose.transform_from(self.point, jacobians=J).tensor
-            inv_z = 1.0 / P[:, 2:]
-            projected = P[:, :2] * inv_z
-            return [(J[0][:, :2] - projected.unsqueeze(2) * J[0][:, 2:3]) * inv_z.unsqueeze(2)], (
-                projected - self.observed.tensor
-            )
-
-        def dim(self):
-            return 2
-
-        def _copy_impl(self, new_name=None):
-            return Reprojection(self.pose.copy(), self.point.copy(), self.observed.copy(), name=new_name)
+    # theseus's normalized reprojection cost, as benchmarks/bench_refine.py builds it (Jacobians by hand).
+    Reprojection = _theseus_classes(th)[1]
 
     def run(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, float, float]:
         N = p["X"].shape[1]

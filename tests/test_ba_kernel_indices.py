@@ -126,5 +126,5 @@ def test_ba_kernels_name_a_wrong_dtype(name):
         if isinstance(arg, torch.Tensor) and arg.dtype == torch.float64 and i > 0:
             args = list(_kernel_inputs()[name])
             args[i] = arg.float()
-            with pytest.raises(ValueError, match="torch_imgeom.ba kernels:"):
+            with pytest.raises(ValueError, match=r"torch_imgeom\.ba kernels:"):
                 getattr(torch.ops.torch_imgeom, name)(*args)

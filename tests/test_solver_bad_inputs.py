@@ -4,6 +4,8 @@ import pathlib
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from torch_imgeom.ba import bundle_adjust, bundle_adjust_bal, synthetic_problem
 from torch_imgeom.bal import parse_bal
@@ -298,3 +300,76 @@ if __name__ == "__main__":
     text = DOC.read_text()
     DOC.write_text(text[: text.index(BEGIN) + len(BEGIN)] + "\n" + render_table() + "\n" + text[text.index(END) :])
     print(f"wrote {DOC}")
+
+
+# --- hypothesis: random argument classes on refine_pose and levenberg_marquardt --------------------
+
+SHAPES = st.sampled_from(["good", "B+1", "N-1", "k+1", "no batch", "extra dim"])
+DTYPES = st.sampled_from([F64, torch.float32, torch.float16, torch.bfloat16, torch.int64, torch.bool])
+VALUES = st.sampled_from(["finite", "nan", "inf", "-inf", "huge"])
+
+
+def _bend(t, shape, dtype, value, which):
+    """t with one argument class applied: a shape, a dtype, or a non-finite entry in problem `which`."""
+    if shape == "B+1":
+        t = torch.cat([t, t[:1]])
+    elif shape == "N-1" and t.dim() == 3:
+        t = t[:, :-1]
+    elif shape == "k+1":
+        t = torch.cat([t, t[..., :1]], -1)
+    elif shape == "no batch":
+        t = t[0]
+    elif shape == "extra dim":
+        t = t[None]
+    if value != "finite" and t.dim() >= 2 and t.shape[0] > which:
+        t = t.clone()
+        t[which].view(-1)[0] = {"nan": float("nan"), "inf": float("inf"), "-inf": -float("inf"), "huge": 1e300}[value]
+    return t.to(dtype)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(name=st.sampled_from(list(_POSE)), shape=SHAPES, dtype=DTYPES, value=VALUES, which=st.integers(0, 1))
+def test_refine_pose_under_random_bad_arguments(name, shape, dtype, value, which):
+    """Either a TypeError/ValueError that names refine_pose and the argument, or a solve in which only
+    the bent problem may fail, and a non-finite problem does fail (NUMERICAL_FAILURE)."""
+    args = dict(_POSE)
+    args[name] = _bend(args[name], shape, dtype, value, which)
+    try:
+        result = refine_pose(**args, max_iterations=20)
+    except (TypeError, ValueError) as error:
+        # It names the bent argument, or the one whose shape it must match.
+        assert str(error).startswith("refine_pose:") and any(f"'{n}'" in str(error) for n in _POSE), error
+        return
+    unchanged_shape = shape == "good" or (shape == "N-1" and name in ("omega", "t"))
+    assert unchanged_shape and dtype == F64  # every other class is an error
+    clean = refine_pose(**_POSE, max_iterations=20)
+    other = 1 - which
+    assert torch.equal(result.x[other], clean.x[other])
+    if value in ("nan", "inf", "-inf"):
+        assert int(result.status[which]) in (Status.NUMERICAL_FAILURE, Status.POINTS_BEHIND_CAMERA)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(
+    rows=st.sampled_from([B - 1, B, B + 1]),
+    m=st.sampled_from([M - 1, M, M + 1]),
+    p=st.sampled_from([1, 2, 3]),
+    dtype=st.sampled_from([F64, torch.float32]),
+    indexed=st.booleans(),
+)
+def test_levenberg_marquardt_under_random_residual_functions(rows, m, p, dtype, indexed):
+    """A residual function returning any shape or dtype: a clear error naming it, or the good solve."""
+
+    def residual_fn(x, *_index):
+        K = x.shape[0] if indexed else rows
+        r = x[:, :1].to(dtype).expand(K, m) if x.shape[0] == K else torch.zeros(K, m, dtype=dtype)
+        return r, torch.ones(K, m, p, dtype=dtype)
+
+    good = (indexed or rows == B) and p == 2 and dtype == F64
+    try:
+        result = levenberg_marquardt(residual_fn, torch.zeros(B, 2, dtype=F64), indexed=indexed, max_iterations=5)
+    except (TypeError, ValueError) as error:
+        assert not good, error
+        assert str(error).startswith("levenberg_marquardt: residual_fn"), error
+        return
+    assert good and result.status.ne(int(Status.RUNNING)).all()
