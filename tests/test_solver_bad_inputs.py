@@ -373,3 +373,21 @@ def test_levenberg_marquardt_under_random_residual_functions(rows, m, p, dtype, 
         assert str(error).startswith("levenberg_marquardt: residual_fn"), error
         return
     assert good and result.status.ne(int(Status.RUNNING)).all()
+
+
+def test_solver_results_pickle():
+    """A result crosses processes (DataLoader workers, multiprocessing): its tensors travel; the
+    evaluator behind covariance() may be the user's local function, so it does not."""
+    import pickle
+
+    targets = torch.tensor([[1.0, 2.0]], dtype=F64)
+    result = levenberg_marquardt(lambda x: (x * x - targets, torch.diag_embed(2 * x)), torch.ones(1, 2, dtype=F64))
+    back = pickle.loads(pickle.dumps(result))
+    assert torch.equal(back.x, result.x) and torch.equal(back.status, result.status)
+    assert torch.isfinite(result.covariance()).all()
+    with pytest.raises(RuntimeError, match="covariance: this result holds no way to evaluate its problems"):
+        back.covariance()
+    pose = pickle.loads(pickle.dumps(refine_pose(**_POSE)))
+    assert pose.omega.shape == (2, 3)
+    ba = bundle_adjust(**_BA_ARGS, fixed_cameras=[0, 1])
+    assert pickle.loads(pickle.dumps(ba)).covariance()[0].shape == ba.covariance()[0].shape

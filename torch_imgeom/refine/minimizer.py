@@ -60,6 +60,11 @@ class LMResult:
         """The status of each problem as a name, e.g. ``'FUNCTION_TOLERANCE'``."""
         return [Status(int(s)).name for s in self.status.tolist()]
 
+    def __getstate__(self) -> dict[str, object]:
+        # The problems' evaluator (for covariance()) may hold the user's local functions: it
+        # does not travel; an unpickled result's covariance() says so.
+        return {**self.__dict__, "_gauss_newton": None}
+
     def covariance(self) -> torch.Tensor:
         """The covariance of each solution, ``(J~^T J~)^-1`` at ``x``, shape ``(B, P, P)``.
 
@@ -71,7 +76,10 @@ class LMResult:
         ``J~^T J~`` is not positive definite (rank deficient, non-finite) gets nan.
         """
         if self._gauss_newton is None:
-            raise RuntimeError("covariance: this result holds no way to evaluate its problems")
+            raise RuntimeError(
+                "covariance: this result holds no way to evaluate its problems (it was pickled, or built by hand): "
+                "call covariance() on the solver's own result"
+            )
         x = self.x.detach()
         B, P = x.shape
         out = torch.full((B, P, P), torch.nan, dtype=x.dtype, device=x.device)
