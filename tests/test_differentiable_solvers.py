@@ -638,3 +638,44 @@ def test_bundle_adjust_covariance_is_the_dense_inverse(ba_problem, loss):
     )
     with pytest.raises(ValueError, match="the gauge is not fixed"):
         gauge.covariance()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("loss", LOSSES)
+def test_refine_pose_closed_form_pullback_is_autograd_s(loss, backend, monkeypatch):
+    """The closed-form backward (_pose_pullback) against the double backward it replaces, for every
+    input at once (x, X, weights with a dropped nan point, a tensor scale; the solution and both costs)."""
+    start, data = pose_data()
+    x, keep = data["x"].clone(), data["weights"].clone()
+    x[2, 4] = torch.nan
+    keep[2, 4] = 0.0
+
+    def grads():
+        live = {
+            "X": data["X"].clone().requires_grad_(True),
+            "x": x.clone().requires_grad_(True),
+            "weights": keep.clone().requires_grad_(True),
+            "loss_scale": torch.tensor(SCALE, dtype=F64, requires_grad=True),
+        }
+        with torch_imgeom.use_backend(backend):
+            result = refine_pose(
+                start[:, :3],
+                start[:, 3:],
+                live["X"],
+                live["x"],
+                weights=live["weights"],
+                loss=loss,
+                loss_scale=live["loss_scale"],
+                **TIGHT,
+            )
+        v = torch.randn(3, 6, dtype=F64, generator=torch.Generator().manual_seed(9))
+        ((result.x * v).sum() + 3.0 * result.final_cost.sum() - 2.0 * result.initial_cost.sum()).backward()
+        return {k: t.grad for k, t in live.items()}
+
+    closed = grads()
+    monkeypatch.setattr(torch_imgeom.refine.pose, "_pose_pullback", lambda *_args: None)
+    reference = grads()
+    for name in closed:
+        assert torch.isfinite(closed[name]).all(), name
+        scale = float(reference[name].abs().max()) + 1e-300
+        assert torch.allclose(closed[name], reference[name], rtol=1e-9, atol=1e-11 * scale), name

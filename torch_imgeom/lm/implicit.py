@@ -61,6 +61,12 @@ class CostModel:
     #: ``(x, index) -> (g, H)`` in closed form, when the problem has one (``refine_pose``);
     #: else both come from autograd (double backward through the residuals).
     hessian: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None
+    #: ``(x, index, lam, c_bar) -> surrogate``: a scalar whose gradient in the data is
+    #: ``-d(lam . g)/dtheta + c_bar dF/dtheta`` at ``x``, in closed form (``refine_pose``); else
+    #: the backward takes it by autograd's double backward through the residuals.
+    pullback: Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None], torch.Tensor] | None = (
+        None
+    )
 
     def cost(self, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """``0.5 sum rho(|w r|^2)`` of the problems ``index`` at ``x``, shape ``(K,)``."""
@@ -161,6 +167,23 @@ class _DifferentiableSolution(torch.autograd.Function):
             total = term if total is None else total + term
 
         with torch.enable_grad():
+            if model.pullback is not None:
+                # Closed form: lambda on the solved problems, the costs' c_bar on the finite ones.
+                lam = None
+                if x_bar is not None and state.index.numel():
+                    lam = torch.cholesky_solve(x_bar[state.index].unsqueeze(-1), state.factor).squeeze(-1)
+                for rows, at, bar, multipliers in (
+                    (state.final_rows, state.x, final_bar, lam),
+                    (state.initial_rows, state.x0, initial_bar, None),
+                ):
+                    if rows is state.final_rows and lam is not None:
+                        # lambda lives on state.index, a subset of the finite rows: spread it there.
+                        full = torch.zeros_like(state.x)
+                        full[state.index] = lam
+                        multipliers = full[rows]
+                    if rows.numel() and (bar is not None or multipliers is not None):
+                        add(model.pullback(at[rows].detach(), rows, multipliers, None if bar is None else bar[rows]))
+                x_bar = initial_bar = final_bar = None  # done
             if x_bar is not None and state.index.numel():
                 # lambda = H^-1 x_bar; theta_bar = -d(lambda . g)/dtheta.
                 lam = torch.cholesky_solve(x_bar[state.index].unsqueeze(-1), state.factor).squeeze(-1)
@@ -252,7 +275,9 @@ def differentiable_solution(
     B = x.shape[0]
     exact = torch.zeros(B, dtype=torch.bool, device=x.device)
     data = tuple(d for d in model.data if d.requires_grad)
-    model = CostModel(model.residuals, model.keep, model.loss, model.scale, model.block, data, model.hessian)
+    model = CostModel(
+        model.residuals, model.keep, model.loss, model.scale, model.block, data, model.hessian, model.pullback
+    )
     converged = torch.isin(status, torch.tensor([int(s) for s in CONVERGED], device=status.device))
     solved = (converged | (status == Status.MAX_ITERATIONS)) & torch.isfinite(x).all(-1) & torch.isfinite(final_cost)
     index = solved.nonzero().squeeze(-1) if data else solved.new_zeros(0, dtype=torch.int64)

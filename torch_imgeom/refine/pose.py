@@ -191,6 +191,7 @@ def refine_pose(
             2,
             tuple(d for d in (X, x, weights, scale) if d is not None),
             _pose_hessian(X.detach(), x.detach(), None if keep is None else keep.detach(), robust, scale),
+            _pose_pullback(X, x, keep, robust, scale),
         )
         attach_gradient(fn, result, model, params0, settings)
     result.omega, result.t = result.x[:, :3], result.x[:, 3:]
@@ -284,6 +285,108 @@ def _pose_hessian(
             return (Mt @ g.unsqueeze(-1)).squeeze(-1), Mt @ H @ M
 
     return hessian
+
+
+def _loss_derivatives_in_scale(
+    loss: Loss, s: torch.Tensor, scale: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(d rho / d a, d rho' / d a)`` of squared norms ``s`` (0 for trivial and inside Huber)."""
+    a = loss.scale if scale is None else scale.detach()
+    zero = torch.zeros_like(s)
+    if loss.name == "huber":
+        outside = s > a * a
+        root = torch.sqrt(torch.where(outside, s, torch.ones_like(s)))
+        return torch.where(outside, 2.0 * root - 2.0 * a, zero), torch.where(outside, 1.0 / root, zero)
+    if loss.name == "cauchy":
+        q = 1.0 + s / (a * a)
+        return 2.0 * a * torch.log1p(s / (a * a)) - 2.0 * (s / a) / q, (2.0 * s / (a * a * a)) / (q * q)
+    return zero, zero
+
+
+def _pose_pullback(
+    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None
+) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None], torch.Tensor]:
+    """``surrogate(params, index, lam, c_bar)``: a scalar whose gradient in ``X``, ``x``, ``keep`` and
+    ``scale`` is ``-d(lam . g)/dtheta + c_bar dF/dtheta``, in closed form (no double backward).
+
+    With ``mu = M lam`` (the left perturbation's coordinates, ``M = diag(J_l, I)``), ``lam . g =
+    sum_i rho'_i w_i^2 (a_i . r_i)``, ``a_i = D_i q_i``, ``q_i = mu_a x Y_i + mu_b``; per point, with
+    ``e = a . r``: ``d/dx = -(2 rho'' w^4 e r + rho' w^2 a)``, ``d/dw = 2 w e (rho'' w^2 |r|^2 + rho')``,
+    ``d/dX = R^T [2 rho'' w^4 e D^T r + rho' w^2 ((d(D q)/dP)^T r + (D^T r) x mu_a + D^T a)]``,
+    ``d/da = (d rho'/d a) w^2 e``; and ``F = rho / 2``: ``dF/dx = -rho' w^2 r``, ``dF/dw = rho' w |r|^2``,
+    ``dF/dX = rho' w^2 R^T D^T r``, ``dF/da = (d rho / d a) / 2``. Checked against autograd in the tests.
+    """
+    dropped = DroppedPoints(keep)
+    B = X.shape[0]
+
+    def surrogate(
+        params: torch.Tensor, index: torch.Tensor, lam: torch.Tensor | None, c_bar: torch.Tensor | None
+    ) -> torch.Tensor:
+        with torch.no_grad():
+            Xi, xi = dropped.take(index, X.detach(), x.detach())
+            R, Jl = rotation_and_left_jacobian(params[:, :3])
+            Y = (R.unsqueeze(1) @ Xi.unsqueeze(-1)).squeeze(-1)  # (K, N, 3)
+            P = Y + params[:, None, 3:]
+            iz = 1.0 / P[..., 2]
+            r = P[..., :2] * iz.unsqueeze(-1) - xi
+            w = torch.ones_like(iz) if keep is None else _take(keep.detach(), index, B)
+            w2 = w * w
+            r2 = (r * r).sum(-1)
+            s = w2 * r2
+            if loss.trivial:
+                rho1, rho2 = torch.ones_like(s), torch.zeros_like(s)
+            else:
+                rho1, rho2 = loss.rho(s, None if scale is None else scale.detach())[1], loss.rho_second(s, scale)
+            drho_da, drho1_da = _loss_derivatives_in_scale(loss, s, scale)
+            D0 = torch.stack([iz, torch.zeros_like(iz), -P[..., 0] * iz * iz], dim=-1)
+            D1 = torch.stack([torch.zeros_like(iz), iz, -P[..., 1] * iz * iz], dim=-1)
+            Dr = D0 * r[..., :1] + D1 * r[..., 1:]  # D^T r (K, N, 3)
+            cb = torch.zeros_like(iz[:, 0]) if c_bar is None else c_bar
+            # The costs' part (envelope): c_bar dF/dtheta.
+            x_bar = -(cb[:, None, None] * (rho1 * w2).unsqueeze(-1)) * r
+            w_bar = cb[:, None] * rho1 * w * r2
+            P_bar = cb[:, None, None] * (rho1 * w2).unsqueeze(-1) * Dr  # d/dP, R^T applied at the end
+            a_bar = (cb[:, None] * 0.5 * drho_da).sum()
+            if lam is not None:
+                mu_a = (Jl @ lam[:, :3].unsqueeze(-1)).squeeze(-1)[:, None, :].expand_as(Y)
+                mu_b = lam[:, None, 3:].expand_as(Y)
+                q = torch.linalg.cross(mu_a, Y, dim=-1) + mu_b
+                a = torch.stack([(D0 * q).sum(-1), (D1 * q).sum(-1)], dim=-1)
+                e = (a * r).sum(-1)
+                alpha = rho1 * w2
+                beta = 2.0 * rho2 * w2 * w2 * e
+                x_bar = x_bar + beta.unsqueeze(-1) * r + alpha.unsqueeze(-1) * a
+                w_bar = w_bar - 2.0 * w * e * (rho2 * w2 * r2 + rho1)
+                # (d(D q)/dP)^T r: rows of d(Dq)_k/dP = [-q2/z^2, 0, -q0/z^2 + 2 P0 q2/z^3] (k = 0), likewise k = 1.
+                iz2 = iz * iz
+                dDq = torch.stack(
+                    [
+                        -r[..., 0] * q[..., 2] * iz2,
+                        -r[..., 1] * q[..., 2] * iz2,
+                        r[..., 0] * (-q[..., 0] * iz2 + 2.0 * P[..., 0] * q[..., 2] * iz2 * iz)
+                        + r[..., 1] * (-q[..., 1] * iz2 + 2.0 * P[..., 1] * q[..., 2] * iz2 * iz),
+                    ],
+                    dim=-1,
+                )
+                Da = D0 * a[..., :1] + D1 * a[..., 1:]
+                dG = beta.unsqueeze(-1) * Dr + alpha.unsqueeze(-1) * (dDq + torch.linalg.cross(Dr, mu_a, dim=-1) + Da)
+                P_bar = P_bar - dG
+                a_bar = a_bar - (drho1_da * w2 * e).sum()
+            X_bar = (P_bar.unsqueeze(-2) @ R.unsqueeze(1)).squeeze(-2)  # R^T P_bar, rows
+            if dropped.dropped is not None:
+                gone = _take(dropped.dropped, index, B)
+                x_bar, X_bar = x_bar.masked_fill(gone.unsqueeze(-1), 0.0), X_bar.masked_fill(gone.unsqueeze(-1), 0.0)
+                w_bar = w_bar.masked_fill(gone, 0.0)
+        total = (x_bar * torch.nan_to_num(_take(x, index, B))).sum() + (
+            X_bar * torch.nan_to_num(_take(X, index, B))
+        ).sum()
+        if keep is not None:
+            total = total + (w_bar * _take(keep, index, B)).sum()
+        if scale is not None:
+            total = total + a_bar * scale
+        return total
+
+    return surrogate
 
 
 class _PoseProblems:
