@@ -296,7 +296,7 @@ def test_residuals_that_autograd_cannot_differentiate_raise_at_once():
         r, J = fn(p.detach(), index)
         return r.detach(), J
 
-    with pytest.raises(RuntimeError, match="do not depend on x through autograd"):
+    with pytest.raises(ValueError, match="do not depend on x through autograd"):
         levenberg_marquardt(detached, start, indexed=True, params=[y])
 
 

@@ -84,8 +84,8 @@ class CostModel:
         return 0.5 * rho.sum(-1)
 
 
-def _not_differentiable(fn: str) -> RuntimeError:
-    return RuntimeError(
+def _not_differentiable(fn: str) -> ValueError:
+    return ValueError(
         f"{fn}: the solution's gradient differentiates the residuals by autograd, but they do not "
         "depend on x through autograd (computed under torch.no_grad, detached, or outside torch); "
         "return differentiable residuals from residual_fn, or pass backward='none' for no gradient"
