@@ -267,8 +267,8 @@ def differentiable_solution(
     solver stops with ``x`` accurate to about ``sqrt(eps)``, which a poorly conditioned ``H``
     would amplify in the gradient), ``H`` evaluated again there, and that point is returned
     (with its cost) where ``H`` is regular at both points and the cost did not rise (beyond
-    ``sqrt(eps)`` relative): the
-    solution and its gradient then agree to machine precision. ``gradient_exact``: converged,
+    ``sqrt(eps)`` relative): the solution and its gradient then agree to machine precision.
+    ``gradient_exact``: converged,
     ``H`` positive definite at both points and the next Newton step ``|H^-1 g|`` within
     ``sqrt(eps) * (|x| + 1)``, ``eps`` the dtype's (never for ``gauss_newton``).
     """
