@@ -160,45 +160,16 @@ class _DifferentiableSolution(torch.autograd.Function):
         state: _State = ctx.state
         model = state.model
         needs = ctx.needs_input_grad
-        total: torch.Tensor | None = None
-
-        def add(term: torch.Tensor) -> None:
-            nonlocal total
-            total = term if total is None else total + term
-
         with torch.enable_grad():
-            if model.pullback is not None:
-                # Closed form: lambda on the solved problems, the costs' c_bar on the finite ones.
-                lam = None
-                if x_bar is not None and state.index.numel():
-                    lam = torch.cholesky_solve(x_bar[state.index].unsqueeze(-1), state.factor).squeeze(-1)
-                for rows, at, bar, multipliers in (
-                    (state.final_rows, state.x, final_bar, lam),
-                    (state.initial_rows, state.x0, initial_bar, None),
-                ):
-                    if rows is state.final_rows and lam is not None:
-                        # lambda lives on state.index, a subset of the finite rows: spread it there.
-                        full = torch.zeros_like(state.x)
-                        full[state.index] = lam
-                        multipliers = full[rows]
-                    if rows.numel() and (bar is not None or multipliers is not None):
-                        add(model.pullback(at[rows].detach(), rows, multipliers, None if bar is None else bar[rows]))
-                x_bar = initial_bar = final_bar = None  # done
+            # lambda = H^-1 x_bar on the solved problems; then one scalar whose gradient in the
+            # data is theta_bar = -d(lambda . g)/dtheta + c_bar dF/dtheta.
+            lam = None
             if x_bar is not None and state.index.numel():
-                # lambda = H^-1 x_bar; theta_bar = -d(lambda . g)/dtheta.
                 lam = torch.cholesky_solve(x_bar[state.index].unsqueeze(-1), state.factor).squeeze(-1)
-                leaf = state.x[state.index].detach().requires_grad_(True)
-                cost = model.cost(leaf, state.index)
-                if not cost.requires_grad:
-                    raise _not_differentiable(state.fn)
-                (g,) = torch.autograd.grad(cost.sum(), leaf, create_graph=True)
-                add(-(lam * g).sum())
-            for bar, rows, at in (
-                (final_bar, state.final_rows, state.x),
-                (initial_bar, state.initial_rows, state.x0),
-            ):
-                if bar is not None and rows.numel():
-                    add((bar[rows] * model.cost(at[rows].detach(), rows)).sum())
+            if model.pullback is not None:
+                total = _closed_form_total(state, lam, initial_bar, final_bar)
+            else:
+                total = _autograd_total(state, lam, initial_bar, final_bar)
             wanted = [d for d, need in zip(model.data, needs[5:], strict=True) if need]
             grads: Sequence[torch.Tensor | None] = [None] * len(wanted)
             if total is not None and total.requires_grad and wanted:
@@ -215,6 +186,49 @@ class _DifferentiableSolution(torch.autograd.Function):
         # that a graph whose only leaf is x0 still runs backward).
         x0_grad = torch.zeros_like(state.x0) if needs[4] else None
         return (None, None, None, None, x0_grad, *data_grads)
+
+
+def _sum(terms: list[torch.Tensor]) -> torch.Tensor | None:
+    return None if not terms else sum(terms[1:], start=terms[0])
+
+
+def _closed_form_total(
+    state: _State, lam: torch.Tensor | None, initial_bar: torch.Tensor | None, final_bar: torch.Tensor | None
+) -> torch.Tensor | None:
+    """The model's closed-form surrogate: lambda at the solutions, c_bar at both points."""
+    assert state.model.pullback is not None
+    terms = []
+    final_lam = None
+    if lam is not None:  # lambda lives on state.index, a subset of the finite rows: spread it there
+        full = torch.zeros_like(state.x)
+        full[state.index] = lam
+        final_lam = full[state.final_rows]
+    for rows, at, bar, multipliers in (
+        (state.final_rows, state.x, final_bar, final_lam),
+        (state.initial_rows, state.x0, initial_bar, None),
+    ):
+        if rows.numel() and (bar is not None or multipliers is not None):
+            terms.append(state.model.pullback(at[rows].detach(), rows, multipliers, None if bar is None else bar[rows]))
+    return _sum(terms)
+
+
+def _autograd_total(
+    state: _State, lam: torch.Tensor | None, initial_bar: torch.Tensor | None, final_bar: torch.Tensor | None
+) -> torch.Tensor | None:
+    """``-lambda . g + c_bar F`` built by autograd (g by a backward with create_graph: the mixed
+    product is then autograd's double backward through the residuals)."""
+    model, terms = state.model, []
+    if lam is not None:
+        leaf = state.x[state.index].detach().requires_grad_(True)
+        cost = model.cost(leaf, state.index)
+        if not cost.requires_grad:
+            raise _not_differentiable(state.fn)
+        (g,) = torch.autograd.grad(cost.sum(), leaf, create_graph=True)
+        terms.append(-(lam * g).sum())
+    for bar, rows, at in ((final_bar, state.final_rows, state.x), (initial_bar, state.initial_rows, state.x0)):
+        if bar is not None and rows.numel():
+            terms.append((bar[rows] * model.cost(at[rows].detach(), rows)).sum())
+    return _sum(terms)
 
 
 @dataclass
