@@ -166,22 +166,17 @@ def refine_pose(
     unroll = grad_wanted and settings.backward == "unroll"
     # The forward solves on detached data (the gradient is attached after), unless unrolled.
     data = (X, x, keep) if unroll else (X.detach(), x.detach(), None if keep is None else keep.detach())
+    problems = _PoseProblems(fn, *data, robust, chunk_size)
     if not unroll and runs_on_cpp(fn, [params0, X, x], has_kernel=True):
         result = _refine_pose_cpp(params0.detach(), data[0], data[1], data[2], mask, point_mask, robust, settings)
     else:
         result = _refine_pose_torch(
-            fn,
-            params0 if unroll else params0.detach(),
-            *data,
-            point_mask,
-            robust,
-            scale if unroll else None,
-            settings,
-            chunk_size,
+            problems, params0 if unroll else params0.detach(), point_mask, scale if unroll else None, settings
         )
-    result._gauss_newton = _PoseProblems(
-        fn, X.detach(), x.detach(), None if keep is None else keep.detach(), robust, chunk_size
-    ).evaluate_gauss_newton
+    if unroll:  # covariance() evaluates J~^T J~ on the detached data
+        detached_keep = None if keep is None else keep.detach()
+        problems = _PoseProblems(fn, X.detach(), x.detach(), detached_keep, robust, chunk_size)
+    result._gauss_newton = problems.evaluate_gauss_newton
     if grad_wanted and not unroll:
         model = CostModel(
             _pose_residuals(X, x, keep),
@@ -217,6 +212,61 @@ def _pose_residuals(
     return residuals
 
 
+@dataclass
+class _PosePoints:
+    """Per point at a pose (``K`` cameras, ``N`` points): ``Y = R X``, ``P = Y + t``, ``1/z``, the
+    residual ``r``, the weight ``w``, ``|r|^2``, ``s = w^2 |r|^2``, ``rho'(s)``, ``rho''(s)``, the rows
+    ``D_0, D_1`` of ``D = dpi/dP`` and ``D^T r``; per camera ``R`` and ``J_l``. What the closed-form
+    Hessian and backward share; dropped points replaced as ``DroppedPoints`` says (weight 0)."""
+
+    R: torch.Tensor
+    Jl: torch.Tensor
+    Y: torch.Tensor
+    P: torch.Tensor
+    iz: torch.Tensor
+    r: torch.Tensor
+    w: torch.Tensor
+    r2: torch.Tensor
+    s: torch.Tensor
+    rho1: torch.Tensor
+    rho2: torch.Tensor
+    D0: torch.Tensor
+    D1: torch.Tensor
+    Dr: torch.Tensor
+
+    @classmethod
+    def at(
+        cls,
+        params: torch.Tensor,
+        index: torch.Tensor,
+        X: torch.Tensor,
+        x: torch.Tensor,
+        keep: torch.Tensor | None,
+        dropped: DroppedPoints,
+        loss: Loss,
+        scale: torch.Tensor | None,
+    ) -> _PosePoints:
+        with torch.no_grad():
+            Xi, xi = dropped.take(index, X.detach(), x.detach())
+            R, Jl = rotation_and_left_jacobian(params[:, :3])
+            Y = (R.unsqueeze(1) @ Xi.unsqueeze(-1)).squeeze(-1)
+            P = Y + params[:, None, 3:]
+            iz = 1.0 / P[..., 2]
+            r = P[..., :2] * iz.unsqueeze(-1) - xi
+            w = torch.ones_like(iz) if keep is None else _take(keep.detach(), index, X.shape[0])
+            r2 = (r * r).sum(-1)
+            s = w * w * r2
+            a = None if scale is None else scale.detach()
+            if loss.trivial:
+                rho1, rho2 = torch.ones_like(s), torch.zeros_like(s)
+            else:
+                rho1, rho2 = loss.rho(s, a)[1], loss.rho_second(s, a)
+            D0 = torch.stack([iz, torch.zeros_like(iz), -P[..., 0] * iz * iz], dim=-1)
+            D1 = torch.stack([torch.zeros_like(iz), iz, -P[..., 1] * iz * iz], dim=-1)
+            Dr = D0 * r[..., :1] + D1 * r[..., 1:]
+        return cls(R, Jl, Y, P, iz, r, w, r2, s, rho1, rho2, D0, D1, Dr)
+
+
 def _pose_hessian(
     X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None
 ) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
@@ -233,33 +283,20 @@ def _pose_hessian(
     Checked against autograd's double backward in the tests.
     """
     dropped = DroppedPoints(keep)
-    B = X.shape[0]
 
     def hessian(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pts = _PosePoints.at(params, index, X, x, keep, dropped, loss, scale)
+        Y, P, iz, r, Jl, D0, D1, Dr = pts.Y, pts.P, pts.iz, pts.r, pts.Jl, pts.D0, pts.D1, pts.Dr
+        w2, rho1, rho2 = pts.w * pts.w, pts.rho1, pts.rho2
         with torch.no_grad():
-            Xi, xi = dropped.take(index, X, x)
-            R, Jl = rotation_and_left_jacobian(params[:, :3])
-            Y = (R.unsqueeze(1) @ Xi.unsqueeze(-1)).squeeze(-1)  # (K, N, 3)
-            P = Y + params[:, None, 3:]
-            iz = 1.0 / P[..., 2]
-            r = P[..., :2] * iz.unsqueeze(-1) - xi
-            w2 = torch.ones_like(iz) if keep is None else _take(keep, index, B).square()
-            s = w2 * (r * r).sum(-1)
-            if loss.trivial:
-                rho1, rho2 = torch.ones_like(s), torch.zeros_like(s)
-            else:
-                rho1, rho2 = loss.rho(s, scale)[1], loss.rho_second(s, scale)
             # Per point everything is a cross product: G^T v = [Y x v; v] for G = [-[Y]_x, I], so
             # the rows of J = D G are [Y x D_k, D_k]; sums over points are one matmul per camera.
-            D0 = torch.stack([iz, torch.zeros_like(iz), -P[..., 0] * iz * iz], dim=-1)
-            D1 = torch.stack([torch.zeros_like(iz), iz, -P[..., 1] * iz * iz], dim=-1)
 
             def G_t(v: torch.Tensor) -> torch.Tensor:
                 return torch.cat([torch.linalg.cross(Y, v), v], dim=-1)
 
             J = torch.stack([G_t(D0), G_t(D1)], dim=2).flatten(1, 2)  # (K, 2N, 6)
             alpha = rho1 * w2
-            Dr = D0 * r[..., :1] + D1 * r[..., 1:]  # D^T r, (K, N, 3)
             Jr = G_t(Dr)  # J^T r, (K, N, 6)
             g = (alpha.unsqueeze(-1) * Jr).sum(1)
             u0, u1 = alpha * r[..., 0], alpha * r[..., 1]
@@ -322,25 +359,11 @@ def _pose_pullback(
     def surrogate(
         params: torch.Tensor, index: torch.Tensor, lam: torch.Tensor | None, c_bar: torch.Tensor | None
     ) -> torch.Tensor:
+        pts = _PosePoints.at(params, index, X, x, keep, dropped, loss, scale)
+        R, Jl, Y, P, iz, r, w, r2, s = pts.R, pts.Jl, pts.Y, pts.P, pts.iz, pts.r, pts.w, pts.r2, pts.s
+        rho1, rho2, D0, D1, Dr, w2 = pts.rho1, pts.rho2, pts.D0, pts.D1, pts.Dr, pts.w * pts.w
         with torch.no_grad():
-            Xi, xi = dropped.take(index, X.detach(), x.detach())
-            R, Jl = rotation_and_left_jacobian(params[:, :3])
-            Y = (R.unsqueeze(1) @ Xi.unsqueeze(-1)).squeeze(-1)  # (K, N, 3)
-            P = Y + params[:, None, 3:]
-            iz = 1.0 / P[..., 2]
-            r = P[..., :2] * iz.unsqueeze(-1) - xi
-            w = torch.ones_like(iz) if keep is None else _take(keep.detach(), index, B)
-            w2 = w * w
-            r2 = (r * r).sum(-1)
-            s = w2 * r2
-            if loss.trivial:
-                rho1, rho2 = torch.ones_like(s), torch.zeros_like(s)
-            else:
-                rho1, rho2 = loss.rho(s, None if scale is None else scale.detach())[1], loss.rho_second(s, scale)
             drho_da, drho1_da = _loss_derivatives_in_scale(loss, s, scale)
-            D0 = torch.stack([iz, torch.zeros_like(iz), -P[..., 0] * iz * iz], dim=-1)
-            D1 = torch.stack([torch.zeros_like(iz), iz, -P[..., 1] * iz * iz], dim=-1)
-            Dr = D0 * r[..., :1] + D1 * r[..., 1:]  # D^T r (K, N, 3)
             cb = torch.zeros_like(iz[:, 0]) if c_bar is None else c_bar
             # The costs' part (envelope): c_bar dF/dtheta.
             x_bar = -(cb[:, None, None] * (rho1 * w2).unsqueeze(-1)) * r
@@ -395,7 +418,7 @@ class _PoseProblems:
     def __init__(
         self, fn: str, X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, chunk_size: int | None
     ) -> None:
-        self.X, self.x, self.B = X, x, X.shape[0]
+        self.X, self.x, self.B, self.loss, self.chunk_size = X, x, X.shape[0], loss, chunk_size
         self.point_mask = keep != 0 if keep is not None else None
         self.problems = _Problems(
             fn,
@@ -431,20 +454,14 @@ class _PoseProblems:
 
 
 def _refine_pose_torch(
-    fn: str,
+    problems: _PoseProblems,
     params0: torch.Tensor,
-    X: torch.Tensor,
-    x: torch.Tensor,
-    keep: torch.Tensor | None,
     point_mask: torch.Tensor,
-    loss: Loss,
     scale: torch.Tensor | None,
     settings: SolverOptions,
-    chunk_size: int | None,
 ) -> PoseResult:
     """The batched minimizer (``levenberg_marquardt``) on the pose problems."""
-    B = X.shape[0]
-    problems = _PoseProblems(fn, X, x, keep, loss, chunk_size)
+    X, x, B = problems.X, problems.x, problems.B
     with torch.no_grad():
         behind0 = problems.terms(params0.detach(), torch.arange(B, device=X.device))[2].any(-1)
     too_few = point_mask.sum(-1) < 3
@@ -452,12 +469,12 @@ def _refine_pose_torch(
         problems.residuals,
         params0,
         params=[d for d in (X, x) if d.requires_grad],
-        weights=_rows_of_points(keep),
-        loss=loss.name,
-        loss_scale=loss.scale if scale is None else scale,
+        weights=problems.problems.keep,
+        loss=problems.loss.name,
+        loss_scale=problems.loss.scale if scale is None else scale,
         residual_block_size=2,
         indexed=True,
-        chunk_size=chunk_size,
+        chunk_size=problems.chunk_size,
         skip=behind0 & ~too_few,
         options=settings,
     )
