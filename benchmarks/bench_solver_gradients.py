@@ -8,7 +8,8 @@ against central differences of Newton-polished solutions to 1e-6, measured 1e-9)
 runs at its own default tolerances (ours: Ceres's; theseus: its defaults, 50 iterations); the
 error is per problem, ``|g - g_ref| / |g_ref|``, reported as median and max.
 
-    python benchmarks/bench_solver_gradients.py [--batch 256] [--points 25] [--out FILE.md]
+    python benchmarks/bench_solver_gradients.py [--batch 256] [--points 25]
+        [--speed-batch 10000] [--speed-points 100] [--out FILE.md]
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ TIGHT = {"function_tolerance": 1e-300, "gradient_tolerance": 1e-14, "parameter_t
 LOSSES = {"trivial": None, "huber": 3e-3}
 
 
-def problems(B: int, N: int, seed: int = 0) -> dict[str, torch.Tensor]:
+def problems(B: int, N: int, seed: int = 0, spread: float = 1.0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     omega = 0.3 * torch.randn(B, 3, generator=g, dtype=F64)
     t = 0.5 * torch.randn(B, 3, generator=g, dtype=F64)
@@ -44,8 +45,8 @@ def problems(B: int, N: int, seed: int = 0) -> dict[str, torch.Tensor]:
     return {
         "X": X,
         "x": x,
-        "omega0": omega + 0.03 * torch.randn(B, 3, generator=g, dtype=F64),
-        "t0": t + 0.05 * torch.randn(B, 3, generator=g, dtype=F64),
+        "omega0": omega + spread * 0.03 * torch.randn(B, 3, generator=g, dtype=F64),
+        "t0": t + spread * 0.05 * torch.randn(B, 3, generator=g, dtype=F64),
         "v_R": torch.randn(B, 3, 3, generator=g, dtype=F64),
         "v_t": torch.randn(B, 3, generator=g, dtype=F64),
     }
@@ -124,10 +125,70 @@ def theseus_method(th, loss: str, mode: str):
     return run
 
 
+def _best_time(run, repeats: int = 5) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def speed_rows(B: int, N: int) -> list[str]:
+    """refine_pose's backward against its forward solve at scale (the backend's choice: C++ on
+    CPU): the solve alone, the forward when a gradient is wanted (the solve, then the Newton
+    polish: two closed-form Hessians and 6x6 factorizations), and the backward (one 6x6 solve and
+    one pass over the points per camera). Best of 5 runs (a shared machine's noise only adds)."""
+    rows = []
+    for spread in (1.0, 8.0):
+        p = problems(B, N, seed=1, spread=spread)
+        for loss in LOSSES:
+            kwargs = {} if LOSSES[loss] is None else {"loss": loss, "loss_scale": LOSSES[loss]}
+            iterations = refine_pose(p["omega0"], p["t0"], p["X"], p["x"], **kwargs).iterations.double().mean()
+
+            def solve(p=p, kwargs=kwargs) -> None:
+                refine_pose(p["omega0"], p["t0"], p["X"], p["x"], **kwargs)
+
+            forwards, backwards = [], []
+            for _ in range(5):
+                x = p["x"].clone().requires_grad_(True)
+                start = time.perf_counter()
+                result = refine_pose(p["omega0"], p["t0"], p["X"], x, **kwargs)
+                forwards.append(time.perf_counter() - start)
+                quantity = objective(p, torch_imgeom.angle_axis_to_rotation_matrix(result.omega), result.t)
+                start = time.perf_counter()
+                torch.autograd.grad(quantity, x)
+                backwards.append(time.perf_counter() - start)
+            solve_time, forward, backward = _best_time(solve), min(forwards), min(backwards)
+            rows.append(
+                f"| {loss} | {spread:g} | {float(iterations):.1f} | {solve_time:.3f} | {forward:.3f} | "
+                f"{backward:.3f} | {backward / solve_time:.2f} | {forward / solve_time:.2f} |"
+            )
+            print(rows[-1], flush=True)
+    return [
+        "",
+        f"## Speed at scale: B = {B}, N = {N}, 1 thread",
+        "",
+        f"`--speed-batch {B} --speed-points {N}`: the backend's choice (C++ on the CPU: the solve, "
+        "`refine_pose_hessian` and `refine_pose_pullback`, csrc/refine_kernels.cpp). Start = the pose's "
+        "perturbation (x 0.03 rad, 0.05). Seconds, best of 5: the solve without gradient; the forward "
+        "with one (the solve, then one Newton polish with the full Hessian at both points); the backward "
+        "(the gradient in the observations). The backward reads every point once and writes its "
+        "gradient (48 bytes): at ~3 LM iterations (4 passes over the points) it cannot reach 0.1x.",
+        "",
+        "| loss | start | iterations | solve s | forward with gradient s | backward s | backward / solve | "
+        "forward / solve |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--points", type=int, default=25)
+    parser.add_argument("--speed-batch", type=int, default=10000, help="0: no speed section")
+    parser.add_argument("--speed-points", type=int, default=100)
     parser.add_argument("--out", default=str(pathlib.Path(__file__).with_name("results_solver_gradients.md")))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -174,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         "| method | loss | error median | error max | `gradient_exact` (their max error) | forward s | backward s |",
         "|---|---|---|---|---|---|---|",
     ]
+    if args.speed_batch:
+        rows += speed_rows(args.speed_batch, args.speed_points)
     pathlib.Path(args.out).write_text("\n".join(header + rows) + "\n")
     print(f"wrote {args.out}")
     return 0

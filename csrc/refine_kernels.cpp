@@ -99,6 +99,19 @@ struct Linearization {
   }
 };
 
+// The camera's frame at pose (omega, t), as the lanes take it: R(omega), J_l(omega) and t, in
+// double whatever T (the lanes' sums are double: a float32 R would cost float32 poses 8x the
+// error of rounding their data).
+template <typename T>
+void pose_frame(const T* pose, double* R, double* Jl, double* t) {
+  double p[6];
+  for (int i = 0; i < 6; ++i) p[i] = double(pose[i]);
+  const Rodrigues<double> k = rodrigues(p, false);
+  rotation_matrix_with(k, p, R);
+  left_jacobian_with(k, p, Jl);
+  for (int i = 0; i < 3; ++i) t[i] = p[3 + i];
+}
+
 template <typename T>
 struct Camera {
   using A = at::acc_type<T, false>;
@@ -111,16 +124,8 @@ struct Camera {
   A scale;
 
   Linearization<T, A> evaluate(const T* pose) const {
-    const Rodrigues<T> k = rodrigues(pose, false);
-    T R[9], Jl[9];
-    rotation_matrix_with(k, pose, R);
-    left_jacobian_with(k, pose, Jl);
     double Rd[9], Jld[9], td[3];
-    for (int i = 0; i < 9; ++i) {
-      Rd[i] = double(R[i]);
-      Jld[i] = double(Jl[i]);
-    }
-    for (int i = 0; i < 3; ++i) td[i] = double(pose[3 + i]);
+    pose_frame(pose, Rd, Jld, td);
     refine::Sums S;
     if (use_avx2())
       avx2::evaluate_lanes(Rd, Jld, td, X, obs, keep, mask, N, loss, double(scale), S);
@@ -258,7 +263,9 @@ void solve_camera(const Camera<T>& cam, const Options& o, T* x, T& initial_cost,
   final_cost = static_cast<T>(here.cost);
 }
 
-void check(bool ok, const std::string& message) { TORCH_CHECK_VALUE(ok, "refine_pose_lm: ", message); }
+void check(bool ok, const std::string& message, const char* op = "refine_pose_lm") {
+  TORCH_CHECK_VALUE(ok, op, ": ", message);
+}
 
 std::string shape_of(const at::Tensor& t) {
   std::string s = "(";
@@ -316,6 +323,141 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> refine_po
   return {x, initial, final_cost, iterations, status};
 }
 
+// The cameras' data of the implicit backward's ops (as refine_pose_lm takes them) and the rows
+// (index, the cameras the poses (K, 6) belong to); B and N.
+std::pair<int64_t, int64_t> check_backward_inputs(const char* op, const at::Tensor& pose, const at::Tensor& index,
+                                                  const at::Tensor& X, const at::Tensor& obs, const at::Tensor& keep,
+                                                  int64_t loss, double loss_scale) {
+  check(X.dim() == 3 && X.size(2) == 3, "argument 'X' must have shape (B, N, 3), got " + shape_of(X), op);
+  const int64_t B = X.size(0), N = X.size(1);
+  const std::string bn = "(" + std::to_string(B) + ", " + std::to_string(N);
+  check(obs.dim() == 3 && obs.size(0) == B && obs.size(1) == N && obs.size(2) == 2,
+        "argument 'x' must have shape " + bn + ", 2), got " + shape_of(obs), op);
+  check(keep.dim() == 2 && keep.size(0) == B && keep.size(1) == N,
+        "argument 'keep' must have shape " + bn + "), got " + shape_of(keep), op);
+  check(pose.dim() == 2 && pose.size(1) == 6, "argument 'pose' must have shape (K, 6), got " + shape_of(pose), op);
+  check(index.dim() == 1 && index.size(0) == pose.size(0),
+        "argument 'index' must have shape (" + std::to_string(pose.size(0)) + ",), got " + shape_of(index), op);
+  check(loss >= 0 && loss <= 2, "'loss' must be 0 (trivial), 1 (huber) or 2 (cauchy), got " + std::to_string(loss), op);
+  check(loss_scale > 0, "'loss_scale' must be positive", op);
+  TORCH_CHECK_TYPE(pose.scalar_type() == at::kFloat || pose.scalar_type() == at::kDouble, op,
+                   ": argument 'pose' must be float32 or float64, got ", pose.scalar_type());
+  for (const at::Tensor* t : {&X, &obs, &keep})
+    TORCH_CHECK_TYPE(t->scalar_type() == pose.scalar_type(), op, ": arguments must share one dtype");
+  TORCH_CHECK_TYPE(index.scalar_type() == at::kLong, op, ": argument 'index' must be int64, got ", index.scalar_type());
+  for (const at::Tensor* t : {&pose, &index, &X, &obs, &keep})
+    TORCH_CHECK(t->device().is_cpu(), op, ": tensors must be on the CPU, got ", t->device());
+  if (index.numel()) {
+    check(index.min().item<int64_t>() >= 0 && index.max().item<int64_t>() < B,
+          "argument 'index' must hold cameras in [0, " + std::to_string(B) + ")", op);
+  }
+  return {B, N};
+}
+
+// refine_pose's implicit backward, forward half: cost (K,), gradient (K, 6) and full Hessian
+// (K, 6, 6) of the cameras index at the poses, in [omega, t] (refine_loops.h's hessian_lanes).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> refine_pose_hessian(const at::Tensor& pose, const at::Tensor& index,
+                                                                   const at::Tensor& X, const at::Tensor& obs,
+                                                                   const at::Tensor& keep, int64_t loss,
+                                                                   double loss_scale) {
+  const auto [B, N] = check_backward_inputs("refine_pose_hessian", pose, index, X, obs, keep, loss, loss_scale);
+  (void)B;
+  const int64_t K = pose.size(0);
+  const at::Tensor pc = pose.contiguous(), ic = index.contiguous(), Xc = X.contiguous(), oc = obs.contiguous(),
+                   kc = keep.contiguous();
+  at::Tensor cost = at::empty({K}, pose.options()), g = at::empty({K, 6}, pose.options()),
+             H = at::empty({K, 6, 6}, pose.options());
+  AT_DISPATCH_FLOATING_TYPES(pose.scalar_type(), "refine_pose_hessian", [&] {
+    using T = scalar_t;
+    const T *pp = pc.const_data_ptr<T>(), *Xp = Xc.const_data_ptr<T>(), *op = oc.const_data_ptr<T>(),
+            *kp = kc.const_data_ptr<T>();
+    const int64_t* ip = ic.const_data_ptr<int64_t>();
+    T *cp = cost.mutable_data_ptr<T>(), *gp = g.mutable_data_ptr<T>(), *Hp = H.mutable_data_ptr<T>();
+    ::imgeom::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
+      for (int64_t k = k0; k < k1; ++k) {
+        const int64_t b = ip[k];
+        double R[9], Jl[9], t[3], c, gd[6], Hd[36];
+        pose_frame(pp + 6 * k, R, Jl, t);
+        if (use_avx2())
+          avx2::hessian_lanes(R, Jl, t, Xp + b * N * 3, op + b * N * 2, kp + b * N, N, int(loss), loss_scale, c, gd, Hd);
+        else
+          generic::hessian_lanes(R, Jl, t, Xp + b * N * 3, op + b * N * 2, kp + b * N, N, int(loss), loss_scale, c, gd,
+                                 Hd);
+        cp[k] = T(c);
+        for (int j = 0; j < 6; ++j) gp[6 * k + j] = T(gd[j]);
+        for (int j = 0; j < 36; ++j) Hp[36 * k + j] = T(Hd[j]);
+      }
+    });
+  });
+  return {cost, g, H};
+}
+
+// refine_pose's implicit backward: the gradients in X (B, N, 3), x (B, N, 2) and keep (B, N) of
+// sum_k (-lam_k . g_k + c_bar_k F_k) over the cameras index at the poses (zero in the other
+// cameras' rows), and each camera's gradient in the loss scale (K,) (refine_loops.h's
+// pullback_lanes). index holds each camera once.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> refine_pose_pullback(
+    const at::Tensor& pose, const at::Tensor& index, const at::Tensor& X, const at::Tensor& obs, const at::Tensor& keep,
+    int64_t loss, double loss_scale, const at::Tensor& lam, const at::Tensor& cost_bar) {
+  const char* name = "refine_pose_pullback";
+  const auto [B, N] = check_backward_inputs(name, pose, index, X, obs, keep, loss, loss_scale);
+  const int64_t K = pose.size(0);
+  check(lam.dim() == 2 && lam.size(0) == K && lam.size(1) == 6,
+        "argument 'lam' must have shape (" + std::to_string(K) + ", 6), got " + shape_of(lam), name);
+  check(cost_bar.dim() == 1 && cost_bar.size(0) == K,
+        "argument 'cost_bar' must have shape (" + std::to_string(K) + ",), got " + shape_of(cost_bar), name);
+  for (const at::Tensor* t : {&lam, &cost_bar}) {
+    TORCH_CHECK_TYPE(t->scalar_type() == pose.scalar_type(), name, ": arguments must share one dtype");
+    TORCH_CHECK(t->device().is_cpu(), name, ": tensors must be on the CPU, got ", t->device());
+  }
+  const at::Tensor pc = pose.contiguous(), ic = index.contiguous(), Xc = X.contiguous(), oc = obs.contiguous(),
+                   kc = keep.contiguous(), lc = lam.contiguous(), bc = cost_bar.contiguous();
+  // Written once each: the cameras of index by the kernel, the others zeroed (zeros_like first
+  // would write everything twice: a third of the backward's time at B = 10,000).
+  at::Tensor X_bar = at::empty_like(Xc), obs_bar = at::empty_like(oc), keep_bar = at::empty_like(kc),
+             scale_bar = at::empty({K}, pose.options());
+  std::vector<char> covered(B, 0);
+  {
+    const int64_t* ip = ic.const_data_ptr<int64_t>();
+    for (int64_t k = 0; k < K; ++k) {
+      check(!covered[ip[k]], "argument 'index' must hold each camera once, got " + std::to_string(ip[k]) + " twice", name);
+      covered[ip[k]] = 1;
+    }
+  }
+  AT_DISPATCH_FLOATING_TYPES(pose.scalar_type(), "refine_pose_pullback", [&] {
+    using T = scalar_t;
+    const T *pp = pc.const_data_ptr<T>(), *Xp = Xc.const_data_ptr<T>(), *op = oc.const_data_ptr<T>(),
+            *kp = kc.const_data_ptr<T>(), *lp = lc.const_data_ptr<T>(), *bp = bc.const_data_ptr<T>();
+    const int64_t* ip = ic.const_data_ptr<int64_t>();
+    T *Xb = X_bar.mutable_data_ptr<T>(), *ob = obs_bar.mutable_data_ptr<T>(), *kb = keep_bar.mutable_data_ptr<T>(),
+      *sb = scale_bar.mutable_data_ptr<T>();
+    if (K < B)
+      ::imgeom::parallel_for(0, B, 64, [&](int64_t b0, int64_t b1) {
+        for (int64_t b = b0; b < b1; ++b)
+          if (!covered[b]) {
+            std::fill(Xb + b * N * 3, Xb + (b + 1) * N * 3, T(0));
+            std::fill(ob + b * N * 2, ob + (b + 1) * N * 2, T(0));
+            std::fill(kb + b * N, kb + (b + 1) * N, T(0));
+          }
+      });
+    ::imgeom::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
+      for (int64_t k = k0; k < k1; ++k) {
+        const int64_t b = ip[k];
+        double R[9], Jl[9], t[3], mu[6];
+        pose_frame(pp + 6 * k, R, Jl, t);
+        const T* l = lp + 6 * k;  // mu = (J_l lam_omega, lam_t): the multipliers in the left perturbation
+        for (int i = 0; i < 3; ++i)
+          mu[i] = Jl[3 * i] * double(l[0]) + Jl[3 * i + 1] * double(l[1]) + Jl[3 * i + 2] * double(l[2]);
+        for (int i = 3; i < 6; ++i) mu[i] = double(l[i]);
+        const auto run = use_avx2() ? avx2::pullback_lanes<T> : generic::pullback_lanes<T>;
+        sb[k] = T(run(R, t, mu, double(bp[k]), Xp + b * N * 3, op + b * N * 2, kp + b * N, N, int(loss), loss_scale,
+                      Xb + b * N * 3, ob + b * N * 2, kb + b * N));
+      }
+    });
+  });
+  return {X_bar, obs_bar, keep_bar, scale_bar};
+}
+
 }  // namespace
 }  // namespace imgeom
 
@@ -323,6 +465,16 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
   m.def(
       "refine_pose_lm(Tensor x0, Tensor X, Tensor x, Tensor keep, Tensor mask, int loss, "
       "float loss_scale, float[] options) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "refine_pose_hessian(Tensor pose, Tensor index, Tensor X, Tensor x, Tensor keep, int loss, float loss_scale) "
+      "-> (Tensor, Tensor, Tensor)");
+  m.def(
+      "refine_pose_pullback(Tensor pose, Tensor index, Tensor X, Tensor x, Tensor keep, int loss, float loss_scale, "
+      "Tensor lam, Tensor cost_bar) -> (Tensor, Tensor, Tensor, Tensor)");
 }
 
-TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { m.impl("refine_pose_lm", &imgeom::refine_pose_lm); }
+TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) {
+  m.impl("refine_pose_lm", &imgeom::refine_pose_lm);
+  m.impl("refine_pose_hessian", &imgeom::refine_pose_hessian);
+  m.impl("refine_pose_pullback", &imgeom::refine_pose_pullback);
+}

@@ -36,7 +36,7 @@ def polish(model, x, steps=3):
     """Newton steps on the full Hessian: x to machine precision (from the solver's ~sqrt(eps))."""
     index = torch.arange(x.shape[0])
     for _ in range(steps):
-        g, H = gradient_and_hessian("polish", model, x, index)
+        _, g, H = gradient_and_hessian("polish", model, x, index)
         x = x - torch.linalg.solve(H, g)
     return x
 
@@ -566,25 +566,29 @@ def test_masked_nan_correspondences_give_finite_homography_gradients():
         assert grad[:, :-2].abs().amax() > 0
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("loss", LOSSES)
-def test_refine_pose_closed_form_hessian_is_autograd_s_at_the_solution(loss):
-    """The pose's closed-form Hessian (left perturbation, then J_l) against double backward, with
-    weights and dropped nan points; it leaves out a term of the size of g, so at a solution."""
+def test_refine_pose_closed_form_hessian_is_autograd_s_at_the_solution(loss, backend):
+    """The pose's closed-form cost, gradient and Hessian (left perturbation, then J_l; torch ops
+    or the C++ lanes) against double backward, with weights and dropped nan points (by weight and
+    a nan X); it leaves out a term of the size of g, so at a solution. Also on a subset of the
+    cameras (the backward's index)."""
     start, data = pose_data()
-    keep, x = data["weights"].clone(), data["x"].clone()
+    keep, x, X = data["weights"].clone(), data["x"].clone(), data["X"].clone()
     keep[1, :3] = 0.0
     x[1, :3] = torch.nan
-    model = CostModel(_pose_residuals(data["X"], x, keep), _rows_of_points(keep), Loss(loss, SCALE), None, 2, ())
+    keep[2, 5] = 0.0
+    X[2, 5] = torch.nan
+    model = CostModel(_pose_residuals(X, x, keep), _rows_of_points(keep), Loss(loss, SCALE), None, 2, ())
     with torch.no_grad():
-        solution = refine_pose(
-            start[:, :3], start[:, 3:], data["X"], x, weights=keep, loss=loss, loss_scale=SCALE, **TIGHT
-        ).x
+        solution = refine_pose(start[:, :3], start[:, 3:], X, x, weights=keep, loss=loss, loss_scale=SCALE, **TIGHT).x
     solution = polish(model, solution)
-    index = torch.arange(start.shape[0])
-    g_auto, H_auto = gradient_and_hessian("test", model, solution, index)
-    g, H = _pose_hessian(data["X"], x, keep, Loss(loss, SCALE), None)(solution, index)
-    assert torch.allclose(g, g_auto, rtol=0, atol=1e-14)
-    assert torch.allclose(H, H_auto, rtol=1e-12, atol=1e-12 * float(H_auto.abs().max()))
+    for index in (torch.arange(start.shape[0]), torch.tensor([2, 0])):
+        cost_auto, g_auto, H_auto = gradient_and_hessian("test", model, solution[index], index)
+        cost, g, H = _pose_hessian(X, x, keep, Loss(loss, SCALE), None, backend == "cpp")(solution[index], index)
+        assert torch.allclose(cost, cost_auto, rtol=1e-13, atol=0)
+        assert torch.allclose(g, g_auto, rtol=0, atol=1e-14)
+        assert torch.allclose(H, H_auto, rtol=1e-12, atol=1e-12 * float(H_auto.abs().max()))
 
 
 @pytest.mark.parametrize("loss", ["trivial", "huber"])

@@ -262,5 +262,26 @@ def register_bundle_adjustment_fakes() -> None:
         torch.library.register_fake(f"torch_imgeom::ba_{name}", fake)
 
 
+def register_refine_fakes() -> None:
+    """Fake kernels of ``refine_pose``'s ops (``csrc/refine_kernels.cpp``): the solve and the
+    implicit backward's Hessian and pullback."""
+
+    def solve(x0, X, x, keep, mask, loss, loss_scale, options):  # noqa: ANN001, ANN202, ARG001
+        B = x0.shape[0]
+        counts = x0.new_empty(B, dtype=torch.int64)
+        return torch.empty_like(x0), x0.new_empty(B), x0.new_empty(B), counts, torch.empty_like(counts)
+
+    def hessian(pose, index, X, x, keep, loss, loss_scale):  # noqa: ANN001, ANN202, ARG001
+        K = pose.shape[0]
+        return pose.new_empty(K), pose.new_empty(K, 6), pose.new_empty(K, 6, 6)
+
+    def pullback(pose, index, X, x, keep, loss, loss_scale, lam, cost_bar):  # noqa: ANN001, ANN202, ARG001
+        return torch.empty_like(X), torch.empty_like(x), torch.empty_like(keep), pose.new_empty(pose.shape[0])
+
+    for name, fake in (("lm", solve), ("hessian", hessian), ("pullback", pullback)):
+        torch.library.register_fake(f"torch_imgeom::refine_pose_{name}", fake)
+
+
 if LOADED:
     register_bundle_adjustment_fakes()
+    register_refine_fakes()

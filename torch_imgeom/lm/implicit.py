@@ -34,6 +34,17 @@ Residuals = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 #: forward solves with (``J~`` the rows of ``J`` scaled by ``w sqrt(rho')``).
 GaussNewton = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
+#: ``hessian(x, index) -> (F (K,), g (K, P), H (K, P, P))``: the cost, its gradient and full Hessian.
+Hessian = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+#: ``pullback(x, index, lam, c_bar) -> [(tensor, cotangent), ...]``: the gradient of
+#: ``sum_k (-lam_k . g_k + c_bar_k F_k)`` at ``x`` (``lam (K, P)`` or None, ``c_bar (K,)`` or
+#: None) in data tensors, as pairs: each tensor (a datum itself, or a tensor computed from the data
+#: such as ``weights * mask``) with its gradient, which the backward pulls back to the data.
+Pullback = Callable[
+    [torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None], list[tuple[torch.Tensor, torch.Tensor]]
+]
+
 
 def _rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return values if index.numel() == values.shape[0] else values[index]
@@ -58,15 +69,12 @@ class CostModel:
     scale: torch.Tensor | None
     block: int
     data: tuple[torch.Tensor, ...]
-    #: ``(x, index) -> (g, H)`` in closed form, when the problem has one (``refine_pose``);
-    #: else both come from autograd (double backward through the residuals).
-    hessian: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None
-    #: ``(x, index, lam, c_bar) -> surrogate``: a scalar whose gradient in the data is
-    #: ``-d(lam . g)/dtheta + c_bar dF/dtheta`` at ``x``, in closed form (``refine_pose``); else
-    #: the backward takes it by autograd's double backward through the residuals.
-    pullback: Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None], torch.Tensor] | None = (
-        None
-    )
+    #: ``Hessian`` in closed form, when the problem has one (``refine_pose``); else the cost,
+    #: gradient and Hessian come from autograd (double backward through the residuals).
+    hessian: Hessian | None = None
+    #: ``Pullback`` in closed form (``refine_pose``); else the backward takes the mixed product
+    #: by autograd's double backward through the residuals.
+    pullback: Pullback | None = None
 
     def cost(self, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """``0.5 sum rho(|w r|^2)`` of the problems ``index`` at ``x``, shape ``(K,)``."""
@@ -94,9 +102,10 @@ def _not_differentiable(fn: str) -> ValueError:
 
 def gradient_and_hessian(
     fn: str, model: CostModel, x: torch.Tensor, index: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``g = dF/dx (K, P)`` and the full Hessian ``H = d^2F/dx^2 (K, P, P)``: the model's closed
-    form, else by double backward (all P rows in one vmapped backward, or one per row)."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The cost ``F (K,)``, ``g = dF/dx (K, P)`` and the full Hessian ``H = d^2F/dx^2 (K, P, P)``:
+    the model's closed form, else by double backward (all P rows in one vmapped backward, or one
+    per row)."""
     if model.hessian is not None:
         return model.hessian(x.detach(), index)
     P = x.shape[-1]
@@ -107,18 +116,18 @@ def gradient_and_hessian(
             raise _not_differentiable(fn)
         (g,) = torch.autograd.grad(cost.sum(), leaf, create_graph=True)
         if not g.requires_grad:  # the cost is linear in x: H = 0
-            return g.detach(), torch.zeros(*x.shape, P, dtype=x.dtype, device=x.device)
+            return cost.detach(), g.detach(), torch.zeros(*x.shape, P, dtype=x.dtype, device=x.device)
         basis = torch.eye(P, dtype=x.dtype, device=x.device)[:, None, :].expand(P, *x.shape)
         try:  # all P rows in one vmapped backward (2.5x faster than P of them for refine_pose)
             (batched,) = torch.autograd.grad(g, leaf, grad_outputs=basis, is_grads_batched=True, retain_graph=True)
-            return g.detach(), batched.transpose(0, 1)
+            return cost.detach(), g.detach(), batched.transpose(0, 1)
         except (RuntimeError, NotImplementedError):
             pass  # a residual function without batching rules: one backward per row
         rows = []
         for j in range(P):
             (row,) = torch.autograd.grad(g[:, j].sum(), leaf, retain_graph=j < P - 1, allow_unused=True)
             rows.append(torch.zeros_like(x) if row is None else row)
-    return g.detach(), torch.stack(rows, dim=-2)
+    return cost.detach(), g.detach(), torch.stack(rows, dim=-2)
 
 
 @dataclass
@@ -161,43 +170,62 @@ class _DifferentiableSolution(torch.autograd.Function):
         model = state.model
         needs = ctx.needs_input_grad
         with torch.enable_grad():
-            # lambda = H^-1 x_bar on the solved problems; then one scalar whose gradient in the
-            # data is theta_bar = -d(lambda . g)/dtheta + c_bar dF/dtheta.
+            # lambda = H^-1 x_bar on the solved problems; then the gradient in the data of
+            # -lambda . g + c_bar F: theta_bar = -d(lambda . g)/dtheta + c_bar dF/dtheta.
             lam = None
             if x_bar is not None and state.index.numel():
                 lam = torch.cholesky_solve(x_bar[state.index].unsqueeze(-1), state.factor).squeeze(-1)
             if model.pullback is not None:
-                total = _closed_form_total(state, lam, initial_bar, final_bar)
+                pairs = _closed_form_pairs(state, lam, initial_bar, final_bar)
             else:
-                total = _autograd_total(state, lam, initial_bar, final_bar)
-            wanted = [d for d, need in zip(model.data, needs[5:], strict=True) if need]
-            grads: Sequence[torch.Tensor | None] = [None] * len(wanted)
-            if total is not None and total.requires_grad and wanted:
-                # retain_graph: the data's own graph (e.g. weights * mask) is shared with later
-                # backward calls through the same solution; what is built here is freed with it.
-                grads = torch.autograd.grad(total, wanted, allow_unused=True, retain_graph=True)
-        it = iter(grads)
-        data_grads: list[torch.Tensor | None] = []
-        for d, need in zip(model.data, needs[5:], strict=True):
-            grad = next(it) if need else None
-            # A datum the cost does not depend on has a zero derivative (exactly).
-            data_grads.append(torch.zeros_like(d) if need and grad is None else grad)
+                pairs = _autograd_pairs(state, lam, initial_bar, final_bar)
+            data_grads = _pull_back(pairs, model.data, needs[5:])
         # The starting point: a converged solution does not move with it (zero, not None, so
         # that a graph whose only leaf is x0 still runs backward).
         x0_grad = torch.zeros_like(state.x0) if needs[4] else None
         return (None, None, None, None, x0_grad, *data_grads)
 
 
-def _sum(terms: list[torch.Tensor]) -> torch.Tensor | None:
-    return None if not terms else sum(terms[1:], start=terms[0])
+def _pull_back(
+    pairs: list[tuple[torch.Tensor, torch.Tensor]], data: tuple[torch.Tensor, ...], needs: Sequence[bool]
+) -> list[torch.Tensor | None]:
+    """The data's gradients from ``(tensor, cotangent)`` pairs: a datum's own cotangents are
+    added as they are; the others are pulled back through the graph that computed their tensor
+    (``weights * mask``, say) by one ``autograd.grad``. A datum nothing reaches gets zeros."""
+    grads: list[torch.Tensor | None] = [None] * len(data)
+    outputs, cotangents = [], []
+    for tensor, cotangent in pairs:
+        slot = next((j for j, d in enumerate(data) if d is tensor), None)
+        if slot is not None:
+            if needs[slot]:
+                previous = grads[slot]
+                grads[slot] = cotangent if previous is None else previous + cotangent
+        elif tensor.requires_grad:
+            outputs.append(tensor)
+            cotangents.append(cotangent)
+    wanted = [j for j, need in enumerate(needs) if need]
+    if outputs and wanted:
+        # retain_graph: the data's own graph (e.g. weights * mask) is shared with later backward
+        # calls through the same solution; what is built here is freed with it.
+        pulled = torch.autograd.grad(
+            outputs, [data[j] for j in wanted], cotangents, allow_unused=True, retain_graph=True
+        )
+        for j, grad in zip(wanted, pulled, strict=True):
+            if grad is not None:
+                previous = grads[j]
+                grads[j] = grad if previous is None else previous + grad
+    # A datum the cost does not depend on has a zero derivative (exactly).
+    return [
+        torch.zeros_like(d) if need and grad is None else grad for d, need, grad in zip(data, needs, grads, strict=True)
+    ]
 
 
-def _closed_form_total(
+def _closed_form_pairs(
     state: _State, lam: torch.Tensor | None, initial_bar: torch.Tensor | None, final_bar: torch.Tensor | None
-) -> torch.Tensor | None:
-    """The model's closed-form surrogate: lambda at the solutions, c_bar at both points."""
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The model's closed-form pullback: lambda at the solutions, c_bar at both points."""
     assert state.model.pullback is not None
-    terms = []
+    pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
     final_lam = None
     if lam is not None:  # lambda lives on state.index, a subset of the finite rows: spread it there
         full = torch.zeros_like(state.x)
@@ -208,15 +236,15 @@ def _closed_form_total(
         (state.initial_rows, state.x0, initial_bar, None),
     ):
         if rows.numel() and (bar is not None or multipliers is not None):
-            terms.append(state.model.pullback(at[rows].detach(), rows, multipliers, None if bar is None else bar[rows]))
-    return _sum(terms)
+            pairs += state.model.pullback(at[rows].detach(), rows, multipliers, None if bar is None else bar[rows])
+    return pairs
 
 
-def _autograd_total(
+def _autograd_pairs(
     state: _State, lam: torch.Tensor | None, initial_bar: torch.Tensor | None, final_bar: torch.Tensor | None
-) -> torch.Tensor | None:
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``-lambda . g + c_bar F`` built by autograd (g by a backward with create_graph: the mixed
-    product is then autograd's double backward through the residuals)."""
+    product is then autograd's double backward through the residuals), as one pair."""
     model, terms = state.model, []
     if lam is not None:
         leaf = state.x[state.index].detach().requires_grad_(True)
@@ -228,7 +256,10 @@ def _autograd_total(
     for bar, rows, at in ((final_bar, state.final_rows, state.x), (initial_bar, state.initial_rows, state.x0)):
         if bar is not None and rows.numel():
             terms.append((bar[rows] * model.cost(at[rows].detach(), rows)).sum())
-    return _sum(terms)
+    if not terms:
+        return []
+    total = sum(terms[1:], start=terms[0])
+    return [(total, torch.ones_like(total))]
 
 
 @dataclass
@@ -302,7 +333,7 @@ def differentiable_solution(
         xs = x[index].detach()
         with torch.no_grad():
             if backward == "implicit":
-                g, H = gradient_and_hessian(fn, model, xs, index)
+                before, g, H = gradient_and_hessian(fn, model, xs, index)
             else:
                 g, H = torch.zeros_like(xs), gauss_newton(xs, index)
             factor, info = torch.linalg.cholesky_ex(H)
@@ -314,6 +345,8 @@ def differentiable_solution(
                 factor = torch.where(regular[:, None, None], factor, damped)
                 usable = regular | ((damped_info == 0) & torch.isfinite(damped).flatten(1).all(-1))
                 index, factor, regular, g, xs = index[usable], factor[usable], regular[usable], g[usable], xs[usable]
+                if backward == "implicit":
+                    before = before[usable]
             if backward == "implicit" and index.numel():
                 newton = torch.cholesky_solve(g.unsqueeze(-1), factor).squeeze(-1)
                 tol = torch.finfo(x.dtype).eps ** 0.5
@@ -322,13 +355,13 @@ def differentiable_solution(
                 # that error, and a poorly conditioned H would amplify it in the gradient).
                 # H is taken again there: its error at x* is amplified by H's conditioning too.
                 polished = torch.where(regular.unsqueeze(-1), xs - newton, xs)
-                g2, H = gradient_and_hessian(fn, model, polished, index)
+                # Its cost is compared with the one at x* in the same arithmetic (the solver's may
+                # round apart).
+                cost_polished, g2, H = gradient_and_hessian(fn, model, polished, index)
                 again, again_info = torch.linalg.cholesky_ex(H)
                 # The polished point is returned (the point the gradient is exact for: the user's
                 # loss is evaluated there too) where H is regular at both points and the cost did
                 # not rise (to rounding); elsewhere the solver's x* stays.
-                cost_polished = model.cost(polished, index)
-                before = model.cost(xs, index)  # in the same arithmetic (the solver's may round apart)
                 polish = (
                     regular
                     & (again_info == 0)

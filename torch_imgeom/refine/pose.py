@@ -12,7 +12,7 @@ from .. import jacobians
 from .._backend import runs_on_cpp
 from .._checks import check_same_dtype_device, check_tensor
 from ..lm import Loss, SolverOptions, Status
-from ..lm.implicit import CostModel, wants_gradient
+from ..lm.implicit import CostModel, Hessian, Pullback, wants_gradient
 from ..projection import project_points_normalized
 from ..rotation import rotation_and_left_jacobian
 from .minimizer import (
@@ -167,7 +167,8 @@ def refine_pose(
     # The forward solves on detached data (the gradient is attached after), unless unrolled.
     data = (X, x, keep) if unroll else (X.detach(), x.detach(), None if keep is None else keep.detach())
     problems = _PoseProblems(fn, *data, robust, chunk_size)
-    if not unroll and runs_on_cpp(fn, [params0, X, x], has_kernel=True):
+    cpp = runs_on_cpp(fn, [params0, X, x], has_kernel=True)
+    if not unroll and cpp:
         result = _refine_pose_cpp(params0.detach(), data[0], data[1], data[2], mask, point_mask, robust, settings)
     else:
         result = _refine_pose_torch(
@@ -185,8 +186,8 @@ def refine_pose(
             scale,
             2,
             tuple(d for d in (X, x, weights, scale) if d is not None),
-            _pose_hessian(X.detach(), x.detach(), None if keep is None else keep.detach(), robust, scale),
-            _pose_pullback(X, x, keep, robust, scale),
+            _pose_hessian(X.detach(), x.detach(), None if keep is None else keep.detach(), robust, scale, cpp),
+            _pose_pullback(X, x, keep, robust, scale, cpp),
         )
         attach_gradient(fn, result, model, params0, settings)
     result.omega, result.t = result.x[:, :3], result.x[:, 3:]
@@ -215,7 +216,7 @@ def _pose_residuals(
 @dataclass
 class _PosePoints:
     """Per point at a pose (``K`` cameras, ``N`` points): ``Y = R X``, ``P = Y + t``, ``1/z``, the
-    residual ``r``, the weight ``w``, ``|r|^2``, ``s = w^2 |r|^2``, ``rho'(s)``, ``rho''(s)``, the rows
+    residual ``r``, the weight ``w``, ``|r|^2``, ``s = w^2 |r|^2``, ``rho(s)``, ``rho'(s)``, ``rho''(s)``, the rows
     ``D_0, D_1`` of ``D = dpi/dP`` and ``D^T r``; per camera ``R`` and ``J_l``. What the closed-form
     Hessian and backward share; dropped points replaced as ``DroppedPoints`` says (weight 0)."""
 
@@ -228,6 +229,7 @@ class _PosePoints:
     w: torch.Tensor
     r2: torch.Tensor
     s: torch.Tensor
+    rho: torch.Tensor
     rho1: torch.Tensor
     rho2: torch.Tensor
     D0: torch.Tensor
@@ -258,19 +260,21 @@ class _PosePoints:
             s = w * w * r2
             a = None if scale is None else scale.detach()
             if loss.trivial:
-                rho1, rho2 = torch.ones_like(s), torch.zeros_like(s)
+                rho, rho1, rho2 = s, torch.ones_like(s), torch.zeros_like(s)
             else:
-                rho1, rho2 = loss.rho(s, a)[1], loss.rho_second(s, a)
+                rho, rho1 = loss.rho(s, a)
+                rho2 = loss.rho_second(s, a)
             D0 = torch.stack([iz, torch.zeros_like(iz), -P[..., 0] * iz * iz], dim=-1)
             D1 = torch.stack([torch.zeros_like(iz), iz, -P[..., 1] * iz * iz], dim=-1)
             Dr = D0 * r[..., :1] + D1 * r[..., 1:]
-        return cls(R, Jl, Y, P, iz, r, w, r2, s, rho1, rho2, D0, D1, Dr)
+        return cls(R, Jl, Y, P, iz, r, w, r2, s, rho, rho1, rho2, D0, D1, Dr)
 
 
 def _pose_hessian(
-    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None
-) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
-    """The cost's gradient and full Hessian in ``[omega, t]``, in closed form (no autograd).
+    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None, cpp: bool
+) -> Hessian:
+    """The cost, its gradient and full Hessian in ``[omega, t]``, in closed form (no autograd):
+    ``csrc/refine_loops.h``'s ``hessian_lanes`` per camera when ``cpp``, else these torch ops.
 
     In the left perturbation ``R = exp([a]_x) R(omega)``, ``t + b`` of the pose, with ``Y = R X``,
     ``P = Y + t``, ``r = pi(P) - x``, ``D = dpi/dP``: ``dP/d(a, b) = G = [-[Y]_x, I]``,
@@ -282,9 +286,11 @@ def _pose_hessian(
     is dropped: it is of the size of ``g``, which the implicit gradient takes where it is ~0).
     Checked against autograd's double backward in the tests.
     """
+    if cpp:
+        return _cpp_pose_hessian(X, x, keep, loss, scale)
     dropped = DroppedPoints(keep)
 
-    def hessian(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def hessian(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         pts = _PosePoints.at(params, index, X, x, keep, dropped, loss, scale)
         Y, P, iz, r, Jl, D0, D1, Dr = pts.Y, pts.P, pts.iz, pts.r, pts.Jl, pts.D0, pts.D1, pts.Dr
         w2, rho1, rho2 = pts.w * pts.w, pts.rho1, pts.rho2
@@ -319,7 +325,28 @@ def _pose_hessian(
             M[:, :3, :3] = Jl
             M[:, 3:, 3:] = torch.eye(3, dtype=X.dtype, device=X.device)
             Mt = M.transpose(-1, -2)
-            return (Mt @ g.unsqueeze(-1)).squeeze(-1), Mt @ H @ M
+            return 0.5 * pts.rho.sum(-1), (Mt @ g.unsqueeze(-1)).squeeze(-1), Mt @ H @ M
+
+    return hessian
+
+
+def _cpp_loss(loss: Loss, scale: torch.Tensor | None) -> tuple[int, float]:
+    """The C++ ops' loss code and scale."""
+    return _LOSS_CODES[loss.name], float(loss.scale if scale is None else scale.detach())
+
+
+def _cpp_keep(X: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    return torch.ones(X.shape[:2], dtype=X.dtype) if keep is None else keep.detach()
+
+
+def _cpp_pose_hessian(
+    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None
+) -> Hessian:
+    code, a = _cpp_loss(loss, scale)
+    X, x, kept = X.detach(), x.detach(), _cpp_keep(X, keep)
+
+    def hessian(params: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return torch.ops.torch_imgeom.refine_pose_hessian(params.detach(), index, X, x, kept, code, a)
 
     return hessian
 
@@ -341,10 +368,11 @@ def _loss_derivatives_in_scale(
 
 
 def _pose_pullback(
-    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None
-) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None], torch.Tensor]:
-    """``surrogate(params, index, lam, c_bar)``: a scalar whose gradient in ``X``, ``x``, ``keep`` and
-    ``scale`` is ``-d(lam . g)/dtheta + c_bar dF/dtheta``, in closed form (no double backward).
+    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None, cpp: bool
+) -> Pullback:
+    """``pullback(params, index, lam, c_bar)``: the gradients in ``X``, ``x``, ``keep`` and ``scale``
+    of ``-lam . g + c_bar F`` (a ``Pullback``), in closed form (no double backward):
+    ``csrc/refine_loops.h``'s ``pullback_lanes`` per camera when ``cpp``, else these torch ops.
 
     With ``mu = M lam`` (the left perturbation's coordinates, ``M = diag(J_l, I)``), ``lam . g =
     sum_i rho'_i w_i^2 (a_i . r_i)``, ``a_i = D_i q_i``, ``q_i = mu_a x Y_i + mu_b``; per point, with
@@ -353,12 +381,14 @@ def _pose_pullback(
     ``d/da = (d rho'/d a) w^2 e``; and ``F = rho / 2``: ``dF/dx = -rho' w^2 r``, ``dF/dw = rho' w |r|^2``,
     ``dF/dX = rho' w^2 R^T D^T r``, ``dF/da = (d rho / d a) / 2``. Checked against autograd in the tests.
     """
+    if cpp:
+        return _cpp_pose_pullback(X, x, keep, loss, scale)
     dropped = DroppedPoints(keep)
     B = X.shape[0]
 
-    def surrogate(
+    def pullback(
         params: torch.Tensor, index: torch.Tensor, lam: torch.Tensor | None, c_bar: torch.Tensor | None
-    ) -> torch.Tensor:
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         pts = _PosePoints.at(params, index, X, x, keep, dropped, loss, scale)
         R, Jl, Y, P, iz, r, w, r2, s = pts.R, pts.Jl, pts.Y, pts.P, pts.iz, pts.r, pts.w, pts.r2, pts.s
         rho1, rho2, D0, D1, Dr, w2 = pts.rho1, pts.rho2, pts.D0, pts.D1, pts.Dr, pts.w * pts.w
@@ -369,7 +399,7 @@ def _pose_pullback(
             x_bar = -(cb[:, None, None] * (rho1 * w2).unsqueeze(-1)) * r
             w_bar = cb[:, None] * rho1 * w * r2
             P_bar = cb[:, None, None] * (rho1 * w2).unsqueeze(-1) * Dr  # d/dP, R^T applied at the end
-            a_bar = (cb[:, None] * 0.5 * drho_da).sum()
+            a_bar = (cb[:, None] * 0.5 * drho_da).sum().reshape(())
             if lam is not None:
                 mu_a = (Jl @ lam[:, :3].unsqueeze(-1)).squeeze(-1)[:, None, :].expand_as(Y)
                 mu_b = lam[:, None, 3:].expand_as(Y)
@@ -400,16 +430,45 @@ def _pose_pullback(
                 gone = _take(dropped.dropped, index, B)
                 x_bar, X_bar = x_bar.masked_fill(gone.unsqueeze(-1), 0.0), X_bar.masked_fill(gone.unsqueeze(-1), 0.0)
                 w_bar = w_bar.masked_fill(gone, 0.0)
-        total = (x_bar * torch.nan_to_num(_take(x, index, B))).sum() + (
-            X_bar * torch.nan_to_num(_take(X, index, B))
-        ).sum()
+        pairs = [(_take(x, index, B), x_bar), (_take(X, index, B), X_bar)]
         if keep is not None:
-            total = total + (w_bar * _take(keep, index, B)).sum()
+            pairs.append((_take(keep, index, B), w_bar))
         if scale is not None:
-            total = total + a_bar * scale
-        return total
+            pairs.append((scale, a_bar))
+        return pairs
 
-    return surrogate
+    return pullback
+
+
+def _cpp_pose_pullback(
+    X: torch.Tensor, x: torch.Tensor, keep: torch.Tensor | None, loss: Loss, scale: torch.Tensor | None
+) -> Pullback:
+    code, a = _cpp_loss(loss, scale)
+    kept = _cpp_keep(X, keep)
+
+    def pullback(
+        params: torch.Tensor, index: torch.Tensor, lam: torch.Tensor | None, c_bar: torch.Tensor | None
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        zeros = params.new_zeros(params.shape[0])
+        X_bar, x_bar, w_bar, a_bar = torch.ops.torch_imgeom.refine_pose_pullback(
+            params.detach(),
+            index,
+            X.detach(),
+            x.detach(),
+            kept,
+            code,
+            a,
+            torch.zeros_like(params) if lam is None else lam,
+            zeros if c_bar is None else c_bar.detach(),
+        )
+        pairs = [(x, x_bar), (X, X_bar)]
+        if keep is not None:
+            pairs.append((keep, w_bar))
+        if scale is not None:
+            pairs.append((scale, a_bar.sum()))
+        return pairs
+
+    return pullback
 
 
 class _PoseProblems:
