@@ -141,7 +141,19 @@ setup(
     python_requires=">=3.10",
     install_requires=["torch>=2.4"],
     extras_require={
-        "test": ["pytest", "pytest-xdist", "hypothesis", "numpy", "mpmath", "kornia", "ruff", "mypy", "matplotlib"],
+        # pycolmap (test-only: the camera models' oracle; it pulls only numpy, no torch)
+        "test": [
+            "pytest",
+            "pytest-xdist",
+            "hypothesis",
+            "numpy",
+            "mpmath",
+            "kornia",
+            "ruff",
+            "mypy",
+            "matplotlib",
+            "pycolmap==4.2.1",
+        ],
         # make bench: plots, scipy's and COLMAP's solvers (pycolmap pulls only numpy, no torch)
         "bench": ["matplotlib", "scipy", "pycolmap==4.2.1"],
     },

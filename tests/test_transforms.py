@@ -20,6 +20,7 @@ from op_data import CASES, CASES_BY_NAME, CPP_CASES
 
 import torch_imgeom
 from torch_imgeom import _compositions as compositions
+from torch_imgeom import cameras
 from torch_imgeom._op import sample_inputs
 
 F64_TOLERANCE = 1e-10
@@ -31,6 +32,7 @@ MATRIX = [
     for backend in (BACKENDS if case.op.cpp else ["auto"])
     for dtype in DTYPES
     for comp in compositions.COMPOSITIONS
+    if case.op.matrix == "full" or comp.name in compositions.CORE_COMPOSITIONS
 ]
 
 _REFERENCES: dict[tuple[str, torch.dtype, str], tuple] = {}
@@ -74,15 +76,20 @@ def test_a_composition_computed_as_another_on_the_reference_gives_the_same_tenso
 
 
 def test_the_matrix_covers_every_op_backend_dtype_and_composition(request):
-    """The matrix is the full product, including the torch-only op that conftest declares."""
+    """The matrix is the full product (the core compositions for an op with matrix="core"),
+    including the torch-only op that conftest declares; every camera model family has a full one."""
     collected = {item.name for item in request.session.items if item.name.startswith("test_composition_matches")}
     for case in CASES:
         for backend in BACKENDS if case.op.cpp else ["auto"]:
             for dtype in DTYPES:
                 for comp in compositions.COMPOSITIONS:
+                    if case.op.matrix == "core" and comp.name not in compositions.CORE_COMPOSITIONS:
+                        continue
                     name = f"test_composition_matches_the_reference[{case.name}-{backend}-{str(dtype)[6:]}-{comp.name}]"
                     assert name in collected or not request.session.items[0].name.startswith("test_"), name
     assert "weighted_cube" in {c.name for c in CASES}
+    full = {c.name for c in CASES if c.op.matrix == "full"}
+    assert {"project_opencv", "unproject_opencv", "project_opencv_fisheye", "unproject_eucm"} <= full
 
 
 def test_an_op_without_kernel_runs_under_auto_and_refuses_cpp():
@@ -98,6 +105,12 @@ def test_an_op_without_kernel_runs_under_auto_and_refuses_cpp():
 # --- torch.compile --------------------------------------------------------------------------
 
 
+#: The camera ops in the one-graph compile test: one (each adds ~55 s of Inductor compile on the
+#: torch path). All eight ops of cameras.FULL_MATRIX compiled and matched eager in one graph once
+#: (800 s); the rest share their code.
+CAMERA_OPS_COMPILED = ("project_opencv",)
+
+
 def _loss(ops, inputs):
     total = 0
     for op in ops:
@@ -111,7 +124,14 @@ def _loss(ops, inputs):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_compile_fullgraph_matches_eager(backend, dynamic, requires_grad):
     """Every op with a kernel in one compiled graph, at two batch sizes: values and gradients."""
-    ops = [c.op for c in CPP_CASES] if backend == "cpp" else [c.op for c in CASES]
+    camera = {m.project_op.name for m in cameras.MODELS.values()} | {
+        m.unproject_op.name for m in cameras.MODELS.values()
+    }
+    ops = (
+        [c.op for c in CPP_CASES]
+        if backend == "cpp"
+        else [c.op for c in CASES if c.op.name not in camera or c.op.name in CAMERA_OPS_COMPILED]
+    )
     if backend == "torch" and (dynamic or not requires_grad):
         # The torch path compiles slowly: the full graph runs static with grad, four ops (two of
         # them the rotation and sinc that once broke dynamic shapes together) the rest.

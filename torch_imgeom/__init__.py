@@ -5,7 +5,7 @@ and forward mode included); ``torch_imgeom.jacobians`` gives the explicit batche
 Jacobians of the same ops.
 """
 
-from . import bal, jacobians, refine
+from . import bal, cameras, jacobians, refine
 from ._backend import cpp_extension_error, current_backend, has_cpp_extension, use_backend
 from .affine import affine_transform
 from .homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
@@ -21,6 +21,7 @@ __all__ = [
     "angle_axis_to_rotation_matrix",
     "apply_homography",
     "bal",
+    "cameras",
     "cpp_extension_error",
     "current_backend",
     "deparameterize_homogeneous",

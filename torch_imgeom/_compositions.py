@@ -173,6 +173,10 @@ COMPOSITIONS: tuple[Composition, ...] = (
 
 FAMILIES = ("first", "second", "vmap", "jacobians", "third")
 
+#: The compositions an op with ``matrix="core"`` runs: each mode once (reverse, forward, a
+#: second order, vmap, the explicit Jacobians' derivative); its ``"full"`` siblings run them all.
+CORE_COMPOSITIONS = ("grad", "jvp", "jacrev", "jacfwd", "hessian", "vmap(jacrev)", "jacrev(jacobians)")
+
 
 # --- running a composition on an op and on its reference ---------------------------------
 

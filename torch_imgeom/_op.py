@@ -94,6 +94,9 @@ class Op:
             ``sample`` inputs (a measured condition factor, see the accuracy tests).
         k64: the same for float64 against the reference (which has its own few-ulp error).
         jacobians_doc: the docstring of ``torch_imgeom.jacobians.<name>``.
+        matrix: how much of the generated transform matrix (tests/test_transforms.py) runs on
+            the op: ``"full"``, or ``"core"`` (``CORE_COMPOSITIONS``) for an op made by a factory
+            whose shared code a ``"full"`` sibling runs the whole matrix on (the camera models).
     """
 
     name: str
@@ -113,10 +116,13 @@ class Op:
     k32: float = 16.0
     k64: float = 64.0
     jacobians_doc: str = ""
+    matrix: str = "full"
 
     def __post_init__(self) -> None:
         if self.name in REGISTRY:
             raise ValueError(f"an op named {self.name!r} is already declared")
+        if self.matrix not in ("full", "core"):
+            raise ValueError(f"{self.name}: matrix must be 'full' or 'core', got {self.matrix!r}")
         self.signature = Signature(self.name, self.args, self.min_sizes)
         self.tail_dims = tuple(len(a.tail) for a in self.args)
         #: the JVP in use: the declared one, else J_i t_i from ``jacobians``.

@@ -39,10 +39,10 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from . import affine, homogeneous, norm, projection, rotation, scalar
+from . import affine, cameras, homogeneous, norm, projection, rotation, scalar
 from ._op import Op
 
-TOPICS = (scalar, homogeneous, projection, affine, norm, rotation)
+TOPICS = (scalar, homogeneous, projection, affine, norm, rotation, cameras)
 
 
 _POSITIONAL = inspect.Parameter.POSITIONAL_OR_KEYWORD
