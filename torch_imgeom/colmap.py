@@ -1,0 +1,455 @@
+"""COLMAP sparse reconstructions in and out: ``read_model`` / ``write_model`` (text or binary).
+
+The files are COLMAP's (``src/colmap/scene/reconstruction_io``): ``cameras``, ``images`` and
+``points3D`` as ``.bin`` (little endian) or ``.txt``; COLMAP 4's ``rigs`` and ``frames`` are kept
+as they were read (their bytes or text, written back unchanged) and not parsed yet. Poses are
+COLMAP's ``cam_from_world``: a unit quaternion ``(w, x, y, z)`` and a translation, so a world
+point ``X`` is ``R(q) X + t`` in the camera frame, which the camera model
+(``torch_imgeom.cameras``) projects to pixels.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass, field
+
+import torch
+
+from . import cameras as camera_models
+
+F64 = torch.float64
+_NAMES = ("cameras", "images", "points3D")
+_EXTRAS = ("rigs", "frames")
+_BY_ID = {m.model_id: m for m in camera_models.MODELS.values()}
+
+
+@dataclass
+class Camera:
+    """One COLMAP camera: its model (``torch_imgeom.cameras``), image size and parameters ``(P,)``."""
+
+    camera_id: int
+    model: str
+    width: int
+    height: int
+    params: torch.Tensor
+
+    @property
+    def camera_model(self) -> camera_models.Model:
+        return camera_models.model(self.model)
+
+
+@dataclass
+class Reconstruction:
+    """A COLMAP sparse model as tensors (float64; ids int64).
+
+    Attributes:
+        cameras: camera id -> ``Camera``.
+        image_ids, image_camera_ids: ``(I,)``.
+        quaternions: ``(I, 4)`` ``cam_from_world`` rotations ``(w, x, y, z)``.
+        translations: ``(I, 3)`` ``cam_from_world`` translations.
+        image_names: ``I`` names.
+        points2D: per image, its keypoints ``(n_i, 2)`` in pixels.
+        points2D_point3D_ids: per image, the 3D point of each keypoint ``(n_i,)`` (-1: none).
+        point3D_ids: ``(N,)``; points3D ``(N, 3)``; colors ``(N, 3)`` uint8; errors ``(N,)``.
+        tracks: per 3D point, its observations ``(t, 2)``: ``(image_id, point2D_idx)``.
+        extras: COLMAP 4's ``rigs`` and ``frames`` files as read (bytes for ``.bin``, text for ``.txt``).
+    """
+
+    cameras: dict[int, Camera]
+    image_ids: torch.Tensor
+    image_camera_ids: torch.Tensor
+    quaternions: torch.Tensor
+    translations: torch.Tensor
+    image_names: list[str]
+    points2D: list[torch.Tensor]  # noqa: N815 (COLMAP's names)
+    points2D_point3D_ids: list[torch.Tensor]  # noqa: N815 (COLMAP's names)
+    point3D_ids: torch.Tensor  # noqa: N815 (COLMAP's names)
+    points3D: torch.Tensor  # noqa: N815 (COLMAP's names)
+    colors: torch.Tensor
+    errors: torch.Tensor
+    tracks: list[torch.Tensor]
+    extras: dict[str, tuple[str, bytes | str]] = field(default_factory=dict)
+
+    @property
+    def num_observations(self) -> int:
+        return int(sum(int((ids >= 0).sum()) for ids in self.points2D_point3D_ids))
+
+    def observations(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every keypoint with a 3D point: ``(image_index (O,), point_index (O,), xy (O, 2))``,
+        indices into ``image_ids`` and ``point3D_ids``."""
+        index_of_point = {int(p): i for i, p in enumerate(self.point3D_ids.tolist())}
+        images, points, xy = [], [], []
+        for i, (keypoints, ids) in enumerate(zip(self.points2D, self.points2D_point3D_ids, strict=True)):
+            seen = ids >= 0
+            images.append(torch.full((int(seen.sum()),), i, dtype=torch.int64))
+            points.append(torch.tensor([index_of_point[int(p)] for p in ids[seen].tolist()], dtype=torch.int64))
+            xy.append(keypoints[seen])
+        return torch.cat(images), torch.cat(points), torch.cat(xy).reshape(-1, 2)
+
+    def reprojection_residuals(self) -> torch.Tensor:
+        """``project(R X + t) - xy`` per observation ``(O, 2)``, pixels (nan where a point is
+        not projectable)."""
+        image_index, point_index, xy = self.observations()
+        R = quaternion_to_rotation_matrix(self.quaternions)
+        X = (R[image_index] @ self.points3D[point_index].unsqueeze(-1)).squeeze(-1) + self.translations[image_index]
+        residuals = torch.empty_like(xy)
+        camera_of_image = self.image_camera_ids[image_index]
+        for camera_id, camera in self.cameras.items():
+            rows = camera_of_image == camera_id
+            residuals[rows] = camera.camera_model.project(camera.params, X[rows]) - xy[rows]
+        return residuals
+
+    def mean_reprojection_error(self) -> float:
+        """The mean reprojection error in pixels over the observations (pycolmap's
+        ``compute_mean_reprojection_error``)."""
+        return float(torch.linalg.vector_norm(self.reprojection_residuals(), dim=-1).mean())
+
+
+def quaternion_to_rotation_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``(*, 3, 3)`` of unit quaternions ``(*, 4)`` ``(w, x, y, z)`` (Hamilton,
+    COLMAP's and Eigen's convention; normalized first, as Eigen's ``toRotationMatrix`` of COLMAP's
+    normalized quaternions)."""
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    w, x, y, z = q.unbind(-1)
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+
+# --- reading ----------------------------------------------------------------------------------
+
+
+def _detect(path: str) -> str:
+    names = set(os.listdir(path))
+    for ext in (".bin", ".txt"):
+        if all(n + ext in names for n in _NAMES):
+            return ext
+    raise FileNotFoundError(
+        f"read_model: {path!r} holds no COLMAP model (cameras, images and points3D as .bin or .txt); "
+        f"it has {sorted(names)}"
+    )
+
+
+def read_model(path: str | os.PathLike[str], ext: str | None = None) -> Reconstruction:
+    """Read a COLMAP sparse model from a folder (text or binary, detected; ``ext`` ``".bin"`` or
+    ``".txt"`` to choose).
+
+    Args:
+        path: the model's folder (``cameras``, ``images``, ``points3D``; ``rigs``, ``frames`` when
+            present).
+        ext: ``".bin"``, ``".txt"`` or None (binary when both are there).
+
+    Returns:
+        ``Reconstruction``.
+
+    Example:
+        >>> import tempfile, torch
+        >>> from torch_imgeom import colmap
+        >>> rec = colmap.synthetic_reconstruction(num_images=3, num_points=20, seed=0)
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     colmap.write_model(rec, d, format="bin")
+        ...     back = colmap.read_model(d)
+        >>> bool(torch.equal(back.points3D, rec.points3D)), back.num_observations == rec.num_observations
+        (True, True)
+    """
+    path = os.fspath(path)
+    ext = ext if ext is not None else _detect(path)
+    if ext not in (".bin", ".txt"):
+        raise ValueError(f"read_model: ext must be '.bin', '.txt' or None, got {ext!r}")
+    parts = _read_binary(path) if ext == ".bin" else _read_text(path)
+    extras = {}
+    for name in _EXTRAS:
+        file = os.path.join(path, name + ext)
+        if os.path.exists(file):
+            with open(file, "rb") as handle:
+                data = handle.read()
+            extras[name] = (ext, data if ext == ".bin" else data.decode())
+    return Reconstruction(**parts, extras=extras)
+
+
+class _Reader:
+    def __init__(self, data: bytes, name: str) -> None:
+        self.data, self.at, self.name = data, 0, name
+
+    def take(self, fmt: str) -> tuple:
+        size = struct.calcsize(fmt)
+        if self.at + size > len(self.data):
+            raise ValueError(f"read_model: {self.name} is truncated at byte {self.at} (wanted {size} more)")
+        values = struct.unpack_from(fmt, self.data, self.at)
+        self.at += size
+        return values
+
+    def name_string(self) -> str:
+        end = self.data.find(b"\0", self.at)
+        if end < 0:
+            raise ValueError(f"read_model: {self.name} is truncated inside an image name at byte {self.at}")
+        text = self.data[self.at : end].decode()
+        self.at = end + 1
+        return text
+
+
+def _read_binary(path: str) -> dict:
+    def load(name: str) -> _Reader:
+        with open(os.path.join(path, name + ".bin"), "rb") as handle:
+            return _Reader(handle.read(), name + ".bin")
+
+    r = load("cameras")
+    cameras = {}
+    for _ in range(r.take("<Q")[0]):
+        camera_id, model_id, width, height = r.take("<iiQQ")
+        if model_id not in _BY_ID:
+            raise ValueError(f"read_model: cameras.bin: camera {camera_id} has unknown model id {model_id}")
+        model = _BY_ID[model_id]
+        params = torch.tensor(r.take(f"<{model.num_params}d"), dtype=F64)
+        cameras[camera_id] = Camera(camera_id, model.name, width, height, params)
+    r = load("images")
+    ids, cams, quats, trans, names, keypoints, keypoint_ids = [], [], [], [], [], [], []
+    for _ in range(r.take("<Q")[0]):
+        image_id, *pose, camera_id = r.take("<i7di")
+        ids.append(image_id)
+        quats.append(pose[:4])
+        trans.append(pose[4:])
+        cams.append(camera_id)
+        names.append(r.name_string())
+        n = r.take("<Q")[0]
+        flat = r.take("<" + "ddq" * n)
+        keypoints.append(torch.tensor([flat[3 * i : 3 * i + 2] for i in range(n)], dtype=F64).reshape(n, 2))
+        keypoint_ids.append(torch.tensor(flat[2::3], dtype=torch.int64))
+    r2 = load("points3D")
+    pids, xyz, rgb, errors, tracks = [], [], [], [], []
+    for _ in range(r2.take("<Q")[0]):
+        point_id, x, y, z, red, green, blue, error, length = r2.take("<Q3d3BdQ")
+        pids.append(point_id)
+        xyz.append((x, y, z))
+        rgb.append((red, green, blue))
+        errors.append(error)
+        tracks.append(torch.tensor(r2.take("<" + "ii" * length), dtype=torch.int64).reshape(length, 2))
+    return _parts(cameras, ids, cams, quats, trans, names, keypoints, keypoint_ids, pids, xyz, rgb, errors, tracks)
+
+
+def _parts(cameras, ids, cams, quats, trans, names, keypoints, keypoint_ids, pids, xyz, rgb, errors, tracks) -> dict:  # noqa: ANN001
+    return {
+        "cameras": cameras,
+        "image_ids": torch.tensor(ids, dtype=torch.int64),
+        "image_camera_ids": torch.tensor(cams, dtype=torch.int64),
+        "quaternions": torch.tensor(quats, dtype=F64).reshape(-1, 4),
+        "translations": torch.tensor(trans, dtype=F64).reshape(-1, 3),
+        "image_names": names,
+        "points2D": keypoints,
+        "points2D_point3D_ids": keypoint_ids,
+        "point3D_ids": torch.tensor(pids, dtype=torch.int64),
+        "points3D": torch.tensor(xyz, dtype=F64).reshape(-1, 3),
+        "colors": torch.tensor(rgb, dtype=torch.uint8).reshape(-1, 3),
+        "errors": torch.tensor(errors, dtype=F64),
+        "tracks": tracks,
+    }
+
+
+def _data_lines(path: str, name: str) -> list[str]:
+    with open(os.path.join(path, name + ".txt")) as handle:
+        return [line.strip() for line in handle if line.strip() and not line.lstrip().startswith("#")]
+
+
+def _read_text(path: str) -> dict:
+    cameras = {}
+    for line in _data_lines(path, "cameras"):
+        camera_id, model, width, height, *params = line.split()
+        spec = camera_models.model(model)
+        if len(params) != spec.num_params:
+            raise ValueError(
+                f"read_model: cameras.txt: camera {camera_id} ({model}) has {len(params)} parameters, "
+                f"expected {spec.num_params}"
+            )
+        cameras[int(camera_id)] = Camera(
+            int(camera_id), model, int(width), int(height), torch.tensor([float(p) for p in params], dtype=F64)
+        )
+    # images: two lines each (the second may be empty: read with the blank lines kept)
+    with open(os.path.join(path, "images.txt")) as handle:
+        lines = [line.rstrip("\n") for line in handle if not line.startswith("#")]
+    ids, cams, quats, trans, names, keypoints, keypoint_ids = [], [], [], [], [], [], []
+    i = 0
+    while i < len(lines):
+        if not lines[i].strip():
+            i += 1
+            continue
+        fields = lines[i].split()
+        ids.append(int(fields[0]))
+        quats.append([float(v) for v in fields[1:5]])
+        trans.append([float(v) for v in fields[5:8]])
+        cams.append(int(fields[8]))
+        names.append(" ".join(fields[9:]))
+        points = lines[i + 1].split() if i + 1 < len(lines) else []
+        keypoints.append(torch.tensor([float(v) for j, v in enumerate(points) if j % 3 != 2], dtype=F64).reshape(-1, 2))
+        keypoint_ids.append(torch.tensor([int(v) for v in points[2::3]], dtype=torch.int64))
+        i += 2
+    pids, xyz, rgb, errors, tracks = [], [], [], [], []
+    for line in _data_lines(path, "points3D"):
+        fields = line.split()
+        pids.append(int(fields[0]))
+        xyz.append([float(v) for v in fields[1:4]])
+        rgb.append([int(v) for v in fields[4:7]])
+        errors.append(float(fields[7]))
+        tracks.append(torch.tensor([int(v) for v in fields[8:]], dtype=torch.int64).reshape(-1, 2))
+    return _parts(cameras, ids, cams, quats, trans, names, keypoints, keypoint_ids, pids, xyz, rgb, errors, tracks)
+
+
+# --- writing ----------------------------------------------------------------------------------
+
+
+def write_model(reconstruction: Reconstruction, path: str | os.PathLike[str], format: str = "bin") -> None:
+    """Write a ``Reconstruction`` as a COLMAP sparse model into folder ``path`` (created).
+
+    Args:
+        reconstruction: what to write.
+        path: the folder.
+        format: ``"bin"`` (byte for byte COLMAP's writer) or ``"txt"`` (17 significant digits,
+            as COLMAP's). COLMAP 4's rigs and frames are written back as they were read, when
+            read in the same format.
+    """
+    if format not in ("bin", "txt"):
+        raise ValueError(f"write_model: format must be 'bin' or 'txt', got {format!r}")
+    path = os.fspath(path)
+    os.makedirs(path, exist_ok=True)
+    (_write_binary if format == "bin" else _write_text)(reconstruction, path)
+    for name, (ext, data) in reconstruction.extras.items():
+        if ext == "." + format:
+            with open(os.path.join(path, name + ext), "wb") as handle:
+                handle.write(data if isinstance(data, bytes) else data.encode())
+
+
+def _write_binary(rec: Reconstruction, path: str) -> None:
+    out = [struct.pack("<Q", len(rec.cameras))]
+    for camera in rec.cameras.values():
+        model = camera.camera_model
+        out.append(struct.pack("<iiQQ", camera.camera_id, model.model_id, camera.width, camera.height))
+        out.append(struct.pack(f"<{model.num_params}d", *camera.params.tolist()))
+    with open(os.path.join(path, "cameras.bin"), "wb") as handle:
+        handle.write(b"".join(out))
+    out = [struct.pack("<Q", len(rec.image_names))]
+    for i, name in enumerate(rec.image_names):
+        pose = rec.quaternions[i].tolist() + rec.translations[i].tolist()
+        out.append(struct.pack("<i7di", int(rec.image_ids[i]), *pose, int(rec.image_camera_ids[i])))
+        out.append(name.encode() + b"\0")
+        keypoints, ids = rec.points2D[i].tolist(), rec.points2D_point3D_ids[i].tolist()
+        out.append(struct.pack("<Q", len(ids)))
+        out.append(
+            struct.pack(
+                "<" + "ddq" * len(ids), *[v for (x, y), p in zip(keypoints, ids, strict=True) for v in (x, y, p)]
+            )
+        )
+    with open(os.path.join(path, "images.bin"), "wb") as handle:
+        handle.write(b"".join(out))
+    out = [struct.pack("<Q", len(rec.point3D_ids))]
+    for i, point_id in enumerate(rec.point3D_ids.tolist()):
+        track = rec.tracks[i].flatten().tolist()
+        out.append(
+            struct.pack(
+                "<Q3d3BdQ",
+                point_id,
+                *rec.points3D[i].tolist(),
+                *rec.colors[i].tolist(),
+                float(rec.errors[i]),
+                len(track) // 2,
+            )
+        )
+        out.append(struct.pack("<" + "i" * len(track), *track))
+    with open(os.path.join(path, "points3D.bin"), "wb") as handle:
+        handle.write(b"".join(out))
+
+
+def _g(value: float) -> str:
+    return f"{value:.17g}"
+
+
+def _write_text(rec: Reconstruction, path: str) -> None:
+    lines = [
+        "# Camera list with one line of data per camera:",
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+        f"# Number of cameras: {len(rec.cameras)}",
+    ]
+    for camera in rec.cameras.values():
+        params = " ".join(_g(p) for p in camera.params.tolist())
+        lines.append(f"{camera.camera_id} {camera.model} {camera.width} {camera.height} {params}")
+    with open(os.path.join(path, "cameras.txt"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    mean = rec.num_observations / max(len(rec.image_names), 1)
+    lines = [
+        "# Image list with two lines of data per image:",
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+        f"# Number of images: {len(rec.image_names)}, mean observations per image: {_g(mean)}",
+    ]
+    for i, name in enumerate(rec.image_names):
+        pose = " ".join(_g(v) for v in rec.quaternions[i].tolist() + rec.translations[i].tolist())
+        lines.append(f"{int(rec.image_ids[i])} {pose} {int(rec.image_camera_ids[i])} {name}")
+        keypoints, ids = rec.points2D[i].tolist(), rec.points2D_point3D_ids[i].tolist()
+        # COLMAP ends each triple with a space (the line too, when it has any)
+        lines.append("".join(f"{_g(x)} {_g(y)} {p} " for (x, y), p in zip(keypoints, ids, strict=True)))
+    with open(os.path.join(path, "images.txt"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    lengths = [t.shape[0] for t in rec.tracks]
+    mean_track = sum(lengths) / max(len(lengths), 1)
+    lines = [
+        "# 3D point list with one line of data per point:",
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+        f"# Number of points: {len(lengths)}, mean track length: {_g(mean_track)}",
+    ]
+    for i, point_id in enumerate(rec.point3D_ids.tolist()):
+        xyz = " ".join(_g(v) for v in rec.points3D[i].tolist())
+        rgb = " ".join(str(v) for v in rec.colors[i].tolist())
+        track = " ".join(str(v) for v in rec.tracks[i].flatten().tolist())
+        lines.append(f"{point_id} {xyz} {rgb} {_g(float(rec.errors[i]))} {track}".rstrip())
+    with open(os.path.join(path, "points3D.txt"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+
+
+# --- a small synthetic reconstruction (tests, examples) --------------------------------------
+
+
+def synthetic_reconstruction(
+    num_images: int = 8, num_points: int = 200, model: str = "SIMPLE_RADIAL", noise: float = 0.0, seed: int = 0
+) -> Reconstruction:
+    """Cameras on a circle around points near the origin, all sharing one camera of ``model``
+    (default parameters of a 640 x 480 image, f = 500, small distortions), every point seen by
+    every image, observations with Gaussian pixel ``noise``."""
+    g = torch.Generator().manual_seed(seed)
+    spec = camera_models.model(model)
+    params = spec.default_params(500.0, 640, 480)
+    if spec.focal and spec.num_params > spec.focal + 2:  # half of a random draw of the extras
+        drawn = camera_models._sample_params(spec, torch.Generator().manual_seed(seed + 1), ())
+        params[spec.focal + 2 :] = 0.5 * drawn[spec.focal + 2 :]
+    points = torch.randn(num_points, 3, generator=g, dtype=F64)
+    # rotations about y within +-0.3 rad; every camera 6 units from the origin along its axis
+    half = (torch.linspace(-0.3, 0.3, num_images, dtype=F64) / 2).unsqueeze(-1)
+    zero = torch.zeros_like(half)
+    quaternions = torch.cat([torch.cos(half), zero, torch.sin(half), zero], -1)
+    translations = torch.tensor([0.0, 0.0, 6.0], dtype=F64).expand(num_images, 3).clone()
+    R = quaternion_to_rotation_matrix(quaternions)
+    keypoints, keypoint_ids = [], []
+    for i in range(num_images):
+        X = points @ R[i].T + translations[i]
+        xy = spec.project(params, X)
+        keypoints.append(xy + noise * torch.randn(xy.shape, generator=g, dtype=F64))
+        keypoint_ids.append(torch.arange(1, num_points + 1, dtype=torch.int64))
+    tracks = [
+        torch.stack([torch.arange(1, num_images + 1), torch.full((num_images,), j)], -1) for j in range(num_points)
+    ]
+    return Reconstruction(
+        cameras={1: Camera(1, model, 640, 480, params)},
+        image_ids=torch.arange(1, num_images + 1, dtype=torch.int64),
+        image_camera_ids=torch.ones(num_images, dtype=torch.int64),
+        quaternions=quaternions,
+        translations=translations,
+        image_names=[f"image{i:04d}.png" for i in range(num_images)],
+        points2D=keypoints,
+        points2D_point3D_ids=keypoint_ids,
+        point3D_ids=torch.arange(1, num_points + 1, dtype=torch.int64),
+        points3D=points,
+        colors=torch.zeros(num_points, 3, dtype=torch.uint8),
+        errors=torch.zeros(num_points, dtype=F64),
+        tracks=tracks,
+    )
