@@ -86,3 +86,21 @@ WEIGHTED_CUBE = Op(
     sample=_sample_weighted_cube,
     cpp=False,
 )
+
+
+def pytest_collection_modifyitems(config, items):
+    """Deselect the 'cpp' run of an op without a C++ kernel: the backend fixture runs it under
+    'auto', which takes the torch path again, the 'torch' run's test twice (the camera models: 36
+    ops). That 'cpp' refuses such an op is tested on its own (test_transforms.py)."""
+    keep, dropped = [], []
+    for item in items:
+        callspec = getattr(item, "callspec", None)
+        case = callspec.params.get("case") if callspec is not None else None
+        op = getattr(case, "op", case)
+        if callspec is not None and callspec.params.get("backend") == "cpp" and getattr(op, "cpp", True) is False:
+            dropped.append(item)
+        else:
+            keep.append(item)
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = keep
