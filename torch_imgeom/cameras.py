@@ -366,10 +366,6 @@ class Model:
     def num_params(self) -> int:
         return len(self.params)
 
-    @property
-    def has_principal_point(self) -> bool:
-        return self.focal > 0
-
     def default_params(
         self, focal_length: float, width: int, height: int, dtype: torch.dtype = torch.float64
     ) -> torch.Tensor:

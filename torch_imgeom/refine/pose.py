@@ -572,13 +572,13 @@ def _refine_pose_cpp(
     minimizer, one camera at a time, with J never written and no Python per iteration."""
     values = [float(getattr(settings, name)) for name in _CPP_OPTIONS]
     empty = torch.empty(0, dtype=torch.bool)
-    B, N = X.shape[:2]
+    N = X.shape[1]
     with torch.no_grad():
         x_out, initial, final, iterations, status = torch.ops.torch_imgeom.refine_pose_lm(
             params0,
             X,
             x,
-            torch.ones(B, N, dtype=X.dtype) if keep is None else keep,
+            _cpp_keep(X, keep),
             empty if mask is None else mask,
             _LOSS_CODES[loss.name],
             float(loss.scale),
