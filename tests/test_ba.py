@@ -401,7 +401,7 @@ def test_bad_inputs_are_clear_errors(change, error, match):
         ({"loss": "l1"}, ValueError, r"'loss' must be one of"),
         ({"loss": "huber", "loss_scale": 0.0}, ValueError, r"'loss_scale' must be a positive finite number"),
         ({"max_iterations": -1}, ValueError, r"'max_iterations' must be a nonnegative int"),
-        ({"function_tolerance": "1e-6"}, ValueError, r"'function_tolerance' must be a positive number"),
+        ({"function_tolerance": "1e-6"}, ValueError, r"'function_tolerance' must be a nonnegative number"),
         ({"tolerance": 1e-3}, TypeError, r"unexpected keyword argument\(s\) 'tolerance'"),
         ({"camera_model": "pinhole"}, ValueError, r"'camera_model' must be one of \('bal', 'normalized'\)"),
         ({"fixed_cameras": [7]}, ValueError, r"'fixed_cameras' has indices outside 0\.\.4"),

@@ -207,7 +207,7 @@ def test_update_fn_is_used():
         ({"mask": torch.ones(3, 2, dtype=torch.bool)}, ValueError, r"'mask' must have shape \(2, M\), got \(3, 2\)"),
         ({"weights": torch.ones(2, 2)}, TypeError, r"must share one dtype"),
         ({"loss": "l1"}, ValueError, r"'loss' must be one of"),
-        ({"function_tolerance": -1.0}, ValueError, r"'function_tolerance' must be a positive number"),
+        ({"function_tolerance": -1.0}, ValueError, r"'function_tolerance' must be a nonnegative number"),
         ({"residual_block_size": 3}, ValueError, r"residual_block_size 3 does not divide the number of residuals 2"),
         ({"skip": torch.zeros(2)}, ValueError, r"'skip' must be a bool tensor of shape \(2,\)"),
     ],

@@ -1,4 +1,5 @@
-"""COLMAP sparse reconstructions in and out: ``read_model`` / ``write_model`` (text or binary).
+"""COLMAP sparse reconstructions in and out (``read_model`` / ``write_model``, text or binary) and
+their bundle adjustment (``bundle_adjust``, pycolmap's ``bundle_adjustment``).
 
 The files are COLMAP's (``src/colmap/scene/reconstruction_io``): ``cameras``, ``images`` and
 ``points3D`` as ``.bin`` (little endian) or ``.txt``; COLMAP 4's ``rigs`` and ``frames`` are kept
@@ -10,13 +11,17 @@ point ``X`` is ``R(q) X + t`` in the camera frame, which the camera model
 
 from __future__ import annotations
 
+import copy
 import os
 import struct
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
 from . import cameras as camera_models
+from .lm import CONVERGED, SolverOptions, Status
 
 F64 = torch.float64
 _NAMES = ("cameras", "images", "points3D")
@@ -99,6 +104,15 @@ class Reconstruction:
             rows = camera_of_image == camera_id
             residuals[rows] = camera.camera_model.project(camera.params, X[rows]) - xy[rows]
         return residuals
+
+    def point_errors(self) -> torch.Tensor:
+        """``(N,)`` each point's mean reprojection error over its observations, pixels (COLMAP's
+        ``UpdatePoint3DErrors``; what ``errors`` holds after ``bundle_adjust``)."""
+        _, point_index, _ = self.observations()
+        norms = torch.linalg.vector_norm(self.reprojection_residuals(), dim=-1)
+        total = torch.zeros(self.point3D_ids.numel(), dtype=F64).index_add_(0, point_index, norms)
+        counts = torch.bincount(point_index, minlength=self.point3D_ids.numel())
+        return torch.where(counts > 0, total / counts.clamp_min(1), torch.full_like(total, -1.0))
 
     def mean_reprojection_error(self) -> float:
         """The mean reprojection error in pixels over the observations (pycolmap's
@@ -453,3 +467,364 @@ def synthetic_reconstruction(
         errors=torch.zeros(num_points, dtype=F64),
         tracks=tracks,
     )
+
+
+# --- bundle adjustment --------------------------------------------------------------------------
+
+#: COLMAP's Ceres options for bundle adjustment (``BundleAdjustmentOptions``' solver options):
+#: 100 iterations, no function or parameter tolerance, gradient tolerance 1e-4, 200 PCG
+#: iterations, 10 invalid steps in a row.
+COLMAP_SOLVER_OPTIONS = SolverOptions(
+    max_iterations=100,
+    function_tolerance=0.0,
+    gradient_tolerance=1e-4,
+    parameter_tolerance=0.0,
+    max_linear_solver_iterations=200,
+    max_consecutive_invalid_steps=10,
+    backward="none",
+)
+
+#: Camera-side unknowns (images x (6 + P)) up to which ``solver="auto"`` forms the reduced system
+#: densely (``dense_schur``); beyond, ``iterative_schur``. COLMAP's auto choice is dense up to 50
+#: images, then sparse Schur (not in this library yet), then iterative above 1,000.
+DENSE_LIMIT = 4000
+
+
+@dataclass
+class BundleAdjustmentResult:
+    """What ``bundle_adjust`` found (pycolmap's ``BundleAdjustmentSummary`` fields where they exist).
+
+    Attributes:
+        reconstruction: the adjusted reconstruction (a new one; the input is unchanged).
+        initial_cost, final_cost: ``0.5 * sum rho(|r|^2)``, ``r`` the reprojection errors in pixels
+            (Ceres's cost, pycolmap's ``ceres_summary.initial_cost`` / ``final_cost``).
+        iterations: Ceres's minimizer iterations (iteration 0 counted).
+        status: the ``torch_imgeom.lm.Status``; ``message`` says why it stopped.
+        history: one ``torch_imgeom.ba.IterationSummary`` per iteration.
+        num_residuals, num_parameters: of the problem solved (Ceres's reduced counts).
+        solver: the linear solver used. time: seconds.
+    """
+
+    reconstruction: Reconstruction
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    status: Status
+    message: str
+    history: list
+    num_residuals: int
+    num_parameters: int
+    solver: str
+    time: float
+
+    @property
+    def converged(self) -> bool:
+        return self.status in CONVERGED
+
+    @property
+    def status_name(self) -> str:
+        return Status(self.status).name
+
+
+def rotation_matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions ``(*, 4)`` ``(w, x, y, z)``, ``w >= 0``, of rotation matrices ``(*, 3, 3)``
+    (Shepperd's method: the largest of the four squares, no loss of precision at any angle)."""
+    m = R
+    trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    squares = torch.stack(  # 4 w^2, 4 x^2, 4 y^2, 4 z^2
+        [1 + trace, 1 + 2 * m[..., 0, 0] - trace, 1 + 2 * m[..., 1, 1] - trace, 1 + 2 * m[..., 2, 2] - trace], -1
+    )
+    pick = squares.argmax(-1, keepdim=True)
+    s = torch.sqrt(squares.gather(-1, pick).clamp_min(0)).squeeze(-1) * 2  # 4 * the largest component
+    a01, a10 = m[..., 0, 1], m[..., 1, 0]
+    a02, a20 = m[..., 0, 2], m[..., 2, 0]
+    a12, a21 = m[..., 1, 2], m[..., 2, 1]
+    candidates = torch.stack(
+        [
+            torch.stack([s / 4, (a21 - a12) / s, (a02 - a20) / s, (a10 - a01) / s], -1),
+            torch.stack([(a21 - a12) / s, s / 4, (a01 + a10) / s, (a02 + a20) / s], -1),
+            torch.stack([(a02 - a20) / s, (a01 + a10) / s, s / 4, (a12 + a21) / s], -1),
+            torch.stack([(a10 - a01) / s, (a02 + a20) / s, (a12 + a21) / s, s / 4], -1),
+        ],
+        -2,
+    )
+    q = candidates.gather(-2, pick.unsqueeze(-1).expand(*pick.shape[:-1], 1, 4)).squeeze(-2)
+    q = torch.where(q[..., :1] < 0, -q, q)
+    return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+
+
+def _quaternion_to_angle_axis(q: torch.Tensor) -> torch.Tensor:
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    q = torch.where(q[..., :1] < 0, -q, q)
+    w, v = q[..., 0], q[..., 1:]
+    s = torch.linalg.vector_norm(v, dim=-1)
+    scale = torch.where(s > 0, 2 * torch.atan2(s, w) / torch.where(s > 0, s, 1.0), 2 / w)
+    return v * scale.unsqueeze(-1)
+
+
+def _pose_constraints(
+    rec: Reconstruction, R: torch.Tensor, constant: torch.Tensor, refine_poses: bool, gauge: str | None
+) -> torch.Tensor:
+    """``(I, 6)`` bool: the pose columns ``(w, t)`` held constant, with COLMAP's
+    ``TWO_CAMS_FROM_WORLD`` gauge: the first image (by id) fixed, and of the next image whose
+    baseline to it exceeds 1e-9 the translation coordinate of the largest baseline."""
+    fixed = constant.unsqueeze(-1).expand(-1, 6).clone()
+    if not refine_poses:
+        return torch.ones_like(fixed)
+    if gauge is None or int(constant.sum()) >= 2:
+        return fixed
+    order = torch.argsort(rec.image_ids).tolist()
+    first = order[0]
+    fixed[first] = True
+    t = rec.translations
+    for i in order[1:]:
+        baseline = t[first] - R[first] @ R[i].T @ t[i]
+        if float(baseline.abs().max()) > 1e-9:
+            fixed[i, 3 + int(baseline.abs().argmax())] = True
+            break
+    else:
+        raise ValueError("bundle_adjust: gauge 'two_cams_from_world' needs two images with a baseline (> 1e-9)")
+    return fixed
+
+
+def bundle_adjust(
+    reconstruction: Reconstruction,
+    *,
+    refine_focal_length: bool = True,
+    refine_principal_point: bool = False,
+    refine_extra_params: bool = True,
+    refine_rig_from_world: bool = True,
+    refine_points3D: bool = True,
+    constant_image_ids: Iterable[int] = (),
+    constant_point3D_ids: Iterable[int] = (),
+    gauge: str | None = "two_cams_from_world",
+    loss: str = "trivial",
+    loss_scale: float = 1.0,
+    solver: str = "auto",
+    callback: Callable[[Any], None] | None = None,
+    options: SolverOptions | None = None,
+    **overrides: Any,
+) -> BundleAdjustmentResult:
+    """Bundle adjustment of a COLMAP reconstruction, as pycolmap's ``bundle_adjustment``.
+
+    Refines the images' poses, the cameras' intrinsics (shared by the images of a camera) and
+    the 3D points to minimize ``0.5 * sum rho(|project(params, R X + t) - xy|^2)`` over every
+    observation, pixels. Options and defaults are pycolmap's ``BundleAdjustmentOptions`` (its
+    Ceres solver options: ``COLMAP_SOLVER_OPTIONS``); the gauge is COLMAP's
+    ``TWO_CAMS_FROM_WORLD``. It runs on ``torch_imgeom.ba.bundle_adjust`` (Ceres's
+    Levenberg-Marquardt, the C++ Schur kernels) with ``torch_imgeom.ba.ColmapCamera``: the pose
+    as an angle-axis and a translation, the intrinsics shared through ``shared_intrinsics``.
+
+    Args:
+        reconstruction: a ``Reconstruction`` (``read_model``); every image registered, one
+            camera per rig (COLMAP 4 rigs of several sensors raise NotImplementedError).
+        refine_focal_length, refine_principal_point, refine_extra_params: which intrinsics of
+            every camera are free (COLMAP's parameter groups; equirectangular has none).
+        refine_rig_from_world: refine the images' poses.
+        refine_points3D: refine the points.
+        constant_image_ids, constant_point3D_ids: COLMAP ids held constant (poses, points).
+        gauge: ``"two_cams_from_world"`` (COLMAP's choice) or None (no gauge fixed: the damping
+            holds the 7 free directions).
+        loss: ``"trivial"``, ``"huber"`` or ``"cauchy"`` (pycolmap's ``loss_function_type``), of
+            scale ``loss_scale`` pixels.
+        solver: ``"auto"``, ``"dense_schur"`` or ``"iterative_schur"`` (``DENSE_LIMIT``).
+        callback: called with each iteration's ``IterationSummary``.
+        options: ``SolverOptions`` (default ``COLMAP_SOLVER_OPTIONS``); ``**overrides`` its fields.
+
+    Returns:
+        ``BundleAdjustmentResult`` with the adjusted ``reconstruction``. The result carries no
+        gradient (a ``Reconstruction`` is data; use ``torch_imgeom.ba.bundle_adjust`` for gradients).
+
+    Raises:
+        ValueError: an unknown loss, solver or gauge, ids not in the reconstruction, no observations.
+        NotImplementedError: cameras of several models, or rigs of several sensors.
+
+    Example:
+        >>> from torch_imgeom import colmap
+        >>> rec = colmap.synthetic_reconstruction(num_images=4, num_points=40, noise=0.5, seed=0)
+        >>> result = colmap.bundle_adjust(rec)
+        >>> result.converged, result.final_cost < result.initial_cost
+        (True, True)
+    """
+    from .ba import ColmapCamera
+    from .ba import bundle_adjust as adjust
+
+    fn = "colmap.bundle_adjust"
+    if not isinstance(reconstruction, Reconstruction):
+        raise TypeError(
+            f"{fn}: argument 'reconstruction' must be a Reconstruction, got {type(reconstruction).__name__}"
+        )
+    for name, value in (
+        ("refine_focal_length", refine_focal_length),
+        ("refine_principal_point", refine_principal_point),
+        ("refine_extra_params", refine_extra_params),
+        ("refine_rig_from_world", refine_rig_from_world),
+        ("refine_points3D", refine_points3D),
+    ):
+        if not isinstance(value, bool):
+            raise TypeError(f"{fn}: argument '{name}' must be a bool, got {value!r}")
+    if gauge not in ("two_cams_from_world", None):
+        raise ValueError(f"{fn}: 'gauge' must be 'two_cams_from_world' or None, got {gauge!r}")
+    if solver not in ("auto", "dense_schur", "iterative_schur"):
+        raise ValueError(f"{fn}: 'solver' must be 'auto', 'dense_schur' or 'iterative_schur', got {solver!r}")
+    if loss == "soft_l1":
+        raise ValueError(
+            f"{fn}: loss 'soft_l1' (pycolmap's SOFT_L1) is not implemented; use 'trivial', 'huber' or 'cauchy'"
+        )
+    rec = reconstruction
+    _check_single_sensor_rigs(fn, rec)
+    models = {camera.model for camera in rec.cameras.values()}
+    if len(models) != 1:
+        raise NotImplementedError(f"{fn}: cameras of one model are supported, got {sorted(models)}")
+    spec = camera_models.model(models.pop())
+    image_index, point_index, xy = rec.observations()
+    if xy.shape[0] == 0:
+        raise ValueError(f"{fn}: the reconstruction has no observations")
+    num_images, P = rec.image_ids.numel(), spec.num_params
+    camera_ids = sorted(rec.cameras)
+    group = torch.tensor([camera_ids.index(int(c)) for c in rec.image_camera_ids.tolist()], dtype=torch.int64)
+    params = torch.stack([rec.cameras[c].params.to(F64) for c in camera_ids])[group]
+    R = quaternion_to_rotation_matrix(rec.quaternions)
+    cameras = torch.cat([_quaternion_to_angle_axis(rec.quaternions), rec.translations, params], -1)
+
+    constant_images = _id_mask(fn, "constant_image_ids", constant_image_ids, rec.image_ids)
+    constant_points = _id_mask(fn, "constant_point3D_ids", constant_point3D_ids, rec.point3D_ids)
+    intrinsic_fixed = torch.zeros(P, dtype=torch.bool)
+    if spec.focal == 0:  # equirectangular: nothing COLMAP refines
+        intrinsic_fixed[:] = True
+    else:
+        intrinsic_fixed[: spec.focal] = not refine_focal_length
+        intrinsic_fixed[spec.focal : spec.focal + 2] = not refine_principal_point
+        intrinsic_fixed[spec.focal + 2 :] = not refine_extra_params
+    pose_fixed = _pose_constraints(rec, R, constant_images, refine_rig_from_world, gauge)
+    fixed_parameters = torch.cat([pose_fixed, intrinsic_fixed.expand(num_images, P)], -1)
+    point_fixed = constant_points | (not refine_points3D)
+    if solver == "auto":
+        solver = "dense_schur" if num_images * (6 + P) <= DENSE_LIMIT else "iterative_schur"
+    out = adjust(
+        cameras,
+        rec.points3D.to(F64),
+        image_index,
+        point_index,
+        xy.to(F64),
+        camera_model=ColmapCamera(spec),
+        fixed_points=point_fixed,
+        shared_intrinsics=group,
+        fixed_parameters=fixed_parameters,
+        solver=solver,
+        loss=loss,
+        loss_scale=loss_scale,
+        callback=callback,
+        options=options if options is not None else COLMAP_SOLVER_OPTIONS,
+        **overrides,
+    )
+    adjusted = copy.deepcopy(rec)
+    refined = out.cameras
+    quaternions = rotation_matrix_to_quaternion(_rotation(refined[:, :3]))
+    moved = ~pose_fixed[:, :3].all(-1)  # a constant pose keeps its quaternion bit for bit
+    adjusted.quaternions = torch.where(moved.unsqueeze(-1), quaternions, rec.quaternions)
+    adjusted.translations = refined[:, 3:6].clone()
+    for k, c in enumerate(camera_ids):
+        members = (group == k).nonzero().squeeze(-1)
+        if members.numel():
+            adjusted.cameras[c].params = refined[int(members[0]), 6:].clone()
+    adjusted.points3D = out.points.clone()
+    _update_frame_poses(adjusted)
+    adjusted.errors = adjusted.point_errors()
+    return BundleAdjustmentResult(
+        reconstruction=adjusted,
+        initial_cost=out.initial_cost,
+        final_cost=out.final_cost,
+        iterations=out.iterations,
+        status=out.status,
+        message=out.message,
+        history=out.history,
+        num_residuals=out.num_residuals,
+        num_parameters=out.num_parameters,
+        solver=solver,
+        time=out.time,
+    )
+
+
+def _rotation(omega: torch.Tensor) -> torch.Tensor:
+    from .rotation import angle_axis_to_rotation_matrix
+
+    return angle_axis_to_rotation_matrix(omega)
+
+
+def _id_mask(fn: str, name: str, ids: Iterable[int], known: torch.Tensor) -> torch.Tensor:
+    if isinstance(ids, str | bytes) or not isinstance(ids, Iterable):
+        raise TypeError(f"{fn}: argument '{name}' must be a sequence of COLMAP ids, got {ids!r}")
+    wanted = [int(i) for i in ids]
+    index = {int(v): k for k, v in enumerate(known.tolist())}
+    missing = [i for i in wanted if i not in index]
+    if missing:
+        raise ValueError(f"{fn}: argument '{name}' has ids not in the reconstruction: {missing[:10]}")
+    mask = torch.zeros(known.numel(), dtype=torch.bool)
+    mask[[index[i] for i in wanted]] = True
+    return mask
+
+
+def _check_single_sensor_rigs(fn: str, rec: Reconstruction) -> None:
+    """COLMAP 4 frames with several images (rigs of several sensors) couple poses: not supported."""
+    if "frames" not in rec.extras:
+        return
+    ext, data = rec.extras["frames"]
+    counts: list[int] = []
+    if ext == ".txt":
+        for line in str(data).splitlines():
+            line = line.strip()
+            if line and not line.startswith("#"):
+                counts.append(int(line.split()[9]))
+    else:
+        raw = bytes(data)  # type: ignore[arg-type]
+        (num_frames,) = struct.unpack_from("<Q", raw, 0)
+        offset = 8
+        for _ in range(num_frames):
+            offset += 4 + 4 + 7 * 8  # frame id, rig id, rig_from_world
+            (num_data,) = struct.unpack_from("<I", raw, offset)
+            offset += 4 + num_data * (4 + 4 + 8)  # sensor type, sensor id, data id
+            counts.append(num_data)
+    if any(c > 1 for c in counts):
+        raise NotImplementedError(
+            f"{fn}: frames of several images (COLMAP 4 rigs of several sensors) are not supported yet; "
+            f"{sum(c > 1 for c in counts)} frame(s) have {max(counts)} images"
+        )
+
+
+def _update_frame_poses(rec: Reconstruction) -> None:
+    """Give each single-image frame of COLMAP 4's ``frames`` file its image's pose: COLMAP reads
+    poses from the frames (``rig_from_world``; one sensor, so ``sensor_from_rig`` is the identity
+    and the rig's pose is the camera's), so an adjusted model written without this would be
+    read back with its old poses."""
+    if "frames" not in rec.extras:
+        return
+    ext, data = rec.extras["frames"]
+    row = {int(i): k for k, i in enumerate(rec.image_ids.tolist())}
+
+    def pose(image_id: int) -> list[float]:
+        k = row[image_id]
+        return rec.quaternions[k].tolist() + rec.translations[k].tolist()
+
+    if ext == ".txt":
+        lines = []
+        for line in str(data).splitlines(keepends=True):
+            fields = line.split()
+            if fields and not line.startswith("#") and int(fields[9]) == 1 and int(fields[12]) in row:
+                fields[2:9] = [_g(v) for v in pose(int(fields[12]))]
+                line = " ".join(fields) + ("\n" if line.endswith("\n") else "")
+            lines.append(line)
+        rec.extras["frames"] = (ext, "".join(lines))
+        return
+    raw = bytearray(data)  # type: ignore[arg-type]
+    (num_frames,) = struct.unpack_from("<Q", raw, 0)
+    offset = 8
+    for _ in range(num_frames):
+        pose_at = offset + 8
+        (num_data,) = struct.unpack_from("<I", raw, pose_at + 56)
+        if num_data == 1:
+            (image_id,) = struct.unpack_from("<Q", raw, pose_at + 60 + 8)
+            if int(image_id) in row:
+                struct.pack_into("<7d", raw, pose_at, *pose(int(image_id)))
+        offset = pose_at + 60 + num_data * 16
+    rec.extras["frames"] = (ext, bytes(raw))

@@ -9,7 +9,7 @@ pluggable camera models (``cameras.py``), fixed intrinsics, cameras and points
 """
 
 from .adjust import SOLVERS, BundleAdjustmentResult, bundle_adjust, bundle_adjust_bal
-from .cameras import BALCamera, CameraModel, NormalizedCamera
+from .cameras import BALCamera, CameraModel, ColmapCamera, NormalizedCamera
 from .minimizer import IterationSummary
 from .synthetic import Truth, synthetic_problem, write_bal
 
@@ -18,6 +18,7 @@ __all__ = [
     "BALCamera",
     "BundleAdjustmentResult",
     "CameraModel",
+    "ColmapCamera",
     "IterationSummary",
     "NormalizedCamera",
     "Truth",

@@ -19,6 +19,7 @@ from .implicit import CovarianceProblem, Variables, differentiable_adjustment
 from .linear import LINEAR_SOLVERS, use_cpp
 from .minimizer import Evaluator, IterationSummary, TrustRegionMinimizer
 from .problem import build_structure
+from .unknowns import SharedUnknowns
 
 SOLVERS = tuple(LINEAR_SOLVERS)
 
@@ -89,7 +90,11 @@ class BundleAdjustmentResult:
                 cameras do not fix (``J~^T J~`` singular: fix two cameras, or one and the scale).
         """
         if self._covariance is None:
-            raise ValueError("covariance: this result was not solved (too few residuals)")
+            if self.status == Status.TOO_FEW_RESIDUALS:
+                raise ValueError("covariance: this result was not solved (too few residuals)")
+            raise NotImplementedError(
+                "covariance: not implemented for shared_intrinsics or fixed_parameters (shared unknowns)"
+            )
         return self._covariance.blocks(self.cameras.detach(), self.points.detach(), cameras, points)
 
     @property
@@ -184,6 +189,8 @@ def bundle_adjust(
     fix_intrinsics: bool = False,
     fixed_cameras: Iterable[int] | torch.Tensor | None = None,
     fixed_points: Iterable[int] | torch.Tensor | None = None,
+    shared_intrinsics: torch.Tensor | None = None,
+    fixed_parameters: torch.Tensor | None = None,
     solver: str = "dense_schur",
     loss: str = "trivial",
     loss_scale: float = 1.0,
@@ -216,6 +223,15 @@ def bundle_adjust(
         fix_intrinsics: hold every camera's intrinsics constant (BAL: ``f, k1, k2``).
         fixed_cameras: cameras held constant (indices or a bool mask), e.g. ``[0]`` for the gauge.
         fixed_points: points held constant (indices or a bool mask).
+        shared_intrinsics: ``(C,)`` int64 group of each camera: cameras of one group share one
+            intrinsics vector (the model's last ``num_intrinsics`` parameters, equal at the start),
+            as the images of one COLMAP camera. Then ``fixed_cameras`` holds a camera's pose only
+            (the group's intrinsics stay free unless fixed for the whole group).
+        fixed_parameters: ``(C, P)`` bool, single parameters held constant (a column of a pose,
+            e.g. COLMAP's gauge; an intrinsic such as the principal point, alike in every camera
+            of a group). With either of these two, the camera-side unknowns are mapped to the
+            camera blocks (``torch_imgeom.ba.unknowns``); gradients through the solution,
+            ``covariance`` and ``distributed`` are not implemented there (they raise).
         solver: ``"dense_schur"`` or ``"iterative_schur"``.
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"`` on each observation's squared error.
         loss_scale: the loss's scale, in the units of the observations.
@@ -296,6 +312,19 @@ def bundle_adjust(
     camera_fixed = _index_mask(fn, "fixed_cameras", fixed_cameras, C, device)
     point_fixed = _index_mask(fn, "fixed_points", fixed_points, N, device)
     tangent = model.num_params - (model.num_intrinsics if fix_intrinsics else 0)
+    sharing = shared_intrinsics is not None or fixed_parameters is not None
+    if sharing:
+        if grad_wanted or distributed:
+            raise NotImplementedError(
+                f"{fn}: with shared_intrinsics or fixed_parameters, "
+                f"{'gradients through the solution' if grad_wanted else 'distributed=True'} are not implemented; "
+                "pass inputs without requires_grad (or backward='none'), on one process"
+            )
+        column_fixed, groups = _column_constraints(
+            fn, model, cameras, camera_fixed, fix_intrinsics, shared_intrinsics, fixed_parameters
+        )
+        camera_fixed = column_fixed.all(-1)  # the block kernels' fixed cameras: nothing free
+        tangent = model.num_params
     comm: Communicator = DistributedCommunicator(process_group) if distributed else Communicator()
 
     import time
@@ -313,8 +342,9 @@ def bundle_adjust(
         structure = build_structure(
             C, N, camera_index[local], point_index[local], camera_fixed, point_fixed | ~owned, tangent, seen_cameras
         )
+        unknowns = _shared_unknowns(structure, column_fixed, groups, model.num_intrinsics) if sharing else None
         evaluator = Evaluator(
-            model, structure, camera_index[local], point_index[local], observations[local], robust, comm
+            model, structure, camera_index[local], point_index[local], observations[local], robust, comm, unknowns
         )
         counts = torch.bincount(point_index, minlength=N)
         result = BundleAdjustmentResult(
@@ -325,7 +355,9 @@ def bundle_adjust(
             iterations=0,
             status=Status.RUNNING,
             message="",
-            num_parameters=whole.num_parameters,
+            num_parameters=(
+                unknowns.size + 3 * whole.num_free_points if unknowns is not None else whole.num_parameters
+            ),
             num_residuals=whole.num_residuals,
             unobserved_cameras=whole.unobserved_cameras,
             unobserved_points=whole.unobserved_points,
@@ -333,12 +365,12 @@ def bundle_adjust(
             behind_camera=_behind(model, cameras, points, camera_index, point_index),
             solver=solver,
         )
-        if whole.num_residuals < whole.num_parameters:
+        if whole.num_residuals < result.num_parameters:
             cost = evaluator.cost(cameras, points)[1]
             result.initial_cost = result.final_cost = cost
             result.status = Status.TOO_FEW_RESIDUALS
             result.message = (
-                f"underdetermined: {whole.num_parameters} free parameters, {whole.num_residuals} residuals; not solved"
+                f"underdetermined: {result.num_parameters} free parameters, {whole.num_residuals} residuals; not solved"
             )
             result.time = time.perf_counter() - start
             return result
@@ -346,10 +378,15 @@ def bundle_adjust(
         final_points = outcome.points
         if comm.world_size > 1:  # every rank returns the whole problem
             final_points = comm.sum(torch.where(owned.unsqueeze(-1), outcome.points, torch.zeros_like(points)))
+    if sharing:  # cameras no observation sees take their group's refined intrinsics
+        outcome.cameras = _spread_intrinsics(outcome.cameras, groups, structure.camera_slot, model.num_intrinsics)
     result.cameras, result.points = outcome.cameras, final_points
     result.initial_cost, result.final_cost = outcome.initial_cost, outcome.final_cost
     result.status, result.message, result.history = outcome.status, outcome.message, outcome.history
     result.iterations = len(outcome.history)
+    result.time = time.perf_counter() - start
+    if sharing:
+        return result  # covariance() raises: shared unknowns are not implemented there
     variables = Variables.of(camera_fixed, point_fixed, camera_index, point_index, tangent)
     result._covariance = CovarianceProblem(
         model, variables, camera_index, point_index, robust, cameras.detach(), points.detach(), observations.detach()
@@ -409,3 +446,122 @@ def bundle_adjust_bal(problem: Any, **kwargs: Any) -> BundleAdjustmentResult:
     return bundle_adjust(
         problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations, **kwargs
     )
+
+
+def _column_constraints(
+    fn: str,
+    model: CameraModel,
+    cameras: torch.Tensor,
+    camera_fixed: torch.Tensor,
+    fix_intrinsics: bool,
+    shared_intrinsics: torch.Tensor | None,
+    fixed_parameters: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(column_fixed (C, P) bool, groups (C,) int64)`` checked: a group's intrinsics are equal
+    and fixed alike in each of its cameras."""
+    C, P, ni = cameras.shape[0], model.num_params, model.num_intrinsics
+    device = cameras.device
+    if shared_intrinsics is None:
+        groups = torch.arange(C, device=device)
+    else:
+        if not isinstance(shared_intrinsics, torch.Tensor) or shared_intrinsics.dtype != torch.int64:
+            got = (
+                shared_intrinsics.dtype
+                if isinstance(shared_intrinsics, torch.Tensor)
+                else type(shared_intrinsics).__name__
+            )
+            raise TypeError(f"{fn}: argument 'shared_intrinsics' must be an int64 tensor, got {got}")
+        if tuple(shared_intrinsics.shape) != (C,):
+            raise ValueError(
+                f"{fn}: argument 'shared_intrinsics' must have shape ({C},) (one group per camera), "
+                f"got {tuple(shared_intrinsics.shape)}"
+            )
+        if ni == 0:
+            raise ValueError(f"{fn}: shared_intrinsics given, but the {model.name} has no intrinsics")
+        groups = torch.unique(shared_intrinsics.to(device), return_inverse=True)[1]
+    if fixed_parameters is None:
+        column_fixed = torch.zeros(C, P, dtype=torch.bool, device=device)
+    else:
+        if not isinstance(fixed_parameters, torch.Tensor) or fixed_parameters.dtype != torch.bool:
+            got = (
+                fixed_parameters.dtype
+                if isinstance(fixed_parameters, torch.Tensor)
+                else type(fixed_parameters).__name__
+            )
+            raise TypeError(f"{fn}: argument 'fixed_parameters' must be a bool tensor, got {got}")
+        if tuple(fixed_parameters.shape) != (C, P):
+            raise ValueError(
+                f"{fn}: argument 'fixed_parameters' must have shape ({C}, {P}) like 'cameras', "
+                f"got {tuple(fixed_parameters.shape)}"
+            )
+        column_fixed = fixed_parameters.to(device).clone()
+    intrinsic = torch.arange(P, device=device) >= P - ni
+    column_fixed |= camera_fixed[:, None] & ~intrinsic  # a fixed camera: its pose (intrinsics: the group's)
+    if fix_intrinsics:
+        column_fixed |= intrinsic
+    if shared_intrinsics is not None:
+        first = torch.full((int(groups.max()) + 1 if C else 0,), C, dtype=torch.int64, device=device)
+        first.scatter_reduce_(0, groups, torch.arange(C, device=device), "amin")
+        lead = first[groups]
+        differs = (cameras[:, P - ni :] != cameras[lead, P - ni :]).any(-1)
+        if bool(differs.any()):
+            c = int(differs.nonzero()[0])
+            raise ValueError(
+                f"{fn}: cameras {int(lead[c])} and {c} share intrinsics (shared_intrinsics) but their "
+                f"intrinsics differ: {cameras[int(lead[c]), P - ni :].tolist()} vs {cameras[c, P - ni :].tolist()}"
+            )
+        unlike = (column_fixed[:, P - ni :] != column_fixed[lead, P - ni :]).any(-1)
+        if bool(unlike.any()):
+            c = int(unlike.nonzero()[0])
+            raise ValueError(
+                f"{fn}: cameras {int(lead[c])} and {c} share intrinsics but fixed_parameters fixes "
+                "different intrinsics in them; fix an intrinsic in every camera of its group or in none"
+            )
+    return column_fixed, groups
+
+
+def _shared_unknowns(structure: Any, column_fixed: torch.Tensor, groups: torch.Tensor, ni: int) -> SharedUnknowns:
+    """The unknowns of the free cameras' columns: a pose column its own, an intrinsic column its
+    group's; blocks as COLMAP's Ceres problem (a rotation, a translation, a group's intrinsics)."""
+    C, P = column_fixed.shape
+    device = column_fixed.device
+    rows = (structure.camera_slot >= 0).nonzero().squeeze(-1)  # slot order
+    column = torch.arange(P, device=device)
+    intrinsic = column >= P - ni
+    # one key per unknown: (camera, column) for a pose column, (group, column) after them for an intrinsic
+    key = torch.where(
+        intrinsic, C * P + groups[:, None] * P + column, torch.arange(C, device=device)[:, None] * P + column
+    )
+    valid = ~column_fixed[rows]
+    keys, index = torch.unique(key[rows][valid], return_inverse=True)
+    column_unknown = torch.full((rows.numel(), P), -1, dtype=torch.int64, device=device)
+    column_unknown[valid] = index
+    # Ceres's parameter blocks as COLMAP declares them: a rotation, a translation, an intrinsics vector
+    block_key = torch.where(keys < C * P, (keys // P) * 2 + (keys % P) // 3, 2 * C + (keys - C * P) // P)
+    unknown_block = torch.unique(block_key, return_inverse=True)[1]
+    # |x|^2: each free camera's pose with a free column, each group's intrinsics once
+    pose_free = (valid & ~intrinsic).any(-1)
+    pose_cells = (rows[pose_free][:, None] * P + column[~intrinsic]).reshape(-1)
+    intr_free = (valid & intrinsic).any(-1)
+    lead = torch.full((C,), C, dtype=torch.int64, device=device)
+    lead.scatter_reduce_(0, groups[rows[intr_free]], rows[intr_free], "amin")
+    leads = lead[lead < C]
+    intr_cells = (leads[:, None] * P + column[intrinsic]).reshape(-1)
+    return SharedUnknowns(column_unknown, unknown_block, torch.cat([pose_cells, intr_cells]))
+
+
+def _spread_intrinsics(cameras: torch.Tensor, groups: torch.Tensor, camera_slot: torch.Tensor, ni: int) -> torch.Tensor:
+    """Every camera of a group gets the intrinsics of its group's first free camera (which the
+    solver moved; cameras without observations were not in the solve)."""
+    if ni == 0:
+        return cameras
+    C = cameras.shape[0]
+    free = (camera_slot >= 0).nonzero().squeeze(-1)
+    lead = torch.arange(C, device=cameras.device)
+    first = torch.full((C,), C, dtype=torch.int64, device=cameras.device)
+    first.scatter_reduce_(0, groups[free], free, "amin")
+    has = first[groups] < C
+    lead = torch.where(has, first[groups], lead)
+    out = cameras.clone()
+    out[:, -ni:] = cameras[lead, -ni:]
+    return out

@@ -99,4 +99,40 @@ class NormalizedCamera:
         return _camera_frame(cameras, points)[..., 2]
 
 
+class ColmapCamera:
+    """A COLMAP camera model (``torch_imgeom.cameras``) behind a pose: ``w (3), t (3), params (P)``.
+
+    ``x = project_<model>(params, R(w) X + t)`` in pixels, COLMAP's ``cam_from_world`` as an
+    angle-axis ``w`` and a translation ``t``; the ``P`` model parameters (COLMAP's order) are
+    the intrinsics. The Jacobians chain the model's analytic ones with Rodrigues's.
+
+    Args:
+        model: a ``torch_imgeom.cameras`` model or its name (``"SIMPLE_RADIAL"``).
+    """
+
+    def __init__(self, model: str | object) -> None:
+        from .. import cameras as camera_models
+
+        self.camera_model = camera_models.model(model) if isinstance(model, str) else model
+        self.name = f"COLMAP {self.camera_model.name} camera"  # type: ignore[attr-defined]
+        self.num_intrinsics = self.camera_model.num_params  # type: ignore[attr-defined]
+        self.num_params = 6 + self.num_intrinsics
+
+    def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return self.camera_model.project_value(cameras[..., 6:], _camera_frame(cameras, points))  # type: ignore[attr-defined]
+
+    def project_jacobians(
+        self, cameras: torch.Tensor, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        rotated, J_w, J_v = jacobians.rotate_angle_axis(cameras[..., 0:3], points)
+        x, J_params, J_camera_point = self.camera_model.project_jacobians(  # type: ignore[attr-defined]
+            cameras[..., 6:], rotated + cameras[..., 3:6]
+        )
+        J_camera = torch.cat([J_camera_point @ J_w, J_camera_point, J_params], dim=-1)
+        return x, J_camera, J_camera_point @ J_v
+
+    def depth(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return _camera_frame(cameras, points)[..., 2]
+
+
 CAMERA_MODELS: dict[str, type] = {"bal": BALCamera, "normalized": NormalizedCamera}

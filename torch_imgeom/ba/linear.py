@@ -255,6 +255,16 @@ def schur_matvec(Jc: torch.Tensor, Jp: torch.Tensor, s: Structure, normals: Norm
 MatVec = Callable[[torch.Tensor], torch.Tensor]
 
 
+@dataclass
+class BlockJacobi:
+    """A block-diagonal preconditioner: ``blocks (B, b, b)`` of the reduced system and the maps
+    between its vectors and ``(B, b)`` (``pack``, ``unpack``)."""
+
+    blocks: torch.Tensor
+    pack: Callable[[torch.Tensor], torch.Tensor]
+    unpack: Callable[[torch.Tensor], torch.Tensor]
+
+
 class DenseSchur:
     """The reduced camera system ``S y = b`` by dense Cholesky of ``S`` (its lower triangle):
     Ceres's DENSE_SCHUR, up to a few hundred cameras."""
@@ -264,7 +274,7 @@ class DenseSchur:
     def __init__(self, options: SolverOptions, tangent: int) -> None:
         self.options, self.tangent = options, tangent
 
-    def solve(self, normals: Normals, matvec: MatVec) -> tuple[torch.Tensor | None, int]:  # noqa: ARG002
+    def solve(self, normals: Normals, matvec: MatVec, preconditioner: BlockJacobi) -> tuple[torch.Tensor | None, int]:  # noqa: ARG002
         """``(y, iterations)``; y None when S is not positive definite."""
         assert normals.S is not None
         if normals.S.numel() == 0:
@@ -284,21 +294,20 @@ class IterativeSchur:
     def __init__(self, options: SolverOptions, tangent: int) -> None:
         self.options, self.tangent = options, tangent
 
-    def solve(self, normals: Normals, matvec: MatVec) -> tuple[torch.Tensor | None, int]:
+    def solve(self, normals: Normals, matvec: MatVec, preconditioner: BlockJacobi) -> tuple[torch.Tensor | None, int]:
         """``(y, iterations)``; y None on a breakdown (a singular preconditioner, rho or beta 0 or inf)."""
         o = self.options
         b = normals.rhs
         x = torch.zeros_like(b)
         if float(torch.linalg.vector_norm(b)) == 0.0:
             return x, 0
-        nc = self.tangent
-        block_factor, info = torch.linalg.cholesky_ex(normals.camera_blocks)
+        block_factor, info = torch.linalg.cholesky_ex(preconditioner.blocks)
         if bool((info != 0).any()):
             return None, 0
         block_inverse = torch.cholesky_inverse(block_factor)
 
         def precondition(v: torch.Tensor) -> torch.Tensor:
-            return (block_inverse @ v.reshape(-1, nc, 1)).reshape(-1)
+            return preconditioner.unpack((block_inverse @ preconditioner.pack(v).unsqueeze(-1)).squeeze(-1))
 
         r = b.clone()  # b - A x with x = 0
         p = torch.zeros_like(b)

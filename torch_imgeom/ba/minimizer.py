@@ -26,6 +26,7 @@ from . import linear
 from .cameras import CameraModel
 from .comm import Communicator
 from .problem import Structure
+from .unknowns import BlockUnknowns, SharedUnknowns
 
 
 @dataclass
@@ -75,12 +76,17 @@ class Evaluator:
         observations: torch.Tensor,
         loss: Loss,
         comm: Communicator,
+        unknowns: SharedUnknowns | None = None,
     ) -> None:
         self.model, self.s, self.loss, self.comm = model, structure, loss, comm
         self.camera_index, self.point_index, self.observations = camera_index, point_index, observations
         self.tangent = structure.tangent
         self.free_cameras = (structure.camera_slot >= 0).nonzero().squeeze(-1)
         self.free_points = (structure.point_slot >= 0).nonzero().squeeze(-1)
+        # the camera-side unknowns: each free camera's own block, or columns shared between cameras
+        self.unknowns: BlockUnknowns | SharedUnknowns = (
+            unknowns if unknowns is not None else BlockUnknowns(self.free_cameras.numel(), self.tangent)
+        )
 
     def _residuals(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         return self.model.project(cameras[self.camera_index], points[self.point_index]) - self.observations
@@ -117,30 +123,35 @@ class Evaluator:
     def scaled(
         self, here: _Linearization, camera_scale: torch.Tensor, point_scale: torch.Tensor
     ) -> linear.Scaled | None:
-        """The scaled linearization, its column norms and gradient summed over ranks; None if not finite."""
-        out = linear.scale(here.Jc, here.Jp, here.r, self.s, camera_scale, point_scale)
+        """The scaled linearization, its column norms and gradient summed over ranks; None if not finite.
+
+        ``camera_scale`` and the returned camera norms and gradient are per unknown (``unknowns``).
+        """
+        per_camera_scale = self.unknowns.to_cameras(camera_scale)
+        out = linear.scale(here.Jc, here.Jp, here.r, self.s, per_camera_scale, point_scale)
         finite = self.comm.min(
             torch.tensor([1.0 if out.finite and math.isfinite(here.cost) else 0.0], dtype=torch.float64)
         )
         if float(finite) <= 0:
             return None
-        out.camera_norms = self.comm.sum(out.camera_norms)
-        out.camera_gradient = self.comm.sum(out.camera_gradient)
+        out.camera_norms = self.unknowns.to_unknowns(self.comm.sum(out.camera_norms))
+        out.camera_gradient = self.unknowns.to_unknowns(self.comm.sum(out.camera_gradient))
         return out
 
     def plus(
         self, cameras: torch.Tensor, points: torch.Tensor, delta_cameras: torch.Tensor, delta_points: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """x + delta on the free parameters (fixed intrinsics and fixed blocks untouched)."""
+        """x + delta on the free parameters (fixed intrinsics and fixed blocks untouched);
+        ``delta_cameras`` per unknown."""
         new_cameras = cameras.clone()
-        new_cameras[self.free_cameras, : self.tangent] += delta_cameras
+        new_cameras[self.free_cameras, : self.tangent] += self.unknowns.to_cameras(delta_cameras)
         new_points = points.clone()
         new_points[self.free_points] += delta_points
         return new_cameras, new_points
 
     def norm(self, cameras: torch.Tensor, points: torch.Tensor) -> float:
         """|x| over the free parameter blocks (ambient: fixed intrinsics included), as Ceres."""
-        cam = (cameras[self.free_cameras] ** 2).sum()  # replicated on every rank
+        cam = self.unknowns.ambient_norm2(cameras, self.free_cameras)  # replicated on every rank
         pts = self.comm.sum((points[self.free_points] ** 2).sum().reshape(1))
         return math.sqrt(float(cam) + float(pts))
 
@@ -178,7 +189,7 @@ class TrustRegionMinimizer:
     def iteration_zero(self) -> tuple[Status, str] | None:
         here = self.e.linearize(self.cameras, self.points)
         self.cost, self.total_cost = self.e.cost(self.cameras, self.points)
-        ones_c = here.Jc.new_ones(self.e.free_cameras.numel(), self.e.tangent)
+        ones_c = here.Jc.new_ones(self.e.unknowns.size)
         ones_p = here.Jp.new_ones(self.e.free_points.numel(), 3)
         unscaled = self.e.scaled(here, ones_c, ones_p)
         if unscaled is None:
@@ -248,32 +259,38 @@ class TrustRegionMinimizer:
         Jc, Jp, r = sc.Jc, sc.Jp, self.here.r
         s = self.e.s
         comm = self.e.comm
-        camera_damping = self.strategy.damping(sc.camera_norms)
+        unknowns = self.e.unknowns
+        camera_damping = self.strategy.damping(sc.camera_norms)  # per unknown
         if comm.rank > 0:  # the camera blocks are summed over ranks: D^2 once, from rank 0
             camera_damping = torch.zeros_like(camera_damping)
         point_damping = self.strategy.damping(sc.point_norms)
-        normals = linear.eliminate(Jc, Jp, r, s, camera_damping, point_damping, self.linear_solver.dense)
+        normals = linear.eliminate(
+            Jc, Jp, r, s, unknowns.kernel_damping(camera_damping), point_damping, self.linear_solver.dense
+        )
         # Camera quantities are sums over every rank's observations. ftf stays this rank's own
         # part: the PCG mat-vec adds it to this rank's point terms, then sums over ranks.
         normals.rhs = comm.sum(normals.rhs)
         normals.camera_blocks = comm.sum(normals.camera_blocks)
         if normals.S is not None:
             normals.S = comm.sum(normals.S)
-        nc = self.e.tangent
+        blocks = normals
 
-        def matvec(v: torch.Tensor) -> torch.Tensor:
-            return comm.sum(linear.schur_matvec(Jc, Jp, s, normals, v))
+        def block_matvec(v: torch.Tensor) -> torch.Tensor:
+            return comm.sum(linear.schur_matvec(Jc, Jp, s, blocks, v))
 
-        y_cameras, iterations = self.linear_solver.solve(normals, matvec)
-        if y_cameras is None or not bool(torch.isfinite(y_cameras).all()):
+        # the system of the unknowns (shared columns: M^T S M + D^2), its mat-vec and preconditioner
+        normals, preconditioner = unknowns.reduce(blocks, camera_damping)
+        matvec = unknowns.matvec(block_matvec, camera_damping)
+        y_unknowns, iterations = self.linear_solver.solve(normals, matvec, preconditioner)
+        if y_unknowns is None or not bool(torch.isfinite(y_unknowns).all()):
             return None
-        y_points, model_part = linear.back_substitute(Jc, Jp, r, s, normals, y_cameras)
+        y_cameras = unknowns.to_cameras(y_unknowns).reshape(-1)
+        y_points, model_part = linear.back_substitute(Jc, Jp, r, s, blocks, y_cameras)
         # solved J y = r, the step is -y; its model cost change -(J step)'(r + J step / 2)
         model_cost_change = float(comm.sum(torch.tensor([model_part], dtype=torch.float64)))
         if not model_cost_change > 0.0:  # also false for nan: an invalid step
             return None
-        step_cameras, step_points = -y_cameras.reshape(-1, nc), -y_points
-        return step_cameras * self.camera_scale, step_points * self.point_scale, model_cost_change, iterations
+        return -y_unknowns * self.camera_scale, -y_points * self.point_scale, model_cost_change, iterations
 
     def handle_invalid_step(self, iteration: int) -> tuple[Status, str] | None:
         self.invalid_in_a_row += 1

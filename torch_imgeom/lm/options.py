@@ -24,6 +24,9 @@ BUNDLE_ADJUSTMENT_ONLY = (
     "max_consecutive_invalid_steps",
 )
 
+#: The stopping tolerances: 0 disables a test, as in Ceres.
+TOLERANCES = ("function_tolerance", "gradient_tolerance", "parameter_tolerance")
+
 
 @dataclass(frozen=True)
 class SolverOptions:
@@ -31,7 +34,8 @@ class SolverOptions:
 
     Attributes:
         max_iterations: iterations, accepted or not (Ceres's ``max_num_iterations``).
-        function_tolerance: stop when ``|cost - new_cost| <= function_tolerance * cost``.
+        function_tolerance: stop when ``|cost - new_cost| <= function_tolerance * cost`` (this and
+            the two other tolerances may be 0, which turns the test off, as in Ceres).
         gradient_tolerance: stop when ``max |x - Plus(x, -g)| <= gradient_tolerance``.
         parameter_tolerance: stop when ``|dx| <= parameter_tolerance * (|x| + parameter_tolerance)``.
         initial_trust_region_radius, max_trust_region_radius, min_trust_region_radius: the radius
@@ -81,6 +85,9 @@ class SolverOptions:
                 if isinstance(value, bool) or not isinstance(value, int) or value < least:
                     kind = "nonnegative" if least == 0 else "positive"
                     raise ValueError(f"{fn}: '{f.name}' must be a {kind} int, got {value!r}")
+            elif f.name in TOLERANCES:  # 0 turns the test off, as in Ceres (COLMAP's function_tolerance)
+                if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
+                    raise ValueError(f"{fn}: '{f.name}' must be a nonnegative number (finite), got {value!r}")
             elif isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
                 raise ValueError(f"{fn}: '{f.name}' must be a positive number (finite), got {value!r}")
         if self.min_diagonal > self.max_diagonal:

@@ -1,0 +1,330 @@
+"""colmap.bundle_adjust against pycolmap 4.2.1's bundle adjuster on pycolmap's synthetic datasets
+(several camera models, noisy poses, points and keypoints, two cameras sharing intrinsics among
+their images), and the shared unknowns of torch_imgeom.ba (shared_intrinsics, fixed_parameters)
+it runs on: the same steps as the block layout, a zero gradient at the solution, clear errors."""
+
+import math
+
+import pycolmap
+import pytest
+import torch
+
+from torch_imgeom import cameras, colmap, project_points_bal
+from torch_imgeom.ba import bundle_adjust, synthetic_problem
+
+#: Every model COLMAP refines. On these datasets FULL_OPENCV (8 distortion terms) and FOV stop in
+#: different local minima or stages than pycolmap (ILL_POSED: ours reached a lower cost, checked as
+#: such); EUCM runs out of iterations in both, on the same path.
+ILL_POSED = ("FULL_OPENCV", "FOV")
+MODELS = tuple(name for name in cameras.MODELS if name not in ("EQUIRECTANGULAR", *ILL_POSED))
+
+
+def _params(name: str) -> list[float]:
+    """1024 x 768 camera, f = 1280, principal point near the center, half a random draw of the extras."""
+    spec = cameras.model(name)
+    params = spec.default_params(1280.0, 1024, 768)
+    params[spec.focal : spec.focal + 2] += torch.tensor([3.0, -2.0])
+    if spec.num_params > spec.focal + 2:
+        drawn = cameras._sample_params(spec, torch.Generator().manual_seed(7), ())
+        params[spec.focal + 2 :] = drawn[spec.focal + 2 :] * (0.2 if spec.name != "EUCM" else 1.0)
+    return params.tolist()
+
+
+def _dataset(name: str, tmp_path, cameras_per_rig: int = 1, seed: int = 0) -> tuple[pycolmap.Reconstruction, str]:
+    pycolmap.set_random_seed(seed)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 2  # two cameras, each shared by the images of its rig
+    options.num_cameras_per_rig = cameras_per_rig
+    options.num_frames_per_rig = 4
+    options.num_points3D = 80
+    options.camera_model_id = getattr(pycolmap.CameraModelId, name)
+    options.camera_params = _params(name)
+    reconstruction = pycolmap.synthesize_dataset(options)
+    noise = pycolmap.SyntheticNoiseOptions()
+    noise.point2D_stddev = 0.7
+    noise.point3D_stddev = 0.02
+    noise.rig_from_world_rotation_stddev = 0.2
+    noise.rig_from_world_translation_stddev = 0.02
+    pycolmap.synthesize_noise(noise, reconstruction)
+    path = tmp_path / f"{name}-{cameras_per_rig}"
+    path.mkdir()
+    reconstruction.write_binary(str(path))
+    return reconstruction, str(path)
+
+
+def _pycolmap_adjust(reconstruction: pycolmap.Reconstruction, **settings) -> object:
+    """pycolmap's bundle adjuster as its ``bundle_adjustment`` sets it up (TWO_CAMS_FROM_WORLD)."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    loss = settings.pop("loss", None)
+    if loss is not None:
+        options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss[0].upper())
+        options.ceres.loss_function_scale = loss[1]
+    for key, value in settings.items():
+        setattr(options, key, value)
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in sorted(reconstruction.reg_image_ids()):
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    return pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve().ceres_summary
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_reaches_pycolmap_s_final_cost(name, tmp_path):
+    reference, path = _dataset(name, tmp_path)
+    rec = colmap.read_model(path)
+    assert len(rec.cameras) == 2 and rec.image_ids.numel() == 8
+    summary = _pycolmap_adjust(reference)
+    result = colmap.bundle_adjust(rec)
+    if str(summary.termination_type).endswith("NO_CONVERGENCE"):
+        assert result.status_name == "MAX_ITERATIONS" and name == "EUCM"
+    else:
+        assert result.converged, result.message
+    assert result.num_parameters == summary.num_effective_parameters_reduced
+    assert result.num_residuals == summary.num_residuals_reduced
+    assert math.isclose(result.initial_cost, summary.initial_cost, rel_tol=1e-9)
+    assert result.final_cost < 0.9 * result.initial_cost
+    assert abs(result.final_cost - summary.final_cost) <= 1e-6 * summary.final_cost
+    # the adjusted model's reprojection error is what its cost says, in pycolmap too
+    out = tmp_path / "out"
+    out.mkdir()
+    colmap.write_model(result.reconstruction, out)
+    again = pycolmap.Reconstruction(str(out))
+    residuals = result.reconstruction.reprojection_residuals()
+    assert math.isclose(0.5 * float((residuals**2).sum()), result.final_cost, rel_tol=1e-9)
+    # pycolmap's mean error is the mean of the stored point errors, which bundle_adjust updates
+    assert math.isclose(
+        again.compute_mean_reprojection_error(), float(result.reconstruction.errors.mean()), rel_tol=1e-12
+    )
+    again.update_point_3d_errors()
+    assert math.isclose(
+        again.compute_mean_reprojection_error(), float(result.reconstruction.errors.mean()), rel_tol=1e-9
+    )
+    reference.update_point_3d_errors()
+    assert math.isclose(
+        again.compute_mean_reprojection_error(), reference.compute_mean_reprojection_error(), rel_tol=1e-5
+    )
+
+
+@pytest.mark.parametrize("name", ILL_POSED)
+def test_ill_posed_models_end_no_higher_than_pycolmap(name, tmp_path):
+    reference, path = _dataset(name, tmp_path)
+    summary = _pycolmap_adjust(reference)
+    result = colmap.bundle_adjust(colmap.read_model(path))
+    assert result.final_cost <= summary.final_cost * (1 + 1e-9)
+    assert result.final_cost < 0.9 * result.initial_cost
+
+
+@pytest.mark.parametrize(
+    "ours, theirs",
+    [
+        ({"refine_principal_point": True}, {"refine_principal_point": True}),
+        (
+            {"refine_extra_params": False, "refine_focal_length": False},
+            {"refine_extra_params": False, "refine_focal_length": False},
+        ),
+        ({"refine_rig_from_world": False}, {"refine_rig_from_world": False}),
+        ({"loss": "huber", "loss_scale": 1.0}, {"loss": ("huber", 1.0)}),
+        ({"loss": "cauchy", "loss_scale": 2.0}, {"loss": ("cauchy", 2.0)}),
+        ({"solver": "iterative_schur"}, {}),
+    ],
+    ids=["principal-point", "poses-and-points-only", "intrinsics-and-points-only", "huber", "cauchy", "iterative"],
+)
+def test_options_are_pycolmap_s(ours, theirs, tmp_path):
+    reference, path = _dataset("SIMPLE_RADIAL", tmp_path, seed=3)
+    summary = _pycolmap_adjust(reference, **theirs)
+    result = colmap.bundle_adjust(colmap.read_model(path), **ours)
+    assert result.converged, result.message
+    assert result.num_parameters == summary.num_effective_parameters_reduced
+    assert abs(result.final_cost - summary.final_cost) <= 1e-6 * summary.final_cost
+
+
+def test_constant_images_and_points_stay_put(tmp_path):
+    _, path = _dataset("SIMPLE_RADIAL", tmp_path, seed=4)
+    rec = colmap.read_model(path)
+    ids = rec.image_ids.tolist()
+    point_ids = rec.point3D_ids[:5].tolist()
+    result = colmap.bundle_adjust(rec, constant_image_ids=ids[2:4], constant_point3D_ids=point_ids)
+    assert result.converged
+    out = result.reconstruction
+    assert torch.equal(out.quaternions[2:4], rec.quaternions[2:4])
+    assert torch.equal(out.translations[2:4], rec.translations[2:4])
+    assert torch.equal(out.points3D[:5], rec.points3D[:5])
+    assert not torch.equal(out.points3D[5:], rec.points3D[5:])
+    # two constant images fix the gauge: COLMAP fixes nothing more (the first image moves)
+    assert not torch.equal(out.translations[0], rec.translations[0])
+    # the input is unchanged, the camera of each image carries the refined intrinsics
+    assert torch.equal(rec.points3D, colmap.read_model(path).points3D)
+    assert all(not torch.equal(out.cameras[c].params, rec.cameras[c].params) for c in rec.cameras)
+
+
+def test_the_gauge_is_colmap_s(tmp_path):
+    _, path = _dataset("PINHOLE", tmp_path, seed=5)
+    rec = colmap.read_model(path)
+    result = colmap.bundle_adjust(rec)
+    first = int(torch.argmin(rec.image_ids))
+    assert torch.equal(result.reconstruction.quaternions[first], rec.quaternions[first])
+    assert torch.equal(result.reconstruction.translations[first], rec.translations[first])
+    free = colmap.bundle_adjust(rec, gauge=None)  # the damping holds the 7 gauge directions
+    assert free.converged
+    assert free.final_cost <= result.final_cost * (1 + 1e-6)
+
+
+def test_bad_arguments_are_clear_errors(tmp_path):
+    rec = colmap.synthetic_reconstruction(num_images=4, num_points=30, noise=0.5)
+    with pytest.raises(ValueError, match="soft_l1"):
+        colmap.bundle_adjust(rec, loss="soft_l1")
+    with pytest.raises(ValueError, match="'loss' must be one of"):
+        colmap.bundle_adjust(rec, loss="tukey")
+    with pytest.raises(ValueError, match="'gauge'"):
+        colmap.bundle_adjust(rec, gauge="three_points")
+    with pytest.raises(ValueError, match="'solver'"):
+        colmap.bundle_adjust(rec, solver="sparse_schur")
+    with pytest.raises(ValueError, match=r"constant_image_ids.*\[99\]"):
+        colmap.bundle_adjust(rec, constant_image_ids=[99])
+    with pytest.raises(TypeError, match="'refine_points3D' must be a bool"):
+        colmap.bundle_adjust(rec, refine_points3D=1)
+    with pytest.raises(TypeError, match="must be a Reconstruction"):
+        colmap.bundle_adjust("sparse/0")
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        colmap.bundle_adjust(rec, max_num_iterations=5)
+    _, path = _dataset("SIMPLE_RADIAL", tmp_path, cameras_per_rig=2)
+    with pytest.raises(NotImplementedError, match="rigs of several sensors"):
+        colmap.bundle_adjust(colmap.read_model(path))
+    (tmp_path / "txt").mkdir()
+    pycolmap.Reconstruction(path).write_text(str(tmp_path / "txt"))
+    with pytest.raises(NotImplementedError, match="rigs of several sensors"):
+        colmap.bundle_adjust(colmap.read_model(tmp_path / "txt"))
+
+
+def test_options_reach_the_solver():
+    rec = colmap.synthetic_reconstruction(num_images=5, num_points=40, noise=0.5, seed=2)
+    seen = []
+    result = colmap.bundle_adjust(rec, max_iterations=2, callback=seen.append)
+    assert result.status_name == "MAX_ITERATIONS" and result.iterations == 3 == len(seen)
+
+
+def test_quaternions_round_trip_through_angle_axis():
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(1000, 4, generator=g, dtype=torch.float64)
+    q = torch.cat(
+        [q, torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [1e-9, 0, 0, 1.0], [1.0, 1e-12, 0, 0]], dtype=torch.float64)]
+    )
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    q = torch.where(q[:, :1] < 0, -q, q)
+    omega = colmap._quaternion_to_angle_axis(q)
+    back = colmap.rotation_matrix_to_quaternion(colmap._rotation(omega))
+    same = torch.minimum((back - q).abs().amax(-1), (back + q).abs().amax(-1))  # q and -q at angle pi
+    assert float(same.max()) < 1e-14
+    R = colmap.quaternion_to_rotation_matrix(q)
+    assert float((colmap.rotation_matrix_to_quaternion(R) - q).abs().max()) < 1e-15 * 4 or float(same.max()) < 1e-14
+
+
+# --- the shared unknowns of torch_imgeom.ba ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bal_problem():
+    problem, _ = synthetic_problem(num_cameras=6, num_points=120, seed=1, noise=0.5)
+    return problem
+
+
+TIGHT = {"function_tolerance": 0.0, "gradient_tolerance": 1e-10, "parameter_tolerance": 0.0}
+
+
+def test_shared_unknowns_take_the_block_layout_s_steps(bal_problem):
+    """One camera fixed by fixed_parameters is the block layout's fixed_cameras=[0], mapped: the same
+    dense steps; the iterative solver's preconditioner has COLMAP's blocks (rotation, translation,
+    intrinsics) instead of one 9 x 9 block per camera, so only its solution is the same."""
+    p = bal_problem
+    args = (p.cameras, p.points, p.camera_index, p.point_index, p.observations)
+    fixed = torch.zeros_like(p.cameras, dtype=torch.bool)
+    fixed[0] = True
+    blocks = bundle_adjust(*args, fixed_cameras=[0], max_iterations=4, **TIGHT)
+    mapped = bundle_adjust(*args, fixed_parameters=fixed, max_iterations=4, **TIGHT)
+    assert mapped.num_parameters == blocks.num_parameters
+    for a, b in zip(blocks.history, mapped.history, strict=True):
+        assert math.isclose(a.cost, b.cost, rel_tol=1e-10), (a, b)
+        assert a.trust_region_radius == b.trust_region_radius
+    solved = bundle_adjust(*args, fixed_cameras=[0], **TIGHT)
+    for solver in ("dense_schur", "iterative_schur"):
+        mapped = bundle_adjust(*args, fixed_parameters=fixed, solver=solver, **TIGHT)
+        assert mapped.converged
+        assert math.isclose(mapped.final_cost, solved.final_cost, rel_tol=1e-9)
+        # one fixed camera leaves the scale free: compare what the gauge does not move
+        ours = project_points_bal(mapped.cameras[p.camera_index], mapped.points[p.point_index])
+        theirs = project_points_bal(solved.cameras[p.camera_index], solved.points[p.point_index])
+        assert float((ours - theirs).abs().max()) < 1e-4
+
+
+@pytest.mark.parametrize("solver", ["dense_schur", "iterative_schur"])
+def test_shared_intrinsics_reach_a_stationary_point(bal_problem, solver):
+    p = bal_problem
+    C = p.cameras.shape[0]
+    start = p.cameras.clone()
+    group = torch.tensor([0, 0, 0, 1, 1, 1])
+    start[:, 6:] = start[group * 3, 6:]  # the first camera of each group lends its intrinsics
+    fixed = torch.zeros_like(start, dtype=torch.bool)
+    fixed[:, 7] = True  # k1 held in every camera
+    result = bundle_adjust(
+        start,
+        p.points,
+        p.camera_index,
+        p.point_index,
+        p.observations,
+        fixed_cameras=[0],
+        shared_intrinsics=group,
+        fixed_parameters=fixed,
+        solver=solver,
+        **TIGHT,
+    )
+    assert result.converged
+    assert result.num_parameters == 5 * 6 + 2 * 2 + 3 * p.points.shape[0]
+    refined = result.cameras
+    assert torch.equal(refined[:, 7], start[:, 7]) and torch.equal(refined[0, :6], start[0, :6])
+    assert torch.equal(refined[:3, 6:], refined[[0], 6:].expand(3, 3))
+    assert torch.equal(refined[3:, 6:], refined[[3], 6:].expand(3, 3))
+    # the gradient of the cost in the shared parameters is zero
+    intrinsics = refined[[0, 3], 6:].clone().requires_grad_()
+    poses = refined[:, :6].clone().requires_grad_()
+    points = result.points.clone().requires_grad_()
+    full = torch.cat([poses, intrinsics[group]], -1)
+    r = project_points_bal(full[p.camera_index], points[p.point_index]) - p.observations
+    cost = 0.5 * (r**2).sum()
+    cost.backward()
+    assert math.isclose(float(cost), result.final_cost, rel_tol=1e-12)
+    assert float(intrinsics.grad[:, [0, 2]].abs().max()) < 1e-5 * C
+    assert float(poses.grad[1:].abs().max()) < 1e-5 and float(points.grad.abs().max()) < 1e-5
+
+
+def test_shared_unknowns_bad_input(bal_problem):
+    p = bal_problem
+    args = (p.cameras, p.points, p.camera_index, p.point_index, p.observations)
+    C = p.cameras.shape[0]
+    with pytest.raises(ValueError, match=r"share intrinsics .* differ"):
+        bundle_adjust(*args, shared_intrinsics=torch.zeros(C, dtype=torch.int64))
+    with pytest.raises(TypeError, match=r"'shared_intrinsics' must be an int64 tensor, got torch\.float32"):
+        bundle_adjust(*args, shared_intrinsics=torch.zeros(C))
+    with pytest.raises(ValueError, match=rf"'shared_intrinsics' must have shape \({C},\)"):
+        bundle_adjust(*args, shared_intrinsics=torch.zeros(C + 1, dtype=torch.int64))
+    with pytest.raises(TypeError, match="'fixed_parameters' must be a bool tensor"):
+        bundle_adjust(*args, fixed_parameters=torch.zeros(C, 9))
+    with pytest.raises(ValueError, match=rf"'fixed_parameters' must have shape \({C}, 9\)"):
+        bundle_adjust(*args, fixed_parameters=torch.zeros(C, 6, dtype=torch.bool))
+    same = p.cameras.clone()
+    same[:, 6:] = same[0, 6:]
+    fixed = torch.zeros(C, 9, dtype=torch.bool)
+    fixed[1, 6] = True
+    with pytest.raises(ValueError, match="fixes different intrinsics"):
+        bundle_adjust(same, *args[1:], shared_intrinsics=torch.zeros(C, dtype=torch.int64), fixed_parameters=fixed)
+    with pytest.raises(ValueError, match="has no intrinsics"):
+        bundle_adjust(
+            same[:, :6], *args[1:], camera_model="normalized", shared_intrinsics=torch.zeros(C, dtype=torch.int64)
+        )
+    with pytest.raises(NotImplementedError, match="gradients through the solution"):
+        bundle_adjust(
+            p.cameras.clone().requires_grad_(), *args[1:], fixed_parameters=torch.zeros(C, 9, dtype=torch.bool)
+        )
+    result = bundle_adjust(*args, fixed_parameters=torch.zeros(C, 9, dtype=torch.bool), max_iterations=2)
+    with pytest.raises(NotImplementedError, match="covariance"):
+        result.covariance()

@@ -1,0 +1,163 @@
+"""The camera-side unknowns of a bundle-adjustment step, and how they map to the camera blocks.
+
+The kernels of ``linear.py`` work on per-camera blocks: each observation's camera Jacobian
+``F_o`` is ``(2, nc)``, one block per free camera. Two layouts of the unknowns sit on top:
+
+- ``BlockUnknowns``: every free camera owns its ``nc`` unknowns (BAL: each camera has its own
+  intrinsics). The maps are reshapes; the damping goes into the kernels' blocks.
+- ``SharedUnknowns``: some camera columns are one unknown shared by several cameras (COLMAP:
+  the images of one camera share its intrinsics) and single columns may be held constant
+  (COLMAP's gauge fixes one translation coordinate; ``refine_principal_point=False``). With the
+  selection matrix ``M`` (camera column -> unknown, each column one unknown or none), the
+  Jacobian of the unknowns is ``J M``, so the reduced camera system is ``M^T S M + D^2`` with
+  ``S`` the blocks' undamped Schur complement (the point elimination commutes with ``M``), its
+  right-hand side ``M^T b``, and a step ``y`` of the unknowns moves the cameras by ``M y``.
+
+Both answer the same questions, so the minimizer has one code path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from .linear import BlockJacobi, Normals
+
+
+class BlockUnknowns:
+    """Each free camera's ``nc`` columns are its own unknowns (``Cf * nc`` of them)."""
+
+    shared = False
+
+    def __init__(self, num_free_cameras: int, nc: int) -> None:
+        self.Cf, self.nc = num_free_cameras, nc
+        self.size = num_free_cameras * nc
+
+    def to_unknowns(self, per_camera: torch.Tensor) -> torch.Tensor:
+        """A sum over each unknown's columns of ``(Cf, nc)`` values, ``(size,)``."""
+        return per_camera.reshape(-1)
+
+    def to_cameras(self, unknowns: torch.Tensor) -> torch.Tensor:
+        """``M v``: each column's unknown, ``(Cf, nc)`` (0 where a column is constant)."""
+        return unknowns.reshape(self.Cf, self.nc)
+
+    def kernel_damping(self, damping: torch.Tensor) -> torch.Tensor:
+        """The ``D^2`` the elimination kernels add to the camera blocks."""
+        return damping.reshape(self.Cf, self.nc)
+
+    def reduce(self, normals: Normals, damping: torch.Tensor) -> tuple[Normals, BlockJacobi]:  # noqa: ARG002
+        """The reduced system of the unknowns and its Schur-Jacobi blocks (the damping is in ``normals``)."""
+        nc = self.nc
+        return normals, BlockJacobi(
+            normals.camera_blocks, lambda v: v.reshape(-1, nc), lambda blocks: blocks.reshape(-1)
+        )
+
+    def matvec(self, block_matvec: Callable[[torch.Tensor], torch.Tensor], damping: torch.Tensor) -> Callable:  # noqa: ARG002
+        return block_matvec
+
+    def ambient_norm2(self, cameras: torch.Tensor, free_cameras: torch.Tensor) -> torch.Tensor:
+        """``|x|^2`` of the free camera blocks, ambient (constant columns of a block included), as Ceres."""
+        return (cameras[free_cameras] ** 2).sum()
+
+
+class SharedUnknowns:
+    """Camera columns mapped to shared unknowns (see the module docstring).
+
+    Args:
+        column_unknown: ``(Cf, nc)`` int64, the unknown of each free camera's column, -1 for a
+            constant column; unknowns ``0..size-1``, each a column of one or more cameras.
+        unknown_block: ``(size,)`` int64, the parameter block of each unknown (Ceres's blocks:
+            a rotation, a translation, a shared intrinsics vector), for the block-Jacobi preconditioner.
+        ambient: flat indices into the ``(C, nc)`` cameras whose squares make ``|x|^2`` (each
+            non-constant block's every entry, once).
+    """
+
+    shared = True
+
+    def __init__(self, column_unknown: torch.Tensor, unknown_block: torch.Tensor, ambient: torch.Tensor) -> None:
+        self.column_unknown = column_unknown
+        self.Cf, self.nc = column_unknown.shape
+        self.size = unknown_block.numel()
+        flat = column_unknown.reshape(-1)
+        self.kept = (flat >= 0).nonzero().squeeze(-1)  # camera columns that are unknowns
+        self.kept_unknown = flat[self.kept]
+        self.ambient = ambient
+        # Blocks for the preconditioner: each unknown's block and its position in the block.
+        device = unknown_block.device
+        num_blocks = int(unknown_block.max()) + 1 if self.size else 0
+        order = torch.argsort(unknown_block, stable=True)
+        counts = torch.bincount(unknown_block, minlength=num_blocks)
+        starts = torch.cumsum(counts, 0) - counts
+        position = torch.empty(self.size, dtype=torch.int64, device=device)
+        position[order] = torch.arange(self.size, device=device) - starts[unknown_block[order]]
+        self.unknown_block, self.position = unknown_block, position
+        self.num_blocks, self.block_size = num_blocks, int(counts.max()) if self.size else 0
+
+    def to_unknowns(self, per_camera: torch.Tensor) -> torch.Tensor:
+        out = per_camera.new_zeros(self.size)
+        return out.index_add_(0, self.kept_unknown, per_camera.reshape(-1)[self.kept])
+
+    def to_cameras(self, unknowns: torch.Tensor) -> torch.Tensor:
+        out = unknowns.new_zeros(self.Cf * self.nc)
+        out[self.kept] = unknowns[self.kept_unknown]
+        return out.reshape(self.Cf, self.nc)
+
+    def kernel_damping(self, damping: torch.Tensor) -> torch.Tensor:
+        return damping.new_zeros(self.Cf, self.nc)  # added to M^T S M instead
+
+    def reduce(self, normals: Normals, damping: torch.Tensor) -> tuple[Normals, BlockJacobi]:
+        """``M^T S M + D^2``, ``M^T b`` and the block-Jacobi preconditioner of the unknowns."""
+        S = None
+        if normals.S is not None:  # lower triangle and diagonal blocks filled: make it whole
+            full = torch.tril(normals.S) + torch.tril(normals.S, -1).transpose(0, 1)
+            S = normals.S.new_zeros(self.size, self.size)
+            rows = self.kept_unknown
+            S.index_put_((rows[:, None], rows[None, :]), full[self.kept][:, self.kept], accumulate=True)
+            S.diagonal().add_(damping)
+        rhs = self.to_unknowns(normals.rhs.reshape(self.Cf, self.nc))
+        reduced = Normals(S, rhs, normals.camera_blocks, normals.ftf, normals.point_inverse, normals.etr)
+        return reduced, self._preconditioner(normals.camera_blocks, damping)
+
+    def _preconditioner(self, camera_blocks: torch.Tensor, damping: torch.Tensor) -> BlockJacobi:
+        """Block-Jacobi on Ceres's parameter blocks: each block of ``M^T S M + D^2`` from the cameras'
+        diagonal blocks of ``S`` (exact for a pose; for shared intrinsics the Schur terms between
+        different cameras of the group are left out, a preconditioner only)."""
+        B, b = self.num_blocks, self.block_size
+        blocks = camera_blocks.new_zeros(B * b * b)
+        if self.kept.numel():
+            camera = self.kept // self.nc
+            column = self.kept % self.nc
+            u = self.kept_unknown
+            # every pair (a, q) of one camera's kept columns in the same block
+            same_camera = camera[:, None] == camera[None, :]
+            same_block = self.unknown_block[u][:, None] == self.unknown_block[u][None, :]
+            i, j = (same_camera & same_block).nonzero().unbind(-1)
+            values = camera_blocks[camera[i], column[i], column[j]]
+            target = (self.unknown_block[u[i]] * b + self.position[u[i]]) * b + self.position[u[j]]
+            blocks.index_add_(0, target, values)
+        blocks = blocks.reshape(B, b, b)
+        diagonal = torch.ones(B, b, dtype=blocks.dtype, device=blocks.device)  # padding: identity
+        diagonal[self.unknown_block, self.position] = damping
+        counts = torch.bincount(self.unknown_block, minlength=B)
+        padding = torch.arange(b, device=blocks.device)[None, :] >= counts[:, None]
+        blocks = blocks + torch.diag_embed(torch.where(padding, torch.ones_like(diagonal), diagonal))
+
+        def pack(v: torch.Tensor) -> torch.Tensor:
+            padded = v.new_zeros(B, b)
+            padded[self.unknown_block, self.position] = v
+            return padded
+
+        return BlockJacobi(blocks, pack, lambda padded: padded[self.unknown_block, self.position])
+
+    def matvec(self, block_matvec: Callable[[torch.Tensor], torch.Tensor], damping: torch.Tensor) -> Callable:
+        """``(M^T S M + D^2) v`` from the blocks' undamped ``S x``."""
+
+        def apply(v: torch.Tensor) -> torch.Tensor:
+            per_camera = block_matvec(self.to_cameras(v).reshape(-1)).reshape(self.Cf, self.nc)
+            return self.to_unknowns(per_camera) + damping * v
+
+        return apply
+
+    def ambient_norm2(self, cameras: torch.Tensor, free_cameras: torch.Tensor) -> torch.Tensor:  # noqa: ARG002
+        return (cameras.reshape(-1)[self.ambient] ** 2).sum()
