@@ -83,14 +83,23 @@ class Reconstruction:
     def observations(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Every keypoint with a 3D point: ``(image_index (O,), point_index (O,), xy (O, 2))``,
         indices into ``image_ids`` and ``point3D_ids``."""
-        index_of_point = {int(p): i for i, p in enumerate(self.point3D_ids.tolist())}
-        images, points, xy = [], [], []
-        for i, (keypoints, ids) in enumerate(zip(self.points2D, self.points2D_point3D_ids, strict=True)):
-            seen = ids >= 0
-            images.append(torch.full((int(seen.sum()),), i, dtype=torch.int64))
-            points.append(torch.tensor([index_of_point[int(p)] for p in ids[seen].tolist()], dtype=torch.int64))
-            xy.append(keypoints[seen])
-        return torch.cat(images), torch.cat(points), torch.cat(xy).reshape(-1, 2)
+        counts = torch.tensor([int((ids >= 0).sum()) for ids in self.points2D_point3D_ids], dtype=torch.int64)
+        images = torch.repeat_interleave(torch.arange(len(self.points2D_point3D_ids)), counts)
+        if not self.points2D:
+            return images, images.clone(), torch.empty(0, 2, dtype=F64)
+        ids = torch.cat([ids[ids >= 0] for ids in self.points2D_point3D_ids])
+        xy = torch.cat([k[i >= 0] for k, i in zip(self.points2D, self.points2D_point3D_ids, strict=True)]).reshape(
+            -1, 2
+        )
+        order = torch.argsort(self.point3D_ids)
+        sorted_ids = self.point3D_ids[order]
+        at = torch.searchsorted(sorted_ids, ids).clamp_max(max(sorted_ids.numel() - 1, 0))
+        if ids.numel() and (sorted_ids.numel() == 0 or not bool((sorted_ids[at] == ids).all())):
+            missing = ids[sorted_ids[at] != ids] if sorted_ids.numel() else ids
+            raise ValueError(
+                f"Reconstruction: keypoints observe 3D points that are not in points3D: {missing[:10].tolist()}"
+            )
+        return images, order[at], xy
 
     def reprojection_residuals(self) -> torch.Tensor:
         """``project(R X + t) - xy`` per observation ``(O, 2)``, pixels (nan where a point is
@@ -495,7 +504,8 @@ class BundleAdjustmentResult:
     """What ``bundle_adjust`` found (pycolmap's ``BundleAdjustmentSummary`` fields where they exist).
 
     Attributes:
-        reconstruction: the adjusted reconstruction (a new one; the input is unchanged).
+        reconstruction: the adjusted reconstruction (a new one; the input is unchanged; the two
+            share the keypoint and track tensors, which the adjustment does not change).
         initial_cost, final_cost: ``0.5 * sum rho(|r|^2)``, ``r`` the reprojection errors in pixels
             (Ceres's cost, pycolmap's ``ceres_summary.initial_cost`` / ``final_cost``).
         iterations: Ceres's minimizer iterations (iteration 0 counted).
@@ -718,7 +728,10 @@ def bundle_adjust(
         options=options if options is not None else COLMAP_SOLVER_OPTIONS,
         **overrides,
     )
-    adjusted = copy.deepcopy(rec)
+    # a new reconstruction: what the adjustment changes is new, the rest (keypoints, tracks) shared
+    adjusted = copy.copy(rec)
+    adjusted.cameras = {c: copy.copy(camera) for c, camera in rec.cameras.items()}
+    adjusted.extras = dict(rec.extras)
     refined = out.cameras
     quaternions = rotation_matrix_to_quaternion(_rotation(refined[:, :3]))
     moved = ~pose_fixed[:, :3].all(-1)  # a constant pose keeps its quaternion bit for bit

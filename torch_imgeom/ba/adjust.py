@@ -324,7 +324,9 @@ def bundle_adjust(
             fn, model, cameras, camera_fixed, fix_intrinsics, shared_intrinsics, fixed_parameters
         )
         camera_fixed = column_fixed.all(-1)  # the block kernels' fixed cameras: nothing free
-        tangent = model.num_params
+        # the blocks hold the columns some camera frees (COLMAP's principal points are in none)
+        columns = (~column_fixed).any(0).nonzero().squeeze(-1)
+        tangent = columns.numel()
     comm: Communicator = DistributedCommunicator(process_group) if distributed else Communicator()
 
     import time
@@ -342,7 +344,7 @@ def bundle_adjust(
         structure = build_structure(
             C, N, camera_index[local], point_index[local], camera_fixed, point_fixed | ~owned, tangent, seen_cameras
         )
-        unknowns = _shared_unknowns(structure, column_fixed, groups, model.num_intrinsics) if sharing else None
+        unknowns = _shared_unknowns(structure, column_fixed, groups, model.num_intrinsics, columns) if sharing else None
         evaluator = Evaluator(
             model, structure, camera_index[local], point_index[local], observations[local], robust, comm, unknowns
         )
@@ -520,9 +522,12 @@ def _column_constraints(
     return column_fixed, groups
 
 
-def _shared_unknowns(structure: Any, column_fixed: torch.Tensor, groups: torch.Tensor, ni: int) -> SharedUnknowns:
-    """The unknowns of the free cameras' columns: a pose column its own, an intrinsic column its
-    group's; blocks as COLMAP's Ceres problem (a rotation, a translation, a group's intrinsics)."""
+def _shared_unknowns(
+    structure: Any, column_fixed: torch.Tensor, groups: torch.Tensor, ni: int, columns: torch.Tensor
+) -> SharedUnknowns:
+    """The unknowns of the free cameras' columns (``columns`` of the blocks): a pose column its own,
+    an intrinsic column its group's; blocks as COLMAP's Ceres problem (a rotation, a translation,
+    a group's intrinsics)."""
     C, P = column_fixed.shape
     device = column_fixed.device
     rows = (structure.camera_slot >= 0).nonzero().squeeze(-1)  # slot order
@@ -547,7 +552,7 @@ def _shared_unknowns(structure: Any, column_fixed: torch.Tensor, groups: torch.T
     lead.scatter_reduce_(0, groups[rows[intr_free]], rows[intr_free], "amin")
     leads = lead[lead < C]
     intr_cells = (leads[:, None] * P + column[intrinsic]).reshape(-1)
-    return SharedUnknowns(column_unknown, unknown_block, torch.cat([pose_cells, intr_cells]))
+    return SharedUnknowns(column_unknown[:, columns], unknown_block, torch.cat([pose_cells, intr_cells]), columns)
 
 
 def _spread_intrinsics(cameras: torch.Tensor, groups: torch.Tensor, camera_slot: torch.Tensor, ni: int) -> torch.Tensor:

@@ -274,7 +274,12 @@ class DenseSchur:
     def __init__(self, options: SolverOptions, tangent: int) -> None:
         self.options, self.tangent = options, tangent
 
-    def solve(self, normals: Normals, matvec: MatVec, preconditioner: BlockJacobi) -> tuple[torch.Tensor | None, int]:  # noqa: ARG002
+    def solve(
+        self,
+        normals: Normals,
+        matvec: MatVec,  # noqa: ARG002 (the iterative solver's)
+        preconditioner: BlockJacobi | None,  # noqa: ARG002
+    ) -> tuple[torch.Tensor | None, int]:
         """``(y, iterations)``; y None when S is not positive definite."""
         assert normals.S is not None
         if normals.S.numel() == 0:
@@ -294,8 +299,11 @@ class IterativeSchur:
     def __init__(self, options: SolverOptions, tangent: int) -> None:
         self.options, self.tangent = options, tangent
 
-    def solve(self, normals: Normals, matvec: MatVec, preconditioner: BlockJacobi) -> tuple[torch.Tensor | None, int]:
+    def solve(
+        self, normals: Normals, matvec: MatVec, preconditioner: BlockJacobi | None
+    ) -> tuple[torch.Tensor | None, int]:
         """``(y, iterations)``; y None on a breakdown (a singular preconditioner, rho or beta 0 or inf)."""
+        assert preconditioner is not None
         o = self.options
         b = normals.rhs
         x = torch.zeros_like(b)

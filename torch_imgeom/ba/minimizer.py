@@ -107,7 +107,9 @@ class Evaluator:
     def linearize(self, cameras: torch.Tensor, points: torch.Tensor) -> _Linearization:
         """Corrected residuals and Jacobians (Ceres's loss corrector) and the cost."""
         predicted, Jc, Jp = self.model.project_jacobians(cameras[self.camera_index], points[self.point_index])
-        Jc = Jc[..., : self.tangent]  # fixed intrinsics: the tangent space is the first columns
+        # fixed intrinsics: the tangent space is the first columns (shared unknowns: chosen columns)
+        columns = self.unknowns.columns
+        Jc = Jc[..., : self.tangent] if columns is None else Jc.index_select(-1, columns)
         r = predicted - self.observations
         s = (r * r).sum(-1)
         if self.loss.trivial:
@@ -144,7 +146,11 @@ class Evaluator:
         """x + delta on the free parameters (fixed intrinsics and fixed blocks untouched);
         ``delta_cameras`` per unknown."""
         new_cameras = cameras.clone()
-        new_cameras[self.free_cameras, : self.tangent] += self.unknowns.to_cameras(delta_cameras)
+        step = self.unknowns.to_cameras(delta_cameras)
+        if self.unknowns.columns is None:
+            new_cameras[self.free_cameras, : self.tangent] += step
+        else:
+            new_cameras[self.free_cameras[:, None], self.unknowns.columns] += step
         new_points = points.clone()
         new_points[self.free_points] += delta_points
         return new_cameras, new_points
@@ -279,7 +285,7 @@ class TrustRegionMinimizer:
             return comm.sum(linear.schur_matvec(Jc, Jp, s, blocks, v))
 
         # the system of the unknowns (shared columns: M^T S M + D^2), its mat-vec and preconditioner
-        normals, preconditioner = unknowns.reduce(blocks, camera_damping)
+        normals, preconditioner = unknowns.reduce(blocks, camera_damping, not self.linear_solver.dense)
         matvec = unknowns.matvec(block_matvec, camera_damping)
         y_unknowns, iterations = self.linear_solver.solve(normals, matvec, preconditioner)
         if y_unknowns is None or not bool(torch.isfinite(y_unknowns).all()):

@@ -29,6 +29,7 @@ class BlockUnknowns:
     """Each free camera's ``nc`` columns are its own unknowns (``Cf * nc`` of them)."""
 
     shared = False
+    columns = None  # the blocks are the cameras' first nc columns
 
     def __init__(self, num_free_cameras: int, nc: int) -> None:
         self.Cf, self.nc = num_free_cameras, nc
@@ -46,7 +47,12 @@ class BlockUnknowns:
         """The ``D^2`` the elimination kernels add to the camera blocks."""
         return damping.reshape(self.Cf, self.nc)
 
-    def reduce(self, normals: Normals, damping: torch.Tensor) -> tuple[Normals, BlockJacobi]:  # noqa: ARG002
+    def reduce(
+        self,
+        normals: Normals,
+        damping: torch.Tensor,  # noqa: ARG002 (in the blocks already)
+        preconditioner: bool = True,  # noqa: ARG002 (free: the blocks are there)
+    ) -> tuple[Normals, BlockJacobi]:
         """The reduced system of the unknowns and its Schur-Jacobi blocks (the damping is in ``normals``)."""
         nc = self.nc
         return normals, BlockJacobi(
@@ -65,23 +71,27 @@ class SharedUnknowns:
     """Camera columns mapped to shared unknowns (see the module docstring).
 
     Args:
-        column_unknown: ``(Cf, nc)`` int64, the unknown of each free camera's column, -1 for a
-            constant column; unknowns ``0..size-1``, each a column of one or more cameras.
+        column_unknown: ``(Cf, nc)`` int64, the unknown of each free camera's block column, -1
+            for a constant one; unknowns ``0..size-1``, each a column of one or more cameras.
         unknown_block: ``(size,)`` int64, the parameter block of each unknown (Ceres's blocks:
             a rotation, a translation, a shared intrinsics vector), for the block-Jacobi preconditioner.
-        ambient: flat indices into the ``(C, nc)`` cameras whose squares make ``|x|^2`` (each
+        ambient: flat indices into the ``(C, P)`` cameras whose squares make ``|x|^2`` (each
             non-constant block's every entry, once).
+        columns: ``(nc,)`` the cameras' columns the blocks hold (those some camera frees).
     """
 
     shared = True
 
-    def __init__(self, column_unknown: torch.Tensor, unknown_block: torch.Tensor, ambient: torch.Tensor) -> None:
-        self.column_unknown = column_unknown
+    def __init__(
+        self, column_unknown: torch.Tensor, unknown_block: torch.Tensor, ambient: torch.Tensor, columns: torch.Tensor
+    ) -> None:
+        self.column_unknown, self.columns = column_unknown, columns
         self.Cf, self.nc = column_unknown.shape
         self.size = unknown_block.numel()
         flat = column_unknown.reshape(-1)
         self.kept = (flat >= 0).nonzero().squeeze(-1)  # camera columns that are unknowns
         self.kept_unknown = flat[self.kept]
+        self.column_or_dump = torch.where(flat >= 0, flat, self.size)  # constant columns: a row thrown away
         self.ambient = ambient
         # Blocks for the preconditioner: each unknown's block and its position in the block.
         device = unknown_block.device
@@ -106,18 +116,26 @@ class SharedUnknowns:
     def kernel_damping(self, damping: torch.Tensor) -> torch.Tensor:
         return damping.new_zeros(self.Cf, self.nc)  # added to M^T S M instead
 
-    def reduce(self, normals: Normals, damping: torch.Tensor) -> tuple[Normals, BlockJacobi]:
-        """``M^T S M + D^2``, ``M^T b`` and the block-Jacobi preconditioner of the unknowns."""
+    def reduce(
+        self, normals: Normals, damping: torch.Tensor, preconditioner: bool = True
+    ) -> tuple[Normals, BlockJacobi | None]:
+        """``M^T S M + D^2``, ``M^T b`` and (when asked) the block-Jacobi preconditioner of the unknowns."""
         S = None
-        if normals.S is not None:  # lower triangle and diagonal blocks filled: make it whole
-            full = torch.tril(normals.S) + torch.tril(normals.S, -1).transpose(0, 1)
-            S = normals.S.new_zeros(self.size, self.size)
-            rows = self.kept_unknown
-            S.index_put_((rows[:, None], rows[None, :]), full[self.kept][:, self.kept], accumulate=True)
+        if normals.S is not None:
+            # The kernels fill S's lower blocks and its whole diagonal blocks (Lb): S = Lb + Lb^T - Bd,
+            # so M^T S M = X + X^T - M^T Bd M with X = M^T Lb M (two index_adds, no triangle copies).
+            n, dump = self.size + 1, self.column_or_dump
+            X = normals.S.new_zeros(n, normals.S.shape[0]).index_add_(0, dump, normals.S)
+            X = normals.S.new_zeros(n, n).index_add_(1, dump, X)
+            cells = dump.reshape(self.Cf, self.nc)
+            rows = cells[:, :, None].expand(-1, -1, self.nc)
+            cols = cells[:, None, :].expand(-1, self.nc, -1)
+            diagonal_blocks = normals.S.new_zeros(n, n).index_put_((rows, cols), normals.camera_blocks, accumulate=True)
+            S = (X + X.transpose(0, 1) - diagonal_blocks)[: self.size, : self.size]
             S.diagonal().add_(damping)
         rhs = self.to_unknowns(normals.rhs.reshape(self.Cf, self.nc))
         reduced = Normals(S, rhs, normals.camera_blocks, normals.ftf, normals.point_inverse, normals.etr)
-        return reduced, self._preconditioner(normals.camera_blocks, damping)
+        return reduced, self._preconditioner(normals.camera_blocks, damping) if preconditioner else None
 
     def _preconditioner(self, camera_blocks: torch.Tensor, damping: torch.Tensor) -> BlockJacobi:
         """Block-Jacobi on Ceres's parameter blocks: each block of ``M^T S M + D^2`` from the cameras'
