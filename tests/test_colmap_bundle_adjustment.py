@@ -328,3 +328,29 @@ def test_shared_unknowns_bad_input(bal_problem):
     result = bundle_adjust(*args, fixed_parameters=torch.zeros(C, 9, dtype=torch.bool), max_iterations=2)
     with pytest.raises(NotImplementedError, match="covariance"):
         result.covariance()
+
+
+def test_the_example_adjusts_the_shipped_model_as_pycolmap_does(tmp_path, capsys):
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "examples"))
+    import colmap_bundle_adjustment as example
+
+    summary = _pycolmap_adjust(pycolmap.Reconstruction(str(example.DEFAULT)))
+    plot = tmp_path / "errors.png"
+    assert example.main(["--out", str(tmp_path / "out"), "--plot", str(plot), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    final = float(out.split("final cost: ")[1].split()[0])
+    assert abs(final - summary.final_cost) <= 1e-9 * summary.final_cost
+    assert out.startswith("colmap-synthetic: 2 camera(s) SIMPLE_RADIAL, 20 images, 300 points")
+    assert "GRADIENT_TOLERANCE" in out and plot.stat().st_size > 10_000
+    written = pycolmap.Reconstruction(str(tmp_path / "out"))
+    before, after = (float(v) for v in out.split("mean reprojection error: ")[1].split(" px")[0].split(" -> "))
+    assert after < 0.1 * before
+    assert math.isclose(written.compute_mean_reprojection_error(), after, rel_tol=0.05)  # point means vs all
+    # perturbed points: the same minimum again, and a status that is not convergence fails the run
+    assert example.main(["--perturb", "0.05", "--quiet"]) == 0
+    assert abs(float(capsys.readouterr().out.split("final cost: ")[1].split()[0]) - final) <= 1e-6 * final
+    assert example.main(["--max-iterations", "1", "--quiet"]) == 1
+    assert "MAX_ITERATIONS" in capsys.readouterr().out
