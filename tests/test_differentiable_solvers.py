@@ -15,6 +15,7 @@ import pytest
 import torch
 
 import torch_imgeom
+from torch_imgeom import cameras
 from torch_imgeom.ba import bundle_adjust, synthetic_problem
 from torch_imgeom.ba.cameras import BALCamera
 from torch_imgeom.ba.implicit import Problem as BAProblem
@@ -22,6 +23,7 @@ from torch_imgeom.ba.implicit import Variables
 from torch_imgeom.lm import Loss, SolverOptions, Status
 from torch_imgeom.lm.implicit import CostModel, gradient_and_hessian
 from torch_imgeom.refine import levenberg_marquardt, refine_homography, refine_pose
+from torch_imgeom.refine.camera_pose import _differentiable_residuals, intrinsic_columns
 from torch_imgeom.refine.homography import _homography_residuals
 from torch_imgeom.refine.pose import _CPP_OPTIONS, _LOSS_CODES, _pose_hessian, _pose_residuals, _rows_of_points
 
@@ -95,6 +97,10 @@ class Solver:
     model: object
     coordinates: object  # result -> the solver's coordinates x (B, P)
     output: object  # coordinates -> the returned tensor whose gradient is checked
+    # the difference step: the robust losses bend on the scale of SCALE, so a larger step's truncation
+    # shows; inputs in pixels (values ~500) need a larger one (per input: a dict), their solutions'
+    # rounding is ~1e-12
+    fd_step: float | dict = 1e-7
 
 
 def _pose_solve(start, d, loss, **kw):
@@ -136,8 +142,57 @@ def _curve_model(d, loss):
     return CostModel(lambda p, index: fn(p, index)[0], None, Loss(loss, SCALE), None, 1, ())
 
 
+PIXEL_SCALE = 1.2  # the robust scale of the pixel problems: about their residuals
+
+
+def camera_pose_data(B=3, N=12, seed=0):
+    """Pose problems in pixels under an OPENCV camera (focal lengths and distortion refined too)."""
+    start, d = pose_data(B, N, noise=0.0, seed=seed)
+    params = torch.tensor([500.0, 505.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -1e-3], dtype=F64)
+    g = torch.Generator().manual_seed(seed + 1)
+    camera_point = torch_imgeom.rotate_angle_axis(start[:, None, :3], d["X"]) + start[:, None, 3:]
+    x = cameras.OPENCV.project(params, camera_point) + torch.randn(B, N, 2, generator=g, dtype=F64)
+    free = intrinsic_columns(cameras.OPENCV, True, False, True)
+    unknowns = torch.cat(
+        [start - torch.cat([0.02 * torch.ones(3), 0.05 * torch.ones(3)]).to(F64), params[free].expand(B, -1)], -1
+    )
+    return unknowns, {"X": d["X"], "x": x, "weights": d["weights"], "camera_params": params.expand(B, -1).clone()}
+
+
+def _camera_pose_solve(start, d, loss, **kw):
+    return refine_pose(
+        start[:, :3],
+        start[:, 3:6],
+        d["X"],
+        d["x"],
+        weights=d["weights"],
+        camera_model="OPENCV",
+        camera_params=d["camera_params"],
+        refine_focal_length=True,
+        refine_extra_params=True,
+        loss=loss,
+        loss_scale=PIXEL_SCALE,
+        **kw,
+    )
+
+
+def _camera_pose_model(d, loss):
+    free = torch.tensor(intrinsic_columns(cameras.OPENCV, True, False, True))
+    residuals = _differentiable_residuals(cameras.OPENCV, d["camera_params"], free, d["X"], d["x"], d["weights"])
+    return CostModel(residuals, _rows_of_points(d["weights"]), Loss(loss, PIXEL_SCALE), None, 2, ())
+
+
 SOLVERS = [
     Solver("refine_pose", pose_data, _pose_solve, _pose_model, lambda r: r.x, lambda x: x),
+    Solver(
+        "refine_pose_camera_model",
+        camera_pose_data,
+        _camera_pose_solve,
+        _camera_pose_model,
+        lambda r: r.x,
+        lambda x: x,
+        fd_step={"camera_params": 1e-5, "x": 1e-5},
+    ),
     Solver(
         "refine_homography",
         homography_data,
@@ -176,8 +231,9 @@ def test_gradient_equals_finite_differences_of_polished_solutions(solver, backen
                 x = solver.coordinates(solver.solve(start, d, loss, **TIGHT))
             return (solver.output(polish(solver.model(d, loss), x)) * v).sum()
 
-        eps = 1e-7  # the robust losses bend on the scale of SCALE: a larger step's truncation shows
+        steps = solver.fd_step if isinstance(solver.fd_step, dict) else {}
         for name, base in data.items():
+            eps = steps.get(name, 1e-7) if steps else solver.fd_step
             direction = torch.randn(base.shape, dtype=F64, generator=torch.Generator().manual_seed(2))
             up = value({**data, name: base + eps * direction})
             down = value({**data, name: base - eps * direction})

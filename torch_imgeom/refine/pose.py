@@ -8,13 +8,15 @@ from typing import Any
 
 import torch
 
+from .. import cameras as camera_models
 from .. import jacobians
 from .._backend import runs_on_cpp
-from .._checks import check_same_dtype_device, check_tensor
+from .._checks import check_bool, check_same_dtype_device, check_tensor
 from ..lm import Loss, SolverOptions, Status
 from ..lm.implicit import CostModel, Hessian, Pullback, wants_gradient
 from ..projection import project_points_normalized
 from ..rotation import rotation_and_left_jacobian
+from .camera_pose import intrinsic_columns, refine_camera_pose
 from .minimizer import (
     BATCHED_OPTIONS,
     DroppedPoints,
@@ -30,10 +32,13 @@ from .minimizer import (
 
 @dataclass
 class PoseResult(LMResult):
-    """``LMResult`` of ``refine_pose`` (``x = [omega, t]``) with ``omega`` and ``t``, each ``(B, 3)``."""
+    """``LMResult`` of ``refine_pose`` (``x = [omega, t]``, with a camera model ``[omega, t, free
+    intrinsics]``) with ``omega`` and ``t``, each ``(B, 3)``, and with a camera model the cameras'
+    parameters ``camera_params (B, P)`` (the refined ones where asked, the others as given)."""
 
     omega: torch.Tensor | None = None
     t: torch.Tensor | None = None
+    camera_params: torch.Tensor | None = None
 
 
 def _check_correspondences(
@@ -68,11 +73,24 @@ def refine_pose(
     weights: torch.Tensor | None = None,
     loss: str = "trivial",
     loss_scale: float | torch.Tensor = 1.0,
+    camera_model: str | Any | None = None,
+    camera_params: torch.Tensor | None = None,
+    refine_focal_length: bool = False,
+    refine_principal_point: bool = False,
+    refine_extra_params: bool = False,
     chunk_size: int | None = 512,
     options: SolverOptions | None = None,
     **overrides: Any,
 ) -> PoseResult:
     """Refine B camera poses ``[R(omega) | t]`` from 3D-2D correspondences (motion only).
+
+    With ``camera_model`` (a COLMAP model of ``torch_imgeom.cameras``) and its ``camera_params``,
+    ``x`` is in pixels and the residual is ``project(params, R(omega) X + t) - x``: COLMAP's
+    ``RefineAbsolutePose``, optionally refining the intrinsics (``refine_focal_length``,
+    ``refine_principal_point``, ``refine_extra_params``: COLMAP's parameter groups). That path
+    runs the batched torch minimizer with the model's analytic Jacobians; its gradients come
+    from the implicit function theorem through autograd (``"unroll"`` raises), in the data and
+    in ``camera_params`` (the fixed ones too).
 
     Minimizes ``0.5 sum_i rho(|w_i (dehom(R(omega) X_i + t) - x_i)|^2)`` per camera with
     ``levenberg_marquardt`` and the analytic Jacobians of seed section 7
@@ -96,19 +114,25 @@ def refine_pose(
         omega: starting angle-axis rotations (radians), shape ``(B, 3)``.
         t: starting translations, shape ``(B, 3)``.
         X: 3D points in world coordinates, shape ``(B, N, 3)``.
-        x: observed normalized image points, shape ``(B, N, 2)``.
+        x: observed normalized image points, shape ``(B, N, 2)`` (pixels with a camera model).
         mask: boolean ``(B, N)``: false drops a point (ragged problems).
         weights: per-point weights, shape ``(B, N)``, multiplying both residuals of a point.
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"``, on each point's squared error.
-        loss_scale: the loss's scale, in normalized image units: a positive finite number or
-            a 0-dim tensor.
+        loss_scale: the loss's scale, in normalized image units (pixels with a camera model): a
+            positive finite number or a 0-dim tensor.
+        camera_model: a ``torch_imgeom.cameras`` model or its name (``"OPENCV"``), or None
+            (the normalized camera).
+        camera_params: the model's parameters (COLMAP's order), ``(P,)`` for every camera or ``(B, P)``.
+        refine_focal_length, refine_principal_point, refine_extra_params: refine these intrinsics
+            per camera too (with a camera model).
         chunk_size: cameras evaluated per call on the torch path (memory only).
         options: a ``torch_imgeom.lm.SolverOptions`` (Ceres's defaults when None).
         **overrides: ``SolverOptions`` fields overriding ``options`` (tolerances,
             ``max_iterations``, ``backward``, ...), as in ``levenberg_marquardt``.
 
     Returns:
-        ``PoseResult``: ``LMResult`` with ``x = [omega, t] (B, 6)`` and ``omega``, ``t``, each ``(B, 3)``.
+        ``PoseResult``: ``LMResult`` with ``x = [omega, t] (B, 6)`` (with a camera model
+        ``(B, 6 + k)``, the free intrinsics last) and ``omega``, ``t``, each ``(B, 3)``.
 
     Example:
         >>> import torch
@@ -151,6 +175,16 @@ def refine_pose(
     robust, scale = Loss.from_arguments(fn, loss, loss_scale)
     robust.check_range(fn, X.dtype)
     check_chunk_size(fn, chunk_size)
+    for name, flag in (
+        ("refine_focal_length", refine_focal_length),
+        ("refine_principal_point", refine_principal_point),
+        ("refine_extra_params", refine_extra_params),
+    ):
+        check_bool(fn, name, flag)
+    if camera_model is None and (
+        camera_params is not None or refine_focal_length or refine_principal_point or refine_extra_params
+    ):
+        raise ValueError(f"{fn}: camera_params and refine_* need a camera_model (the normalized camera has none)")
     params0 = torch.cat([omega, t], dim=-1)
     grad_wanted = wants_gradient(settings.backward, (params0, X, x, weights, scale))
     point_mask = mask if mask is not None else torch.ones(B, N, dtype=torch.bool, device=X.device)
@@ -163,6 +197,19 @@ def refine_pose(
             * (point_mask if mask is not None else 1.0)
         )
     )
+    if camera_model is not None:
+        if camera_params is None:
+            raise ValueError(f"{fn}: camera_model given without camera_params")
+        spec = camera_models.model(camera_model) if isinstance(camera_model, str) else camera_model
+        free = (
+            intrinsic_columns(spec, refine_focal_length, refine_principal_point, refine_extra_params)
+            if isinstance(spec, camera_models.Model)
+            else None
+        )
+        return refine_camera_pose(
+            fn, omega, t, X, x, spec, camera_params, free, point_mask, keep, weights, robust, scale,
+            chunk_size, settings, PoseResult,
+        )  # fmt: skip
     unroll = grad_wanted and settings.backward == "unroll"
     # The forward solves on detached data (the gradient is attached after), unless unrolled.
     data = (X, x, keep) if unroll else (X.detach(), x.detach(), None if keep is None else keep.detach())
