@@ -112,6 +112,7 @@ def _extension_setup() -> dict:
         sources=[
             "csrc/imgeom_kernels.cpp",
             "csrc/imgeom_rotation_kernels.cpp",
+            "csrc/imgeom_camera_kernels.cpp",
             "csrc/ba_kernels.cpp",
             "csrc/refine_kernels.cpp",
         ],
@@ -153,9 +154,12 @@ setup(
             "mypy",
             "matplotlib",
             "pycolmap==4.2.1",
+            "cholespy==2.2.0",
         ],
+        # bundle_adjust(solver="sparse_schur"): CHOLMOD through cholespy (a wheel, no dependencies)
+        "sparse": ["cholespy==2.2.0"],
         # make bench: plots, scipy's and COLMAP's solvers (pycolmap pulls only numpy, no torch)
-        "bench": ["matplotlib", "scipy", "pycolmap==4.2.1"],
+        "bench": ["matplotlib", "scipy", "pycolmap==4.2.1", "cholespy==2.2.0"],
     },
     **_extension_setup(),
 )

@@ -1,5 +1,6 @@
-// The torch_imgeom dispatcher ops: one line per op in IMGEOM_OPS_HERE below or in
-// IMGEOM_ROTATION_OPS (imgeom_ops.h, kernels in imgeom_rotation_kernels.cpp).
+// The torch_imgeom dispatcher ops: one line per op in IMGEOM_OPS_HERE below, in
+// IMGEOM_ROTATION_OPS (imgeom_ops.h, kernels in imgeom_rotation_kernels.cpp) or in
+// IMGEOM_CAMERA_OPS (imgeom_cameras.h, kernels in imgeom_camera_kernels.cpp).
 //
 // Each op's per-element math and declaration is a struct of imgeom_math.h; imgeom_ops.h turns
 // it into its value, backward and Jacobian kernels (validation, broadcasting, parallel loops).
@@ -8,6 +9,7 @@
 #include <Python.h>
 
 #include "imgeom_ops.h"
+#include "imgeom_cameras.h"
 
 // clang-format off
 // The ops whose kernels are compiled in this file, and in imgeom_rotation_kernels.cpp (the
@@ -21,7 +23,7 @@
   X(::imgeom::ProjectPointsOp)                 \
   X(::imgeom::ApplyHomographyOp)               \
   X(::imgeom::AffineTransformOp)
-#define IMGEOM_OPS(X) IMGEOM_OPS_HERE(X) IMGEOM_ROTATION_OPS(X)
+#define IMGEOM_OPS(X) IMGEOM_OPS_HERE(X) IMGEOM_ROTATION_OPS(X) IMGEOM_CAMERA_OPS(X)
 // clang-format on
 
 TORCH_LIBRARY(torch_imgeom, m) {

@@ -486,11 +486,35 @@ def _project_jacobians(
     J_X = f.unsqueeze(-1) * J_X
     nan = torch.tensor(math.nan, dtype=x.dtype, device=x.device)
     invalid = ~valid
+    zero_params, zero_X = _structural_zeros(spec, params.shape[-1], x.device)
+    # nan where COLMAP has no projection, but a structural zero stays 0 for every input (the
+    # library's contract; f nan times a 0 entry would make it nan)
     return (
         torch.where(invalid.unsqueeze(-1), nan, x),
-        torch.where(invalid[..., None, None], nan, J_params),
-        torch.where(invalid[..., None, None], nan, J_X),
+        torch.where(zero_params, 0.0, torch.where(invalid[..., None, None], nan, J_params)),
+        torch.where(zero_X, 0.0, torch.where(invalid[..., None, None], nan, J_X)),
     )
+
+
+def _structural_zeros(spec: Spec, P: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(J_params (2, P), J_X (2, 3))`` bool: the entries that are 0 for every input (csrc/imgeom_cameras.h
+    names the same): the other focal length and principal-point coordinate of a row, the thin
+    prisms' other row, and for a pinhole plane without distortion x's Y and y's X."""
+    zero_params = torch.zeros(2, P, dtype=torch.bool, device=device)
+    zero_X = torch.zeros(2, 3, dtype=torch.bool, device=device)
+    F = spec.focal
+    if F:
+        zero_params[0, F + 1] = zero_params[1, F] = True
+    if F == 2:
+        zero_params[0, 1] = zero_params[1, 0] = True
+    if spec.distortion is _thin_prism_fisheye_distortion:
+        zero_params[1, F + 2 + 6] = zero_params[0, F + 2 + 7] = True
+    if spec.distortion is _rad_tan_thin_prism_distortion:
+        zero_params[1, F + 2 + 8] = zero_params[1, F + 2 + 9] = True
+        zero_params[0, F + 2 + 10] = zero_params[0, F + 2 + 11] = True
+    if spec.kind == "pinhole" and spec.distortion is None:
+        zero_X[0, 1] = zero_X[1, 0] = True
+    return zero_params, zero_X
 
 
 def _unproject_value(spec: Spec, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -640,6 +664,24 @@ MODELS: dict[str, Model] = {}
 #: pinhole plane, of the fisheye plane, a custom map, one without focal lengths); the others share
 #: that code and run its core (``Op.matrix``).
 FULL_MATRIX = ("OPENCV", "OPENCV_FISHEYE", "EUCM", "EQUIRECTANGULAR")
+#: The models whose projection has a C++ kernel (csrc/imgeom_cameras.h, IMGEOM_CAMERA_OPS): the
+#: pinhole and fisheye kinds; FOV and the custom maps run the torch path on every backend, and every
+#: unprojection (Newton with the IFT) is torch, calling the projection's kernels.
+CPP_MODELS = (
+    "SIMPLE_PINHOLE",
+    "PINHOLE",
+    "SIMPLE_RADIAL",
+    "RADIAL",
+    "OPENCV",
+    "OPENCV_FISHEYE",
+    "FULL_OPENCV",
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL_FISHEYE",
+    "THIN_PRISM_FISHEYE",
+    "RAD_TAN_THIN_PRISM_FISHEYE",
+    "SIMPLE_FISHEYE",
+    "FISHEYE",
+)
 
 
 def _declare(model: Model) -> Model:
@@ -668,6 +710,7 @@ def _declare(model: Model) -> Model:
         k32=1024.0 if model.name == "FOV" else 512.0,
         k64=512.0,
         matrix=matrix,
+        cpp=model.name in CPP_MODELS,
         jacobians_doc=f"""COLMAP's {model.name} projection (``ImgFromCam``) and its Jacobians.
 
     Args:
