@@ -34,17 +34,20 @@ ext: venv
 	$(PY) -c "import torch_imgeom as t; assert t.has_cpp_extension(), t.cpp_extension_error(); print('torch_imgeom._C loaded')"
 
 demo: venv
-	@echo '--- [1/5] every op and Jacobian checked against autograd, finite differences, compositions (torch_imgeom.verify) ---'
+	@echo '--- [1/6] every op and Jacobian checked against autograd, finite differences, compositions (torch_imgeom.verify) ---'
 	$(PY) -m torch_imgeom.verify
-	@echo '--- [2/5] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
+	@echo '--- [2/6] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
 	$(PY) -u examples/pose_refinement.py --jacrev-cameras 200
-	@echo '--- [3/5] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
+	@echo '--- [3/6] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
 	$(PY) -u examples/bal_pose_refinement.py
-	@echo '--- [4/5] BAL Ladybug full bundle adjustment, Ceres'"'"'s algorithm (examples/bal_bundle_adjustment.py) ---'
+	@echo '--- [4/6] BAL Ladybug full bundle adjustment, Ceres'"'"'s algorithm (examples/bal_bundle_adjustment.py) ---'
 	@echo '    Ceres 2.2 DENSE_SCHUR: initial 8.509124607e+05, final 1.334431840e+04 in 32 iterations'
 	$(PY) -u examples/bal_bundle_adjustment.py --plot bal_bundle_adjustment.png
-	@echo '--- [5/5] a network trained end to end through refine_pose: exact vs Gauss-Newton vs no gradient (examples/learn_through_refinement.py) ---'
+	@echo '--- [5/6] a network trained end to end through refine_pose: exact vs Gauss-Newton vs no gradient (examples/learn_through_refinement.py) ---'
 	$(PY) -u examples/learn_through_refinement.py --plot learn_through_refinement.png
+	@echo '--- [6/6] a COLMAP reconstruction (2 cameras, 20 images) adjusted as pycolmap does (examples/colmap_bundle_adjustment.py) ---'
+	@echo '    pycolmap 4.2.1: initial cost 8.132228049e+05, final 1.976919406e+03 in 6 iterations'
+	$(PY) -u examples/colmap_bundle_adjustment.py --plot colmap_bundle_adjustment.png
 
 # CI and `make test` always build and test the C++ path (both backends run in pytest).
 test: export TORCH_IMGEOM_FORCE_EXT = 1

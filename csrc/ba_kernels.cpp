@@ -130,9 +130,71 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
           point_offsets.const_data_ptr<int64_t>(), Dc2.const_data_ptr<scalar_t>(), Dp2.const_data_ptr<scalar_t>(), O,
           Cf, Nf, static_cast<int>(nc), dense, dense ? S.mutable_data_ptr<scalar_t>() : nullptr,
           rhs.mutable_data_ptr<scalar_t>(), blocks.mutable_data_ptr<scalar_t>(), ftf.mutable_data_ptr<scalar_t>(),
-          inv.mutable_data_ptr<scalar_t>(), etr.mutable_data_ptr<scalar_t>());
+          inv.mutable_data_ptr<scalar_t>(), etr.mutable_data_ptr<scalar_t>(), nullptr, nullptr, 0, nullptr);
     });
   });
+  return {S, rhs, blocks, ftf, inv, etr};
+}
+
+// ba_eliminate with S as the lower blocks of the camera pairs that share a point (the sparse
+// Schur complement): pair_offsets (Cf + 1) and pair_columns (num_pairs) list, per free camera ki,
+// its partners kj <= ki sorted, the diagonal among them; S is (num_pairs, nc, nc) in that order.
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate_pairs(
+    const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera, const Tensor& point_order,
+    const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras,
+    const Tensor& pair_offsets, const Tensor& pair_columns) {
+  const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
+  check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
+  const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
+  check(Cf >= 0, "num_cameras must be nonnegative");
+  check_indices(obs_camera, point_order, point_offsets, Cf);
+  check(camera_damping.sizes() == at::IntArrayRef({Cf, nc}), "camera_damping must have shape (Cf, nc)");
+  check(point_damping.sizes() == at::IntArrayRef({Nf, 3}), "point_damping must have shape (Nf, 3)");
+  check(r.sizes() == at::IntArrayRef({O, 2}), "residuals must have shape (O, 2)");
+  check(r.scalar_type() == Jc.scalar_type() && camera_damping.scalar_type() == Jc.scalar_type() &&
+            point_damping.scalar_type() == Jc.scalar_type(),
+        "residuals, camera_damping and point_damping of J_camera's dtype");
+  check(pair_offsets.dim() == 1 && pair_offsets.size(0) == Cf + 1 && pair_offsets.scalar_type() == at::kLong &&
+            pair_offsets.is_contiguous() && pair_offsets.device().is_cpu(),
+        "pair_offsets must be a contiguous CPU int64 tensor (num_cameras + 1,)");
+  check(pair_columns.dim() == 1 && pair_columns.scalar_type() == at::kLong && pair_columns.is_contiguous() &&
+            pair_columns.device().is_cpu(),
+        "pair_columns must be a contiguous CPU int64 tensor");
+  const int64_t num_pairs = pair_columns.size(0);
+  const int64_t* po = pair_offsets.const_data_ptr<int64_t>();
+  const int64_t* pc = pair_columns.const_data_ptr<int64_t>();
+  check(po[0] == 0 && po[Cf] == num_pairs, "pair_offsets must run from 0 to the length of pair_columns");
+  for (int64_t k = 0; k < Cf; ++k) {
+    TORCH_CHECK_VALUE(po[k + 1] >= po[k], "torch_imgeom.ba kernels: pair_offsets must be nondecreasing at ", k);
+    for (int64_t i = po[k]; i < po[k + 1]; ++i)
+      TORCH_CHECK_VALUE(pc[i] >= 0 && pc[i] <= k && (i == po[k] || pc[i] > pc[i - 1]),
+                        "torch_imgeom.ba kernels: pair_columns of camera ", k,
+                        " must be increasing partners 0..", k, ", got ", pc[i]);
+  }
+  const auto opts = Jc.options();
+  Tensor S = at::empty({num_pairs, nc, nc}, opts);
+  Tensor rhs = at::empty({Cf * nc}, opts), blocks = at::empty({Cf, nc, nc}, opts), ftf = at::empty({Cf, nc, nc}, opts);
+  Tensor inv = at::empty({Nf, 3, 3}, opts), etr = at::empty({Nf, 3}, opts);
+  const Tensor Dc2 = camera_damping.contiguous(), Dp2 = point_damping.contiguous();
+  bool missing = false;
+  AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_eliminate_pairs", [&] {
+    dispatch_nc(nc, [&](auto NC) {
+      constexpr int kNC = decltype(NC)::value;
+#ifdef IMGEOM_BA_AVX2
+      auto* kernel = use_avx2() ? &avx2::eliminate<scalar_t, kNC> : &generic::eliminate<scalar_t, kNC>;
+#else
+      auto* kernel = &generic::eliminate<scalar_t, kNC>;
+#endif
+      kernel(Jc.const_data_ptr<scalar_t>(), Jp.const_data_ptr<scalar_t>(), r.const_data_ptr<scalar_t>(),
+             obs_camera.const_data_ptr<int64_t>(), point_order.const_data_ptr<int64_t>(),
+             point_offsets.const_data_ptr<int64_t>(), Dc2.const_data_ptr<scalar_t>(), Dp2.const_data_ptr<scalar_t>(),
+             O, Cf, Nf, static_cast<int>(nc), false, S.mutable_data_ptr<scalar_t>(), rhs.mutable_data_ptr<scalar_t>(),
+             blocks.mutable_data_ptr<scalar_t>(), ftf.mutable_data_ptr<scalar_t>(), inv.mutable_data_ptr<scalar_t>(),
+             etr.mutable_data_ptr<scalar_t>(), po, pc, num_pairs, &missing);
+    });
+  });
+  TORCH_CHECK_VALUE(!missing, "torch_imgeom.ba kernels: two cameras share a point (or a camera has no diagonal) "
+                              "but pair_columns does not list the pair");
   return {S, rhs, blocks, ftf, inv, etr};
 }
 
@@ -382,6 +444,10 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
       "Tensor point_offsets, Tensor camera_damping, Tensor point_damping, int num_cameras, bool dense) -> "
       "(Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def(
+      "ba_eliminate_pairs(Tensor J_camera, Tensor J_point, Tensor residuals, Tensor obs_camera, Tensor point_order, "
+      "Tensor point_offsets, Tensor camera_damping, Tensor point_damping, int num_cameras, Tensor pair_offsets, "
+      "Tensor pair_columns) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def(
       "ba_back_substitute(Tensor J_camera, Tensor J_point, Tensor residuals, Tensor obs_camera, Tensor point_order, "
       "Tensor point_offsets, Tensor point_inverse, Tensor etr, Tensor y_cameras) -> (Tensor, Tensor)");
   m.def(
@@ -395,6 +461,7 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
 
 TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) {
   m.impl("ba_eliminate", &imgeom::ba::ba_eliminate);
+  m.impl("ba_eliminate_pairs", &imgeom::ba::ba_eliminate_pairs);
   m.impl("ba_back_substitute", &imgeom::ba::ba_back_substitute);
   m.impl("ba_schur_matvec", &imgeom::ba::ba_schur_matvec);
   m.impl("ba_scale", &imgeom::ba::ba_scale);

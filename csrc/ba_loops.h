@@ -49,7 +49,11 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
                const int64_t* __restrict order, const int64_t* __restrict offsets, const T* __restrict Dc2,
                const T* __restrict Dp2, int64_t O, int64_t Cf, int64_t Nf, int nc_runtime, bool dense,
                T* __restrict S, T* __restrict rhs, T* __restrict blocks, T* __restrict ftf, T* __restrict inv_out,
-               T* __restrict etr_out) {
+               T* __restrict etr_out, const int64_t* __restrict pair_offsets, const int64_t* __restrict pair_columns,
+               int64_t num_pairs, bool* missing_pair) {
+  // S: dense (Cf nc)^2 row-major; with pair_offsets, the lower blocks of the camera pairs listed
+  // there (row ki's partners kj <= ki, sorted, the diagonal among them), num_pairs x nc x nc.
+  const bool sparse = pair_offsets != nullptr;
   const int nc = NC > 0 ? NC : nc_runtime;
   const int64_t dim = Cf * nc;
   const int64_t jrow = 2 * nc;
@@ -86,10 +90,16 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
   }
   // The points, one by one.
   Chunks ch(Nf);
-  const int64_t s_size = dense ? dim * dim : 0;
+  const int64_t s_size = dense ? dim * dim : (sparse ? num_pairs * nc * nc : 0);
+  auto slot = [&](int64_t ki, int64_t kj) -> int64_t {  // the pair's block, -1 if not listed
+    const int64_t* first = pair_columns + pair_offsets[ki];
+    const int64_t* last = pair_columns + pair_offsets[ki + 1];
+    const int64_t* at = std::lower_bound(first, last, kj);
+    return (at != last && *at == kj) ? at - pair_columns : -1;
+  };
   std::vector<T> part_rhs(ch.count * dim, T(0)), part_blocks(ch.count * Cf * nc * nc, T(0));
   std::vector<T> part_S(ch.count > 1 ? (ch.count - 1) * s_size : 0, T(0));
-  if (dense) std::fill(S, S + s_size, T(0));
+  if (dense || sparse) std::fill(S, S + s_size, T(0));
   ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
     // per observation of the point: Wt = (Jc^T Jp)^T (3 x nc, rows contiguous), Tm = W V^-1 (nc x 3)
     std::vector<T> Wt, Tm;
@@ -97,7 +107,7 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
     for (int64_t c = c0; c < c1; ++c) {
       T* b = part_rhs.data() + c * dim;
       T* B = part_blocks.data() + c * Cf * nc * nc;
-      T* Sc = !dense ? nullptr : (c == 0 ? S : part_S.data() + (c - 1) * s_size);
+      T* Sc = !(dense || sparse) ? nullptr : (c == 0 ? S : part_S.data() + (c - 1) * s_size);
       for (int64_t p = ch.begin(c, Nf); p < ch.end(c, Nf); ++p) {
         const int64_t first = offsets[p], last = offsets[p + 1];
         T V[9] = {Dp2[3 * p], 0, 0, 0, Dp2[3 * p + 1], 0, 0, 0, Dp2[3 * p + 2]};
@@ -139,12 +149,24 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
           const T* t = Tm.data() + i * nc * 3;
           for (int64_t j = 0; j < k_obs; ++j) {
             const int64_t kj = cams[j];
-            if (kj < 0 || kj > ki || (!dense && kj != ki)) continue;
+            if (kj < 0 || kj > ki || (!dense && !sparse && kj != ki)) continue;
             const T* w0 = Wt.data() + j * 3 * nc;
             const T* w1 = w0 + nc;
             const T* w2 = w1 + nc;
             // S[ki, kj] -= T_i W_j^T: rows a of the block, nc contiguous entries each
-            T* block = dense ? Sc + ki * nc * dim + kj * nc : B + ki * nc * nc;
+            T* block;
+            if (dense) {
+              block = Sc + ki * nc * dim + kj * nc;
+            } else if (sparse) {
+              const int64_t at = slot(ki, kj);
+              if (at < 0) {
+                *missing_pair = true;  // a structure that does not list the pair: reported, not written
+                continue;
+              }
+              block = Sc + at * nc * nc;
+            } else {
+              block = B + ki * nc * nc;
+            }
             const int64_t stride = dense ? dim : nc;
             for (int a = 0; a < nc; ++a) {
               const T t0 = t[a * 3], t1 = t[a * 3 + 1], t2 = t[a * 3 + 2];
@@ -156,12 +178,20 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
       }
     }
   });
-  if (dense) {  // the Schur-Jacobi blocks are the diagonal blocks of S
+  if (dense || sparse) {  // the Schur-Jacobi blocks are the diagonal blocks of S
     for (int64_t c = 1; c < ch.count; ++c)
       for (int64_t i = 0; i < s_size; ++i) S[i] += part_S[(c - 1) * s_size + i];
-    for (int64_t k = 0; k < Cf; ++k)
+    for (int64_t k = 0; k < Cf; ++k) {
+      const int64_t at = sparse ? slot(k, k) : -1;
+      if (sparse && at < 0) {
+        *missing_pair = true;
+        continue;
+      }
       for (int a = 0; a < nc; ++a)
-        for (int q = 0; q < nc; ++q) part_blocks[k * nc * nc + a * nc + q] = S[(k * nc + a) * dim + k * nc + q];
+        for (int q = 0; q < nc; ++q)
+          part_blocks[k * nc * nc + a * nc + q] =
+              sparse ? S[at * nc * nc + a * nc + q] : S[(k * nc + a) * dim + k * nc + q];
+    }
     std::fill(part_blocks.begin() + Cf * nc * nc, part_blocks.end(), T(0));
   }
   std::copy(ftf, ftf + Cf * nc * nc, blocks);
@@ -173,5 +203,11 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
     for (int64_t k = 0; k < Cf; ++k)
       for (int a = 0; a < nc; ++a)
         for (int q = 0; q < nc; ++q) S[(k * nc + a) * dim + k * nc + q] += ftf[k * nc * nc + a * nc + q];
+  if (sparse)
+    for (int64_t k = 0; k < Cf; ++k) {
+      const int64_t at = slot(k, k);
+      if (at < 0) continue;  // reported above
+      for (int64_t i = 0; i < nc * nc; ++i) S[at * nc * nc + i] += ftf[k * nc * nc + i];
+    }
 }
 

@@ -30,7 +30,11 @@ CHILD = textwrap.dedent(
     cam = torch.tensor([0, 1, -1, 0, 1, 0])
     order = torch.tensor([0, 1, 2, 3, 4, 5])
     offsets = torch.tensor([0, 2, 4, 6])
+    pair_offsets, pair_columns = torch.tensor([0, 1, 3]), torch.tensor([0, 0, 1])
     def call(op, cam, order, offsets):
+        if op == "eliminate_pairs":
+            return ops.ba_eliminate_pairs(Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, dtype=torch.float64),
+                                          torch.ones(Nf, 3, dtype=torch.float64), Cf, pair_offsets, pair_columns)
         if op == "eliminate":
             return ops.ba_eliminate(Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, dtype=torch.float64),
                                     torch.ones(Nf, 3, dtype=torch.float64), Cf, True)
@@ -51,7 +55,7 @@ CHILD = textwrap.dedent(
         "strided cameras": (torch.tensor([0, 0, 1, 1, -1, -1, 0, 0, 1, 1, 0, 0])[::2], order, offsets),
     }
     out = {}
-    for op in ("eliminate", "back_substitute", "schur_matvec", "scale"):
+    for op in ("eliminate", "eliminate_pairs", "back_substitute", "schur_matvec", "scale"):
         call(op, cam, order, offsets)  # the good call runs
         for name, args in bad.items():
             try:
@@ -68,7 +72,7 @@ def test_every_index_of_every_ba_kernel_is_checked():
     run = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, f"the child crashed ({run.returncode}): {run.stderr[-2000:]}"
     results = json.loads(run.stdout.strip().splitlines()[-1])
-    assert len(results) == 32
+    assert len(results) == 40
     for case, outcome in results.items():
         assert outcome.startswith("ValueError: torch_imgeom.ba kernels:"), (case, outcome)
         name = case.split(": ", 1)[1].split()[0]
@@ -86,6 +90,11 @@ def _kernel_inputs():
     V = torch.eye(3, **f64).repeat(Nf, 1, 1)
     return {
         "ba_eliminate": (Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, **f64), torch.ones(Nf, 3, **f64), Cf, True),
+        "ba_eliminate_pairs": (
+            *(Jc, Jp, r, cam, order, offsets, torch.ones(Cf, nc, **f64), torch.ones(Nf, 3, **f64), Cf),
+            torch.tensor([0, 1, 3]),
+            torch.tensor([0, 0, 1]),
+        ),
         "ba_back_substitute": (
             Jc,
             Jp,
@@ -111,14 +120,18 @@ def _kernel_inputs():
     }
 
 
-@pytest.mark.parametrize("name", ["ba_eliminate", "ba_back_substitute", "ba_schur_matvec", "ba_scale"])
+@pytest.mark.parametrize(
+    "name", ["ba_eliminate", "ba_eliminate_pairs", "ba_back_substitute", "ba_schur_matvec", "ba_scale"]
+)
 def test_ba_kernels_pass_opcheck(name):
     """Their fake kernels (torch_imgeom/ba/linear.py) give the real outputs' shapes: torch.compile
     and opcheck cover them like the geometry ops."""
     torch.library.opcheck(getattr(torch.ops.torch_imgeom, name).default, _kernel_inputs()[name])
 
 
-@pytest.mark.parametrize("name", ["ba_eliminate", "ba_back_substitute", "ba_schur_matvec", "ba_scale"])
+@pytest.mark.parametrize(
+    "name", ["ba_eliminate", "ba_eliminate_pairs", "ba_back_substitute", "ba_schur_matvec", "ba_scale"]
+)
 def test_ba_kernels_name_a_wrong_dtype(name):
     """Every floating input but J_camera in float32 against float64 Jacobians: a ValueError, not a raw
     dtype error from inside the kernel."""
@@ -128,3 +141,23 @@ def test_ba_kernels_name_a_wrong_dtype(name):
             args[i] = arg.float()
             with pytest.raises(ValueError, match=r"torch_imgeom\.ba kernels:"):
                 getattr(torch.ops.torch_imgeom, name)(*args)
+
+
+def test_the_pair_kernel_equals_the_dense_one_and_checks_its_pattern():
+    """ba_eliminate_pairs' blocks are ba_eliminate's dense S at the listed pairs, the rest equal;
+    a pattern that misses a pair of cameras sharing a point, or is not sorted, is a ValueError."""
+    args = _kernel_inputs()["ba_eliminate_pairs"]
+    nc = args[0].shape[-1]
+    blocks, *rest = torch.ops.torch_imgeom.ba_eliminate_pairs(*args)
+    S, *dense_rest = torch.ops.torch_imgeom.ba_eliminate(*_kernel_inputs()["ba_eliminate"])
+    for slot, (ki, kj) in enumerate([(0, 0), (1, 0), (1, 1)]):
+        assert torch.allclose(blocks[slot], S[ki * nc : (ki + 1) * nc, kj * nc : (kj + 1) * nc], rtol=1e-14, atol=1e-12)
+    for a, b in zip(rest, dense_rest, strict=True):
+        assert torch.allclose(a, b, rtol=1e-14, atol=1e-12)
+    head = args[:9]
+    with pytest.raises(ValueError, match="does not list the pair"):
+        torch.ops.torch_imgeom.ba_eliminate_pairs(*head, torch.tensor([0, 1, 2]), torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match="must be increasing partners"):
+        torch.ops.torch_imgeom.ba_eliminate_pairs(*head, torch.tensor([0, 1, 3]), torch.tensor([0, 1, 0]))
+    with pytest.raises(ValueError, match="pair_offsets must run from 0"):
+        torch.ops.torch_imgeom.ba_eliminate_pairs(*head, torch.tensor([0, 1, 4]), torch.tensor([0, 0, 1]))

@@ -179,7 +179,7 @@ def test_bad_arguments_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="'gauge'"):
         colmap.bundle_adjust(rec, gauge="three_points")
     with pytest.raises(ValueError, match="'solver'"):
-        colmap.bundle_adjust(rec, solver="sparse_schur")
+        colmap.bundle_adjust(rec, solver="cholmod")
     with pytest.raises(ValueError, match=r"constant_image_ids.*\[99\]"):
         colmap.bundle_adjust(rec, constant_image_ids=[99])
     with pytest.raises(TypeError, match="'refine_points3D' must be a bool"):

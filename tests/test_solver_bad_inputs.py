@@ -219,7 +219,7 @@ TABLE = [
     ("bundle_adjust", "fix_intrinsics", "no", TypeError, "'fix_intrinsics' must be a bool"),
     ("bundle_adjust", "distributed", 1, TypeError, "'distributed' must be a bool"),
     ("bundle_adjust", "callback", 3, TypeError, "'callback' must be callable"),
-    ("bundle_adjust", "solver", "sparse_schur", ValueError, "'solver' must be one of"),
+    ("bundle_adjust", "solver", "cholmod", ValueError, "'solver' must be one of"),
     ("bundle_adjust", "camera_index", _BA.camera_index.int(), TypeError, "'camera_index' must be an int64 tensor"),
     ("bundle_adjust", "point_index", _BA.point_index + 100, ValueError, "has point_index 1"),
     ("bundle_adjust", "observations", _BA.observations[:-1], ValueError, r"'camera_index' must have shape"),

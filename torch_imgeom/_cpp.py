@@ -236,6 +236,20 @@ def register_bundle_adjustment_fakes() -> None:
             Jc.new_empty(Nf, 3),
         )
 
+    def eliminate_pairs(Jc: torch.Tensor, *args: Any) -> tuple[torch.Tensor, ...]:
+        # args: J_point, residuals, obs_camera, point_order, point_offsets, camera_damping,
+        # point_damping, num_cameras, pair_offsets, pair_columns
+        point_offsets, num_cameras, pair_columns = args[4], args[7], args[9]
+        nc, Nf = Jc.shape[2], point_offsets.shape[0] - 1
+        return (
+            Jc.new_empty(pair_columns.shape[0], nc, nc),
+            Jc.new_empty(num_cameras * nc),
+            Jc.new_empty(num_cameras, nc, nc),
+            Jc.new_empty(num_cameras, nc, nc),
+            Jc.new_empty(Nf, 3, 3),
+            Jc.new_empty(Nf, 3),
+        )
+
     def back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras):  # noqa: ANN001, ANN202, ARG001
         return Jc.new_empty(point_offsets.shape[0] - 1, 3), torch.empty((), dtype=torch.float64, device=Jc.device)
 
@@ -255,6 +269,7 @@ def register_bundle_adjustment_fakes() -> None:
 
     for name, fake in (
         ("eliminate", eliminate),
+        ("eliminate_pairs", eliminate_pairs),
         ("back_substitute", back_substitute),
         ("schur_matvec", schur_matvec),
         ("scale", scale),

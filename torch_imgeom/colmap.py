@@ -493,10 +493,12 @@ COLMAP_SOLVER_OPTIONS = SolverOptions(
     backward="none",
 )
 
-#: Camera-side unknowns (images x (6 + P)) up to which ``solver="auto"`` forms the reduced system
-#: densely (``dense_schur``); beyond, ``iterative_schur``. COLMAP's auto choice is dense up to 50
-#: images, then sparse Schur (not in this library yet), then iterative above 1,000.
-DENSE_LIMIT = 4000
+#: ``solver="auto"``: COLMAP's choice: ``dense_schur`` up to this many images, ``sparse_schur`` up
+#: to ``SPARSE_LIMIT`` (when cholespy is installed; else ``dense_schur`` up to ``DENSE_FALLBACK``),
+#: ``iterative_schur`` above.
+DENSE_LIMIT = 50
+SPARSE_LIMIT = 1000
+DENSE_FALLBACK = 400
 
 
 @dataclass
@@ -637,7 +639,8 @@ def bundle_adjust(
             holds the 7 free directions).
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"`` (pycolmap's ``loss_function_type``), of
             scale ``loss_scale`` pixels.
-        solver: ``"auto"``, ``"dense_schur"`` or ``"iterative_schur"`` (``DENSE_LIMIT``).
+        solver: ``"auto"`` (COLMAP's choice by the number of images: ``DENSE_LIMIT``),
+            ``"dense_schur"``, ``"sparse_schur"`` (needs cholespy) or ``"iterative_schur"``.
         callback: called with each iteration's ``IterationSummary``.
         options: ``SolverOptions`` (default ``COLMAP_SOLVER_OPTIONS``); ``**overrides`` its fields.
 
@@ -675,8 +678,10 @@ def bundle_adjust(
             raise TypeError(f"{fn}: argument '{name}' must be a bool, got {value!r}")
     if gauge not in ("two_cams_from_world", None):
         raise ValueError(f"{fn}: 'gauge' must be 'two_cams_from_world' or None, got {gauge!r}")
-    if solver not in ("auto", "dense_schur", "iterative_schur"):
-        raise ValueError(f"{fn}: 'solver' must be 'auto', 'dense_schur' or 'iterative_schur', got {solver!r}")
+    if solver not in ("auto", "dense_schur", "sparse_schur", "iterative_schur"):
+        raise ValueError(
+            f"{fn}: 'solver' must be 'auto', 'dense_schur', 'sparse_schur' or 'iterative_schur', got {solver!r}"
+        )
     if loss == "soft_l1":
         raise ValueError(
             f"{fn}: loss 'soft_l1' (pycolmap's SOFT_L1) is not implemented; use 'trivial', 'huber' or 'cauchy'"
@@ -710,7 +715,7 @@ def bundle_adjust(
     fixed_parameters = torch.cat([pose_fixed, intrinsic_fixed.expand(num_images, P)], -1)
     point_fixed = constant_points | (not refine_points3D)
     if solver == "auto":
-        solver = "dense_schur" if num_images * (6 + P) <= DENSE_LIMIT else "iterative_schur"
+        solver = _auto_solver(num_images)
     out = adjust(
         cameras,
         rec.points3D.to(F64),
@@ -757,6 +762,16 @@ def bundle_adjust(
         solver=solver,
         time=out.time,
     )
+
+
+def _auto_solver(num_images: int) -> str:
+    if num_images <= DENSE_LIMIT:
+        return "dense_schur"
+    try:
+        import cholespy  # noqa: F401
+    except ImportError:
+        return "dense_schur" if num_images <= DENSE_FALLBACK else "iterative_schur"
+    return "sparse_schur" if num_images <= SPARSE_LIMIT else "iterative_schur"
 
 
 def _rotation(omega: torch.Tensor) -> torch.Tensor:

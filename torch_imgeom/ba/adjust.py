@@ -232,7 +232,8 @@ def bundle_adjust(
             of a group). With either of these two, the camera-side unknowns are mapped to the
             camera blocks (``torch_imgeom.ba.unknowns``); gradients through the solution,
             ``covariance`` and ``distributed`` are not implemented there (they raise).
-        solver: ``"dense_schur"`` or ``"iterative_schur"``.
+        solver: ``"dense_schur"``, ``"sparse_schur"`` (the camera-pair blocks of S by a sparse
+            Cholesky; needs cholespy) or ``"iterative_schur"``.
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"`` on each observation's squared error.
         loss_scale: the loss's scale, in the units of the observations.
         distributed: partition the points over the ranks of ``torch.distributed`` (every rank
@@ -297,6 +298,11 @@ def bundle_adjust(
     robust, scale = Loss.from_arguments(fn, loss, loss_scale)
     if isinstance(cameras, torch.Tensor) and cameras.dtype in (torch.float32, torch.float64):
         robust.check_range(fn, cameras.dtype)
+    if solver == "sparse_schur" and distributed:
+        raise NotImplementedError(
+            f"{fn}: solver='sparse_schur' with distributed=True is not implemented (each rank's camera pairs "
+            "differ); use 'iterative_schur' on several processes"
+        )
     grad_wanted = wants_gradient(opts.backward, [cameras, points, observations, scale])
     if grad_wanted and (opts.backward == "unroll" or distributed):
         raise NotImplementedError(

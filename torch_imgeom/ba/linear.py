@@ -8,10 +8,12 @@ points). Points are eliminated one by one (Ceres's ``SchurEliminator``): with, p
     b = F^T r - sum_p sum_{o of p} W_o V_p^-1 E_p^T r,
     y_F = S^-1 b,   y_p = V_p^-1 (E_p^T r - sum_{o of p} W_o^T y_F[camera(o)]).
 
-``dense_schur`` forms S and factors it (Cholesky); ``iterative_schur`` never forms it: PCG
-with ``S x`` computed from J (``schur_matvec``) and the Schur-Jacobi preconditioner (the
-camera blocks of S, inverted). Each function here has a C++ kernel (``csrc/ba_kernels.cpp``,
-parallel over points) and a torch twin (any device); ``Normals.cpp`` says which runs.
+``dense_schur`` forms S and factors it (Cholesky); ``sparse_schur`` forms only S's blocks of
+camera pairs that share a point and factors it by a sparse Cholesky (CHOLMOD, through cholespy);
+``iterative_schur`` never forms it: PCG with ``S x`` computed from J (``schur_matvec``) and the
+Schur-Jacobi preconditioner (the camera blocks of S, inverted). Each function here has a C++
+kernel (``csrc/ba_kernels.cpp``, parallel over points) and a torch twin (any device);
+``use_cpp`` says which runs.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -39,7 +42,8 @@ class Normals:
 
     Attributes:
         S: ``(Cf * nc, Cf * nc)`` reduced camera system (lower triangle and diagonal blocks
-            filled), or None (iterative).
+            filled), or with ``pairs`` its blocks ``(num_pairs, nc, nc)`` of the camera pairs
+            ``pairs`` lists (lower: ``kj <= ki``), or None (iterative).
         rhs: ``(Cf * nc,)`` its right-hand side ``b``.
         camera_blocks: ``(Cf, nc, nc)`` the diagonal blocks of S (Schur-Jacobi).
         ftf: ``(Cf, nc, nc)`` ``F^T F + D_F^2`` per camera (this process's observations only).
@@ -47,12 +51,42 @@ class Normals:
         etr: ``(Nf, 3)`` ``E_p^T r``.
     """
 
-    S: torch.Tensor | None
+    S: Any  # a tensor (dense, or the pair blocks), a SparseSystem (reduced for the sparse solve) or None
     rhs: torch.Tensor
     camera_blocks: torch.Tensor
     ftf: torch.Tensor
     point_inverse: torch.Tensor
     etr: torch.Tensor
+    pairs: CameraPairs | None = None
+
+
+@dataclass
+class CameraPairs:
+    """The camera pairs ``(ki, kj <= ki)`` that share a free point, and every diagonal: the block
+    pattern of the sparse reduced camera system. ``offsets (Cf + 1,)`` and ``columns (num_pairs,)``
+    list row ki's partners sorted; ``rows (num_pairs,)`` each pair's ki."""
+
+    offsets: torch.Tensor
+    columns: torch.Tensor
+    rows: torch.Tensor
+
+
+def camera_pairs(s: Structure, num_free_cameras: int) -> CameraPairs:
+    """The structure's ``CameraPairs`` (cached on it)."""
+    if "camera_pairs" not in s.cache:
+        device = s.obs_camera.device
+        both = ((s.obs_camera >= 0) & (s.obs_point >= 0)).nonzero().squeeze(-1)
+        first, second = _pairs(s.obs_point[both])
+        a, b = s.obs_camera[both][first], s.obs_camera[both][second]
+        lower = b <= a
+        Cf = num_free_cameras
+        diagonal = torch.arange(Cf, device=device)
+        keys = torch.unique(torch.cat([a[lower] * Cf + b[lower], diagonal * Cf + diagonal]))
+        rows, columns = keys // Cf, keys % Cf
+        offsets = torch.zeros(Cf + 1, dtype=torch.int64, device=device)
+        offsets[1:] = torch.cumsum(torch.bincount(rows, minlength=Cf), 0)
+        s.cache["camera_pairs"] = CameraPairs(offsets, columns.contiguous(), rows)
+    return s.cache["camera_pairs"]
 
 
 def _kernels() -> object:
@@ -66,10 +100,22 @@ def eliminate(
     s: Structure,
     camera_damping: torch.Tensor,
     point_damping: torch.Tensor,
-    dense: bool,
+    dense: bool | str,
 ) -> Normals:
-    """Eliminate the points from the damped normal equations (``D^2`` given per column)."""
+    """Eliminate the points from the damped normal equations (``D^2`` given per column); S dense
+    (``dense`` True), as the blocks of its camera pairs (``"pairs"``) or not at all (False)."""
     Cf = camera_damping.shape[0]
+    if dense == "pairs":
+        pairs = camera_pairs(s, Cf)
+        if use_cpp(Jc):
+            S, rhs, blocks, ftf, inv, etr = _kernels().ba_eliminate_pairs(  # type: ignore[attr-defined]
+                Jc, Jp, r, s.obs_camera, s.point_order, s.point_offsets, camera_damping, point_damping, Cf,
+                pairs.offsets, pairs.columns,
+            )  # fmt: skip
+            return Normals(S, rhs, blocks, ftf, inv, etr, pairs)
+        normals = _eliminate_torch(Jc, Jp, r, s, camera_damping, point_damping, "pairs")
+        normals.pairs = pairs
+        return normals
     if use_cpp(Jc):
         S, rhs, blocks, ftf, inv, etr = _kernels().ba_eliminate(  # type: ignore[attr-defined]
             Jc, Jp, r, s.obs_camera, s.point_order, s.point_offsets, camera_damping, point_damping, Cf, dense
@@ -85,7 +131,7 @@ def _eliminate_torch(
     s: Structure,
     camera_damping: torch.Tensor,
     point_damping: torch.Tensor,
-    dense: bool,
+    dense: bool | str,
 ) -> Normals:
     Cf, nc = camera_damping.shape
     Nf = point_damping.shape[0]
@@ -119,7 +165,15 @@ def _eliminate_torch(
     blocks = ftf.clone()
     blocks.index_add_(0, cam_a[same], -products[same])
     S = None
-    if dense:
+    if dense == "pairs":
+        pairs = camera_pairs(s, Cf)
+        lower = cam_b <= cam_a
+        keys = pairs.rows * Cf + pairs.columns  # sorted
+        slot = torch.searchsorted(keys, cam_a[lower] * Cf + cam_b[lower])
+        S = torch.zeros(keys.numel(), nc, nc, dtype=dtype, device=device)
+        S.index_add_(0, slot, -products[lower])
+        S[torch.searchsorted(keys, torch.arange(Cf, device=device) * (Cf + 1))] += ftf
+    elif dense:
         S4 = torch.zeros(Cf * Cf, nc, nc, dtype=dtype, device=device)
         S4.index_add_(0, cam_a * Cf + cam_b, -products)
         S4 = S4.reshape(Cf, Cf, nc, nc)
@@ -290,6 +344,89 @@ class DenseSchur:
         return torch.cholesky_solve(normals.rhs.unsqueeze(-1), factor).squeeze(-1), 1
 
 
+class SparseSchur:
+    """The reduced camera system by a sparse Cholesky of its camera-pair blocks (CHOLMOD through
+    cholespy): Ceres's SPARSE_SCHUR, COLMAP's choice from 50 to 1,000 images. Needs
+    ``pip install cholespy`` (the ``sparse`` extra)."""
+
+    dense = "pairs"  # ``eliminate`` builds S's camera-pair blocks
+
+    def __init__(self, options: SolverOptions, tangent: int) -> None:
+        self.options, self.tangent = options, tangent
+        try:
+            import cholespy  # noqa: F401
+        except ImportError as error:
+            raise ImportError(
+                "bundle_adjust: solver='sparse_schur' needs cholespy (pip install cholespy, or the "
+                "torch_imgeom[sparse] extra); 'dense_schur' and 'iterative_schur' need nothing"
+            ) from error
+
+    def solve(
+        self,
+        normals: Normals,
+        matvec: MatVec,  # noqa: ARG002 (the iterative solver's)
+        preconditioner: BlockJacobi | None,  # noqa: ARG002
+    ) -> tuple[torch.Tensor | None, int]:
+        """``(y, iterations)``; y None when the factorization fails (S not positive definite)."""
+        import cholespy
+
+        assert isinstance(normals.S, SparseSystem)
+        system = normals.S
+        n = system.size
+        if n == 0:
+            return normals.rhs.clone(), 1
+        try:
+            factor = cholespy.CholeskySolverD(
+                n, system.rows.numpy(), system.cols.numpy(), system.values.numpy(), cholespy.MatrixType.COO
+            )
+        except (RuntimeError, ValueError):
+            return None, 1
+        b = normals.rhs.detach().to(torch.float64).cpu().numpy().copy()
+        x = b.copy()
+        factor.solve(b, x)
+        return torch.from_numpy(x).to(normals.rhs), 1
+
+
+@dataclass
+class SparseSystem:
+    """A symmetric sparse matrix of ``size`` unknowns as coalesced COO entries (both triangles;
+    CPU int32 indices, float64 values: cholespy's input)."""
+
+    size: int
+    rows: torch.Tensor
+    cols: torch.Tensor
+    values: torch.Tensor
+
+    @classmethod
+    def of_pairs(
+        cls,
+        blocks: torch.Tensor,
+        pairs: CameraPairs,
+        column_unknown: torch.Tensor,
+        size: int,
+        damping: torch.Tensor | None,
+    ) -> SparseSystem:
+        """The system of ``size`` unknowns from S's pair blocks ``(num_pairs, nc, nc)``, each camera's
+        block column's unknown ``column_unknown (Cf, nc)`` (-1: none) and ``D^2`` to add (or None)."""
+        nc = blocks.shape[-1]
+        R = column_unknown[pairs.rows][:, :, None].expand(-1, nc, nc)
+        C = column_unknown[pairs.columns][:, None, :].expand(-1, nc, nc)
+        off = (pairs.rows != pairs.columns)[:, None, None].expand(-1, nc, nc)
+        rows = torch.cat([R.reshape(-1), C[off].reshape(-1)])
+        cols = torch.cat([C.reshape(-1), R[off].reshape(-1)])
+        values = torch.cat([blocks.reshape(-1), blocks[off].reshape(-1)])
+        keep = (rows >= 0) & (cols >= 0)
+        rows, cols, values = rows[keep], cols[keep], values[keep]
+        if damping is not None:
+            diagonal = torch.arange(size, device=rows.device)
+            rows, cols, values = torch.cat([rows, diagonal]), torch.cat([cols, diagonal]), torch.cat([values, damping])
+        matrix = torch.sparse_coo_tensor(
+            torch.stack([rows, cols]), values.to(torch.float64), (size, size), check_invariants=False
+        ).coalesce()
+        index = matrix.indices().cpu()
+        return cls(size, index[0].to(torch.int32), index[1].to(torch.int32), matrix.values().cpu())
+
+
 class IterativeSchur:
     """Ceres's ITERATIVE_SCHUR: conjugate gradients on the implicit ``S`` (``matvec``), the
     Schur-Jacobi preconditioner, and Ceres's quadratic-model stopping rule (``eta``)."""
@@ -354,7 +491,8 @@ class IterativeSchur:
 
 
 #: The reduced-camera solvers by name (``bundle_adjust``'s ``solver``).
-LINEAR_SOLVERS: dict[str, type[DenseSchur] | type[IterativeSchur]] = {
+LINEAR_SOLVERS: dict[str, type[DenseSchur] | type[SparseSchur] | type[IterativeSchur]] = {
     "dense_schur": DenseSchur,
+    "sparse_schur": SparseSchur,
     "iterative_schur": IterativeSchur,
 }

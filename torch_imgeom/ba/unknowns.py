@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import torch
 
-from .linear import BlockJacobi, Normals
+from .linear import BlockJacobi, Normals, SparseSystem
 
 
 class BlockUnknowns:
@@ -55,6 +55,11 @@ class BlockUnknowns:
     ) -> tuple[Normals, BlockJacobi]:
         """The reduced system of the unknowns and its Schur-Jacobi blocks (the damping is in ``normals``)."""
         nc = self.nc
+        if normals.pairs is not None:  # sparse: the pair blocks as a matrix (damped in the kernel)
+            columns = torch.arange(self.size, device=normals.rhs.device).reshape(self.Cf, nc)
+            system = SparseSystem.of_pairs(normals.S, normals.pairs, columns, self.size, None)
+            normals = Normals(system, normals.rhs, normals.camera_blocks, normals.ftf, normals.point_inverse,
+                              normals.etr, normals.pairs)  # fmt: skip
         return normals, BlockJacobi(
             normals.camera_blocks, lambda v: v.reshape(-1, nc), lambda blocks: blocks.reshape(-1)
         )
@@ -121,7 +126,9 @@ class SharedUnknowns:
     ) -> tuple[Normals, BlockJacobi | None]:
         """``M^T S M + D^2``, ``M^T b`` and (when asked) the block-Jacobi preconditioner of the unknowns."""
         S = None
-        if normals.S is not None:
+        if normals.pairs is not None:  # sparse: the pair blocks mapped to the unknowns, damped
+            S = SparseSystem.of_pairs(normals.S, normals.pairs, self.column_unknown, self.size, damping)
+        elif normals.S is not None:
             # The kernels fill S's lower blocks and its whole diagonal blocks (Lb): S = Lb + Lb^T - Bd,
             # so M^T S M = X + X^T - M^T Bd M with X = M^T Lb M (two index_adds, no triangle copies).
             n, dump = self.size + 1, self.column_or_dump
@@ -134,7 +141,7 @@ class SharedUnknowns:
             S = (X + X.transpose(0, 1) - diagonal_blocks)[: self.size, : self.size]
             S.diagonal().add_(damping)
         rhs = self.to_unknowns(normals.rhs.reshape(self.Cf, self.nc))
-        reduced = Normals(S, rhs, normals.camera_blocks, normals.ftf, normals.point_inverse, normals.etr)
+        reduced = Normals(S, rhs, normals.camera_blocks, normals.ftf, normals.point_inverse, normals.etr, normals.pairs)
         return reduced, self._preconditioner(normals.camera_blocks, damping) if preconditioner else None
 
     def _preconditioner(self, camera_blocks: torch.Tensor, damping: torch.Tensor) -> BlockJacobi:

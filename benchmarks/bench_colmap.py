@@ -1,0 +1,202 @@
+"""COLMAP's cameras and bundle adjustment, side by side with pycolmap 4.2.1 (and kornia's distortion).
+
+    python benchmarks/bench_colmap.py [--full] [--out benchmarks/results_colmap.md]
+
+1. Projections at N = 1e6 (OPENCV, OPENCV_FISHEYE; float32 and float64; 1 and 2 threads): our
+   C++ kernels (value; value + both Jacobians; forward + backward of a sum), the torch path's
+   Jacobians, kornia's ``distort_points`` with autograd (OPENCV only: kornia has no fisheye) and
+   pycolmap's batched ``img_from_cam`` (value only, float64). Best of 5.
+2. Bundle adjustment of pycolmap synthetic reconstructions (one SIMPLE_RADIAL camera, track length
+   6, noisy poses, points and keypoints) from 40 to 400 images (1,000 with --full), 1 thread:
+   pycolmap's bundle adjuster (its auto solver: dense Schur to 50 images, sparse Schur above)
+   against ``colmap.bundle_adjust``; time, iterations and the final costs' relative difference.
+   A plot of time against images next to the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import tempfile
+import time
+
+import torch
+
+from torch_imgeom import cameras, colmap
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+
+def best(fn, repeat: int = 5) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def projections(lines: list[str]) -> None:
+    import kornia
+    import pycolmap
+
+    N = 1_000_000
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(N, 3, generator=g, dtype=torch.float64) * 0.3
+    X[:, 2] = 1 + X[:, 2].abs()
+    setups = {
+        "OPENCV": torch.tensor([500.0, 505.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -1e-3], dtype=torch.float64),
+        "OPENCV_FISHEYE": torch.tensor([400.0, 405.0, 320.0, 240.0, 0.05, 0.01, 5e-3, 1e-3], dtype=torch.float64),
+    }
+    lines += [
+        "## Projections, N = 1e6 (ms, best of 5)",
+        "",
+        "| model | dtype | threads | ours value | ours value + Jacobians | ours fwd+bwd | torch path Jacobians "
+        "| kornia fwd+bwd | pycolmap img_from_cam | kornia / ours fwd+bwd | pycolmap / ours value |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, params in setups.items():
+        model = cameras.model(name)
+        cam = pycolmap.Camera(model=name, width=640, height=480, params=params.numpy())
+        Xn = X.numpy()
+        for dtype in (torch.float32, torch.float64):
+            p, Xd = params.to(dtype), X.to(dtype)
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                value = best(lambda p=p, Xd=Xd, model=model: model.project(p, Xd))
+                jac = best(lambda p=p, Xd=Xd, model=model: model.project_op.explicit_jacobians(p, Xd))
+
+                def fwd_bwd(p=p, Xd=Xd, model=model) -> None:
+                    Xr, pr = Xd.clone().requires_grad_(), p.clone().requires_grad_()
+                    model.project(pr, Xr).sum().backward()
+
+                both = best(fwd_bwd)
+                torch_path = best(lambda p=p, Xd=Xd, model=model: model.project_jacobians(p, Xd), repeat=2)
+                kornia_time = float("nan")
+                if name == "OPENCV":
+                    K = torch.tensor([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1]], dtype=dtype)
+
+                    def korn(Xd=Xd, K=K, p=p) -> None:
+                        Xr, d = Xd.clone().requires_grad_(), p[4:].clone().requires_grad_()
+                        out = kornia.geometry.calibration.distort_points(Xr[:, :2] / Xr[:, 2:], K, d)
+                        out.sum().backward()
+
+                    kornia_time = best(korn)
+                colmap_time = (
+                    best(lambda cam=cam, Xn=Xn: cam.img_from_cam(Xn)) if dtype == torch.float64 else float("nan")
+                )
+                lines.append(
+                    f"| {name} | {str(dtype)[6:]} | {threads} | {value * 1e3:.1f} | {jac * 1e3:.1f} | {both * 1e3:.1f} "
+                    f"| {torch_path * 1e3:.0f} | {kornia_time * 1e3:.1f} | {colmap_time * 1e3:.1f} "
+                    f"| {kornia_time / both:.2f} | {colmap_time / value:.2f} |"
+                )
+                print(lines[-1], flush=True)
+    torch.set_num_threads(1)
+    lines.append("")
+
+
+def _dataset(num_images: int, seed: int = 0):
+    import pycolmap
+
+    pycolmap.set_random_seed(seed)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 1
+    options.num_frames_per_rig = num_images
+    options.num_points3D = 35 * num_images
+    options.track_length = 6
+    reconstruction = pycolmap.synthesize_dataset(options)
+    noise = pycolmap.SyntheticNoiseOptions()
+    noise.point2D_stddev = 1.0
+    noise.point3D_stddev = 0.02
+    noise.rig_from_world_rotation_stddev = 0.2
+    noise.rig_from_world_translation_stddev = 0.02
+    pycolmap.synthesize_noise(noise, reconstruction)
+    return reconstruction
+
+
+def bundle_adjustment(lines: list[str], sizes: list[int]) -> list[dict]:
+    import pycolmap
+
+    torch.set_num_threads(1)
+    rows = []
+    lines += [
+        "## Bundle adjustment vs pycolmap (1 thread)",
+        "",
+        "Synthetic: one SIMPLE_RADIAL camera, 35 points per image, track length 6, keypoint noise 1 px,",
+        "noisy poses and points. pycolmap's own auto solver choice; ours `solver='auto'`.",
+        "",
+        "| images | observations | pycolmap s (iterations, solver) | ours s (iterations, solver) | ours / pycolmap "
+        "| final cost, relative difference |",
+        "|---|---|---|---|---|---|",
+    ]
+    for size in sizes:
+        reference = _dataset(size)
+        with tempfile.TemporaryDirectory() as folder:
+            reference.write_binary(folder)
+            ours_input = colmap.read_model(folder)
+        options = pycolmap.BundleAdjustmentOptions()
+        options.print_summary = False
+        options.ceres.solver_options.num_threads = 1
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in sorted(reference.reg_image_ids()):
+            config.add_image(image_id)
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        start = time.perf_counter()
+        summary = pycolmap.create_default_bundle_adjuster(options, config, reference).solve().ceres_summary
+        theirs = time.perf_counter() - start
+        colmap.bundle_adjust(ours_input, max_iterations=1)  # warm (first-call setup)
+        start = time.perf_counter()
+        result = colmap.bundle_adjust(ours_input)
+        ours = time.perf_counter() - start
+        difference = (result.final_cost - summary.final_cost) / summary.final_cost
+        steps = summary.num_successful_steps + summary.num_unsuccessful_steps
+        solver = str(summary.linear_solver_type_used).split(".")[-1].lower()
+        rows.append({"images": size, "pycolmap": theirs, "ours": ours})
+        lines.append(
+            f"| {size} | {ours_input.num_observations} | {theirs:.3f} ({steps}, {solver}) "
+            f"| {ours:.3f} ({result.iterations}, {result.solver}) | {ours / theirs:.2f} | {difference:.1e} |"
+        )
+        print(lines[-1], flush=True)
+    lines.append("")
+    return rows
+
+
+def plot(rows: list[dict], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    images = [r["images"] for r in rows]
+    ax.loglog(images, [r["pycolmap"] for r in rows], "o-", label="pycolmap 4.2.1 (Ceres)")
+    ax.loglog(images, [r["ours"] for r in rows], "s-", label="torch_imgeom colmap.bundle_adjust")
+    ax.set_xlabel("images")
+    ax.set_ylabel("seconds (1 thread)")
+    ax.set_title("bundle adjustment, synthetic SIMPLE_RADIAL")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--full", action="store_true", help="bundle adjustment up to 1,000 images")
+    parser.add_argument("--out", default=str(HERE / "results_colmap.md"))
+    parser.add_argument("--skip-projections", action="store_true")
+    args = parser.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "2")
+    lines = ["# COLMAP cameras and bundle adjustment vs pycolmap", "", f"Machine: {os.cpu_count()} cores (shared).", ""]
+    if not args.skip_projections:
+        projections(lines)
+    rows = bundle_adjustment(lines, [40, 100, 200, 400] + ([1000] if args.full else []))
+    plot(rows, HERE / "results_colmap_ba.png")
+    lines.append("![time against images](results_colmap_ba.png)")
+    pathlib.Path(args.out).write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
