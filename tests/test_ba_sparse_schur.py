@@ -1,6 +1,6 @@
 """solver='sparse_schur': the reduced camera system's camera-pair blocks (ba_eliminate_pairs and its
 torch twin) factored by CHOLMOD through cholespy. It takes dense_schur's steps on both backends,
-with the block layout and with shared unknowns (colmap.bundle_adjust's choice from 51 images)."""
+with the block layout and with shared unknowns."""
 
 import math
 import sys
@@ -35,11 +35,12 @@ def test_sparse_schur_takes_dense_schur_s_steps(problem, backend):
     assert float((dense.cameras - sparse.cameras).abs().max()) < 1e-8
 
 
-def test_sparse_schur_with_shared_unknowns_is_colmap_s_choice_above_50_images():
+def test_sparse_schur_with_shared_unknowns_takes_dense_schur_s_steps():
     rec = colmap.synthetic_reconstruction(num_images=60, num_points=120, noise=0.5, seed=1)
-    auto = colmap.bundle_adjust(rec)
+    auto = colmap.bundle_adjust(rec, solver="sparse_schur")
     assert auto.solver == "sparse_schur" and auto.converged, auto.message
-    dense = colmap.bundle_adjust(rec, solver="dense_schur")
+    dense = colmap.bundle_adjust(rec)
+    assert dense.solver == "dense_schur"
     assert math.isclose(auto.final_cost, dense.final_cost, rel_tol=1e-9)
     for a, b in zip(dense.history[:4], auto.history[:4], strict=True):
         assert math.isclose(a.cost, b.cost, rel_tol=1e-9)
@@ -50,7 +51,7 @@ def test_without_cholespy_sparse_schur_says_what_to_install(problem, monkeypatch
     p = problem
     with pytest.raises(ImportError, match="pip install cholespy"):
         bundle_adjust(p.cameras, p.points, p.camera_index, p.point_index, p.observations, solver="sparse_schur")
-    assert colmap._auto_solver(60) == "dense_schur" and colmap._auto_solver(5000) == "iterative_schur"
+    assert colmap._auto_solver(600) == "dense_schur" and colmap._auto_solver(5000) == "iterative_schur"
 
 
 def test_sparse_schur_is_not_distributed(problem):

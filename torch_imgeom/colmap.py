@@ -493,12 +493,11 @@ COLMAP_SOLVER_OPTIONS = SolverOptions(
     backward="none",
 )
 
-#: ``solver="auto"``: COLMAP's choice: ``dense_schur`` up to this many images, ``sparse_schur`` up
-#: to ``SPARSE_LIMIT`` (when cholespy is installed; else ``dense_schur`` up to ``DENSE_FALLBACK``),
-#: ``iterative_schur`` above.
-DENSE_LIMIT = 50
-SPARSE_LIMIT = 1000
-DENSE_FALLBACK = 400
+#: ``solver="auto"``: ``dense_schur`` up to this many images, ``iterative_schur`` above. COLMAP
+#: switches to sparse Schur at 50 images; here ``sparse_schur`` (cholespy's CHOLMOD) is slower than
+#: the dense solve wherever most images share points (pycolmap's synthetic scenes: 400 images
+#: 28 s against 6 s dense, benchmarks/results_colmap.md), so it is chosen by name only.
+DENSE_LIMIT = 1000
 
 
 @dataclass
@@ -639,8 +638,8 @@ def bundle_adjust(
             holds the 7 free directions).
         loss: ``"trivial"``, ``"huber"`` or ``"cauchy"`` (pycolmap's ``loss_function_type``), of
             scale ``loss_scale`` pixels.
-        solver: ``"auto"`` (COLMAP's choice by the number of images: ``DENSE_LIMIT``),
-            ``"dense_schur"``, ``"sparse_schur"`` (needs cholespy) or ``"iterative_schur"``.
+        solver: ``"auto"`` (by the number of images: ``DENSE_LIMIT``), ``"dense_schur"``,
+            ``"sparse_schur"`` (needs cholespy) or ``"iterative_schur"``.
         callback: called with each iteration's ``IterationSummary``.
         options: ``SolverOptions`` (default ``COLMAP_SOLVER_OPTIONS``); ``**overrides`` its fields.
 
@@ -765,13 +764,7 @@ def bundle_adjust(
 
 
 def _auto_solver(num_images: int) -> str:
-    if num_images <= DENSE_LIMIT:
-        return "dense_schur"
-    try:
-        import cholespy  # noqa: F401
-    except ImportError:
-        return "dense_schur" if num_images <= DENSE_FALLBACK else "iterative_schur"
-    return "sparse_schur" if num_images <= SPARSE_LIMIT else "iterative_schur"
+    return "dense_schur" if num_images <= DENSE_LIMIT else "iterative_schur"
 
 
 def _rotation(omega: torch.Tensor) -> torch.Tensor:

@@ -388,9 +388,59 @@ class SparseSchur:
 
 
 @dataclass
+class SparsePattern:
+    """Where S's camera-pair blocks go in the lower triangle of the unknowns' sparse matrix, found
+    once per problem (``of_pairs``) so that each step only scatters the blocks' values there.
+
+    With each block column's unknown ``column_unknown (Cf, nc)`` (-1: none): a diagonal block's
+    entries with ``u >= v`` (the block is whole and symmetric), every entry of an off-diagonal block
+    at ``(max, min)`` of its unknowns, twice where both are one unknown (a shared intrinsic seen
+    from two cameras: the entry and its transpose land on one diagonal element).
+    """
+
+    size: int
+    entry: torch.Tensor  # (E,) indices into the blocks' values
+    position: torch.Tensor  # (E,) each entry's place among the nonzeros
+    weight: torch.Tensor  # (E,) 1 or 2
+    diagonal: torch.Tensor  # (size,) the diagonal's places (the damping)
+    rows: torch.Tensor  # (nnz,) int32, lower triangle
+    cols: torch.Tensor  # (nnz,) int32
+
+    @classmethod
+    def of_pairs(cls, pairs: CameraPairs, column_unknown: torch.Tensor, size: int) -> SparsePattern:
+        nc = column_unknown.shape[1]
+        R = column_unknown[pairs.rows][:, :, None].expand(-1, nc, nc).reshape(-1)
+        C = column_unknown[pairs.columns][:, None, :].expand(-1, nc, nc).reshape(-1)
+        on_diagonal = (pairs.rows == pairs.columns)[:, None, None].expand(-1, nc, nc).reshape(-1)
+        entry = ((R >= 0) & (C >= 0) & (~on_diagonal | (R >= C))).nonzero().squeeze(-1)
+        R, C, on_diagonal = R[entry], C[entry], on_diagonal[entry]
+        u, v = torch.maximum(R, C), torch.minimum(R, C)
+        weight = torch.where(~on_diagonal & (u == v), 2.0, 1.0).to(torch.float64)
+        diagonal = torch.arange(size, device=R.device)
+        keys, inverse = torch.unique(torch.cat([u * size + v, diagonal * (size + 1)]), return_inverse=True)
+        return cls(
+            size,
+            entry,
+            inverse[: entry.numel()],
+            weight,
+            inverse[entry.numel() :],
+            (keys // size).to(torch.int32).cpu(),
+            (keys % size).to(torch.int32).cpu(),
+        )
+
+    def values(self, blocks: torch.Tensor, damping: torch.Tensor | None) -> torch.Tensor:
+        """The nonzeros ``(nnz,)`` float64 of these blocks, plus ``damping`` on the diagonal."""
+        out = torch.zeros(self.rows.numel(), dtype=torch.float64, device=blocks.device)
+        out.index_add_(0, self.position, blocks.reshape(-1)[self.entry].to(torch.float64) * self.weight)
+        if damping is not None:
+            out.index_add_(0, self.diagonal, damping.to(torch.float64))
+        return out
+
+
+@dataclass
 class SparseSystem:
-    """A symmetric sparse matrix of ``size`` unknowns as coalesced COO entries (both triangles;
-    CPU int32 indices, float64 values: cholespy's input)."""
+    """A symmetric sparse matrix of ``size`` unknowns: its lower triangle's nonzeros (CPU int32
+    indices, float64 values: cholespy's COO input, which it reads as symmetric)."""
 
     size: int
     rows: torch.Tensor
@@ -398,33 +448,8 @@ class SparseSystem:
     values: torch.Tensor
 
     @classmethod
-    def of_pairs(
-        cls,
-        blocks: torch.Tensor,
-        pairs: CameraPairs,
-        column_unknown: torch.Tensor,
-        size: int,
-        damping: torch.Tensor | None,
-    ) -> SparseSystem:
-        """The system of ``size`` unknowns from S's pair blocks ``(num_pairs, nc, nc)``, each camera's
-        block column's unknown ``column_unknown (Cf, nc)`` (-1: none) and ``D^2`` to add (or None)."""
-        nc = blocks.shape[-1]
-        R = column_unknown[pairs.rows][:, :, None].expand(-1, nc, nc)
-        C = column_unknown[pairs.columns][:, None, :].expand(-1, nc, nc)
-        off = (pairs.rows != pairs.columns)[:, None, None].expand(-1, nc, nc)
-        rows = torch.cat([R.reshape(-1), C[off].reshape(-1)])
-        cols = torch.cat([C.reshape(-1), R[off].reshape(-1)])
-        values = torch.cat([blocks.reshape(-1), blocks[off].reshape(-1)])
-        keep = (rows >= 0) & (cols >= 0)
-        rows, cols, values = rows[keep], cols[keep], values[keep]
-        if damping is not None:
-            diagonal = torch.arange(size, device=rows.device)
-            rows, cols, values = torch.cat([rows, diagonal]), torch.cat([cols, diagonal]), torch.cat([values, damping])
-        matrix = torch.sparse_coo_tensor(
-            torch.stack([rows, cols]), values.to(torch.float64), (size, size), check_invariants=False
-        ).coalesce()
-        index = matrix.indices().cpu()
-        return cls(size, index[0].to(torch.int32), index[1].to(torch.int32), matrix.values().cpu())
+    def of(cls, pattern: SparsePattern, blocks: torch.Tensor, damping: torch.Tensor | None) -> SparseSystem:
+        return cls(pattern.size, pattern.rows, pattern.cols, pattern.values(blocks, damping).cpu())
 
 
 class IterativeSchur:

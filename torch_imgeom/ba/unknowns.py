@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import torch
 
-from .linear import BlockJacobi, Normals, SparseSystem
+from .linear import BlockJacobi, Normals, SparsePattern, SparseSystem
 
 
 class BlockUnknowns:
@@ -34,6 +34,7 @@ class BlockUnknowns:
     def __init__(self, num_free_cameras: int, nc: int) -> None:
         self.Cf, self.nc = num_free_cameras, nc
         self.size = num_free_cameras * nc
+        self.pattern: SparsePattern | None = None  # the sparse solver's, found at its first step
 
     def to_unknowns(self, per_camera: torch.Tensor) -> torch.Tensor:
         """A sum over each unknown's columns of ``(Cf, nc)`` values, ``(size,)``."""
@@ -56,8 +57,10 @@ class BlockUnknowns:
         """The reduced system of the unknowns and its Schur-Jacobi blocks (the damping is in ``normals``)."""
         nc = self.nc
         if normals.pairs is not None:  # sparse: the pair blocks as a matrix (damped in the kernel)
-            columns = torch.arange(self.size, device=normals.rhs.device).reshape(self.Cf, nc)
-            system = SparseSystem.of_pairs(normals.S, normals.pairs, columns, self.size, None)
+            if self.pattern is None:
+                columns = torch.arange(self.size, device=normals.rhs.device).reshape(self.Cf, nc)
+                self.pattern = SparsePattern.of_pairs(normals.pairs, columns, self.size)
+            system = SparseSystem.of(self.pattern, normals.S, None)
             normals = Normals(system, normals.rhs, normals.camera_blocks, normals.ftf, normals.point_inverse,
                               normals.etr, normals.pairs)  # fmt: skip
         return normals, BlockJacobi(
@@ -91,6 +94,7 @@ class SharedUnknowns:
         self, column_unknown: torch.Tensor, unknown_block: torch.Tensor, ambient: torch.Tensor, columns: torch.Tensor
     ) -> None:
         self.column_unknown, self.columns = column_unknown, columns
+        self.pattern: SparsePattern | None = None  # the sparse solver's, found at its first step
         self.Cf, self.nc = column_unknown.shape
         self.size = unknown_block.numel()
         flat = column_unknown.reshape(-1)
@@ -127,7 +131,9 @@ class SharedUnknowns:
         """``M^T S M + D^2``, ``M^T b`` and (when asked) the block-Jacobi preconditioner of the unknowns."""
         S = None
         if normals.pairs is not None:  # sparse: the pair blocks mapped to the unknowns, damped
-            S = SparseSystem.of_pairs(normals.S, normals.pairs, self.column_unknown, self.size, damping)
+            if self.pattern is None:
+                self.pattern = SparsePattern.of_pairs(normals.pairs, self.column_unknown, self.size)
+            S = SparseSystem.of(self.pattern, normals.S, damping)
         elif normals.S is not None:
             # The kernels fill S's lower blocks and its whole diagonal blocks (Lb): S = Lb + Lb^T - Bd,
             # so M^T S M = X + X^T - M^T Bd M with X = M^T Lb M (two index_adds, no triangle copies).
