@@ -89,6 +89,22 @@ void check_indices(const Tensor& obs_camera, const Tensor& point_order, const Te
                       off[i - 1], " then ", off[i], " at ", i);
 }
 
+// The arguments both elimination kernels take, checked once here.
+void check_eliminate(const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera,
+                     const Tensor& point_order, const Tensor& point_offsets, const Tensor& camera_damping,
+                     const Tensor& point_damping, int64_t num_cameras) {
+  check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
+  const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
+  check(Cf >= 0, "num_cameras must be nonnegative");
+  check_indices(obs_camera, point_order, point_offsets, Cf);
+  check(camera_damping.sizes() == at::IntArrayRef({Cf, nc}), "camera_damping must have shape (Cf, nc)");
+  check(point_damping.sizes() == at::IntArrayRef({Nf, 3}), "point_damping must have shape (Nf, 3)");
+  check(r.sizes() == at::IntArrayRef({O, 2}), "residuals must have shape (O, 2)");
+  check(r.scalar_type() == Jc.scalar_type() && camera_damping.scalar_type() == Jc.scalar_type() &&
+            point_damping.scalar_type() == Jc.scalar_type(),
+        "residuals, camera_damping and point_damping of J_camera's dtype");
+}
+
 template <typename F>
 void dispatch_nc(int64_t nc, const F& f) {
   if (nc == 9) return f(std::integral_constant<int, 9>());
@@ -101,16 +117,8 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
     const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras,
     bool dense) {
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
-  check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
+  check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
   const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
-  check(Cf >= 0, "num_cameras must be nonnegative");
-  check_indices(obs_camera, point_order, point_offsets, Cf);
-  check(camera_damping.sizes() == at::IntArrayRef({Cf, nc}), "camera_damping must have shape (Cf, nc)");
-  check(point_damping.sizes() == at::IntArrayRef({Nf, 3}), "point_damping must have shape (Nf, 3)");
-  check(r.sizes() == at::IntArrayRef({O, 2}), "residuals must have shape (O, 2)");
-  check(r.scalar_type() == Jc.scalar_type() && camera_damping.scalar_type() == Jc.scalar_type() &&
-            point_damping.scalar_type() == Jc.scalar_type(),
-        "residuals, camera_damping and point_damping of J_camera's dtype");
   const auto opts = Jc.options();
   Tensor S = dense ? at::empty({Cf * nc, Cf * nc}, opts) : at::empty({0, 0}, opts);
   Tensor rhs = at::empty({Cf * nc}, opts), blocks = at::empty({Cf, nc, nc}, opts), ftf = at::empty({Cf, nc, nc}, opts);
@@ -144,16 +152,8 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate_pairs(
     const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras,
     const Tensor& pair_offsets, const Tensor& pair_columns) {
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
-  check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
+  check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
   const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
-  check(Cf >= 0, "num_cameras must be nonnegative");
-  check_indices(obs_camera, point_order, point_offsets, Cf);
-  check(camera_damping.sizes() == at::IntArrayRef({Cf, nc}), "camera_damping must have shape (Cf, nc)");
-  check(point_damping.sizes() == at::IntArrayRef({Nf, 3}), "point_damping must have shape (Nf, 3)");
-  check(r.sizes() == at::IntArrayRef({O, 2}), "residuals must have shape (O, 2)");
-  check(r.scalar_type() == Jc.scalar_type() && camera_damping.scalar_type() == Jc.scalar_type() &&
-            point_damping.scalar_type() == Jc.scalar_type(),
-        "residuals, camera_damping and point_damping of J_camera's dtype");
   check(pair_offsets.dim() == 1 && pair_offsets.size(0) == Cf + 1 && pair_offsets.scalar_type() == at::kLong &&
             pair_offsets.is_contiguous() && pair_offsets.device().is_cpu(),
         "pair_offsets must be a contiguous CPU int64 tensor (num_cameras + 1,)");

@@ -197,6 +197,31 @@ def test_bad_arguments_are_clear_errors(tmp_path):
         colmap.bundle_adjust(colmap.read_model(tmp_path / "txt"))
 
 
+def test_a_text_model_is_adjusted_and_written_back_as_text(tmp_path):
+    """The frames of a .txt model get the adjusted poses too: pycolmap reads the result with our error."""
+    reference, _ = _dataset("OPENCV", tmp_path, seed=6)
+    (tmp_path / "txt").mkdir()
+    reference.write_text(str(tmp_path / "txt"))
+    result = colmap.bundle_adjust(colmap.read_model(tmp_path / "txt"))
+    assert result.converged
+    out = tmp_path / "out"
+    out.mkdir()
+    colmap.write_model(result.reconstruction, out, format="txt")
+    again = pycolmap.Reconstruction(str(out))
+    again.update_point_3d_errors()
+    assert math.isclose(
+        again.compute_mean_reprojection_error(), float(result.reconstruction.errors.mean()), rel_tol=1e-6
+    )
+
+
+def test_a_camera_missing_from_the_model_is_named():
+    rec = colmap.synthetic_reconstruction(num_images=4, num_points=30, noise=0.5)
+    rec.image_camera_ids = rec.image_camera_ids.clone()
+    rec.image_camera_ids[2] = 7
+    with pytest.raises(ValueError, match=r"cameras that are not in the reconstruction: \[7\]"):
+        colmap.bundle_adjust(rec)
+
+
 def test_options_reach_the_solver():
     rec = colmap.synthetic_reconstruction(num_images=5, num_points=40, noise=0.5, seed=2)
     seen = []

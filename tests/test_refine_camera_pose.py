@@ -137,3 +137,18 @@ def test_bad_camera_arguments():
         refine_pose(
             omega, t, X, x.clone().requires_grad_(), camera_model="OPENCV", camera_params=params, backward="unroll"
         )
+
+
+def test_float32_runs_and_lands_near_float64():
+    spec, params, omega, t, X, x = problems("OPENCV_FISHEYE", seed=5)
+    double = refine_pose(omega + 0.02, t + 0.05, X, x, camera_model=spec, camera_params=params)
+    single = refine_pose(
+        (omega + 0.02).float(),
+        (t + 0.05).float(),
+        X.float(),
+        x.float(),
+        camera_model=spec,
+        camera_params=params.float(),
+    )
+    assert single.x.dtype == torch.float32 and bool(single.converged.all())
+    assert float((single.x.double() - double.x).abs().max()) < 1e-3

@@ -696,6 +696,9 @@ def bundle_adjust(
         raise ValueError(f"{fn}: the reconstruction has no observations")
     num_images, P = rec.image_ids.numel(), spec.num_params
     camera_ids = sorted(rec.cameras)
+    missing = sorted(set(rec.image_camera_ids.tolist()) - set(camera_ids))
+    if missing:
+        raise ValueError(f"{fn}: images name cameras that are not in the reconstruction: {missing[:10]}")
     group = torch.tensor([camera_ids.index(int(c)) for c in rec.image_camera_ids.tolist()], dtype=torch.int64)
     params = torch.stack([rec.cameras[c].params.to(F64) for c in camera_ids])[group]
     R = quaternion_to_rotation_matrix(rec.quaternions)

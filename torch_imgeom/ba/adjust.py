@@ -472,36 +472,14 @@ def _column_constraints(
     if shared_intrinsics is None:
         groups = torch.arange(C, device=device)
     else:
-        if not isinstance(shared_intrinsics, torch.Tensor) or shared_intrinsics.dtype != torch.int64:
-            got = (
-                shared_intrinsics.dtype
-                if isinstance(shared_intrinsics, torch.Tensor)
-                else type(shared_intrinsics).__name__
-            )
-            raise TypeError(f"{fn}: argument 'shared_intrinsics' must be an int64 tensor, got {got}")
-        if tuple(shared_intrinsics.shape) != (C,):
-            raise ValueError(
-                f"{fn}: argument 'shared_intrinsics' must have shape ({C},) (one group per camera), "
-                f"got {tuple(shared_intrinsics.shape)}"
-            )
+        _check_typed(fn, "shared_intrinsics", shared_intrinsics, torch.int64, (C,), "(one group per camera)")
         if ni == 0:
             raise ValueError(f"{fn}: shared_intrinsics given, but the {model.name} has no intrinsics")
         groups = torch.unique(shared_intrinsics.to(device), return_inverse=True)[1]
     if fixed_parameters is None:
         column_fixed = torch.zeros(C, P, dtype=torch.bool, device=device)
     else:
-        if not isinstance(fixed_parameters, torch.Tensor) or fixed_parameters.dtype != torch.bool:
-            got = (
-                fixed_parameters.dtype
-                if isinstance(fixed_parameters, torch.Tensor)
-                else type(fixed_parameters).__name__
-            )
-            raise TypeError(f"{fn}: argument 'fixed_parameters' must be a bool tensor, got {got}")
-        if tuple(fixed_parameters.shape) != (C, P):
-            raise ValueError(
-                f"{fn}: argument 'fixed_parameters' must have shape ({C}, {P}) like 'cameras', "
-                f"got {tuple(fixed_parameters.shape)}"
-            )
+        _check_typed(fn, "fixed_parameters", fixed_parameters, torch.bool, (C, P), "like 'cameras'")
         column_fixed = fixed_parameters.to(device).clone()
     intrinsic = torch.arange(P, device=device) >= P - ni
     column_fixed |= camera_fixed[:, None] & ~intrinsic  # a fixed camera: its pose (intrinsics: the group's)
@@ -526,6 +504,17 @@ def _column_constraints(
                 "different intrinsics in them; fix an intrinsic in every camera of its group or in none"
             )
     return column_fixed, groups
+
+
+def _check_typed(fn: str, name: str, value: object, dtype: torch.dtype, shape: tuple[int, ...], why: str) -> None:
+    """A TypeError unless ``value`` is a tensor of ``dtype``, a ValueError unless of ``shape``."""
+    kind = {torch.int64: "an int64", torch.bool: "a bool"}[dtype]
+    if not isinstance(value, torch.Tensor) or value.dtype != dtype:
+        got = value.dtype if isinstance(value, torch.Tensor) else type(value).__name__
+        raise TypeError(f"{fn}: argument '{name}' must be {kind} tensor, got {got}")
+    if tuple(value.shape) != shape:
+        shown = f"({shape[0]},)" if len(shape) == 1 else str(shape)
+        raise ValueError(f"{fn}: argument '{name}' must have shape {shown} {why}, got {tuple(value.shape)}")
 
 
 def _shared_unknowns(

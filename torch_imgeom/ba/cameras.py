@@ -119,13 +119,14 @@ class ColmapCamera:
         self.num_params = 6 + self.num_intrinsics
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        return self.camera_model.project_value(cameras[..., 6:], _camera_frame(cameras, points))  # type: ignore[attr-defined]
+        # the model's op: its C++ kernel where it has one (cameras.CPP_MODELS), else the torch path
+        return self.camera_model.project(cameras[..., 6:], _camera_frame(cameras, points))  # type: ignore[attr-defined]
 
     def project_jacobians(
         self, cameras: torch.Tensor, points: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         rotated, J_w, J_v = jacobians.rotate_angle_axis(cameras[..., 0:3], points)
-        x, J_params, J_camera_point = self.camera_model.project_jacobians(  # type: ignore[attr-defined]
+        x, J_params, J_camera_point = self.camera_model.project_op.explicit_jacobians(  # type: ignore[attr-defined]
             cameras[..., 6:], rotated + cameras[..., 3:6]
         )
         J_camera = torch.cat([J_camera_point @ J_w, J_camera_point, J_params], dim=-1)

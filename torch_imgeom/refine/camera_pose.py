@@ -74,7 +74,7 @@ class _CameraPoseProblems:
         del J_v
         camera_point = rotated + unknowns[:, None, 3:6]
         params = self.full_params(unknowns, index)
-        predicted, J_params, J_point = self.model.project_jacobians(params[:, None, :], camera_point)
+        predicted, J_params, J_point = self.model.project_op.explicit_jacobians(params[:, None, :], camera_point)
         J = torch.cat([J_point @ J_w, J_point, J_params.index_select(-1, self.free)], dim=-1)
         bad = (camera_point[..., 2] <= 0) | ~torch.isfinite(predicted).all(-1)
         if self.point_mask is not None:
