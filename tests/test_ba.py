@@ -397,7 +397,11 @@ def test_bad_inputs_are_clear_errors(change, error, match):
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
-        ({"solver": "qr"}, ValueError, r"'solver' must be one of \('dense_schur', 'iterative_schur'\), got 'qr'"),
+        (
+            {"solver": "qr"},
+            ValueError,
+            r"'solver' must be one of \('dense_schur', 'sparse_schur', 'iterative_schur'\), got 'qr'",
+        ),
         ({"loss": "l1"}, ValueError, r"'loss' must be one of"),
         ({"loss": "huber", "loss_scale": 0.0}, ValueError, r"'loss_scale' must be a positive finite number"),
         ({"max_iterations": -1}, ValueError, r"'max_iterations' must be a nonnegative int"),

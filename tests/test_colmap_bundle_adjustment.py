@@ -379,3 +379,21 @@ def test_the_example_adjusts_the_shipped_model_as_pycolmap_does(tmp_path, capsys
     assert abs(float(capsys.readouterr().out.split("final cost: ")[1].split()[0]) - final) <= 1e-6 * final
     assert example.main(["--max-iterations", "1", "--quiet"]) == 1
     assert "MAX_ITERATIONS" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("solver", ["dense_schur", "sparse_schur", "iterative_schur"])
+def test_every_camera_parameter_fixed_is_a_points_only_problem(bal_problem, solver):
+    """No free camera column at all (found by a hostile call: the blocks had 0 columns and the kernels
+    refused them): the points alone are refined, as with every camera in fixed_cameras."""
+    p = bal_problem
+    C = p.cameras.shape[0]
+    args = (p.cameras, p.points, p.camera_index, p.point_index, p.observations)
+    mapped = bundle_adjust(*args, fixed_parameters=torch.ones(C, 9, dtype=torch.bool), solver=solver, **TIGHT)
+    blocks = bundle_adjust(*args, fixed_cameras=list(range(C)), solver=solver, **TIGHT)
+    assert torch.equal(mapped.cameras, p.cameras) and mapped.num_parameters == 3 * p.points.shape[0]
+    assert math.isclose(mapped.final_cost, blocks.final_cost, rel_tol=1e-10)
+    rec = colmap.synthetic_reconstruction(num_images=4, num_points=30, noise=0.5)
+    points_only = colmap.bundle_adjust(
+        rec, refine_rig_from_world=False, refine_focal_length=False, refine_extra_params=False, solver=solver
+    )
+    assert points_only.converged and torch.equal(points_only.reconstruction.translations, rec.translations)

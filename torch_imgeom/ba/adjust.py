@@ -332,6 +332,8 @@ def bundle_adjust(
         camera_fixed = column_fixed.all(-1)  # the block kernels' fixed cameras: nothing free
         # the blocks hold the columns some camera frees (COLMAP's principal points are in none)
         columns = (~column_fixed).any(0).nonzero().squeeze(-1)
+        if columns.numel() == 0:  # every camera constant: no camera block at all (nc stays positive)
+            columns = torch.arange(model.num_params, device=device)
         tangent = columns.numel()
     comm: Communicator = DistributedCommunicator(process_group) if distributed else Communicator()
 

@@ -18,7 +18,9 @@ kernel (``csrc/ba_kernels.cpp``, parallel over points) and a torch twin (any dev
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -353,13 +355,11 @@ class SparseSchur:
 
     def __init__(self, options: SolverOptions, tangent: int) -> None:
         self.options, self.tangent = options, tangent
-        try:
-            import cholespy  # noqa: F401
-        except ImportError as error:
+        if importlib.util.find_spec("cholespy") is None or sys.modules.get("cholespy", True) is None:
             raise ImportError(
                 "bundle_adjust: solver='sparse_schur' needs cholespy (pip install cholespy, or the "
                 "torch_imgeom[sparse] extra); 'dense_schur' and 'iterative_schur' need nothing"
-            ) from error
+            )
 
     def solve(
         self,
