@@ -20,6 +20,19 @@ def _flag(name: str) -> bool:
     return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
 
 
+def _version() -> str:
+    """``torch_imgeom.__version__``, read from its file: one source of truth (no import: torch may
+    not be importable yet)."""
+    import re
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    with open(os.path.join(here, "torch_imgeom", "__init__.py")) as handle:
+        match = re.search(r'^__version__ = "([^"]+)"', handle.read(), re.MULTILINE)
+    if match is None:
+        raise RuntimeError("setup.py: torch_imgeom/__init__.py has no __version__ line")
+    return match.group(1)
+
+
 NO_EXT = _flag("TORCH_IMGEOM_NO_EXT")
 FORCE_EXT = _flag("TORCH_IMGEOM_FORCE_EXT")
 
@@ -136,10 +149,10 @@ def _extension_setup() -> dict:
 
 setup(
     name="torch_imgeom",
-    version="0.1.0",
+    version=_version(),
     description="Imaging-geometry operations for PyTorch with analytic Jacobians",
     packages=find_packages(include=["torch_imgeom", "torch_imgeom.*"]),
-    python_requires=">=3.10",
+    python_requires=">=3.11",  # pyproject.toml's ruff and mypy targets
     install_requires=["torch>=2.4"],
     extras_require={
         # pycolmap (test-only: the camera models' oracle; it pulls only numpy, no torch)

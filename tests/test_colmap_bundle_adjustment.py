@@ -317,7 +317,7 @@ def test_shared_intrinsics_reach_a_stationary_point(bal_problem, solver):
     r = project_points_bal(full[p.camera_index], points[p.point_index]) - p.observations
     cost = 0.5 * (r**2).sum()
     cost.backward()
-    assert math.isclose(float(cost), result.final_cost, rel_tol=1e-12)
+    assert math.isclose(float(cost.detach()), result.final_cost, rel_tol=1e-12)
     assert float(intrinsics.grad[:, [0, 2]].abs().max()) < 1e-5 * C
     assert float(poses.grad[1:].abs().max()) < 1e-5 and float(points.grad.abs().max()) < 1e-5
 

@@ -732,3 +732,14 @@ def test_rows_beyond_a_lane_block_run_one_element_at_a_time():
             results[backend] = jacobians.affine_transform(A, t, v)
     for a, b in zip(results["cpp"], results["torch"], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-14)
+
+
+def test_the_installed_version_is_the_package_s():
+    """setup.py reads torch_imgeom.__version__ (one source of truth: pip show said 0.1.0 beside 0.2.0)."""
+    import importlib.metadata
+    import pathlib
+    import re
+
+    assert importlib.metadata.version("torch_imgeom") == torch_imgeom.__version__
+    setup = (pathlib.Path(__file__).resolve().parents[1] / "setup.py").read_text()
+    assert "version=_version()" in setup and re.search(r'python_requires=">=3\.11"', setup)
