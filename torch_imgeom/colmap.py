@@ -104,7 +104,9 @@ class Reconstruction:
     def reprojection_residuals(self) -> torch.Tensor:
         """``project(R X + t) - xy`` per observation ``(O, 2)``, pixels (nan where a point is
         not projectable)."""
-        image_index, point_index, xy = self.observations()
+        return self._residuals(*self.observations())
+
+    def _residuals(self, image_index: torch.Tensor, point_index: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         R = quaternion_to_rotation_matrix(self.quaternions)
         X = (R[image_index] @ self.points3D[point_index].unsqueeze(-1)).squeeze(-1) + self.translations[image_index]
         residuals = torch.empty_like(xy)
@@ -117,8 +119,8 @@ class Reconstruction:
     def point_errors(self) -> torch.Tensor:
         """``(N,)`` each point's mean reprojection error over its observations, pixels (COLMAP's
         ``UpdatePoint3DErrors``; what ``errors`` holds after ``bundle_adjust``)."""
-        _, point_index, _ = self.observations()
-        norms = torch.linalg.vector_norm(self.reprojection_residuals(), dim=-1)
+        image_index, point_index, xy = self.observations()
+        norms = torch.linalg.vector_norm(self._residuals(image_index, point_index, xy), dim=-1)
         total = torch.zeros(self.point3D_ids.numel(), dtype=F64).index_add_(0, point_index, norms)
         counts = torch.bincount(point_index, minlength=self.point3D_ids.numel())
         return torch.where(counts > 0, total / counts.clamp_min(1), torch.full_like(total, -1.0))
@@ -794,21 +796,10 @@ def _check_single_sensor_rigs(fn: str, rec: Reconstruction) -> None:
     if "frames" not in rec.extras:
         return
     ext, data = rec.extras["frames"]
-    counts: list[int] = []
     if ext == ".txt":
-        for line in str(data).splitlines():
-            line = line.strip()
-            if line and not line.startswith("#"):
-                counts.append(int(line.split()[9]))
+        counts = [int(fields[9]) for fields in map(_text_frame, str(data).splitlines()) if fields]
     else:
-        raw = bytes(data)  # type: ignore[arg-type]
-        (num_frames,) = struct.unpack_from("<Q", raw, 0)
-        offset = 8
-        for _ in range(num_frames):
-            offset += 4 + 4 + 7 * 8  # frame id, rig id, rig_from_world
-            (num_data,) = struct.unpack_from("<I", raw, offset)
-            offset += 4 + num_data * (4 + 4 + 8)  # sensor type, sensor id, data id
-            counts.append(num_data)
+        counts = [num_data for _, num_data, _ in _binary_frames(bytes(data))]  # type: ignore[arg-type]
     if any(c > 1 for c in counts):
         raise NotImplementedError(
             f"{fn}: frames of several images (COLMAP 4 rigs of several sensors) are not supported yet; "
@@ -833,22 +824,37 @@ def _update_frame_poses(rec: Reconstruction) -> None:
     if ext == ".txt":
         lines = []
         for line in str(data).splitlines(keepends=True):
-            fields = line.split()
-            if fields and not line.startswith("#") and int(fields[9]) == 1 and int(fields[12]) in row:
+            fields = _text_frame(line)
+            if fields and int(fields[9]) == 1 and int(fields[12]) in row:
                 fields[2:9] = [_g(v) for v in pose(int(fields[12]))]
                 line = " ".join(fields) + ("\n" if line.endswith("\n") else "")
             lines.append(line)
         rec.extras["frames"] = (ext, "".join(lines))
         return
     raw = bytearray(data)  # type: ignore[arg-type]
+    for pose_at, num_data, first_data_id in _binary_frames(bytes(raw)):
+        if num_data == 1 and first_data_id in row:
+            struct.pack_into("<7d", raw, pose_at, *pose(first_data_id))
+    rec.extras["frames"] = (ext, bytes(raw))
+
+
+def _text_frame(line: str) -> list[str] | None:
+    """A frames.txt line's fields (FRAME_ID, RIG_ID, QW..TZ, NUM_DATA_IDS, then per data id
+    SENSOR_TYPE, SENSOR_ID, DATA_ID), None for a comment or blank line."""
+    fields = line.split()
+    return fields if fields and not fields[0].startswith("#") else None
+
+
+def _binary_frames(raw: bytes) -> list[tuple[int, int, int | None]]:
+    """frames.bin's records as ``(offset of rig_from_world (7 doubles), number of data ids, the
+    first data id or None)``: u64 count, then per frame u32 frame id, u32 rig id, 7 doubles, u32
+    count, and per data id i32 sensor type, u32 sensor id, u64 data id."""
     (num_frames,) = struct.unpack_from("<Q", raw, 0)
-    offset = 8
+    offset, records = 8, []
     for _ in range(num_frames):
         pose_at = offset + 8
         (num_data,) = struct.unpack_from("<I", raw, pose_at + 56)
-        if num_data == 1:
-            (image_id,) = struct.unpack_from("<Q", raw, pose_at + 60 + 8)
-            if int(image_id) in row:
-                struct.pack_into("<7d", raw, pose_at, *pose(int(image_id)))
+        first = struct.unpack_from("<Q", raw, pose_at + 60 + 8)[0] if num_data else None
+        records.append((pose_at, num_data, None if first is None else int(first)))
         offset = pose_at + 60 + num_data * 16
-    rec.extras["frames"] = (ext, bytes(raw))
+    return records

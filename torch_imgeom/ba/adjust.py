@@ -488,9 +488,7 @@ def _column_constraints(
     if fix_intrinsics:
         column_fixed |= intrinsic
     if shared_intrinsics is not None:
-        first = torch.full((int(groups.max()) + 1 if C else 0,), C, dtype=torch.int64, device=device)
-        first.scatter_reduce_(0, groups, torch.arange(C, device=device), "amin")
-        lead = first[groups]
+        lead = _group_first(groups, torch.arange(C, device=device), C)[groups]
         differs = (cameras[:, P - ni :] != cameras[lead, P - ni :]).any(-1)
         if bool(differs.any()):
             c = int(differs.nonzero()[0])
@@ -545,11 +543,17 @@ def _shared_unknowns(
     pose_free = (valid & ~intrinsic).any(-1)
     pose_cells = (rows[pose_free][:, None] * P + column[~intrinsic]).reshape(-1)
     intr_free = (valid & intrinsic).any(-1)
-    lead = torch.full((C,), C, dtype=torch.int64, device=device)
-    lead.scatter_reduce_(0, groups[rows[intr_free]], rows[intr_free], "amin")
+    lead = _group_first(groups, rows[intr_free], C)
     leads = lead[lead < C]
     intr_cells = (leads[:, None] * P + column[intrinsic]).reshape(-1)
     return SharedUnknowns(column_unknown[:, columns], unknown_block, torch.cat([pose_cells, intr_cells]), columns)
+
+
+def _group_first(groups: torch.Tensor, members: torch.Tensor, C: int) -> torch.Tensor:
+    """Per group (``groups (C,)`` numbered from 0), its smallest camera among ``members``; ``C``
+    for a group with none."""
+    first = torch.full((int(groups.max()) + 1 if C else 0,), C, dtype=torch.int64, device=groups.device)
+    return first.scatter_reduce_(0, groups[members], members, "amin")
 
 
 def _spread_intrinsics(cameras: torch.Tensor, groups: torch.Tensor, camera_slot: torch.Tensor, ni: int) -> torch.Tensor:
@@ -558,12 +562,8 @@ def _spread_intrinsics(cameras: torch.Tensor, groups: torch.Tensor, camera_slot:
     if ni == 0:
         return cameras
     C = cameras.shape[0]
-    free = (camera_slot >= 0).nonzero().squeeze(-1)
-    lead = torch.arange(C, device=cameras.device)
-    first = torch.full((C,), C, dtype=torch.int64, device=cameras.device)
-    first.scatter_reduce_(0, groups[free], free, "amin")
-    has = first[groups] < C
-    lead = torch.where(has, first[groups], lead)
+    first = _group_first(groups, (camera_slot >= 0).nonzero().squeeze(-1), C)[groups]
+    lead = torch.where(first < C, first, torch.arange(C, device=cameras.device))
     out = cameras.clone()
     out[:, -ni:] = cameras[lead, -ni:]
     return out
