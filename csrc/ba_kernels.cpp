@@ -112,18 +112,22 @@ void dispatch_nc(int64_t nc, const F& f) {
   return f(std::integral_constant<int, 0>());
 }
 
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
-    const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera, const Tensor& point_order,
+// The elimination (its arguments checked, Jc, Jp and r contiguous) into S: dense ((Cf nc)^2),
+// the blocks of listed camera pairs (pair_offsets, pair_columns: see ba_eliminate_pairs) or none
+// (S empty); allocates and returns (S, rhs, blocks, ftf, inv, etr).
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_eliminate(
+    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
     const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras,
-    bool dense) {
-  const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
-  check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
+    bool dense, const int64_t* pair_offsets, const int64_t* pair_columns, int64_t num_pairs) {
   const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
   const auto opts = Jc.options();
-  Tensor S = dense ? at::empty({Cf * nc, Cf * nc}, opts) : at::empty({0, 0}, opts);
+  Tensor S = dense          ? at::empty({Cf * nc, Cf * nc}, opts)
+             : pair_offsets ? at::empty({num_pairs, nc, nc}, opts)
+                            : at::empty({0, 0}, opts);
   Tensor rhs = at::empty({Cf * nc}, opts), blocks = at::empty({Cf, nc, nc}, opts), ftf = at::empty({Cf, nc, nc}, opts);
   Tensor inv = at::empty({Nf, 3, 3}, opts), etr = at::empty({Nf, 3}, opts);
   const Tensor Dc2 = camera_damping.contiguous(), Dp2 = point_damping.contiguous();
+  bool missing = false;
   AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_eliminate", [&] {
     dispatch_nc(nc, [&](auto NC) {
       constexpr int kNC = decltype(NC)::value;
@@ -132,16 +136,28 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
 #else
       auto* kernel = &generic::eliminate<scalar_t, kNC>;
 #endif
-      kernel(
-          Jc.const_data_ptr<scalar_t>(), Jp.const_data_ptr<scalar_t>(), r.const_data_ptr<scalar_t>(),
-          obs_camera.const_data_ptr<int64_t>(), point_order.const_data_ptr<int64_t>(),
-          point_offsets.const_data_ptr<int64_t>(), Dc2.const_data_ptr<scalar_t>(), Dp2.const_data_ptr<scalar_t>(), O,
-          Cf, Nf, static_cast<int>(nc), dense, dense ? S.mutable_data_ptr<scalar_t>() : nullptr,
-          rhs.mutable_data_ptr<scalar_t>(), blocks.mutable_data_ptr<scalar_t>(), ftf.mutable_data_ptr<scalar_t>(),
-          inv.mutable_data_ptr<scalar_t>(), etr.mutable_data_ptr<scalar_t>(), nullptr, nullptr, 0, nullptr);
+      kernel(Jc.const_data_ptr<scalar_t>(), Jp.const_data_ptr<scalar_t>(), r.const_data_ptr<scalar_t>(),
+             obs_camera.const_data_ptr<int64_t>(), point_order.const_data_ptr<int64_t>(),
+             point_offsets.const_data_ptr<int64_t>(), Dc2.const_data_ptr<scalar_t>(), Dp2.const_data_ptr<scalar_t>(),
+             O, Cf, Nf, static_cast<int>(nc), dense, S.numel() ? S.mutable_data_ptr<scalar_t>() : nullptr,
+             rhs.mutable_data_ptr<scalar_t>(), blocks.mutable_data_ptr<scalar_t>(), ftf.mutable_data_ptr<scalar_t>(),
+             inv.mutable_data_ptr<scalar_t>(), etr.mutable_data_ptr<scalar_t>(), pair_offsets, pair_columns,
+             num_pairs, &missing);
     });
   });
+  TORCH_CHECK_VALUE(!missing, "torch_imgeom.ba kernels: two cameras share a point (or a camera has no diagonal) "
+                              "but pair_columns does not list the pair");
   return {S, rhs, blocks, ftf, inv, etr};
+}
+
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
+    const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera, const Tensor& point_order,
+    const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras,
+    bool dense) {
+  const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
+  check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
+  return run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
+                       dense, nullptr, nullptr, 0);
 }
 
 // ba_eliminate with S as the lower blocks of the camera pairs that share a point (the sparse
@@ -153,7 +169,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate_pairs(
     const Tensor& pair_offsets, const Tensor& pair_columns) {
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
   check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
-  const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
+  const int64_t Cf = num_cameras;
   check(pair_offsets.dim() == 1 && pair_offsets.size(0) == Cf + 1 && pair_offsets.scalar_type() == at::kLong &&
             pair_offsets.is_contiguous() && pair_offsets.device().is_cpu(),
         "pair_offsets must be a contiguous CPU int64 tensor (num_cameras + 1,)");
@@ -171,31 +187,8 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate_pairs(
                         "torch_imgeom.ba kernels: pair_columns of camera ", k,
                         " must be increasing partners 0..", k, ", got ", pc[i]);
   }
-  const auto opts = Jc.options();
-  Tensor S = at::empty({num_pairs, nc, nc}, opts);
-  Tensor rhs = at::empty({Cf * nc}, opts), blocks = at::empty({Cf, nc, nc}, opts), ftf = at::empty({Cf, nc, nc}, opts);
-  Tensor inv = at::empty({Nf, 3, 3}, opts), etr = at::empty({Nf, 3}, opts);
-  const Tensor Dc2 = camera_damping.contiguous(), Dp2 = point_damping.contiguous();
-  bool missing = false;
-  AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_eliminate_pairs", [&] {
-    dispatch_nc(nc, [&](auto NC) {
-      constexpr int kNC = decltype(NC)::value;
-#ifdef IMGEOM_BA_AVX2
-      auto* kernel = use_avx2() ? &avx2::eliminate<scalar_t, kNC> : &generic::eliminate<scalar_t, kNC>;
-#else
-      auto* kernel = &generic::eliminate<scalar_t, kNC>;
-#endif
-      kernel(Jc.const_data_ptr<scalar_t>(), Jp.const_data_ptr<scalar_t>(), r.const_data_ptr<scalar_t>(),
-             obs_camera.const_data_ptr<int64_t>(), point_order.const_data_ptr<int64_t>(),
-             point_offsets.const_data_ptr<int64_t>(), Dc2.const_data_ptr<scalar_t>(), Dp2.const_data_ptr<scalar_t>(),
-             O, Cf, Nf, static_cast<int>(nc), false, S.mutable_data_ptr<scalar_t>(), rhs.mutable_data_ptr<scalar_t>(),
-             blocks.mutable_data_ptr<scalar_t>(), ftf.mutable_data_ptr<scalar_t>(), inv.mutable_data_ptr<scalar_t>(),
-             etr.mutable_data_ptr<scalar_t>(), po, pc, num_pairs, &missing);
-    });
-  });
-  TORCH_CHECK_VALUE(!missing, "torch_imgeom.ba kernels: two cameras share a point (or a camera has no diagonal) "
-                              "but pair_columns does not list the pair");
-  return {S, rhs, blocks, ftf, inv, etr};
+  return run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
+                       false, po, pc, num_pairs);
 }
 
 // y_p = V_p^-1 (E_p^T r - sum_o W_o^T y_F) and, for the step s = -y, the model cost change
