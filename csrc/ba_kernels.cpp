@@ -121,8 +121,10 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_eliminate(
     bool dense, const int64_t* pair_offsets, const int64_t* pair_columns, int64_t num_pairs) {
   const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
   const auto opts = Jc.options();
-  Tensor S = dense          ? at::empty({Cf * nc, Cf * nc}, opts)
-             : pair_offsets ? at::empty({num_pairs, nc, nc}, opts)
+  // S is the largest result (82 MB at 400 COLMAP images), fresh at every step: huge pages
+  // (advise_huge_pages) took ba_eliminate there from 154 to 110-130 ms (benchmarks, 1 thread).
+  Tensor S = dense          ? ::imgeom::empty_output({Cf * nc, Cf * nc}, opts)
+             : pair_offsets ? ::imgeom::empty_output({num_pairs, nc, nc}, opts)
                             : at::empty({0, 0}, opts);
   Tensor rhs = at::empty({Cf * nc}, opts), blocks = at::empty({Cf, nc, nc}, opts), ftf = at::empty({Cf, nc, nc}, opts);
   Tensor inv = at::empty({Nf, 3, 3}, opts), etr = at::empty({Nf, 3}, opts);

@@ -397,3 +397,83 @@ def test_every_camera_parameter_fixed_is_a_points_only_problem(bal_problem, solv
         rec, refine_rig_from_world=False, refine_focal_length=False, refine_extra_params=False, solver=solver
     )
     assert points_only.converged and torch.equal(points_only.reconstruction.translations, rec.translations)
+
+
+@pytest.mark.parametrize("solver", ["dense_schur", "sparse_schur"])
+def test_solves_on_several_threads_at_once_give_one_at_a_time_bits(tmp_path, solver):
+    """Each solve owns the matrices it reuses from step to step (linear.Workspace): solves of two
+    models running on threads at once end where each ends alone, bit for bit, and a second solve
+    of one model repeats the first."""
+    import threading
+
+    models = [colmap.read_model(_dataset(name, tmp_path)[1]) for name in ("SIMPLE_RADIAL", "OPENCV")]
+    alone = [colmap.bundle_adjust(rec, solver=solver) for rec in models]
+    together: list = [None, None]
+
+    def run(k: int) -> None:
+        together[k] = colmap.bundle_adjust(models[k], solver=solver)
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    again = colmap.bundle_adjust(models[0], solver=solver)
+    for a, b in [*zip(alone, together, strict=True), (alone[0], again)]:
+        assert a.iterations == b.iterations and a.final_cost == b.final_cost
+        assert torch.equal(a.reconstruction.points3D, b.reconstruction.points3D)
+        assert torch.equal(a.reconstruction.translations, b.reconstruction.translations)
+        assert torch.equal(a.reconstruction.cameras[1].params, b.reconstruction.cameras[1].params)
+
+
+def _dense_selection(column_unknown: torch.Tensor, size: int) -> torch.Tensor:
+    """M ``(Cf * nc, size)``: camera column -> its unknown (a row of zeros for a constant one)."""
+    flat = column_unknown.reshape(-1)
+    M = torch.zeros(flat.numel(), size, dtype=torch.float64)
+    kept = (flat >= 0).nonzero().squeeze(-1)
+    M[kept, flat[kept]] = 1.0
+    return M
+
+
+@pytest.mark.parametrize("numbering", ["colmap", "reversed", "shuffled", "identity"])
+def test_reduce_is_m_transpose_s_m_plus_damping(numbering):
+    """SharedUnknowns.reduce's lower triangle (all the dense solver reads) is M^T S M + D^2 for
+    S given as the kernels give it (lower blocks, whole diagonal blocks, zeros above), whatever
+    the unknowns' numbering: COLMAP's (poses in order, then intrinsics: only the intrinsics'
+    columns completed), reversed or shuffled (every column completed), or the identity."""
+    from torch_imgeom.ba.linear import Normals
+    from torch_imgeom.ba.unknowns import SharedUnknowns
+
+    g = torch.Generator().manual_seed(3)
+    Cf, nc = 5, 8  # a pose (6) and two intrinsics shared by cameras {0, 1, 2} and {3, 4}
+    column_unknown = torch.full((Cf, nc), -1, dtype=torch.int64)
+    column_unknown[:, :6] = torch.arange(Cf * 6).reshape(Cf, 6)
+    column_unknown[:, 6:] = Cf * 6 + torch.tensor([[0, 1]] * 3 + [[2, 3]] * 2)
+    column_unknown[0, :6] = -1  # a fixed camera, and one fixed coordinate
+    column_unknown[1, 4] = -1
+    kept = column_unknown >= 0
+    _, column_unknown[kept] = torch.unique(column_unknown[kept], return_inverse=True)
+    size = int(column_unknown.max()) + 1
+    if numbering == "identity":
+        column_unknown = torch.arange(Cf * nc).reshape(Cf, nc)
+        size = Cf * nc
+    elif numbering != "colmap":
+        order = torch.arange(size - 1, -1, -1) if numbering == "reversed" else torch.randperm(size, generator=g)
+        column_unknown = torch.where(column_unknown >= 0, order[column_unknown.clamp(min=0)], -1)
+    reducer = SharedUnknowns(column_unknown, torch.zeros(size, dtype=torch.int64), torch.zeros(0, dtype=torch.int64),
+                             torch.arange(nc))  # fmt: skip
+    assert reducer.late == {"colmap": Cf * 6 - 7, "reversed": 0, "identity": size}.get(numbering, reducer.late)
+    A = torch.randn(Cf * nc, Cf * nc, generator=g, dtype=torch.float64)
+    full = A @ A.T
+    kernel_S = full.clone()  # the kernels' S: lower blocks and whole diagonal blocks, zeros above
+    block = torch.arange(Cf * nc) // nc
+    kernel_S[block[:, None] < block[None, :]] = 0.0
+    camera_blocks = torch.stack([full[k * nc : (k + 1) * nc, k * nc : (k + 1) * nc] for k in range(Cf)])
+    damping = torch.rand(size, generator=g, dtype=torch.float64)
+    normals = Normals(kernel_S, torch.zeros(Cf * nc, dtype=torch.float64), camera_blocks, camera_blocks,
+                      torch.zeros(0, 3, 3), torch.zeros(0, 3))  # fmt: skip
+    for _ in range(2):  # the second step reuses the workspace
+        reduced, _ = reducer.reduce(normals, damping, preconditioner=False)
+        M = _dense_selection(column_unknown, size)
+        expected = M.T @ full @ M + torch.diag(damping)
+        torch.testing.assert_close(reduced.S.tril(), expected.tril(), rtol=1e-13, atol=1e-12)

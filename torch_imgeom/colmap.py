@@ -496,9 +496,10 @@ COLMAP_SOLVER_OPTIONS = SolverOptions(
 )
 
 #: ``solver="auto"``: ``dense_schur`` up to this many images, ``iterative_schur`` above. COLMAP
-#: switches to sparse Schur at 50 images; here ``sparse_schur`` (cholespy's CHOLMOD) is slower than
-#: the dense solve wherever most images share points (pycolmap's synthetic scenes: 400 images
-#: 28 s against 6 s dense, benchmarks/results_colmap.md), so it is chosen by name only.
+#: switches to sparse Schur at 50 images; here ``sparse_schur`` (cholespy's CHOLMOD, simplicial) is
+#: slower than the dense solve wherever most images share points (pycolmap's synthetic scenes: 400
+#: images, 4.2 s a factorization against 0.28 s dense; docs/bundle_adjustment.md), so it is chosen by
+#: name only.
 DENSE_LIMIT = 1000
 
 

@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import torch
 
-from .linear import BlockJacobi, Normals, SparsePattern, SparseSystem
+from .linear import BlockJacobi, Normals, SparsePattern, SparseSystem, Workspace
 
 
 class BlockUnknowns:
@@ -112,6 +112,13 @@ class SharedUnknowns:
         position[order] = torch.arange(self.size, device=device) - starts[unknown_block[order]]
         self.unknown_block, self.position = unknown_block, position
         self.num_blocks, self.block_size = num_blocks, int(counts.max()) if self.size else 0
+        self.workspace = Workspace()  # reduce's dense matrices, reused step to step
+        cells = self.column_or_dump.reshape(self.Cf, self.nc)
+        self._cell_rows = cells[:, :, None].expand(-1, -1, self.nc)  # each diagonal block's entries
+        self._cell_cols = cells[:, None, :].expand(-1, self.nc, -1)
+        self.late = _late_unknowns(self.kept_unknown, self.size)
+        late_cells = (self._cell_cols >= self.late) & (self._cell_cols < self.size)  # not the dump
+        self._late_cells = (late_cells, self._cell_rows[late_cells], self._cell_cols[late_cells] - self.late)
 
     def to_unknowns(self, per_camera: torch.Tensor) -> torch.Tensor:
         out = per_camera.new_zeros(self.size)
@@ -128,24 +135,34 @@ class SharedUnknowns:
     def reduce(
         self, normals: Normals, damping: torch.Tensor, preconditioner: bool = True
     ) -> tuple[Normals, BlockJacobi | None]:
-        """``M^T S M + D^2``, ``M^T b`` and (when asked) the block-Jacobi preconditioner of the unknowns."""
-        S = None
+        """``M^T S M + D^2`` (dense: its lower triangle), ``M^T b`` and (when asked) the block-Jacobi
+        preconditioner of the unknowns."""
+        S: SparseSystem | torch.Tensor | None = None
         if normals.pairs is not None:  # sparse: the pair blocks mapped to the unknowns, damped
             if self.pattern is None:
                 self.pattern = SparsePattern.of_pairs(normals.pairs, self.column_unknown, self.size)
             S = SparseSystem.of(self.pattern, normals.S, damping)
         elif normals.S is not None:
             # The kernels fill S's lower blocks and its whole diagonal blocks (Lb): S = Lb + Lb^T - Bd,
-            # so M^T S M = X + X^T - M^T Bd M with X = M^T Lb M (two index_adds, no triangle copies).
-            n, dump = self.size + 1, self.column_or_dump
-            X = normals.S.new_zeros(n, normals.S.shape[0]).index_add_(0, dump, normals.S)
-            X = normals.S.new_zeros(n, n).index_add_(1, dump, X)
-            cells = dump.reshape(self.Cf, self.nc)
-            rows = cells[:, :, None].expand(-1, -1, self.nc)
-            cols = cells[:, None, :].expand(-1, self.nc, -1)
-            diagonal_blocks = normals.S.new_zeros(n, n).index_put_((rows, cols), normals.camera_blocks, accumulate=True)
-            S = (X + X.transpose(0, 1) - diagonal_blocks)[: self.size, : self.size]
-            S.diagonal().add_(damping)
+            # so M^T S M = X + X^T - M^T Bd M with X = M^T Lb M: index_adds of rows only (of
+            # columns, torch's is a strided loop per column: 3x slower), into reused matrices.
+            Lb, dump, work = normals.S, self.column_or_dump, self.workspace
+            size, n, N, late = self.size, self.size + 1, Lb.shape[0], self.late
+            rows_added = work.get("rows", Lb, (n, N)).zero_().index_add_(0, dump, Lb)  # M^T Lb
+            transposed = work.get("transposed", Lb, (N, n)).copy_(rows_added.t())
+            X_t = work.get("X_t", Lb, (n, n)).zero_().index_add_(0, dump, transposed)  # (M^T Lb M)^T
+            # The solver reads S's lower triangle only, here the upper one of X_t (transposed):
+            # with the unknowns before `late` each one camera column, in the blocks' order, the
+            # lower blocks of Lb land below the diagonal and the diagonal blocks on both sides, so
+            # that triangle is S's except in the late unknowns' columns, completed below (K
+            # columns instead of a pass over all n^2; 0.63 s a step at 1,000 COLMAP images).
+            chosen, rows, cols = self._late_cells
+            D_late = work.get("D_late", Lb, (n, size - late)).zero_()
+            D_late.index_put_((rows, cols), normals.camera_blocks[chosen], accumulate=True)  # M^T Bd M's
+            upper = X_t[:size, :size]
+            upper[:, late:] += X_t[late:size, :size].t() - D_late[:size]
+            upper.diagonal().add_(damping)
+            S = upper.mT
         rhs = self.to_unknowns(normals.rhs.reshape(self.Cf, self.nc))
         reduced = Normals(S, rhs, normals.camera_blocks, normals.ftf, normals.point_inverse, normals.etr, normals.pairs)
         return reduced, self._preconditioner(normals.camera_blocks, damping) if preconditioner else None
@@ -192,3 +209,20 @@ class SharedUnknowns:
 
     def ambient_norm2(self, cameras: torch.Tensor, free_cameras: torch.Tensor) -> torch.Tensor:  # noqa: ARG002
         return (cameras.reshape(-1)[self.ambient] ** 2).sum()
+
+
+def _late_unknowns(kept_unknown: torch.Tensor, size: int) -> int:
+    """The first unknown ``L`` from which on the unknowns may be shared or out of the blocks'
+    order: the unknowns ``0 .. L-1`` are each one camera column, numbered in the order of the
+    columns (``kept_unknown``, the kept columns' unknowns in the blocks' order). COLMAP's layout
+    (``adjust._shared_unknowns``) numbers the poses so and the intrinsics after them."""
+    if size == 0:
+        return 0
+    counts = torch.bincount(kept_unknown, minlength=size)
+    position = torch.full((size,), -1, dtype=torch.int64, device=kept_unknown.device)
+    position[kept_unknown] = torch.arange(kept_unknown.numel(), device=kept_unknown.device)
+    ordered = torch.ones(size, dtype=torch.bool, device=kept_unknown.device)
+    ordered[1:] = position[1:] > position[:-1]
+    good = (counts == 1) & ordered
+    bad = (~good).nonzero()
+    return int(bad[0, 0]) if bad.numel() else size
