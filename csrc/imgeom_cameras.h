@@ -3,7 +3,7 @@
 // X, and their vector-Jacobian product. The math is cameras.py's, piece for piece (the plane, the
 // fisheye map, the distortion, f m + c), in the dtype's arithmetic as there; a point that fails
 // COLMAP's depth test (Z >= eps) gets nan value and Jacobians, as on the torch path. FOV and the
-// custom maps (division, EUCM, equirectangular) have no C++ kernel (the torch path runs them).
+// custom maps (division, EUCM, equirectangular) follow cameras.py's formulas too.
 #pragma once
 
 #include <cmath>
@@ -65,11 +65,12 @@ inline void radial(const T* c, int n, const T* u, T* m, T* Ju, T* Jk, int ldk, c
   Ju[3] = s + two * ds * u[1] * u[1];
 }
 
-// The distortions: apply(k, u, m, Ju (2x2), Jk (2 x kExtra)); zero(a, i): Jk[a][i] is a structural
-// zero (0 for every input, non-finite ones too: the library's contract, checked by
-// tests/test_contracts.py against both backends).
+// The distortions: apply(k, u, m, Ju (2x2), Jk (2 x kExtra)); kLanes: written for lanes too (T a
+// vector); zero(a, i): Jk[a][i] is a structural zero (0 for every input, non-finite ones too: the
+// library's contract, checked by tests/test_contracts.py against both backends).
 struct NoDistortion {
   static constexpr int kExtra = 0;
+  static constexpr bool kLanes = true;
   static constexpr bool zero(int, int) { return false; }
   template <typename T>
   static void apply(const T*, const T* u, T* m, T* Ju, T*) {
@@ -81,6 +82,7 @@ struct NoDistortion {
 template <int K>
 struct Radial {  // SIMPLE_RADIAL, RADIAL and their fisheye twins (K = 1, 2), OPENCV_FISHEYE (K = 4)
   static constexpr int kExtra = K;
+  static constexpr bool kLanes = true;
   static constexpr bool zero(int, int) { return false; }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
@@ -92,6 +94,7 @@ struct Radial {  // SIMPLE_RADIAL, RADIAL and their fisheye twins (K = 1, 2), OP
 
 struct OpenCV {  // k1, k2, p1, p2
   static constexpr int kExtra = 4;
+  static constexpr bool kLanes = true;
   static constexpr bool zero(int, int) { return false; }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
@@ -107,6 +110,7 @@ struct OpenCV {  // k1, k2, p1, p2
 
 struct FullOpenCV {  // k1, k2, p1, p2, k3, k4, k5, k6: (1 + k1 r2 + k2 r4 + k3 r6) / (1 + k4 r2 + k5 r4 + k6 r6)
   static constexpr int kExtra = 8;
+  static constexpr bool kLanes = true;
   static constexpr bool zero(int, int) { return false; }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
@@ -138,6 +142,7 @@ struct FullOpenCV {  // k1, k2, p1, p2, k3, k4, k5, k6: (1 + k1 r2 + k2 r4 + k3 
 
 struct ThinPrismFisheye {  // k1, k2, p1, p2, k3, k4, sx1, sy1
   static constexpr int kExtra = 8;
+  static constexpr bool kLanes = true;
   static constexpr bool zero(int a, int i) { return (a == 1 && i == 6) || (a == 0 && i == 7); }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
@@ -160,6 +165,7 @@ struct ThinPrismFisheye {  // k1, k2, p1, p2, k3, k4, sx1, sy1
 
 struct RadTanThinPrismFisheye {  // k0..k5, p0, p1, s0..s3 (Aria's Fisheye624)
   static constexpr int kExtra = 12;
+  static constexpr bool kLanes = true;
   static constexpr bool zero(int a, int i) { return (a == 1 && (i == 8 || i == 9)) || (a == 0 && (i == 10 || i == 11)); }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
@@ -188,12 +194,165 @@ struct RadTanThinPrismFisheye {  // k0..k5, p0, p1, s0..s3 (Aria's Fisheye624)
   }
 };
 
+// FOV's omega: m = u F(r2, omega), cameras.py's _fov_factor in its three branches (omega^2 < 1e-4,
+// r2 < 1e-4, the closed form), computed in double for every dtype as there (dF/domega is a
+// difference of O(1) terms) and rounded to T after. One element at a time (kLanes false: no
+// vector tan).
+struct Fov {
+  static constexpr int kExtra = 1;
+  static constexpr bool kLanes = false;
+  static constexpr bool zero(int, int) { return false; }
+  static void factor(double r2, double omega, double* F, double* F_r2, double* F_w) {
+    const double o2 = omega * omega;
+    if (o2 < 1e-4) {
+      *F = o2 * r2 / 3 - o2 / 12 + 1, *F_r2 = o2 / 3 + 0 * r2, *F_w = 2 * omega * (r2 / 3 - 1.0 / 12);
+      return;
+    }
+    const double w = omega, t = std::tan(w / 2), dt = (1 + t * t) / 2, E = 1 + t * t - 2 * t / w;
+    if (r2 < 1e-4) {
+      *F = (6 * t - 8 * r2 * t * t * t) / (3 * w);
+      *F_r2 = -8 * (t * t * t) / (3 * w) + 0 * r2;
+      *F_w = (3 * E - r2 * t * t * (24 * dt - 8 * t / w)) / (3 * w);
+      return;
+    }
+    const double rs = std::sqrt(r2), q = 1 + 4 * rs * rs * t * t, z = 2 * rs * t, at = std::atan(z);
+    const double h = atan_slope(z, at);
+    *F = at / (rs * w);
+    *F_r2 = 4 * (t * t * t) * h / w;
+    *F_w = (E / q + (2 * t / w) * z * z * h) / w;
+  }
+  template <typename T>
+  static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
+    double F, F_r2, F_w;
+    factor(static_cast<double>(u[0] * u[0] + u[1] * u[1]), static_cast<double>(k[0]), &F, &F_r2, &F_w);
+    const T s = static_cast<T>(F), ds = static_cast<T>(F_r2), sw = static_cast<T>(F_w), two = T(2);
+    m[0] = u[0] * s, m[1] = u[1] * s;
+    Ju[0] = s + two * ds * (u[0] * u[0]);
+    Ju[1] = s * T(0) + two * ds * (u[0] * u[1]);
+    Ju[2] = s * T(0) + two * ds * (u[1] * u[0]);
+    Ju[3] = s + two * ds * (u[1] * u[1]);
+    Jk[0] = u[0] * sw, Jk[1] = u[1] * sw;
+  }
+};
+
+// The custom maps of the camera point (cameras.py's _division_map, _eucm_map,
+// _equirectangular_map): apply(k, X, m, JX (2x3), Jk (2 x kExtra)) returns where the point
+// projects (a bool or a lane mask); zero and zero_X name the structural zeros of Jk and JX.
+struct Division {  // k: m = r (X, Y), r = 2 / (Z + sqrt(Z^2 - 4 k rho^2)); no depth test (COLMAP's)
+  static constexpr int kExtra = 1;
+  static constexpr bool kLanes = true;
+  static constexpr bool zero(int, int) { return false; }
+  static constexpr bool zero_X(int, int) { return false; }
+  template <typename T>
+  static auto apply(const T* k, const T* X, T* m, T* JX, T* Jk) {
+    const T rho2 = X[0] * X[0] + X[1] * X[1], disc2 = X[2] * X[2] - lit<T>(4) * rho2 * k[0];
+    const auto valid = disc2 >= T{};
+    const T D = lane_sqrt(valid ? disc2 : lit<T>(1)), s = X[2] + D, r = lit<T>(2) / s, dr_ds = -r / s;
+    const T dr[3] = {dr_ds * (-lit<T>(4) * k[0] * X[0] / D), dr_ds * (-lit<T>(4) * k[0] * X[1] / D),
+                     dr_ds * (lit<T>(1) + X[2] / D)};
+    for (int a = 0; a < 2; ++a) {
+      m[a] = X[a] * r;
+      for (int b = 0; b < 3; ++b) JX[a * 3 + b] = r * lit<T>(a == b ? 1 : 0) + X[a] * dr[b];
+      Jk[a] = X[a] * dr_ds * (-lit<T>(2) * rho2 / D);
+    }
+    return valid;
+  }
+};
+
+struct Eucm {  // alpha, beta: m = (X, Y) / (alpha rho + (1 - alpha) Z), rho = sqrt(beta (X^2 + Y^2) + Z^2)
+  static constexpr int kExtra = 2;
+  static constexpr bool kLanes = true;
+  static constexpr bool zero(int, int) { return false; }
+  static constexpr bool zero_X(int, int) { return false; }
+  template <typename T>
+  static auto apply(const T* k, const T* X, T* m, T* JX, T* Jk) {
+    const T alpha = k[0], beta = k[1], one = lit<T>(1), xy2 = X[0] * X[0] + X[1] * X[1];
+    const T rho2 = beta * xy2 + X[2] * X[2];
+    const auto real = rho2 >= T{};
+    const T rho = lane_sqrt(real ? rho2 : one), den = alpha * rho + (one - alpha) * X[2];
+    const auto valid = (X[2] >= lit<T>(kEps)) & real & (den >= lit<T>(kEps));
+    const T dden[3] = {alpha * beta * X[0] / rho, alpha * beta * X[1] / rho, alpha * X[2] / rho + (one - alpha)};
+    const T dden_dk[2] = {rho - X[2], alpha * xy2 / (lit<T>(2) * rho)};
+    for (int a = 0; a < 2; ++a) {
+      m[a] = X[a] / den;
+      const T scaled = m[a] / den;
+      for (int b = 0; b < 3; ++b) JX[a * 3 + b] = lit<T>(a == b ? 1 : 0) / den - scaled * dden[b];
+      for (int i = 0; i < 2; ++i) Jk[a * 2 + i] = -(scaled * dden_dk[i]);
+    }
+    return valid;
+  }
+};
+
+struct Equirectangular {  // W, H: x = (atan2(X, Z) / 2 pi + 1/2) W, y = (1/2 - atan2(-Y, |(X, Z)|) / pi) H
+  static constexpr int kExtra = 2;
+  static constexpr bool kLanes = true;
+  static constexpr bool zero(int a, int i) { return a != i; }  // x on W only, y on H only
+  static constexpr bool zero_X(int a, int b) { return a == 0 && b == 1; }  // x does not see Y
+  template <typename T>
+  static auto apply(const T* k, const T* X, T* m, T* JX, T* Jk) {
+    constexpr double kPi = 3.14159265358979323846;
+    const T W = k[0], H = k[1], x = X[0], y = X[1], z = X[2];
+    const T h2 = x * x + z * z, h = lane_sqrt(h2), q = h2 + y * y, half = lit<T>(0.5);
+    const auto valid = h + lane_abs(y) >= lit<T>(kEps);
+    const T a = lane_atan2(x, z) / lit<T>(2 * kPi) + half, b = half - lane_atan2(-y, h) / lit<T>(kPi);
+    const T dtheta[3] = {z / h2, T{}, -x / h2};
+    const T dphi[3] = {y * x / (h * q), -h / q, y * z / (h * q)};
+    m[0] = a * W, m[1] = b * H;
+    for (int c = 0; c < 3; ++c) {
+      JX[c] = W * dtheta[c] / lit<T>(2 * kPi);
+      JX[3 + c] = -H * dphi[c] / lit<T>(kPi);
+    }
+    Jk[0] = a, Jk[1] = T{}, Jk[2] = T{}, Jk[3] = b;
+    return valid;
+  }
+};
+
+// x = f m + c of a custom map (Focal 0: x = m), its Jacobians (null: not wanted); nan where the
+// map has no projection, the structural zeros (focal lengths, principal point) 0 always.
+template <int Focal, class Map>
+struct CustomProjection {
+  static constexpr int kOffset = Focal ? Focal + 2 : 0;
+  static constexpr int kP = kOffset + Map::kExtra;
+  static constexpr bool kLanes = Map::kLanes;
+  static constexpr bool zero_params(int a, int i) {
+    return i >= kOffset ? Map::zero(a, i - kOffset) : ((Focal == 2 && i < 2 && i != a) || (i == Focal + 1 - a));
+  }
+  static constexpr bool zero_X(int a, int b) { return Map::zero_X(a, b); }
+
+  template <typename T>
+  static void compute(const T* p, const T* X, T* x_out, T* Jp_out, T* JX_out) {
+    T m[2], JmX[6], Jk[2 * Map::kExtra];
+    const auto valid = Map::apply(p + kOffset, X, m, JmX, Jk);
+    const T nan = lit<T>(std::numeric_limits<double>::quiet_NaN()), one = lit<T>(1);
+    const T f[2] = {Focal ? p[0] : one, Focal == 2 ? p[1] : (Focal ? p[0] : one)};
+    const T c[2] = {Focal ? p[Focal] : T{}, Focal ? p[Focal + 1] : T{}};
+    for (int a = 0; a < 2; ++a) x_out[a] = valid ? f[a] * m[a] + c[a] : nan;
+    if (JX_out)
+      for (int i = 0; i < 6; ++i) JX_out[i] = zero_X(i / 3, i % 3) ? T{} : (valid ? f[i / 3] * JmX[i] : nan);
+    if (Jp_out) {
+      for (int a = 0; a < 2; ++a) {
+        T* row = Jp_out + a * kP;
+        for (int i = 0; i < kOffset; ++i) row[i] = T{};
+        if constexpr (Focal > 0) {
+          row[Focal == 1 ? 0 : a] = valid ? m[a] : nan;
+          row[Focal + a] = valid ? one : nan;
+        }
+        for (int i = 0; i < Map::kExtra; ++i)
+          row[kOffset + i] = Map::zero(a, i) ? T{}
+                             : valid        ? (Focal ? f[a] * Jk[a * Map::kExtra + i] : Jk[a * Map::kExtra + i])
+                                            : nan;
+      }
+    }
+  }
+};
+
 // x = f m + c of a pinhole or fisheye plane, its Jacobians (Jp: 2 x P, JX: 2 x 3; null: not wanted).
 // Written for lanes (T a vector, imgeom_lanes.h): COLMAP's depth test and the fisheye map's
 // branches are selections, lane by lane; a lane that fails the depth test gets nan.
 template <int Focal, bool Fisheye, class D>
 struct Projection {
   static constexpr int kP = Focal + 2 + D::kExtra;
+  static constexpr bool kLanes = D::kLanes;
   // The structural zeros of J_params (2 x P) and J_X (2 x 3), as cameras.py's _structural_zeros.
   static constexpr bool zero_params(int a, int i) {
     return (Focal == 2 && i < 2 && i != a) || (i == Focal + 1 - a) || (i >= Focal + 2 && D::zero(a, i - Focal - 2));
@@ -257,7 +416,7 @@ struct Projection {
 template <class Proj>
 struct CameraProjectOp : OpTraits {
   static constexpr size_t kArity = 2;
-  static constexpr bool kLanes = true;
+  static constexpr bool kLanes = Proj::kLanes;
   static constexpr int kP = Proj::kP;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
   template <typename T> static void value(const Elem<T, 2>& e, T* out) {
@@ -283,6 +442,14 @@ struct CameraProjectOp : OpTraits {
     static constexpr const char* kArgs = "params:" #P ";X:3";                                    \
   };
 
+// A custom map's model (no plane, no distortion of it).
+#define IMGEOM_CUSTOM_CAMERA_OP(Struct, name, P, Focal, Map)                                 \
+  struct Struct : CameraProjectOp<camera::CustomProjection<Focal, camera::Map>> {            \
+    static_assert(camera::CustomProjection<Focal, camera::Map>::kP == P, #Struct " P");      \
+    static constexpr const char* kName = "project_" name;                                    \
+    static constexpr const char* kArgs = "params:" #P ";X:3";                                \
+  };
+
 IMGEOM_CAMERA_OP(ProjectSimplePinholeOp, "simple_pinhole", 3, 1, false, NoDistortion)
 IMGEOM_CAMERA_OP(ProjectPinholeOp, "pinhole", 4, 2, false, NoDistortion)
 IMGEOM_CAMERA_OP(ProjectSimpleRadialOp, "simple_radial", 4, 1, false, Radial<1>)
@@ -296,24 +463,38 @@ IMGEOM_CAMERA_OP(ProjectThinPrismFisheyeOp, "thin_prism_fisheye", 12, 2, true, T
 IMGEOM_CAMERA_OP(ProjectRadTanThinPrismFisheyeOp, "rad_tan_thin_prism_fisheye", 16, 2, true, RadTanThinPrismFisheye)
 IMGEOM_CAMERA_OP(ProjectSimpleFisheyeOp, "simple_fisheye", 3, 1, true, NoDistortion)
 IMGEOM_CAMERA_OP(ProjectFisheyeOp, "fisheye", 4, 2, true, NoDistortion)
+IMGEOM_CAMERA_OP(ProjectFovOp, "fov", 5, 2, false, Fov)
+IMGEOM_CUSTOM_CAMERA_OP(ProjectSimpleDivisionOp, "simple_division", 4, 1, Division)
+IMGEOM_CUSTOM_CAMERA_OP(ProjectDivisionOp, "division", 5, 2, Division)
+IMGEOM_CUSTOM_CAMERA_OP(ProjectEucmOp, "eucm", 6, 2, Eucm)
+IMGEOM_CUSTOM_CAMERA_OP(ProjectEquirectangularOp, "equirectangular", 2, 0, Equirectangular)
 
 }  // namespace imgeom
 
 // clang-format off
-// The camera ops with C++ kernels (compiled in imgeom_camera_kernels.cpp); cameras.CPP_MODELS
-// names the same models on the Python side (a test checks the two agree).
-#define IMGEOM_CAMERA_OPS(X)                     \
+// The camera ops with C++ kernels, in two translation units of about equal compile time
+// (imgeom_camera_kernels.cpp: the pinhole kind and the custom maps; imgeom_fisheye_kernels.cpp:
+// the fisheye kind); cameras.CPP_MODELS names the same models on the Python side (a test checks
+// the two agree).
+#define IMGEOM_PINHOLE_CAMERA_OPS(X)             \
   X(::imgeom::ProjectSimplePinholeOp)            \
   X(::imgeom::ProjectPinholeOp)                  \
   X(::imgeom::ProjectSimpleRadialOp)             \
   X(::imgeom::ProjectRadialOp)                   \
   X(::imgeom::ProjectOpencvOp)                   \
-  X(::imgeom::ProjectOpencvFisheyeOp)            \
   X(::imgeom::ProjectFullOpencvOp)               \
+  X(::imgeom::ProjectFovOp)                      \
+  X(::imgeom::ProjectSimpleDivisionOp)           \
+  X(::imgeom::ProjectDivisionOp)                 \
+  X(::imgeom::ProjectEucmOp)                     \
+  X(::imgeom::ProjectEquirectangularOp)
+#define IMGEOM_FISHEYE_CAMERA_OPS(X)             \
+  X(::imgeom::ProjectOpencvFisheyeOp)            \
   X(::imgeom::ProjectSimpleRadialFisheyeOp)      \
   X(::imgeom::ProjectRadialFisheyeOp)            \
   X(::imgeom::ProjectThinPrismFisheyeOp)         \
   X(::imgeom::ProjectRadTanThinPrismFisheyeOp)   \
   X(::imgeom::ProjectSimpleFisheyeOp)            \
   X(::imgeom::ProjectFisheyeOp)
+#define IMGEOM_CAMERA_OPS(X) IMGEOM_PINHOLE_CAMERA_OPS(X) IMGEOM_FISHEYE_CAMERA_OPS(X)
 // clang-format on

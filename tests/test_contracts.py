@@ -222,9 +222,11 @@ def _structural_zeros(case):
     return masks
 
 
-@pytest.mark.parametrize("case", CPP_CASES, ids=lambda c: c.name)
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")], ids=["nan", "inf"])
 def test_structural_zeros_are_zero_for_non_finite_inputs_on_both_backends(case, bad):
+    """Every op, the torch path and (where it has one) the C++ kernel: an entry that is 0 at
+    random inputs stays 0 with a nan or inf in any argument."""
     with torch_imgeom.use_backend("torch"):
         masks = _structural_zeros(case)
     for i in range(case.arity):
@@ -233,7 +235,7 @@ def test_structural_zeros_are_zero_for_non_finite_inputs_on_both_backends(case, 
         flat[0] = bad
         inputs[i] = flat.reshape(inputs[i].shape)
         results = {}
-        for backend in ["torch", "cpp"] if torch_imgeom.has_cpp_extension() else ["torch"]:
+        for backend in ["torch", "cpp"] if torch_imgeom.has_cpp_extension() and case.op.cpp else ["torch"]:
             with torch_imgeom.use_backend(backend):
                 _, *jacs = case.jac(*inputs)
             for mask, j in zip(masks, jacs, strict=True):

@@ -499,7 +499,8 @@ def _project_jacobians(
 def _structural_zeros(spec: Spec, P: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """``(J_params (2, P), J_X (2, 3))`` bool: the entries that are 0 for every input (csrc/imgeom_cameras.h
     names the same): the other focal length and principal-point coordinate of a row, the thin
-    prisms' other row, and for a pinhole plane without distortion x's Y and y's X."""
+    prisms' other row, for a pinhole plane without distortion x's Y and y's X, and equirectangular's
+    other image size and x's Y."""
     zero_params = torch.zeros(2, P, dtype=torch.bool, device=device)
     zero_X = torch.zeros(2, 3, dtype=torch.bool, device=device)
     F = spec.focal
@@ -514,6 +515,8 @@ def _structural_zeros(spec: Spec, P: int, device: torch.device) -> tuple[torch.T
         zero_params[0, F + 2 + 10] = zero_params[0, F + 2 + 11] = True
     if spec.kind == "pinhole" and spec.distortion is None:
         zero_X[0, 1] = zero_X[1, 0] = True
+    if spec.name == "EQUIRECTANGULAR":  # x on (w, X, Z) only, y on h
+        zero_params[0, 1] = zero_params[1, 0] = zero_X[0, 1] = True
     return zero_params, zero_X
 
 
@@ -559,9 +562,17 @@ def _inverse_jacobians(spec: Spec, params: torch.Tensor, U: torch.Tensor) -> tup
     J_u = J_X[..., :2]
     a, b, c, d = J_u[..., 0, 0], J_u[..., 0, 1], J_u[..., 1, 0], J_u[..., 1, 1]
     inverse = torch.stack([torch.stack([d, -b], -1), torch.stack([-c, a], -1)], -2) / (a * d - b * c)[..., None, None]
+    # the projection's structural zeros carry over (an off-diagonal 0 of J_u is one of its inverse;
+    # an entry of inverse @ J_p whose every product has a structural 0 factor is one): kept 0 for
+    # every input, as the projection's, where a nan or inf elsewhere would spread through the solve
+    zero_p, zero_X = _structural_zeros(spec, J_p.shape[-1], J_p.device)
+    zero_inverse = torch.zeros(2, 2, dtype=torch.bool, device=J_p.device)
+    zero_inverse[0, 1], zero_inverse[1, 0] = zero_X[0, 1], zero_X[1, 0]
+    zero_solved = (zero_inverse[:, :, None] | zero_p[None, :, :]).all(1)
+    inverse = torch.where(zero_inverse, 0.0, inverse)
     zero_row = torch.zeros_like(inverse[..., :1, :])
     J_x = torch.cat([inverse, zero_row], -2)
-    J_params = torch.cat([-(inverse @ J_p), torch.zeros_like(J_p[..., :1, :])], -2)
+    J_params = torch.cat([torch.where(zero_solved, 0.0, -(inverse @ J_p)), torch.zeros_like(J_p[..., :1, :])], -2)
     return J_params, J_x
 
 
@@ -664,9 +675,9 @@ MODELS: dict[str, Model] = {}
 #: pinhole plane, of the fisheye plane, a custom map, one without focal lengths); the others share
 #: that code and run its core (``Op.matrix``).
 FULL_MATRIX = ("OPENCV", "OPENCV_FISHEYE", "EUCM", "EQUIRECTANGULAR")
-#: The models whose projection has a C++ kernel (csrc/imgeom_cameras.h, IMGEOM_CAMERA_OPS): the
-#: pinhole and fisheye kinds; FOV and the custom maps run the torch path on every backend, and every
-#: unprojection (Newton with the IFT) is torch, calling the projection's kernels.
+#: The models whose projection has a C++ kernel (csrc/imgeom_cameras.h, IMGEOM_CAMERA_OPS): all 18
+#: (FOV's one element at a time, the others in lanes). Every unprojection (Newton with the IFT) is
+#: torch, calling the projection's kernels.
 CPP_MODELS = (
     "SIMPLE_PINHOLE",
     "PINHOLE",
@@ -681,6 +692,11 @@ CPP_MODELS = (
     "RAD_TAN_THIN_PRISM_FISHEYE",
     "SIMPLE_FISHEYE",
     "FISHEYE",
+    "FOV",
+    "SIMPLE_DIVISION",
+    "DIVISION",
+    "EUCM",
+    "EQUIRECTANGULAR",
 )
 
 
