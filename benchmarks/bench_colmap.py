@@ -125,7 +125,8 @@ def bundle_adjustment(lines: list[str], sizes: list[int]) -> list[dict]:
         "## Bundle adjustment vs pycolmap (1 thread)",
         "",
         "Synthetic: one SIMPLE_RADIAL camera, 35 points per image, track length 6, keypoint noise 1 px,",
-        "noisy poses and points. pycolmap's own auto solver choice; ours `solver='auto'`.",
+        "noisy poses and points. pycolmap's own auto solver choice; ours `solver='auto'`. Best of 3 below",
+        "400 images, one run above.",
         "",
         "| images | observations | pycolmap s (iterations, solver) | ours s (iterations, solver) | ours / pycolmap "
         "| final cost, relative difference |",
@@ -143,13 +144,20 @@ def bundle_adjustment(lines: list[str], sizes: list[int]) -> list[dict]:
         for image_id in sorted(reference.reg_image_ids()):
             config.add_image(image_id)
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-        start = time.perf_counter()
-        summary = pycolmap.create_default_bundle_adjuster(options, config, reference).solve().ceres_summary
-        theirs = time.perf_counter() - start
+        # best of 3 below 400 images (a solve of 0.1 s varies by 2x on this shared machine), once above;
+        # each of pycolmap's solves on a fresh copy of the noisy model
+        repeat = 3 if size < 400 else 1
+        theirs = ours = float("inf")
+        for _ in range(repeat):
+            model = pycolmap.Reconstruction(reference)
+            start = time.perf_counter()
+            summary = pycolmap.create_default_bundle_adjuster(options, config, model).solve().ceres_summary
+            theirs = min(theirs, time.perf_counter() - start)
         colmap.bundle_adjust(ours_input, max_iterations=1)  # warm (first-call setup)
-        start = time.perf_counter()
-        result = colmap.bundle_adjust(ours_input)
-        ours = time.perf_counter() - start
+        for _ in range(repeat):
+            start = time.perf_counter()
+            result = colmap.bundle_adjust(ours_input)
+            ours = min(ours, time.perf_counter() - start)
         difference = (result.final_cost - summary.final_cost) / summary.final_cost
         steps = summary.num_successful_steps + summary.num_unsuccessful_steps
         solver = str(summary.linear_solver_type_used).split(".")[-1].lower()

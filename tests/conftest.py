@@ -90,8 +90,11 @@ WEIGHTED_CUBE = Op(
 
 def pytest_collection_modifyitems(config, items):
     """Deselect the 'cpp' run of an op without a C++ kernel: the backend fixture runs it under
-    'auto', which takes the torch path again, the 'torch' run's test twice (the camera models: 36
-    ops). That 'cpp' refuses such an op is tested on its own (test_transforms.py)."""
+    'auto', which takes the torch path again, the 'torch' run's test twice (the unprojections: 18
+    ops). That 'cpp' refuses such an op is tested on its own (test_transforms.py).
+
+    Then the heavy tests first (a stable sort): xdist hands tests out in this order, so a 100 s
+    test collected last (test_verify.py's table) no longer leaves one worker running alone at the end."""
     keep, dropped = [], []
     for item in items:
         callspec = getattr(item, "callspec", None)
@@ -104,3 +107,4 @@ def pytest_collection_modifyitems(config, items):
     if dropped:
         config.hook.pytest_deselected(items=dropped)
         items[:] = keep
+    items.sort(key=lambda item: item.get_closest_marker("heavy") is None)

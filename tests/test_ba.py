@@ -447,6 +447,7 @@ def _rank(rank, world, init, path, solver, out):
         dist.destroy_process_group()
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("solver", ["iterative_schur", "dense_schur"])
 def test_two_gloo_ranks_give_the_one_process_result(tmp_path, problems, solver):
     import torch.multiprocessing as mp
@@ -466,6 +467,7 @@ def _example(*args, env=None):
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
 
 
+@pytest.mark.heavy
 def test_the_example_prints_ceres_style_lines_then_exactly_three(tmp_path):
     run = _example(str(SHRINK), "--fix-intrinsics", "--fix-first-camera", "--plot", str(tmp_path / "ba.png"))
     assert run.returncode == 0, run.stderr
@@ -478,6 +480,7 @@ def test_the_example_prints_ceres_style_lines_then_exactly_three(tmp_path):
     assert (tmp_path / "ba.png").stat().st_size > 10_000
 
 
+@pytest.mark.heavy
 def test_the_example_under_torchrun_on_two_processes():
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [

@@ -499,6 +499,7 @@ def test_cpp_extension_error_says_the_file_is_missing(tmp_path):
     assert "extension file torch_imgeom/_C*.so is missing" in error and "circular" not in error
 
 
+@pytest.mark.heavy
 def test_verify_runs_with_torch_alone(tmp_path):
     """No numpy, no kornia: the table still runs, kornia's column shows '-'."""
     blocker = tmp_path / "sitecustomize.py"
@@ -566,6 +567,7 @@ torch.save(out, sys.argv[1])
 """
 
 
+@pytest.mark.heavy
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
 def test_the_generic_kernels_agree_with_the_avx2_ones(tmp_path):
     """TORCH_IMGEOM_NO_AVX2=1 runs the copies a CPU without AVX2 gets (refine_pose's lanes, the BA
@@ -623,6 +625,7 @@ torch.save(out, sys.argv[1])
 """
 
 
+@pytest.mark.heavy
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
 def test_the_lane_loops_agree_with_one_element_at_a_time(tmp_path):
     """TORCH_IMGEOM_NO_LANES=1 runs every op one element at a time. Every op's value, backward and

@@ -61,6 +61,7 @@ def test_explicit_cpp_with_unsupported_dtype_is_an_error_not_a_fallback():
         torch_imgeom.jacobians.rotate_angle_axis(omega.to("meta"), v.to("meta"))
 
 
+@pytest.mark.heavy
 def test_environment_variable_chooses_the_backend():
     code = (
         "import torch, torch_imgeom as t; w = torch.randn(2, 3, requires_grad=True);"

@@ -213,6 +213,7 @@ def _cases():
                 yield pytest.param(solver, backend, loss, id=f"{solver.name}-{backend}-{loss}")
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize(("solver", "backend", "loss"), list(_cases()))
 def test_gradient_equals_finite_differences_of_polished_solutions(solver, backend, loss):
     start, data = solver.make()

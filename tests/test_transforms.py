@@ -119,6 +119,7 @@ def _loss(ops, inputs):
     return total
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("requires_grad", [True, False], ids=["grad", "no_grad"])
 @pytest.mark.parametrize("dynamic", [False, True], ids=["static", "dynamic"])
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -1,17 +1,32 @@
 """`python -m torch_imgeom.verify` (what `make demo` starts with) passes on every backend."""
 
-from torch_imgeom import verify
+import pytest
+
+from torch_imgeom import has_cpp_extension, verify
+from torch_imgeom._op import REGISTRY as OPS
 from torch_imgeom._op import registry
 
 
-def test_verify_table_has_a_passing_row_per_op_and_backend(capsys):
-    assert verify.main([]) == 0
+@pytest.mark.heavy
+@pytest.mark.parametrize("op", [op.name for op in registry()])
+def test_verify_table_has_a_passing_row_per_op_and_backend(op, capsys):
+    """`python -m torch_imgeom.verify` op by op (the whole table is 100 s on one worker): a passing
+    row for each backend the op runs on."""
+    assert verify.main(["--op", op]) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.endswith(" yes") or line.endswith(" NO")]
     assert rows and all(line.endswith(" yes") for line in rows)
-    for op in registry():
-        assert any(f" {op.name} " in line for line in rows), op.name
+    backends = {"torch", "cpp"} if has_cpp_extension() and OPS[op].cpp else {"torch"}
+    assert {line.split()[0] for line in rows} == backends
+    assert all(line.split()[1] == op for line in rows)
     assert "all rows pass" in out
+
+
+def test_verify_says_when_kornia_is_not_there(monkeypatch, capsys):
+    """Without kornia its column is '-' and the table says why (it once showed '-' silently)."""
+    monkeypatch.setattr(verify, "_kornia_available", lambda: False)
+    assert verify.main(["--backend", "torch", "--op", "rotate_angle_axis"]) == 0
+    assert "kornia is not installed" in capsys.readouterr().out
 
 
 def test_verify_fails_rows_that_break_their_bounds(monkeypatch, capsys):

@@ -29,6 +29,7 @@ Exits non-zero if any row fails its bounds (printed in the header). Needs torch 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import sys
 import time
@@ -138,6 +139,10 @@ def _f32_ulps(op: Op, inputs: Inputs) -> float:
         scale = b.abs().amax(dim=-1).clamp_min(tiny) * kappa
         worst = max(worst, ((a - b).abs().amax(dim=-1) / (eps * scale)).max().item())
     return worst
+
+
+def _kornia_available() -> bool:
+    return importlib.util.find_spec("kornia") is not None
 
 
 def _kornia(op: Op, inputs: Inputs) -> float | None:
@@ -332,6 +337,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{'backend':7} {'op':32} {'inputs':18} {'jacrev':>8} {'fd':>8} {'vjp':>8} {'f32 ulps':>8} "
         f"{'2nd':>8} {'gradchk':>7} {'gradgrad':>8} {'kornia':>8}{families}  ok"
     )
+    if not _kornia_available():
+        print("kornia is not installed: the kornia column is skipped ('-'); pip install kornia to compare")
     print(header)
     print("-" * len(header))
     start = time.perf_counter()
