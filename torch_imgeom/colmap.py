@@ -119,7 +119,9 @@ class Reconstruction:
     def point_errors(self) -> torch.Tensor:
         """``(N,)`` each point's mean reprojection error over its observations, pixels (COLMAP's
         ``UpdatePoint3DErrors``; what ``errors`` holds after ``bundle_adjust``)."""
-        image_index, point_index, xy = self.observations()
+        return self._point_errors(*self.observations())
+
+    def _point_errors(self, image_index: torch.Tensor, point_index: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         norms = torch.linalg.vector_norm(self._residuals(image_index, point_index, xy), dim=-1)
         total = torch.zeros(self.point3D_ids.numel(), dtype=F64).index_add_(0, point_index, norms)
         counts = torch.bincount(point_index, minlength=self.point3D_ids.numel())
@@ -753,7 +755,7 @@ def bundle_adjust(
             adjusted.cameras[c].params = refined[int(members[0]), 6:].clone()
     adjusted.points3D = out.points.clone()
     _update_frame_poses(adjusted)
-    adjusted.errors = adjusted.point_errors()
+    adjusted.errors = adjusted._point_errors(image_index, point_index, xy)  # the observations did not change
     return BundleAdjustmentResult(
         reconstruction=adjusted,
         initial_cost=out.initial_cost,
