@@ -28,7 +28,7 @@
 
 TORCH_LIBRARY(torch_imgeom, m) {
   IMGEOM_OPS(IMGEOM_DEFINE)
-  // "op:args:min_sizes" of every op, for tests/test_cpp.py (the declarations agree with Python's).
+  // "op:args:min_sizes" of every op, for tests/test_contracts.py (the declarations agree with Python's).
   m.def("_signatures() -> str[]");
   // The kernels' thread count on the calling thread (0: torch's); returns the previous
   // override. The bundle adjuster runs torch's own ops on one thread and its kernels on these.

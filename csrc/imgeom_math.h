@@ -734,7 +734,7 @@ inline void normalize_jacobians(const T* v, T* out, T* J, int64_t m) {
 //   value(e, out), vjp(e, grad, grads), jacobians(e, out, jacs)
 // where e.in[j] points at input j's row, e.dims holds the symbols' sizes in the order they
 // first appear in kArgs, and e.k holds the Rodrigues coefficients of e.in[0] for ops with
-// kRodrigues (computed a block at a time, vectorized). tests/test_cpp.py checks that every
+// kRodrigues (computed a block at a time, vectorized). tests/test_contracts.py checks that every
 // declaration agrees with its Python Op.
 
 template <typename T, size_t N>

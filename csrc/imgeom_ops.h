@@ -1,8 +1,9 @@
-// An op declared once (a struct of imgeom_math.h) becomes three dispatcher ops here:
+// An op declared once (a struct of imgeom_math.h) becomes four dispatcher ops here:
 //
 //   name(*inputs) -> value
 //   name_backward(grad, *inputs) -> one gradient per input, with the input's shape
 //   name_jacobians(*inputs) -> (value, J_1, ..., J_k) over the broadcast batch
+//   name_jacobians_out(*inputs, *, value, J_1, ..., J_k) -> () the same, into given tensors
 //
 // The templates below validate a call (with the words of torch_imgeom/_checks.py: raw ops
 // are public, torch.ops.torch_imgeom.*), flatten the broadcast batch without copies

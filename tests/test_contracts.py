@@ -9,6 +9,7 @@ import ast
 import json
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -748,3 +749,28 @@ def test_the_installed_version_is_the_package_s():
     assert importlib.metadata.version("torch_imgeom") == torch_imgeom.__version__
     setup = (pathlib.Path(__file__).resolve().parents[1] / "setup.py").read_text()
     assert "version=_version()" in setup and re.search(r'python_requires=">=3\.11"', setup)
+
+
+# --- what the comments and docs name exists -----------------------------------------------------
+
+
+def test_every_test_file_a_comment_or_doc_names_exists():
+    """Comments and docs that point at a test file point at one that exists (eight once named
+    test_ops_generated.py, test_cpp.py, test_series.py and test_compile.py, none of them real)."""
+    named: dict[str, list[str]] = {}
+    sources = [ROOT / "README.md", ROOT / "Makefile", ROOT / "setup.py", ROOT / "pyproject.toml"]
+    for folder, patterns in (("torch_imgeom", ("*.py",)), ("csrc", ("*.h", "*.cpp")), ("docs", ("*.md",)),
+                             ("tests", ("*.py",)), ("benchmarks", ("*.py", "*.md", "*.cc")),
+                             ("examples", ("*.py",))):  # fmt: skip
+        for pattern in patterns:
+            sources += sorted((ROOT / folder).rglob(pattern))
+    for path in sources:
+        for name in re.findall(r"\btest_[a-z0-9_]+\.py\b", path.read_text(errors="replace")):
+            named.setdefault(name, []).append(str(path.relative_to(ROOT)))
+    assert "test_contracts.py" in named and "test_transforms.py" in named  # the scan reads the files
+    missing = {name: where for name, where in named.items() if not (ROOT / "tests" / name).exists()}
+    # this test's docstring names the four that once were wrong
+    for old in ("test_ops_generated.py", "test_cpp.py", "test_series.py", "test_compile.py"):
+        if set(missing.get(old, ())) == {"tests/test_contracts.py"}:
+            del missing[old]
+    assert not missing, missing

@@ -1,5 +1,5 @@
 """The C++ ops inside PyTorch: opcheck, torch.func, and the backend choice (torch.compile on both
-paths: tests/test_compile.py)."""
+paths: tests/test_transforms.py's test_compile_fullgraph_matches_eager)."""
 
 import os
 import subprocess

@@ -2,7 +2,7 @@
 
 Errors name the function, the argument, what it got and what was expected: ValueError for
 shapes and devices, TypeError for types and dtypes. The C++ kernels check raw-op calls with
-the same words (``csrc/imgeom_ops.h``); ``tests/test_ops_generated.py`` compares the two.
+the same words (``csrc/imgeom_ops.h``); ``tests/test_contracts.py`` compares the two.
 """
 
 from __future__ import annotations

@@ -1,11 +1,12 @@
 """The C++ kernels of an op: teaching PyTorch about them, and the Function that runs them.
 
-Every op with a kernel has three dispatcher ops in the ``torch_imgeom`` namespace, declared
+Every op with a kernel has four dispatcher ops in the ``torch_imgeom`` namespace, declared
 and implemented in ``csrc/`` (``IMGEOM_OPS`` in ``imgeom_kernels.cpp``):
 
 - ``name(*inputs) -> value``;
 - ``name_backward(grad, *inputs) -> grads``: one gradient per input, with its shape;
-- ``name_jacobians(*inputs) -> (value, J_1, ..., J_k)`` over the broadcast batch.
+- ``name_jacobians(*inputs) -> (value, J_1, ..., J_k)`` over the broadcast batch;
+- ``name_jacobians_out(*inputs, *, value, J_1, ..., J_k)``: the same, written into given tensors.
 
 ``register`` gives each a fake (meta) kernel for ``torch.compile``, a vmap rule and an
 autograd formula (used by ``torch.compile`` and by direct calls of the raw ops): the value
@@ -148,7 +149,7 @@ def _differentiate(fn: Callable[..., tuple[torch.Tensor, ...]]) -> tuple[Callabl
 
 
 def register(op: Op) -> None:
-    """Fake kernels, autograd formulas and vmap rules of ``op``'s three dispatcher ops."""
+    """Fake kernels, autograd formulas and vmap rules of ``op``'s four dispatcher ops."""
     qualified = f"torch_imgeom::{op.name}"
     torch.library.register_fake(qualified, _fake_value(op))
     torch.library.register_fake(f"{qualified}_backward", _fake_backward(op))

@@ -19,7 +19,8 @@ Everything else is derived from the record: input validation (``validate``), the
 implementation (``__call__`` and ``jacobians``, through ``_backend.runs_on_cpp``), the
 autograd Functions (``_function``), the fake kernels and autograd registrations of the C++
 ops (``_cpp``), the ``torch_imgeom.jacobians`` functions, the rows of ``verify``, and every
-generated test (``tests/test_ops_generated.py``) and benchmark input.
+generated test (``tests/op_data.py`` reads the registry: ``tests/test_ops_core.py`` and the
+others) and benchmark input.
 """
 
 from __future__ import annotations
