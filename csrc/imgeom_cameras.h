@@ -42,11 +42,25 @@ inline void tangential(const T* u, T p1, T p2, T* t, T* Jt, T* Jp1, T* Jp2) {
   Jp2[1] = two * x * y;
 }
 
+// m = u s(r2) and its Jacobian s I + 2 s'(r2) u u^T, as cameras.py's _radial_scale forms them:
+// s * 0 off the diagonal too, so that a non-finite s gives the torch path's nan (IEEE arithmetic,
+// the same on both backends).
+template <typename T>
+inline void radial_scale(const T* u, T s, T ds, T* m, T* Ju) {
+  const T two_ds = lit<T>(2) * ds;
+  m[0] = u[0] * s;
+  m[1] = u[1] * s;
+  Ju[0] = s + two_ds * (u[0] * u[0]);
+  Ju[1] = s * lit<T>(0) + two_ds * (u[0] * u[1]);
+  Ju[2] = Ju[1];
+  Ju[3] = s + two_ds * (u[1] * u[1]);
+}
+
 // u (1 + c_0 r2 + ... + c_{n-1} r2^n): value, Ju (2x2), and d/dc_i = u r2^(i+1) into Jk's columns
 // cols[i] of a 2 x ldk matrix.
 template <typename T>
 inline void radial(const T* c, int n, const T* u, T* m, T* Ju, T* Jk, int ldk, const int* cols) {
-  const T r2 = u[0] * u[0] + u[1] * u[1], two = lit<T>(2);
+  const T r2 = u[0] * u[0] + u[1] * u[1];
   T s = lit<T>(1), ds{}, power = lit<T>(1);
   for (int i = 0; i < n; ++i) {
     ds += lit<T>(i + 1) * c[i] * power;
@@ -55,23 +69,20 @@ inline void radial(const T* c, int n, const T* u, T* m, T* Ju, T* Jk, int ldk, c
     Jk[cols[i]] = u[0] * power;
     Jk[ldk + cols[i]] = u[1] * power;
   }
-  m[0] = u[0] * s;
-  m[1] = u[1] * s;
-  // s I + 2 s' u u^T as cameras.py forms it: s * 0 off the diagonal too, so that a non-finite s
-  // gives the torch path's nan (IEEE arithmetic, the same on both backends)
-  Ju[0] = s + two * ds * u[0] * u[0];
-  Ju[1] = s * lit<T>(0) + two * ds * u[0] * u[1];
-  Ju[2] = Ju[1];
-  Ju[3] = s + two * ds * u[1] * u[1];
+  radial_scale(u, s, ds, m, Ju);
 }
 
 // The distortions: apply(k, u, m, Ju (2x2), Jk (2 x kExtra)); kLanes: written for lanes too (T a
 // vector); zero(a, i): Jk[a][i] is a structural zero (0 for every input, non-finite ones too: the
-// library's contract, checked by tests/test_contracts.py against both backends).
-struct NoDistortion {
-  static constexpr int kExtra = 0;
+// library's contract, checked by tests/test_contracts.py against both backends). The defaults:
+struct Piece {
   static constexpr bool kLanes = true;
   static constexpr bool zero(int, int) { return false; }
+  static constexpr bool zero_X(int, int) { return false; }  // the custom maps' J_X
+};
+
+struct NoDistortion : Piece {
+  static constexpr int kExtra = 0;
   template <typename T>
   static void apply(const T*, const T* u, T* m, T* Ju, T*) {
     m[0] = u[0], m[1] = u[1];
@@ -80,10 +91,8 @@ struct NoDistortion {
 };
 
 template <int K>
-struct Radial {  // SIMPLE_RADIAL, RADIAL and their fisheye twins (K = 1, 2), OPENCV_FISHEYE (K = 4)
+struct Radial : Piece {  // SIMPLE_RADIAL, RADIAL and their fisheye twins (K = 1, 2), OPENCV_FISHEYE (K = 4)
   static constexpr int kExtra = K;
-  static constexpr bool kLanes = true;
-  static constexpr bool zero(int, int) { return false; }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
     int cols[K];
@@ -92,10 +101,8 @@ struct Radial {  // SIMPLE_RADIAL, RADIAL and their fisheye twins (K = 1, 2), OP
   }
 };
 
-struct OpenCV {  // k1, k2, p1, p2
+struct OpenCV : Piece {  // k1, k2, p1, p2
   static constexpr int kExtra = 4;
-  static constexpr bool kLanes = true;
-  static constexpr bool zero(int, int) { return false; }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
     const int cols[2] = {0, 1};
@@ -108,10 +115,8 @@ struct OpenCV {  // k1, k2, p1, p2
   }
 };
 
-struct FullOpenCV {  // k1, k2, p1, p2, k3, k4, k5, k6: (1 + k1 r2 + k2 r4 + k3 r6) / (1 + k4 r2 + k5 r4 + k6 r6)
+struct FullOpenCV : Piece {  // k1, k2, p1, p2, k3, k4, k5, k6: (1 + k1 r2 + k2 r4 + k3 r6) / (1 + k4 r2 + k5 r4 + k6 r6)
   static constexpr int kExtra = 8;
-  static constexpr bool kLanes = true;
-  static constexpr bool zero(int, int) { return false; }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
     const T one = lit<T>(1), two = lit<T>(2), three = lit<T>(3);
@@ -140,9 +145,8 @@ struct FullOpenCV {  // k1, k2, p1, p2, k3, k4, k5, k6: (1 + k1 r2 + k2 r4 + k3 
   }
 };
 
-struct ThinPrismFisheye {  // k1, k2, p1, p2, k3, k4, sx1, sy1
+struct ThinPrismFisheye : Piece {  // k1, k2, p1, p2, k3, k4, sx1, sy1
   static constexpr int kExtra = 8;
-  static constexpr bool kLanes = true;
   static constexpr bool zero(int a, int i) { return (a == 1 && i == 6) || (a == 0 && i == 7); }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
@@ -163,9 +167,8 @@ struct ThinPrismFisheye {  // k1, k2, p1, p2, k3, k4, sx1, sy1
   }
 };
 
-struct RadTanThinPrismFisheye {  // k0..k5, p0, p1, s0..s3 (Aria's Fisheye624)
+struct RadTanThinPrismFisheye : Piece {  // k0..k5, p0, p1, s0..s3 (Aria's Fisheye624)
   static constexpr int kExtra = 12;
-  static constexpr bool kLanes = true;
   static constexpr bool zero(int a, int i) { return (a == 1 && (i == 8 || i == 9)) || (a == 0 && (i == 10 || i == 11)); }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
@@ -198,10 +201,9 @@ struct RadTanThinPrismFisheye {  // k0..k5, p0, p1, s0..s3 (Aria's Fisheye624)
 // r2 < 1e-4, the closed form), computed in double for every dtype as there (dF/domega is a
 // difference of O(1) terms) and rounded to T after. One element at a time (kLanes false: no
 // vector tan).
-struct Fov {
+struct Fov : Piece {
   static constexpr int kExtra = 1;
   static constexpr bool kLanes = false;
-  static constexpr bool zero(int, int) { return false; }
   static void factor(double r2, double omega, double* F, double* F_r2, double* F_w) {
     const double o2 = omega * omega;
     if (o2 < 1e-4) {
@@ -225,12 +227,8 @@ struct Fov {
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {
     double F, F_r2, F_w;
     factor(static_cast<double>(u[0] * u[0] + u[1] * u[1]), static_cast<double>(k[0]), &F, &F_r2, &F_w);
-    const T s = static_cast<T>(F), ds = static_cast<T>(F_r2), sw = static_cast<T>(F_w), two = T(2);
-    m[0] = u[0] * s, m[1] = u[1] * s;
-    Ju[0] = s + two * ds * (u[0] * u[0]);
-    Ju[1] = s * T(0) + two * ds * (u[0] * u[1]);
-    Ju[2] = s * T(0) + two * ds * (u[1] * u[0]);
-    Ju[3] = s + two * ds * (u[1] * u[1]);
+    radial_scale(u, static_cast<T>(F), static_cast<T>(F_r2), m, Ju);
+    const T sw = static_cast<T>(F_w);
     Jk[0] = u[0] * sw, Jk[1] = u[1] * sw;
   }
 };
@@ -238,11 +236,8 @@ struct Fov {
 // The custom maps of the camera point (cameras.py's _division_map, _eucm_map,
 // _equirectangular_map): apply(k, X, m, JX (2x3), Jk (2 x kExtra)) returns where the point
 // projects (a bool or a lane mask); zero and zero_X name the structural zeros of Jk and JX.
-struct Division {  // k: m = r (X, Y), r = 2 / (Z + sqrt(Z^2 - 4 k rho^2)); no depth test (COLMAP's)
+struct Division : Piece {  // k: m = r (X, Y), r = 2 / (Z + sqrt(Z^2 - 4 k rho^2)); no depth test (COLMAP's)
   static constexpr int kExtra = 1;
-  static constexpr bool kLanes = true;
-  static constexpr bool zero(int, int) { return false; }
-  static constexpr bool zero_X(int, int) { return false; }
   template <typename T>
   static auto apply(const T* k, const T* X, T* m, T* JX, T* Jk) {
     const T rho2 = X[0] * X[0] + X[1] * X[1], disc2 = X[2] * X[2] - lit<T>(4) * rho2 * k[0];
@@ -259,11 +254,8 @@ struct Division {  // k: m = r (X, Y), r = 2 / (Z + sqrt(Z^2 - 4 k rho^2)); no d
   }
 };
 
-struct Eucm {  // alpha, beta: m = (X, Y) / (alpha rho + (1 - alpha) Z), rho = sqrt(beta (X^2 + Y^2) + Z^2)
+struct Eucm : Piece {  // alpha, beta: m = (X, Y) / (alpha rho + (1 - alpha) Z), rho = sqrt(beta (X^2 + Y^2) + Z^2)
   static constexpr int kExtra = 2;
-  static constexpr bool kLanes = true;
-  static constexpr bool zero(int, int) { return false; }
-  static constexpr bool zero_X(int, int) { return false; }
   template <typename T>
   static auto apply(const T* k, const T* X, T* m, T* JX, T* Jk) {
     const T alpha = k[0], beta = k[1], one = lit<T>(1), xy2 = X[0] * X[0] + X[1] * X[1];
@@ -283,9 +275,8 @@ struct Eucm {  // alpha, beta: m = (X, Y) / (alpha rho + (1 - alpha) Z), rho = s
   }
 };
 
-struct Equirectangular {  // W, H: x = (atan2(X, Z) / 2 pi + 1/2) W, y = (1/2 - atan2(-Y, |(X, Z)|) / pi) H
+struct Equirectangular : Piece {  // W, H: x = (atan2(X, Z) / 2 pi + 1/2) W, y = (1/2 - atan2(-Y, |(X, Z)|) / pi) H
   static constexpr int kExtra = 2;
-  static constexpr bool kLanes = true;
   static constexpr bool zero(int a, int i) { return a != i; }  // x on W only, y on H only
   static constexpr bool zero_X(int a, int b) { return a == 0 && b == 1; }  // x does not see Y
   template <typename T>

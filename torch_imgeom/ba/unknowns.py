@@ -113,12 +113,13 @@ class SharedUnknowns:
         self.unknown_block, self.position = unknown_block, position
         self.num_blocks, self.block_size = num_blocks, int(counts.max()) if self.size else 0
         self.workspace = Workspace()  # reduce's dense matrices, reused step to step
-        cells = self.column_or_dump.reshape(self.Cf, self.nc)
-        self._cell_rows = cells[:, :, None].expand(-1, -1, self.nc)  # each diagonal block's entries
-        self._cell_cols = cells[:, None, :].expand(-1, self.nc, -1)
         self.late = _late_unknowns(self.kept_unknown, self.size)
-        late_cells = (self._cell_cols >= self.late) & (self._cell_cols < self.size)  # not the dump
-        self._late_cells = (late_cells, self._cell_rows[late_cells], self._cell_cols[late_cells] - self.late)
+        # the entries of the diagonal blocks in the late unknowns' columns (not the dump's): where reduce completes S
+        cells = self.column_or_dump.reshape(self.Cf, self.nc)
+        cell_rows = cells[:, :, None].expand(-1, -1, self.nc)
+        cell_cols = cells[:, None, :].expand(-1, self.nc, -1)
+        late_cells = (cell_cols >= self.late) & (cell_cols < self.size)
+        self._late_cells = (late_cells, cell_rows[late_cells], cell_cols[late_cells] - self.late)
 
     def to_unknowns(self, per_camera: torch.Tensor) -> torch.Tensor:
         out = per_camera.new_zeros(self.size)
