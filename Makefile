@@ -69,7 +69,8 @@ typecheck: venv
 # floor: lanes vs one element at a time, in L2 vs the traffic bound), benchmarks/layout_floor.cc (rows vs
 # structure-of-arrays planes: forward, backward, Jacobians), then benchmarks/bench_ba.py (bundle
 # adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points), then
-# benchmarks/bench_solver_gradients.py (gradients through refine_pose: our backward modes vs theseus's);
+# benchmarks/bench_solver_gradients.py (gradients through refine_pose: our backward modes vs theseus's), then
+# benchmarks/bench_colmap.py (COLMAP's cameras and bundle adjustment vs pycolmap and kornia);
 # writes benchmarks/results*.md and the plots.
 # roma and pypose (peers of the rotation ops in benchmarks/run.py) go in with --no-deps: both
 # declare torch, and pypose declares pytest and imports packaging (undeclared); those two come with
@@ -94,6 +95,7 @@ bench: ext $(VENV)/.bench-installed ceres
 	benchmarks/layout_floor > benchmarks/results_layout.md
 	$(PY) benchmarks/bench_ba.py
 	$(PY) benchmarks/bench_solver_gradients.py
+	$(PY) benchmarks/bench_colmap.py
 
 # The lane loops on rows against the same math on structure-of-arrays planes (benchmarks/layout_floor.cc):
 # csrc's headers without torch's, linked to libtorch_cpu for SLEEF (--no-as-needed: only weak references).

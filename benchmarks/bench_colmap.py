@@ -5,7 +5,9 @@
 1. Projections at N = 1e6 (OPENCV, OPENCV_FISHEYE; float32 and float64; 1 and 2 threads): our
    C++ kernels (value; value + both Jacobians; forward + backward of a sum), the torch path's
    Jacobians, kornia's ``distort_points`` with autograd (OPENCV only: kornia has no fisheye) and
-   pycolmap's batched ``img_from_cam`` (value only, float64). Best of 5.
+   pycolmap's batched ``img_from_cam`` (value only, float64). Best of 5. Then unprojections
+   (OPENCV, OPENCV_FISHEYE, FOV, EUCM; 1 thread) against pycolmap's ``cam_from_img`` and kornia's
+   ``undistort_points``.
 2. Bundle adjustment of pycolmap synthetic reconstructions (one SIMPLE_RADIAL camera, track length
    6, noisy poses, points and keypoints) from 40 to 400 images (1,000 with --full), 1 thread:
    pycolmap's bundle adjuster (its auto solver: dense Schur to 50 images, sparse Schur above)
@@ -95,6 +97,77 @@ def projections(lines: list[str]) -> None:
                 print(lines[-1], flush=True)
     torch.set_num_threads(1)
     lines.append("")
+
+
+def unprojections(lines: list[str]) -> None:
+    """Unprojections at N = 1e6, 1 thread: ours (C++ kernels, the torch path) against pycolmap's
+    batched ``cam_from_img`` (float64 value) and kornia's ``undistort_points`` with autograd (OPENCV)."""
+    import kornia
+    import pycolmap
+
+    from torch_imgeom import use_backend
+
+    N = 1_000_000
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(1)
+    X = torch.randn(N, 3, generator=g, dtype=torch.float64) * 0.3
+    X[:, 2] = 1 + X[:, 2].abs()
+    setups = {
+        "OPENCV": torch.tensor([500.0, 505.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -1e-3], dtype=torch.float64),
+        "OPENCV_FISHEYE": torch.tensor([400.0, 405.0, 320.0, 240.0, 0.05, 0.01, 5e-3, 1e-3], dtype=torch.float64),
+        "FOV": torch.tensor([500.0, 505.0, 320.0, 240.0, 0.6], dtype=torch.float64),
+        "EUCM": torch.tensor([420.0, 425.0, 320.0, 240.0, 0.5, 1.0], dtype=torch.float64),
+    }
+    lines += [
+        "## Unprojections, N = 1e6, 1 thread (ms, best of 3)",
+        "",
+        "| model | dtype | ours value | ours value + Jacobians | ours fwd+bwd | torch path value "
+        "| pycolmap cam_from_img | kornia undistort fwd+bwd | pycolmap / ours value | torch path / ours value "
+        "| kornia / ours fwd+bwd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, params in setups.items():
+        model = cameras.model(name)
+        cam = pycolmap.Camera(model=name, width=640, height=480, params=params.numpy())
+        for dtype in (torch.float32, torch.float64):
+            p = params.to(dtype)
+            x = model.project(params, X).to(dtype)
+            value = best(lambda p=p, x=x, model=model: model.unproject(p, x), repeat=3)
+            jac = best(lambda p=p, x=x, model=model: model.unproject_jacobians(p, x), repeat=3)
+
+            def fwd_bwd(p=p, x=x, model=model) -> None:
+                xr, pr = x.clone().requires_grad_(), p.clone().requires_grad_()
+                model.unproject(pr, xr).sum().backward()
+
+            both = best(fwd_bwd, repeat=3)
+            with use_backend("torch"):
+                torch_path = best(lambda p=p, x=x, model=model: model.unproject(p, x), repeat=1)
+            colmap_time = float("nan")
+            if dtype == torch.float64:
+                xn = x.numpy()
+                colmap_time = best(lambda cam=cam, xn=xn: cam.cam_from_img(xn), repeat=3)
+            kornia_time = float("nan")
+            if name == "OPENCV":
+                K = torch.tensor([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1]], dtype=dtype)
+
+                def korn(x=x, K=K, p=p) -> None:
+                    xr, d = x.clone().requires_grad_(), p[4:].clone().requires_grad_()
+                    kornia.geometry.calibration.undistort_points(xr, K, d).sum().backward()
+
+                kornia_time = best(korn, repeat=3)
+            lines.append(
+                f"| {name} | {str(dtype)[6:]} | {value * 1e3:.1f} | {jac * 1e3:.1f} | {both * 1e3:.1f} "
+                f"| {torch_path * 1e3:.0f} | {colmap_time * 1e3:.1f} | {kornia_time * 1e3:.1f} "
+                f"| {colmap_time / value:.2f} | {torch_path / value:.1f} | {kornia_time / both:.2f} |"
+            )
+            print(lines[-1], flush=True)
+    lines += [
+        "",
+        "kornia's `undistort_points` runs 5 fixed-point iterations (its default) and differentiates through",
+        "them; ours and pycolmap's run Newton to convergence (ours: to 4 eps, derivatives by the implicit",
+        "function theorem).",
+        "",
+    ]
 
 
 def _dataset(num_images: int, seed: int = 0):
@@ -199,6 +272,7 @@ def main() -> None:
     lines = ["# COLMAP cameras and bundle adjustment vs pycolmap", "", f"Machine: {os.cpu_count()} cores (shared).", ""]
     if not args.skip_projections:
         projections(lines)
+        unprojections(lines)
     rows = bundle_adjustment(lines, [40, 100, 200, 400] + ([1000] if args.full else []))
     plot(rows, HERE / "results_colmap_ba.png")
     lines.append("![time against images](results_colmap_ba.png)")

@@ -252,6 +252,12 @@ struct Division : Piece {  // k: m = r (X, Y), r = 2 / (Z + sqrt(Z^2 - 4 k rho^2
     }
     return valid;
   }
+  // The z = 1 point of the normalized pixel ud: ud / (1 + k |ud|^2) (COLMAP's closed form).
+  template <typename T>
+  static void unproject(const T* k, const T* ud, T* U) {
+    const T scale = T(1) + k[0] * (ud[0] * ud[0] + ud[1] * ud[1]);
+    U[0] = ud[0] / scale, U[1] = ud[1] / scale, U[2] = T(1);
+  }
 };
 
 struct Eucm : Piece {  // alpha, beta: m = (X, Y) / (alpha rho + (1 - alpha) Z), rho = sqrt(beta (X^2 + Y^2) + Z^2)
@@ -272,6 +278,16 @@ struct Eucm : Piece {  // alpha, beta: m = (X, Y) / (alpha rho + (1 - alpha) Z),
       for (int i = 0; i < 2; ++i) Jk[a * 2 + i] = -(scaled * dden_dk[i]);
     }
     return valid;
+  }
+  // COLMAP's closed-form inverse (cameras.py's _eucm_unproject): nan where it has none.
+  template <typename T>
+  static void unproject(const T* k, const T* ud, T* U) {
+    const T alpha = k[0], beta = k[1], one = T(1), r2 = ud[0] * ud[0] + ud[1] * ud[1], gamma = one - alpha;
+    const T radicand = one - (alpha - gamma) * beta * r2, root = std::sqrt(radicand >= T{} ? radicand : one);
+    const T helper_den = alpha * root + gamma, helper = (one - alpha * alpha * beta * r2) / helper_den;
+    const bool ok = radicand >= T{} && helper_den >= T(kEps) && helper >= T(kEps);
+    const T nan = T(std::numeric_limits<double>::quiet_NaN());
+    U[0] = ok ? ud[0] / helper : nan, U[1] = ok ? ud[1] / helper : nan, U[2] = ok ? one : nan;
   }
 };
 
@@ -295,6 +311,19 @@ struct Equirectangular : Piece {  // W, H: x = (atan2(X, Z) / 2 pi + 1/2) W, y =
     }
     Jk[0] = a, Jk[1] = T{}, Jk[2] = T{}, Jk[3] = b;
     return valid;
+  }
+  // The ray's z = 1 point (cameras.py's _equirectangular_ray): theta = 2 pi (x / W - 1/2),
+  // phi = pi (1/2 - y / H); nan where the ray has z <= eps.
+  template <typename T>
+  static void unproject(const T* k, const T* x, T* U) {
+    constexpr double kPi = 3.14159265358979323846;
+    const T theta = T(2 * kPi) * (x[0] / k[0] - T(0.5)), phi = T(kPi) * (T(0.5) - x[1] / k[1]);
+    const T z = std::cos(phi) * std::cos(theta);
+    const bool ok = z > T(kEps);
+    const T nan = T(std::numeric_limits<double>::quiet_NaN());
+    U[0] = ok ? std::cos(phi) * std::sin(theta) / z : nan;
+    U[1] = ok ? -std::sin(phi) / z : nan;
+    U[2] = ok ? T(1) : nan;
   }
 };
 
@@ -402,90 +431,4 @@ struct Projection {
 };
 
 }  // namespace camera
-
-// The op struct of one model: kName and kArgs from the IMGEOM_CAMERA_OP line below.
-template <class Proj>
-struct CameraProjectOp : OpTraits {
-  static constexpr size_t kArity = 2;
-  static constexpr bool kLanes = Proj::kLanes;
-  static constexpr int kP = Proj::kP;
-  static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }
-  template <typename T> static void value(const Elem<T, 2>& e, T* out) {
-    Proj::compute(e.in[0], e.in[1], out, static_cast<T*>(nullptr), static_cast<T*>(nullptr));
-  }
-  template <typename T> static void vjp(const Elem<T, 2>& e, const T* g, T* const* grads) {
-    T x[2], Jp[2 * kP], JX[6];
-    Proj::compute(e.in[0], e.in[1], x, Jp, JX);
-    for (int i = 0; i < kP; ++i) grads[0][i] = g[0] * Jp[i] + g[1] * Jp[kP + i];
-    for (int i = 0; i < 3; ++i) grads[1][i] = g[0] * JX[i] + g[1] * JX[3 + i];
-  }
-  template <typename T> static void jacobians(const Elem<T, 2>& e, T* out, T* const* jacs) {
-    Proj::compute(e.in[0], e.in[1], out, jacs[0], jacs[1]);
-  }
-};
-
-// One model: its struct, its name and parameter count (cameras.py's declaration, checked by the
-// signature test against Python's).
-#define IMGEOM_CAMERA_OP(Struct, name, P, Focal, Fisheye, Distortion)                             \
-  struct Struct : CameraProjectOp<camera::Projection<Focal, Fisheye, camera::Distortion>> {        \
-    static_assert(camera::Projection<Focal, Fisheye, camera::Distortion>::kP == P, #Struct " P"); \
-    static constexpr const char* kName = "project_" name;                                        \
-    static constexpr const char* kArgs = "params:" #P ";X:3";                                    \
-  };
-
-// A custom map's model (no plane, no distortion of it).
-#define IMGEOM_CUSTOM_CAMERA_OP(Struct, name, P, Focal, Map)                                 \
-  struct Struct : CameraProjectOp<camera::CustomProjection<Focal, camera::Map>> {            \
-    static_assert(camera::CustomProjection<Focal, camera::Map>::kP == P, #Struct " P");      \
-    static constexpr const char* kName = "project_" name;                                    \
-    static constexpr const char* kArgs = "params:" #P ";X:3";                                \
-  };
-
-IMGEOM_CAMERA_OP(ProjectSimplePinholeOp, "simple_pinhole", 3, 1, false, NoDistortion)
-IMGEOM_CAMERA_OP(ProjectPinholeOp, "pinhole", 4, 2, false, NoDistortion)
-IMGEOM_CAMERA_OP(ProjectSimpleRadialOp, "simple_radial", 4, 1, false, Radial<1>)
-IMGEOM_CAMERA_OP(ProjectRadialOp, "radial", 5, 1, false, Radial<2>)
-IMGEOM_CAMERA_OP(ProjectOpencvOp, "opencv", 8, 2, false, OpenCV)
-IMGEOM_CAMERA_OP(ProjectOpencvFisheyeOp, "opencv_fisheye", 8, 2, true, Radial<4>)
-IMGEOM_CAMERA_OP(ProjectFullOpencvOp, "full_opencv", 12, 2, false, FullOpenCV)
-IMGEOM_CAMERA_OP(ProjectSimpleRadialFisheyeOp, "simple_radial_fisheye", 4, 1, true, Radial<1>)
-IMGEOM_CAMERA_OP(ProjectRadialFisheyeOp, "radial_fisheye", 5, 1, true, Radial<2>)
-IMGEOM_CAMERA_OP(ProjectThinPrismFisheyeOp, "thin_prism_fisheye", 12, 2, true, ThinPrismFisheye)
-IMGEOM_CAMERA_OP(ProjectRadTanThinPrismFisheyeOp, "rad_tan_thin_prism_fisheye", 16, 2, true, RadTanThinPrismFisheye)
-IMGEOM_CAMERA_OP(ProjectSimpleFisheyeOp, "simple_fisheye", 3, 1, true, NoDistortion)
-IMGEOM_CAMERA_OP(ProjectFisheyeOp, "fisheye", 4, 2, true, NoDistortion)
-IMGEOM_CAMERA_OP(ProjectFovOp, "fov", 5, 2, false, Fov)
-IMGEOM_CUSTOM_CAMERA_OP(ProjectSimpleDivisionOp, "simple_division", 4, 1, Division)
-IMGEOM_CUSTOM_CAMERA_OP(ProjectDivisionOp, "division", 5, 2, Division)
-IMGEOM_CUSTOM_CAMERA_OP(ProjectEucmOp, "eucm", 6, 2, Eucm)
-IMGEOM_CUSTOM_CAMERA_OP(ProjectEquirectangularOp, "equirectangular", 2, 0, Equirectangular)
-
 }  // namespace imgeom
-
-// clang-format off
-// The camera ops with C++ kernels, in two translation units of about equal compile time
-// (imgeom_camera_kernels.cpp: the pinhole kind and the custom maps; imgeom_fisheye_kernels.cpp:
-// the fisheye kind); cameras.CPP_MODELS names the same models on the Python side (a test checks
-// the two agree).
-#define IMGEOM_PINHOLE_CAMERA_OPS(X)             \
-  X(::imgeom::ProjectSimplePinholeOp)            \
-  X(::imgeom::ProjectPinholeOp)                  \
-  X(::imgeom::ProjectSimpleRadialOp)             \
-  X(::imgeom::ProjectRadialOp)                   \
-  X(::imgeom::ProjectOpencvOp)                   \
-  X(::imgeom::ProjectFullOpencvOp)               \
-  X(::imgeom::ProjectFovOp)                      \
-  X(::imgeom::ProjectSimpleDivisionOp)           \
-  X(::imgeom::ProjectDivisionOp)                 \
-  X(::imgeom::ProjectEucmOp)                     \
-  X(::imgeom::ProjectEquirectangularOp)
-#define IMGEOM_FISHEYE_CAMERA_OPS(X)             \
-  X(::imgeom::ProjectOpencvFisheyeOp)            \
-  X(::imgeom::ProjectSimpleRadialFisheyeOp)      \
-  X(::imgeom::ProjectRadialFisheyeOp)            \
-  X(::imgeom::ProjectThinPrismFisheyeOp)         \
-  X(::imgeom::ProjectRadTanThinPrismFisheyeOp)   \
-  X(::imgeom::ProjectSimpleFisheyeOp)            \
-  X(::imgeom::ProjectFisheyeOp)
-#define IMGEOM_CAMERA_OPS(X) IMGEOM_PINHOLE_CAMERA_OPS(X) IMGEOM_FISHEYE_CAMERA_OPS(X)
-// clang-format on

@@ -1,6 +1,7 @@
 // The torch_imgeom dispatcher ops: one line per op in IMGEOM_OPS_HERE below, in
 // IMGEOM_ROTATION_OPS (imgeom_ops.h, kernels in imgeom_rotation_kernels.cpp) or in
-// IMGEOM_CAMERA_OPS (imgeom_cameras.h, kernels in imgeom_camera_kernels.cpp).
+// IMGEOM_CAMERA_OPS (imgeom_camera_ops.h: the projections' kernels in imgeom_camera_kernels.cpp and
+// imgeom_fisheye_kernels.cpp, the unprojections' in imgeom_unproject_kernels.cpp).
 //
 // Each op's per-element math and declaration is a struct of imgeom_math.h; imgeom_ops.h turns
 // it into its value, backward and Jacobian kernels (validation, broadcasting, parallel loops).
@@ -9,7 +10,7 @@
 #include <Python.h>
 
 #include "imgeom_ops.h"
-#include "imgeom_cameras.h"
+#include "imgeom_camera_ops.h"
 
 // clang-format off
 // The ops whose kernels are compiled in this file, and in imgeom_rotation_kernels.cpp (the

@@ -10,10 +10,11 @@ import pycolmap
 import pytest
 import torch
 
-from torch_imgeom import cameras, jacobians
+from torch_imgeom import cameras, jacobians, use_backend
 
 F64 = torch.float64
 MODELS = list(cameras.MODELS.values())
+BACKENDS = ["cpp", "torch"]  # both run Newton (csrc/imgeom_unprojections.h, cameras.py's _undistort)
 W, H = 640, 480
 
 
@@ -62,10 +63,16 @@ def test_projection_is_colmap_s_to_a_picopixel_with_its_failures(model, scenes):
         assert np.nanmax(np.abs(ours - theirs)) <= 1e-9, np.nanmax(np.abs(ours - theirs))
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
-def test_unprojection_inverts_the_projection_and_is_colmap_s(model, scenes):
+def test_unprojection_inverts_the_projection_and_is_colmap_s(model, backend, scenes):
     """Ours solves to machine precision: its round trip is 1e-9 px or better; COLMAP's Newton stops
     at a step of 1e-5 (normalized), so the two agree to COLMAP's own error (measured 1.5e-11)."""
+    with use_backend(backend):
+        _check_unprojection(model, scenes)
+
+
+def _check_unprojection(model, scenes):
     for params, camera, pixels, _ in scenes[model.name]:
         x = torch.from_numpy(pixels)
         U = model.unproject(params, x)
@@ -143,9 +150,15 @@ def test_the_branches_near_the_axis_and_fov_s_small_angle_are_differentiable():
     assert torch.allclose(J_X[0, :, :2], f * torch.eye(2, dtype=F64), rtol=1e-15, atol=0)
 
 
-def test_failures_are_nan_with_nan_derivatives_never_zeros():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_failures_are_nan_with_nan_derivatives_never_zeros(backend):
     """A point behind the camera (COLMAP's cheirality test), an equirectangular pixel of the back
     half (no z = 1 point), a pixel past a distortion's range (Newton does not converge)."""
+    with use_backend(backend):
+        _check_failures()
+
+
+def _check_failures():
     X = torch.tensor([[0.1, 0.2, -1.0]], dtype=F64, requires_grad=True)
     params = draw_params(cameras.OPENCV, 0).requires_grad_(True)
     x = cameras.OPENCV.project(params, X)
@@ -159,8 +172,25 @@ def test_failures_are_nan_with_nan_derivatives_never_zeros():
     assert torch.isnan(back.grad).all()
     # k = -0.5: r (1 + k r^2) peaks at r = 0.816 (0.544 normalized): a pixel beyond has no preimage
     params = torch.tensor([500.0, 320.0, 240.0, -0.5], dtype=F64)
-    far = torch.tensor([[320.0 + 500 * 0.6, 240.0]], dtype=F64)
-    assert torch.isnan(cameras.SIMPLE_RADIAL.unproject(params, far)).all()
+    far = torch.tensor([[320.0 + 500 * 0.6, 240.0]], dtype=F64, requires_grad=True)
+    U = cameras.SIMPLE_RADIAL.unproject(params, far)
+    assert torch.isnan(U).all()
+    U.sum().backward()
+    assert torch.isnan(far.grad).all()
+    far = far.detach()
+    # every model: pixels far outside the image (some have preimages, some not), nan where
+    # Newton fails, on both backends alike (a separate call per backend, in float32 too)
+    for model in MODELS:
+        for dtype in (torch.float32, F64):
+            p = draw_params(model, 1).to(dtype)
+            wild = torch.tensor([[-5000.0, 240.0], [320.0, 9000.0], [3e4, -3e4], [1e30, 0.0]], dtype=dtype)
+            with use_backend("torch"):
+                reference = model.unproject(p, wild)
+            got = model.unproject(p, wild)
+            assert torch.equal(got.isnan(), reference.isnan()), (model.name, dtype, got, reference)
+            torch.testing.assert_close(
+                got, reference, equal_nan=True, rtol=1e-4 if dtype == torch.float32 else 1e-12, atol=0
+            )
     camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=params.numpy())
     assert np.isnan(camera.cam_from_img(far.numpy())).all()
 

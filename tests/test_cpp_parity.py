@@ -15,17 +15,25 @@ pytestmark = pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C+
 
 # Normwise relative tolerance: float64 ~1e-12; float32 a few ulps (eps = 1.19e-7).
 TOLERANCE = {torch.float64: 1e-12, torch.float32: 8 * torch.finfo(torch.float32).eps}
+# The unprojections' float32 second orders: both paths run the same Newton steps, but through the
+# fisheye plane their solutions U are 0.5 to 1 ulp apart (libm's sin, cos and atan against torch's
+# vectorized ones), and the implicit function's derivatives at two points 1 ulp apart differ by its
+# conditioning: measured worst 3.5 eps in the gradients, 11.5 eps in the second orders
+# (unproject_opencv_fisheye; the pinhole-kind models agree to the bit). A wrong derivative is off
+# by O(1), 2e5 times this.
+SECOND_ORDER_FLOAT32_UNPROJECT = 32 * torch.finfo(torch.float32).eps
 NAMES = sorted(c.name for c in CPP_CASES)
 
 
-def assert_close(actual, expected, dtype, what):
+def assert_close(actual, expected, dtype, what, tolerance=None):
     assert actual.shape == expected.shape, f"{what}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
     assert actual.dtype == expected.dtype, what
     if expected.numel() == 0:
         return
     scale = max(expected.abs().max().item(), 1.0)
     error = (actual - expected).abs().max().item()
-    assert error <= TOLERANCE[dtype] * scale, f"{what}: max error {error:.3e} at scale {scale:.3e}"
+    tolerance = TOLERANCE[dtype] if tolerance is None else tolerance
+    assert error <= tolerance * scale, f"{what}: max error {error:.3e} at scale {scale:.3e}"
 
 
 def _grads_and_second_order(fn, inputs, seed):
@@ -59,8 +67,9 @@ def _compare_everything(name, inputs, dtype):
     assert_close(cpp[0], ref[0], dtype, f"{name} value")
     for i, (a, b) in enumerate(zip(cpp[1], ref[1], strict=True)):
         assert_close(a, b, dtype, f"{name} grad {i}")
+    solved = name.startswith("unproject_") and dtype == torch.float32
     for i, (a, b) in enumerate(zip(cpp[2], ref[2], strict=True)):
-        assert_close(a, b, dtype, f"{name} second-order grad {i}")
+        assert_close(a, b, dtype, f"{name} second-order grad {i}", SECOND_ORDER_FLOAT32_UNPROJECT if solved else None)
     jac_cpp = _on("cpp", jac_fn, *inputs)
     jac_ref = _on("torch", jac_fn, *inputs)
     assert len(jac_cpp) == len(jac_ref)

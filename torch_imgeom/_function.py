@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch._C._functorch import TransformType, _unwrap_for_grad, _wrap_for_grad, peek_interpreter_stack
 from torch._functorch.pyfunctorch import retrieve_current_functorch_interpreter
+from torch._subclasses.fake_tensor import is_fake
 from torch.autograd import forward_ad
 
 from ._linalg import sum_to
@@ -44,6 +45,13 @@ JvpFn = Callable[..., torch.Tensor]
 def in_functorch_transform() -> bool:
     """Whether a ``torch.func`` transform (grad, jvp, vmap, ...) is active."""
     return peek_interpreter_stack() is not None
+
+
+def traced(x: torch.Tensor) -> bool:
+    """Whether a computation on ``x`` is being traced (torch.compile, a torch.func transform, or
+    fake tensors, as ``torch.library.opcheck``'s AOT dispatch traces them): no data-dependent
+    Python control flow there."""
+    return torch.compiler.is_compiling() or in_functorch_transform() or is_fake(x)
 
 
 def functorch_jvp(jvp: JvpFn, tangents: Sequence[torch.Tensor | None], saved: Sequence[torch.Tensor]) -> torch.Tensor:

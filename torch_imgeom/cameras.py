@@ -36,8 +36,9 @@ from typing import NamedTuple
 
 import torch
 
+from . import _cpp
 from ._checks import Arg
-from ._function import in_functorch_transform
+from ._function import traced
 from ._op import Edge, Op
 
 #: COLMAP's ``std::numeric_limits<double>::epsilon()``: its depth and radius thresholds.
@@ -439,12 +440,19 @@ class Spec(NamedTuple):
 
 
 def _solved(spec: Spec, functions: list, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """The unprojection through its op's autograd Function (``functions``: the eager one), so that
-    the derivatives of anything built on it are the IFT's; inside torch.compile (which cannot
-    trace a Function within a Function's backward) the value itself, first order only there."""
-    if torch.compiler.is_compiling():
+    """The unprojection through its op (``functions``: the op), so that the derivatives of anything
+    built on it are the IFT's. Where the C++ kernel runs, through it: tracing (torch.compile, the
+    AOT dispatch of ``torch.library.opcheck``) sees one opaque op, not Newton's steps unrolled
+    (24 of them, minutes to trace through two orders of autograd). On the torch path its Function;
+    inside torch.compile (which cannot trace a Function within a Function's backward) the value
+    itself, first order only there."""
+    op = functions[0]
+    compiling = torch.compiler.is_compiling()
+    if op.runs_on_cpp((params, x)):
+        return _cpp.raw(op.name)(params, x) if compiling else op.cpp_function.apply(params, x)
+    if compiling:
         return _unproject_value(spec, params, x)
-    return functions[0].apply(params, x)
+    return op.function.apply(params, x)
 
 
 def _normalized(spec: Spec, k: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -607,12 +615,13 @@ def _undistort(distortion: Distortion, k: torch.Tensor, target: torch.Tensor) ->
     clipped to ``max(0.1 |x|, 0.1)`` (COLMAP's trust region), to machine precision: ``(x,
     converged)``. Up to 100 steps (COLMAP's), checked for convergence every 4; inside
     torch.compile or a torch.func transform (no data-dependent control flow there) 24 steps,
-    enough from the distorted point for the sample ranges (5 to 8 measured)."""
+    enough from the distorted point for the sample ranges (5 to 8 measured); the same where it
+    is traced on fake tensors (``torch.library.opcheck``)."""
     x = target
     tol = 4 * torch.finfo(target.dtype).eps
     converged = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)
-    traced = torch.compiler.is_compiling() or in_functorch_transform()
-    for iteration in range(24 if traced else 100):
+    tracing = traced(target)
+    for iteration in range(24 if tracing else 100):
         m, J, _ = distortion(k, x)
         step = _solve2(J, m - target)
         # The clip factor is a constant to derivatives (it is 1 near the solution, where the
@@ -626,7 +635,7 @@ def _undistort(distortion: Distortion, k: torch.Tensor, target: torch.Tensor) ->
         with torch.no_grad():
             size = torch.linalg.vector_norm(step, dim=-1)
             converged = converged | (size <= tol * (torch.linalg.vector_norm(x, dim=-1) + 1))
-        if not traced and iteration % 4 == 3 and bool(converged.all()):
+        if not tracing and iteration % 4 == 3 and bool(converged.all()):
             break
     return x, converged
 
@@ -675,9 +684,9 @@ MODELS: dict[str, Model] = {}
 #: pinhole plane, of the fisheye plane, a custom map, one without focal lengths); the others share
 #: that code and run its core (``Op.matrix``).
 FULL_MATRIX = ("OPENCV", "OPENCV_FISHEYE", "EUCM", "EQUIRECTANGULAR")
-#: The models whose projection has a C++ kernel (csrc/imgeom_cameras.h, IMGEOM_CAMERA_OPS): all 18
-#: (FOV's one element at a time, the others in lanes). Every unprojection (Newton with the IFT) is
-#: torch, calling the projection's kernels.
+#: The models whose projection and unprojection have C++ kernels (csrc/imgeom_camera_ops.h,
+#: IMGEOM_CAMERA_OPS): all 18. The projections run in lanes (FOV's one element at a time); the
+#: unprojections (Newton and the IFT, csrc/imgeom_unprojections.h) one element at a time.
 CPP_MODELS = (
     "SIMPLE_PINHOLE",
     "PINHOLE",
@@ -705,7 +714,7 @@ def _declare(model: Model) -> Model:
     lower = model.name.lower()
     matrix = "full" if model.name in FULL_MATRIX else "core"
     spec = model.spec
-    functions: list = []  # the unprojection's autograd Functions, once its op exists
+    functions: list = []  # the unprojection's op, once it exists
     P = model.num_params
     params_doc = ", ".join(model.params)
     # (lambdas, not bound methods: Dynamo traces a closure's call, not a method object in a Function)
@@ -758,6 +767,7 @@ def _declare(model: Model) -> Model:
         k32=256.0,
         k64=1024.0,
         matrix=matrix,
+        cpp=model.name in CPP_MODELS,
         jacobians_doc=f"""COLMAP's {model.name} unprojection (``CamFromImg``) and its Jacobians (by the IFT).
 
     Args:
@@ -777,7 +787,7 @@ def _declare(model: Model) -> Model:
         (torch.Size([3]), torch.Size([3, {P}]), torch.Size([3, 2]))
     """,
     )
-    functions.append(unproject_op.function)
+    functions.append(unproject_op)
     object.__setattr__(model, "project_op", project_op)
     object.__setattr__(model, "unproject_op", unproject_op)
     globals()[project_op.name.upper()] = project_op

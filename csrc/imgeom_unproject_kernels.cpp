@@ -1,0 +1,7 @@
+// The kernels of COLMAP's unprojections (IMGEOM_UNPROJECT_CAMERA_OPS, imgeom_camera_ops.h), in a
+// translation unit of their own (compiled beside the projections'). Their schemas are defined
+// with every other op's in imgeom_kernels.cpp.
+#include "imgeom_ops.h"
+#include "imgeom_camera_ops.h"
+
+TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { IMGEOM_UNPROJECT_CAMERA_OPS(IMGEOM_IMPL) }
