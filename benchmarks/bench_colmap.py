@@ -40,18 +40,29 @@ def best(fn, repeat: int = 5) -> float:
     return min(times)
 
 
+#: The cameras of the projection and unprojection tables (the first two: both tables).
+PARAMS = {
+    "OPENCV": torch.tensor([500.0, 505.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -1e-3], dtype=torch.float64),
+    "OPENCV_FISHEYE": torch.tensor([400.0, 405.0, 320.0, 240.0, 0.05, 0.01, 5e-3, 1e-3], dtype=torch.float64),
+    "FOV": torch.tensor([500.0, 505.0, 320.0, 240.0, 0.6], dtype=torch.float64),
+    "EUCM": torch.tensor([420.0, 425.0, 320.0, 240.0, 0.5, 1.0], dtype=torch.float64),
+}
+
+
+def _camera_points(seed: int, n: int = 1_000_000) -> torch.Tensor:
+    """``n`` camera points in front of the camera, within ~40 degrees of the axis, float64."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.3
+    X[:, 2] = 1 + X[:, 2].abs()
+    return X
+
+
 def projections(lines: list[str]) -> None:
     import kornia
     import pycolmap
 
-    N = 1_000_000
-    g = torch.Generator().manual_seed(0)
-    X = torch.randn(N, 3, generator=g, dtype=torch.float64) * 0.3
-    X[:, 2] = 1 + X[:, 2].abs()
-    setups = {
-        "OPENCV": torch.tensor([500.0, 505.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -1e-3], dtype=torch.float64),
-        "OPENCV_FISHEYE": torch.tensor([400.0, 405.0, 320.0, 240.0, 0.05, 0.01, 5e-3, 1e-3], dtype=torch.float64),
-    }
+    X = _camera_points(seed=0)
+    setups = {name: PARAMS[name] for name in ("OPENCV", "OPENCV_FISHEYE")}
     lines += [
         "## Projections, N = 1e6 (ms, best of 5)",
         "",
@@ -107,17 +118,9 @@ def unprojections(lines: list[str]) -> None:
 
     from torch_imgeom import use_backend
 
-    N = 1_000_000
     torch.set_num_threads(1)
-    g = torch.Generator().manual_seed(1)
-    X = torch.randn(N, 3, generator=g, dtype=torch.float64) * 0.3
-    X[:, 2] = 1 + X[:, 2].abs()
-    setups = {
-        "OPENCV": torch.tensor([500.0, 505.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -1e-3], dtype=torch.float64),
-        "OPENCV_FISHEYE": torch.tensor([400.0, 405.0, 320.0, 240.0, 0.05, 0.01, 5e-3, 1e-3], dtype=torch.float64),
-        "FOV": torch.tensor([500.0, 505.0, 320.0, 240.0, 0.6], dtype=torch.float64),
-        "EUCM": torch.tensor([420.0, 425.0, 320.0, 240.0, 0.5, 1.0], dtype=torch.float64),
-    }
+    X = _camera_points(seed=1)
+    setups = PARAMS
     lines += [
         "## Unprojections, N = 1e6, 1 thread (ms, best of 3)",
         "",
