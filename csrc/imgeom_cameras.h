@@ -79,6 +79,11 @@ struct Piece {
   static constexpr bool kLanes = true;
   static constexpr bool zero(int, int) { return false; }
   static constexpr bool zero_X(int, int) { return false; }  // the custom maps' J_X
+  // Newton's start for the distortion's inverse (imgeom_unprojections.h): the distorted point.
+  template <typename T>
+  static void start(const T*, const T* target, T* plane) {
+    plane[0] = target[0], plane[1] = target[1];
+  }
 };
 
 struct NoDistortion : Piece {
@@ -222,6 +227,17 @@ struct Fov : Piece {
     *F = at / (rs * w);
     *F_r2 = 4 * (t * t * t) * h / w;
     *F_w = (E / q + (2 * t / w) * z * z * h) / w;
+  }
+  // Newton's start: the closed-form inverse, target tan(r omega) / (2 r tan(omega / 2)), where it
+  // exists (omega^2 >= 1e-4, 0 < r omega < pi / 2), in double; else the target (cameras.py's
+  // _fov_start).
+  template <typename T>
+  static void start(const T* k, const T* target, T* plane) {
+    constexpr double kHalfPi = 1.57079632679489661923;
+    const double w = static_cast<double>(k[0]), x = static_cast<double>(target[0]), y = static_cast<double>(target[1]);
+    const double r = std::sqrt(x * x + y * y), rw = r * w;
+    const double factor = (w * w >= 1e-4 && rw > 0 && rw < kHalfPi) ? std::tan(rw) / (2 * r * std::tan(w / 2)) : 1.0;
+    plane[0] = target[0] * static_cast<T>(factor), plane[1] = target[1] * static_cast<T>(factor);
   }
   template <typename T>
   static void apply(const T* k, const T* u, T* m, T* Ju, T* Jk) {

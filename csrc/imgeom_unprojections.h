@@ -27,13 +27,13 @@ inline void normal_from_fisheye(const T* uu, T* uv) {
   }
 }
 
-// Solve D(k, plane) = target for plane by Newton from plane = target, each step clipped to
-// max(0.1 |plane|, 0.1) (COLMAP's trust region), until a step is below 4 eps (|plane| + 1)
-// (cameras.py's _undistort): whether it converged within COLMAP's 100 steps.
+// Solve D(k, plane) = target for plane by Newton from D::start (the target; FOV's closed-form
+// inverse), each step clipped to max(0.1 |plane|, 0.1) (COLMAP's trust region), until a step is
+// below 4 eps (|plane| + 1) (cameras.py's _undistort): whether it converged within 100 steps.
 template <class D, typename T>
 inline bool undistort(const T* k, const T* target, T* plane) {
   const T tol = T(4) * std::numeric_limits<T>::epsilon();
-  plane[0] = target[0], plane[1] = target[1];
+  D::start(k, target, plane);
   for (int iteration = 0; iteration < 100; ++iteration) {
     T m[2], J[4], Jk[2 * (D::kExtra > 0 ? D::kExtra : 1)];
     D::apply(k, plane, m, J, Jk);

@@ -238,6 +238,26 @@ def _fov_distortion(k: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, tor
     return m, J_u, (u * F_w).unsqueeze(-1)
 
 
+def _fov_start(k: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Newton's start for FOV: the inverse of ``atan(2 r tan(omega / 2)) / omega`` in closed form,
+    ``target tan(r omega) / (2 r tan(omega / 2))`` (COLMAP's undistortion), where it exists
+    (``omega^2 >= 1e-4``, ``0 < r omega < pi / 2``), in float64 as the factor; else the target.
+    Newton from there reaches the projection's own inverse (its series branches included) in a
+    step or two, where from the target it takes about eight (each a tan and an atan)."""
+    with torch.no_grad():
+        r = torch.linalg.vector_norm(target.double(), dim=-1, keepdim=True)
+        w = k[..., :1].double()
+        rw = r * w
+        ok = (w * w >= 1e-4) & (rw > 0) & (rw < math.pi / 2)
+        r, w = torch.where(ok, r, 1.0), torch.where(ok, w, 1.0)
+        factor = torch.where(ok, torch.tan(r * w) / (2 * r * torch.tan(w / 2)), 1.0)
+        return target * factor.to(target.dtype)
+
+
+#: Newton's start of a distortion's inverse where it has a better one than the distorted point.
+_NEWTON_STARTS: dict[Callable, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {_fov_distortion: _fov_start}
+
+
 # --- the planes before the distortion -----------------------------------------------------
 
 
@@ -611,13 +631,15 @@ def _unproject_reference(model: Model, params: torch.Tensor, x: torch.Tensor) ->
 
 
 def _undistort(distortion: Distortion, k: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Solve ``distortion(k, x) = target`` for x by Newton's method from ``x = target``, each step
+    """Solve ``distortion(k, x) = target`` for x by Newton's method from ``x = target`` (FOV: from
+    its closed-form inverse, ``_NEWTON_STARTS``), each step
     clipped to ``max(0.1 |x|, 0.1)`` (COLMAP's trust region), to machine precision: ``(x,
     converged)``. Up to 100 steps (COLMAP's), checked for convergence every 4; inside
     torch.compile or a torch.func transform (no data-dependent control flow there) 24 steps,
     enough from the distorted point for the sample ranges (5 to 8 measured); the same where it
     is traced on fake tensors (``torch.library.opcheck``)."""
-    x = target
+    start = _NEWTON_STARTS.get(distortion)
+    x = target if start is None else start(k, target)
     tol = 4 * torch.finfo(target.dtype).eps
     converged = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)
     tracing = traced(target)
