@@ -37,7 +37,7 @@ demo: venv
 	@echo '--- [1/6] every op and Jacobian checked against autograd, finite differences, compositions (torch_imgeom.verify) ---'
 	$(PY) -m torch_imgeom.verify
 	@echo '--- [2/6] synthetic pose refinement: 10,000 cameras x 100 points (examples/pose_refinement.py) ---'
-	$(PY) -u examples/pose_refinement.py --jacrev-cameras 200
+	$(PY) -u examples/pose_refinement.py
 	@echo '--- [3/6] BAL Ladybug poses-only refinement vs Ceres (examples/bal_pose_refinement.py) ---'
 	$(PY) -u examples/bal_pose_refinement.py
 	@echo '--- [4/6] BAL Ladybug full bundle adjustment, Ceres'"'"'s algorithm (examples/bal_bundle_adjustment.py) ---'

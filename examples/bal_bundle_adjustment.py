@@ -2,11 +2,13 @@
 
     python examples/bal_bundle_adjustment.py [FILE] [--solver dense_schur|iterative_schur]
         [--fix-intrinsics] [--fix-first-camera] [--loss huber|cauchy --loss-scale S]
-        [--threads N] [--plot OUT.png]
+        [--threads N] [--max-iterations N] [--plot OUT.png] [--quiet]
 
 FILE is any BAL file, plain, .bz2 or .gz (default: the Ladybug problem-49-7776-pre shipped in
-examples/data/). One line per iteration, in the manner of Ceres's progress output, then exactly
+examples/data/). One line per iteration, in the manner of Ceres's progress output (not with
+--quiet), then always exactly
 
+    <STATUS>: <why it stopped> (<n> iterations)
     initial cost: <%.9e>
     final cost: <%.9e>
     time: <seconds of the solve, from loaded problem to result> s
@@ -16,7 +18,8 @@ the camera vector per PCG iteration; gloo on CPU, nccl on GPU), the same result:
 
     torchrun --standalone --nproc-per-node 2 examples/bal_bundle_adjustment.py FILE --solver iterative_schur
 
-Only rank 0 prints. See docs/bundle_adjustment.md.
+Only rank 0 prints. The exit status is 0 when the solve converged (Ceres's convergence tests),
+1 otherwise (MAX_ITERATIONS, TOO_FEW_RESIDUALS, a numerical failure). See docs/bundle_adjustment.md.
 """
 
 from __future__ import annotations
@@ -90,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         max_iterations=args.max_iterations,
     )
     if rank == 0:
-        if not args.quiet:
-            print(f"{result.status_name}: {result.message} ({result.iterations} iterations)")
+        # Always, --quiet or not: a stop that is not convergence must never pass for a result.
+        print(f"{result.status_name}: {result.message} ({result.iterations} iterations)")
         print(f"initial cost: {result.initial_cost:.9e}")
         print(f"final cost: {result.final_cost:.9e}")
         print(f"time: {result.time:.6f} s")
@@ -101,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         import torch.distributed as dist
 
         dist.destroy_process_group()
-    return 0
+    return 0 if result.converged else 1
 
 
 def plot(problem: object, result: object, path: str) -> None:

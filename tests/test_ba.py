@@ -502,6 +502,16 @@ def test_the_example_under_torchrun_on_two_processes():
     assert lines[-2] == "final cost: 3.001359330e+03", lines
 
 
+def test_the_example_says_when_it_did_not_converge_even_quiet():
+    """dubrovnik-3-7 with free intrinsics has more unknowns than residuals: Ceres refuses to solve.
+    The status is printed with --quiet too, and the exit status says it failed."""
+    run = _example(str(DUBROVNIK), "--quiet")
+    lines = run.stdout.strip().splitlines()
+    assert run.returncode == 1, run.stdout + run.stderr
+    assert lines[-4].startswith("TOO_FEW_RESIDUALS: ") and lines[-4].endswith("(0 iterations)"), lines
+    assert lines[-3].split()[-1] == lines[-2].split()[-1]  # initial = final cost: nothing was solved
+
+
 def test_the_example_reads_compressed_files(tmp_path):
     import bz2
 

@@ -491,13 +491,17 @@ def test_large_outputs_get_huge_pages_unless_turned_off(setting):
 def test_cpp_extension_error_says_the_file_is_missing(tmp_path):
     copy = tmp_path / "torch_imgeom"
     shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("_C*.so", "__pycache__"))
-    code = "import torch_imgeom as t; print(t.has_cpp_extension()); print(t.cpp_extension_error())"
+    code = (
+        "import torch_imgeom as t; print(t.has_cpp_extension()); print(t.cpp_extension_error());"
+        "print(t.backend_report())"
+    )
     env = {**os.environ, "PYTHONPATH": str(tmp_path)}
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert run.returncode == 0, run.stderr
-    loaded, error = run.stdout.strip().splitlines()
+    loaded, error, report = run.stdout.strip().splitlines()
     assert loaded == "False"
     assert "extension file torch_imgeom/_C*.so is missing" in error and "circular" not in error
+    assert report == f"torch (auto, the C++ extension is not loaded: {error})"
 
 
 @pytest.mark.heavy
@@ -533,6 +537,16 @@ def test_docs_point_inside_the_repository():
                 continue
             assert (doc.parent / target).resolve().is_relative_to(ROOT), f"{doc.name}: {target}"
             assert (doc.parent / target).exists(), f"{doc.name}: {target} does not exist"
+        for target, anchor in __import__("re").findall(r"\]\(([^)#]*\.md)#([^)]+)\)", text):
+            headings = (doc.parent / target).read_text().splitlines()
+            slugs = {_github_slug(line.lstrip("#")) for line in headings if line.startswith("#")}
+            assert anchor in slugs, f"{doc.name}: {target} has no heading #{anchor}"
+
+
+def _github_slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading: lower case, punctuation dropped, spaces to hyphens."""
+    kept = "".join(c for c in heading.strip().lower() if c.isalnum() or c in " -_")
+    return kept.replace(" ", "-")
 
 
 # --- the generic copies of the vectorized kernels ----------------------------------------------

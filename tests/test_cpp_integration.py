@@ -71,6 +71,23 @@ def test_explicit_cpp_with_unsupported_dtype_is_an_error_not_a_fallback():
         torch_imgeom.jacobians.rotate_angle_axis(omega.to("meta"), v.to("meta"))
 
 
+@pytest.mark.parametrize("requested", ["auto", "torch", "cpp"])
+@pytest.mark.parametrize(("device", "dtype"), [("cpu", torch.float32), ("cpu", torch.float64), ("cpu", torch.float16)])
+def test_backend_report_names_the_backend_that_runs(requested, device, dtype):
+    """What backend_report says is what a call runs: the grad_fn says which Function ran it."""
+    omega = torch.randn(4, 3, dtype=dtype, device=device, requires_grad=True)
+    v = torch.randn(4, 3, dtype=dtype, device=device)
+    with torch_imgeom.use_backend(requested):
+        if requested == "cpp" and dtype not in (torch.float32, torch.float64):
+            with pytest.raises(TypeError, match=r"backend 'cpp'.*float16"):
+                torch_imgeom.backend_report(device, dtype)
+            return
+        report = torch_imgeom.backend_report(device, dtype)
+        ran = type(torch_imgeom.rotate_angle_axis(omega, v).grad_fn).__name__
+    assert report.split()[0] == ("cpp" if "Cpp" in ran else "torch"), (report, ran)
+    assert str(dtype) in report or requested == "torch"
+
+
 @pytest.mark.heavy
 def test_environment_variable_chooses_the_backend():
     code = (

@@ -22,6 +22,9 @@ def test_pose_refinement_example(capsys):
     assert "vmap(jacrev) Jacobians, first 8 cameras" in out
     difference = float(out.rsplit("largest solution difference ", 1)[1].split()[0])
     assert difference < 1e-10
+    jacrev_ms, analytic_ms = (float(out.split(f"{side} ")[-1].split(" ms")[0]) for side in ("cameras:", "vs analytic"))
+    assert jacrev_ms > 0 and analytic_ms > 0  # both sides timed, with digits enough to show it
+    assert "backend: cpp (" in out or "backend: torch (" in out
 
 
 def test_refined_poses_beat_the_start():

@@ -6,7 +6,7 @@ Jacobians of the same ops.
 """
 
 from . import bal, cameras, jacobians, refine
-from ._backend import cpp_extension_error, current_backend, has_cpp_extension, use_backend
+from ._backend import backend_report, cpp_extension_error, current_backend, has_cpp_extension, use_backend
 from .affine import affine_transform
 from .homogeneous import deparameterize_homogeneous, normalize_homogeneous_parameter, parameterize_homogeneous
 from .norm import vector_norm
@@ -20,6 +20,7 @@ __all__ = [
     "affine_transform",
     "angle_axis_to_rotation_matrix",
     "apply_homography",
+    "backend_report",
     "bal",
     "cameras",
     "cpp_extension_error",

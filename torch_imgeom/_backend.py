@@ -108,6 +108,46 @@ def current_backend() -> str:
     return name
 
 
+def backend_report(device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str:
+    """What a call of this thread runs on for tensors of ``device`` and ``dtype``, and why.
+
+    ``current_backend()`` is the request ('auto' by default); this is its outcome for an op with a
+    C++ kernel: ``'cpp (...)'`` when the kernels run, else ``'torch (...)'`` with the reason (asked
+    for, the extension missing and why, another device or dtype). Every op of the paper has a C++
+    kernel; ``Op.runs_on_cpp`` applies the same rule to each call.
+
+    Args:
+        device: the device of the tensors the call gets.
+        dtype: their dtype.
+
+    Returns:
+        One line, starting with the backend that runs: ``'cpp'`` or ``'torch'``.
+
+    Raises:
+        TypeError: backend 'cpp' was asked for, and ``device``/``dtype`` cannot run there (as a call raises).
+
+    Example:
+        >>> import torch, torch_imgeom
+        >>> with torch_imgeom.use_backend("torch"):
+        ...     torch_imgeom.backend_report()
+        "torch (use_backend('torch') or TORCH_IMGEOM_BACKEND=torch asked for it)"
+        >>> torch_imgeom.backend_report(dtype=torch.float16).startswith("torch (")
+        True
+    """
+    requested = current_backend()
+    where = torch.device(device)
+    if requested == "torch":
+        return "torch (use_backend('torch') or TORCH_IMGEOM_BACKEND=torch asked for it)"
+    if requested == "auto" and not LOADED:
+        return f"torch (auto, the C++ extension is not loaded: {LOAD_ERROR})"
+    if where.type != "cpu" or dtype not in CPP_DTYPES:
+        if requested == "cpp":  # as the call itself would
+            raise TypeError(f"backend 'cpp' runs CPU tensors of dtype float32 or float64, got {dtype} on {where}")
+        return f"torch (auto: the C++ kernels run CPU float32 and float64, not {dtype} on {where})"
+    how = "asked for" if requested == "cpp" else "auto"
+    return f"cpp ({how}: torch_imgeom._C loaded, {dtype} on {where})"
+
+
 @contextlib.contextmanager
 def use_backend(name: str) -> Iterator[None]:
     """Run the enclosed calls of this thread on backend ``name`` ('auto', 'torch' or 'cpp').
