@@ -615,7 +615,7 @@ _LANES_RUN = """
 import sys, torch, torch_imgeom
 from torch_imgeom._op import REGISTRY, sample_inputs
 ops = torch.ops.torch_imgeom
-out = {}
+cases_of = {}
 for name, op in REGISTRY.items():
     if not op.cpp:
         continue
@@ -630,12 +630,18 @@ for name, op in REGISTRY.items():
         cases["blocks"] = sample_inputs(op, (2 * 4096 + 37,), dtype, seed=7)
         for k, edge in enumerate(op.edges):
             cases["edge%d" % k] = tuple(x.to(dtype).expand(11, *x.shape).contiguous() for x in edge.inputs)
+        cases_of[name, dtype] = cases
+out = {}
+for lanes in (True, False):  # one process runs both: _set_lanes switches at run time
+    ops._set_lanes(lanes)
+    for (name, dtype), cases in cases_of.items():
         for label, inputs in cases.items():
             value = getattr(ops, name)(*inputs)
             grad = torch.linspace(-1, 1, value.numel(), dtype=dtype).reshape(value.shape)
             grads = getattr(ops, name + "_backward")(grad, *inputs)
             jacs = getattr(ops, name + "_jacobians")(*inputs)
-            out[(name, str(dtype), label)] = (value, *(grads if isinstance(grads, (tuple, list)) else [grads]), *jacs)
+            results = (value, *(grads if isinstance(grads, (tuple, list)) else [grads]), *jacs)
+            out[(lanes, name, str(dtype), label)] = results
 torch.save(out, sys.argv[1])
 """
 
@@ -643,26 +649,33 @@ torch.save(out, sys.argv[1])
 @pytest.mark.heavy
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
 def test_the_lane_loops_agree_with_one_element_at_a_time(tmp_path):
-    """TORCH_IMGEOM_NO_LANES=1 runs every op one element at a time. Every op's value, backward and
-    Jacobian kernels, on random inputs, a shared first argument and the edge cases: on the generic
-    copies (libm's sin and cos in both) the lanes give the same bits (the build contracts no
-    multiply-adds); on the AVX2 copies within rounding of SLEEF's 1-ulp sin and cos."""
+    """_set_lanes(False) (or TORCH_IMGEOM_NO_LANES=1) runs every op one element at a time. Every op's
+    value, backward and Jacobian kernels, on random inputs, a shared first argument and the edge
+    cases: on the generic copies (TORCH_IMGEOM_NO_AVX2=1: libm's sin and cos in both) the lanes give
+    the same bits (the build contracts no multiply-adds); on the AVX2 copies within rounding of
+    SLEEF's 1-ulp sin and cos. One process per copy, each running both lane settings."""
     results = {}
-    for lanes in ("0", "1"):
-        for avx2 in ("0", "1"):
-            path = tmp_path / f"lanes{lanes}{avx2}.pt"
-            env = {**os.environ, "TORCH_IMGEOM_NO_LANES": lanes, "TORCH_IMGEOM_NO_AVX2": avx2}
-            run = subprocess.run(
-                [sys.executable, "-c", _LANES_RUN, str(path)], capture_output=True, text=True, cwd=ROOT, env=env
-            )
-            assert run.returncode == 0, run.stderr[-3000:]
-            results[lanes, avx2] = torch.load(path)
+    for avx2 in ("0", "1"):
+        path = tmp_path / f"avx2{avx2}.pt"
+        env = {**os.environ, "TORCH_IMGEOM_NO_LANES": "0", "TORCH_IMGEOM_NO_AVX2": avx2}
+        run = subprocess.run(
+            [sys.executable, "-c", _LANES_RUN, str(path)], capture_output=True, text=True, cwd=ROOT, env=env
+        )
+        assert run.returncode == 0, run.stderr[-3000:]
+        for (lanes, *key), value in torch.load(path).items():
+            results.setdefault(("0" if lanes else "1", avx2), {})[tuple(key)] = value
     assert results["0", "0"].keys() == results["1", "1"].keys()
     assert any(key[2].startswith("edge") for key in results["0", "0"])
     for key, scalar in results["1", "1"].items():
         for a, b in zip(results["0", "1"][key], scalar, strict=True):
             assert torch.equal(a.isnan(), b.isnan()), key
             assert torch.equal(a.nan_to_num(), b.nan_to_num()), f"{key}: generic lanes differ by {(a - b).abs().max()}"
+    # the switch took: on the AVX2 copy SLEEF's lanes and libm's scalars differ somewhere (58 of 370 results)
+    assert any(
+        not torch.equal(a.nan_to_num(), b.nan_to_num())
+        for key, scalar in results["1", "0"].items()
+        for a, b in zip(results["0", "0"][key], scalar, strict=True)
+    )
     for key, scalar in results["1", "0"].items():
         tol = 64 * torch.finfo(scalar[0].dtype).eps
         for a, b in zip(results["0", "0"][key], scalar, strict=True):

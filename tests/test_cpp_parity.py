@@ -96,23 +96,23 @@ def test_cpp_matches_torch_on_non_contiguous_inputs(name):
     _compare_everything(name, inputs, torch.float64)
 
 
-@pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("name", NAMES)
-def test_cpp_matches_torch_with_threads(name, threads):
-    """Batches above the parallel grain, a shared first argument (its gradient reduced)."""
+def test_cpp_matches_torch_with_threads(name):
+    """Batches above the parallel grain, a shared first argument (its gradient reduced), on 1 and 2
+    threads against one torch-path reference."""
+    k = CASES_BY_NAME[name].arity
+    batches = [(20000,)] * k if k == 1 else [(), *[(20000,)] * (k - 1)]
+    inputs = make_inputs(CASES_BY_NAME[name], batches, torch.float64, seed=4)
+    fn, jac_fn = CASES_BY_NAME[name].fn, CASES_BY_NAME[name].jac
+    ref, ref_jacobians = _on("torch", _first_order, fn, inputs), _on("torch", jac_fn, *inputs)
     before = torch.get_num_threads()
-    torch.set_num_threads(threads)
     try:
-        k = CASES_BY_NAME[name].arity
-        batches = [(20000,)] * k if k == 1 else [(), *[(20000,)] * (k - 1)]
-        inputs = make_inputs(CASES_BY_NAME[name], batches, torch.float64, seed=4)
-        fn, jac_fn = CASES_BY_NAME[name].fn, CASES_BY_NAME[name].jac
-        cpp = _on("cpp", _first_order, fn, inputs)
-        ref = _on("torch", _first_order, fn, inputs)
-        for i, (a, b) in enumerate(zip(cpp, ref, strict=True)):
-            assert_close(a, b, torch.float64, f"{name} output {i}")
-        for i, (a, b) in enumerate(zip(_on("cpp", jac_fn, *inputs), _on("torch", jac_fn, *inputs), strict=True)):
-            assert_close(a, b, torch.float64, f"{name} jacobian output {i}")
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for i, (a, b) in enumerate(zip(_on("cpp", _first_order, fn, inputs), ref, strict=True)):
+                assert_close(a, b, torch.float64, f"{name} output {i}, {threads} threads")
+            for i, (a, b) in enumerate(zip(_on("cpp", jac_fn, *inputs), ref_jacobians, strict=True)):
+                assert_close(a, b, torch.float64, f"{name} jacobian output {i}, {threads} threads")
     finally:
         torch.set_num_threads(before)
 

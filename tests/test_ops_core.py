@@ -217,7 +217,8 @@ def test_needs_input_grad_subsets(case, subset):
     for i, x in enumerate(inputs):
         assert (x.grad is not None) == (i in subset)
     # and gradgradcheck works with only that subset differentiable
-    assert torch.autograd.gradgradcheck(lambda *w: case.fn(*_fill(inputs, subset, w)), wanted, fast_mode=False)
+    # (fast mode: random projections u^T J v; the full matrices of all inputs: test_gradcheck_and_gradgradcheck)
+    assert torch.autograd.gradgradcheck(lambda *w: case.fn(*_fill(inputs, subset, w)), wanted, fast_mode=True)
 
 
 def _fill(inputs, subset, wanted):

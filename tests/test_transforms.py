@@ -150,3 +150,72 @@ def test_compile_fullgraph_matches_eager(backend, dynamic, requires_grad):
             if requires_grad:
                 for a, b in zip(torch.autograd.grad(got, leaves), torch.autograd.grad(eager, leaves), strict=True):
                     torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
+
+
+def _aliased_cases():
+    """Every op whose inputs can be one tensor twice (same trailing shape), each pair of them (and all
+    three of a three-input op) passed the same tensor: ``rotate_angle_axis(x, x)``."""
+    found = []
+    for case in CASES:
+        shapes = [x.shape for x in sample_inputs(case.op, (5,), torch.float64, seed=3)]
+        groups = [(i, j) for i in range(len(shapes)) for j in range(i + 1, len(shapes)) if shapes[i] == shapes[j]]
+        if len(shapes) == 3 and len(set(shapes)) == 1:
+            groups.append((0, 1, 2))
+        found += [(case.op, group) for group in groups]
+    return found
+
+
+ALIASED = _aliased_cases()
+
+
+def _aliased_inputs(op, group, batch, seed, requires_grad):
+    """The op's inputs with the inputs of ``group`` all the first one's tensor; the leaves."""
+    inputs = [x.requires_grad_(requires_grad) for x in sample_inputs(op, batch, torch.float64, seed=seed)]
+    for index in group[1:]:
+        inputs[index] = inputs[group[0]]
+    leaves = [x for k, x in enumerate(inputs) if k not in group[1:]]
+    return inputs, leaves
+
+
+def _aliased_loss(cases, inputs, reference=False):
+    total = 0
+    for (op, _), args in zip(cases, inputs, strict=True):
+        out = op.reference(*args) if reference else op(*args)
+        total = total + (out * out).sum()
+    return total
+
+
+def test_the_aliased_cases_cover_the_ops_that_take_one_tensor_twice():
+    names = {op.name for op, _ in ALIASED}
+    assert {"rotate_angle_axis", "project_points_normalized", "project_simple_pinhole"} <= names
+    assert sum(op.name == "project_points_normalized" for op, _ in ALIASED) == 4  # three pairs, all three
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_compile_with_one_tensor_for_several_inputs(backend):
+    """One tensor passed as two (or three) inputs, compiled with fullgraph and dynamic shapes, with
+    backward: values and gradients equal eager's, and eager's equal the plain-autograd reference's.
+    Dynamo refuses an autograd.Function given one tensor twice (the torch path passes the repeat as a
+    view, ``_op._distinct``). AOT's eager backend: aliasing is Dynamo's and AOT autograd's matter, not
+    Inductor's (whose code for every op the one-graph compile test above checks); Inductor itself for
+    ``rotate_angle_axis(x, x)``, the case reported."""
+    torch._dynamo.reset()
+    for compiler, cases in (
+        ("aot_eager", ALIASED),
+        ("inductor", [c for c in ALIASED if c[0].name == "rotate_angle_axis"]),
+    ):
+        compiled = torch.compile(_aliased_loss, fullgraph=True, dynamic=True, backend=compiler)
+        with torch_imgeom.use_backend(backend):
+            for batch, seed in (((5,), 3), ((7,), 4)):
+                drawn = [_aliased_inputs(op, group, batch, seed, True) for op, group in cases]
+                inputs = [args for args, _ in drawn]
+                leaves = [x for _, group_leaves in drawn for x in group_leaves]
+                got = compiled(cases, inputs)
+                eager = _aliased_loss(cases, inputs)
+                expected = _aliased_loss(cases, inputs, reference=True)
+                torch.testing.assert_close(got, eager, rtol=1e-12, atol=0)
+                torch.testing.assert_close(eager, expected, rtol=1e-10, atol=0)
+                grads = [torch.autograd.grad(value, leaves) for value in (got, eager, expected)]
+                for a, b, c in zip(*grads, strict=True):
+                    torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
+                    torch.testing.assert_close(b, c, rtol=1e-9, atol=1e-12)

@@ -187,7 +187,7 @@ class Op:
             return self.cpp_function.apply(*inputs)  # type: ignore[union-attr]
         if compiling:
             if torch.is_grad_enabled() and any(x.requires_grad for x in inputs):
-                return self.traceable_function.apply(*inputs)
+                return self.traceable_function.apply(*_distinct(inputs))
             return self.value(*inputs)  # nothing to differentiate: the plain formula, for Inductor
         return self.function.apply(*inputs)
 
@@ -347,3 +347,13 @@ def sample_inputs(
 
 
 __all__ = ["REGISTRY", "Arg", "Edge", "Op", "registry", "sample_inputs", "unregister"]
+
+
+def _distinct(inputs: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """The inputs, a tensor passed twice (``rotate_angle_axis(x, x)``) the second time as a view of
+    itself: Dynamo cannot trace an autograd.Function given one tensor for two inputs, and through a
+    view the gradient of both uses still reaches the tensor."""
+    kept: list[torch.Tensor] = []
+    for x in inputs:
+        kept.append(x.view_as(x) if any(x is y for y in kept) else x)
+    return tuple(kept)

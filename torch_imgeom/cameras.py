@@ -459,14 +459,22 @@ class Spec(NamedTuple):
     camera_map: CameraMap | None
 
 
-def _solved(spec: Spec, functions: list, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """The unprojection through its op (``functions``: the op), so that the derivatives of anything
+@dataclass
+class _LateOp:
+    """An op that the formulas of its own declaration call: ``op`` is set once ``Op(...)`` made it."""
+
+    op: Op | None = None
+
+
+def _solved(spec: Spec, unprojection: _LateOp, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """The unprojection through its op, so that the derivatives of anything
     built on it are the IFT's. Where the C++ kernel runs, through it: tracing (torch.compile, the
     AOT dispatch of ``torch.library.opcheck``) sees one opaque op, not Newton's steps unrolled
     (24 of them, minutes to trace through two orders of autograd). On the torch path its Function;
     inside torch.compile (which cannot trace a Function within a Function's backward) the value
     itself, first order only there."""
-    op = functions[0]
+    op = unprojection.op
+    assert op is not None, "_declare sets the op before any call"
     compiling = torch.compiler.is_compiling()
     if op.runs_on_cpp((params, x)):
         return _cpp.raw(op.name)(params, x) if compiling else op.cpp_function.apply(params, x)
@@ -575,12 +583,12 @@ def _unproject_value(spec: Spec, params: torch.Tensor, x: torch.Tensor) -> torch
 
 
 def _unproject_jacobians(
-    spec: Spec, functions: list, params: torch.Tensor, x: torch.Tensor
+    spec: Spec, unprojection: _LateOp, params: torch.Tensor, x: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(U (*, 3), J_params (*, 3, P), J_x (*, 3, 2))`` by the implicit function theorem at the
     solution (the z row is 0). U comes from the op: the Jacobians' own derivatives are the
     implicit function theorem's too."""
-    U = _solved(spec, functions, params, x)
+    U = _solved(spec, unprojection, params, x)
     return (U, *_inverse_jacobians(spec, params, U))
 
 
@@ -736,7 +744,7 @@ def _declare(model: Model) -> Model:
     lower = model.name.lower()
     matrix = "full" if model.name in FULL_MATRIX else "core"
     spec = model.spec
-    functions: list = []  # the unprojection's op, once it exists
+    unprojection = _LateOp()  # its formulas solve through the op itself (_solved)
     P = model.num_params
     params_doc = ", ".join(model.params)
     # (lambdas, not bound methods: Dynamo traces a closure's call, not a method object in a Function)
@@ -782,8 +790,8 @@ def _declare(model: Model) -> Model:
         args=(Arg("params", (P,)), Arg("x", (2,))),
         out=(3,),
         value=lambda params, x: _unproject_value(spec, params, x),
-        vjp=lambda grad, needs, params, x: _unproject_vjp(spec, functions, grad, needs, params, x),
-        jacobians=lambda params, x: _unproject_jacobians(spec, functions, params, x),
+        vjp=lambda grad, needs, params, x: _unproject_vjp(spec, unprojection, grad, needs, params, x),
+        jacobians=lambda params, x: _unproject_jacobians(spec, unprojection, params, x),
         reference=lambda params, x: _unproject_reference(model, params, x),
         sample=lambda gen, batches: _sample_unproject(model, gen, batches),
         k32=256.0,
@@ -809,7 +817,7 @@ def _declare(model: Model) -> Model:
         (torch.Size([3]), torch.Size([3, {P}]), torch.Size([3, 2]))
     """,
     )
-    functions.append(unproject_op)
+    unprojection.op = unproject_op
     object.__setattr__(model, "project_op", project_op)
     object.__setattr__(model, "unproject_op", unproject_op)
     globals()[project_op.name.upper()] = project_op
@@ -830,10 +838,10 @@ def _project_vjp(
 
 
 def _unproject_vjp(
-    spec: Spec, functions: list, grad: torch.Tensor, needs: Sequence[bool], params: torch.Tensor, x: torch.Tensor
+    spec: Spec, unprojection: _LateOp, grad: torch.Tensor, needs: Sequence[bool], params: torch.Tensor, x: torch.Tensor
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     # The solution through the op's Function: its derivatives (a second order) are the IFT's too.
-    J_params, J_x = _inverse_jacobians(spec, params, _solved(spec, functions, params, x))
+    J_params, J_x = _inverse_jacobians(spec, params, _solved(spec, unprojection, params, x))
     g = grad.unsqueeze(-2)
     return (
         (g @ J_params).squeeze(-2) if needs[0] else None,

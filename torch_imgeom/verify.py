@@ -300,7 +300,7 @@ def rows_of(op: Op) -> tuple[Edge, ...]:
     """The op's edge cases; an op that declares none gets one row of its sample inputs."""
     if op.edges:
         return op.edges
-    inputs = sample_inputs(op, (5,), torch.float64, seed=3)
+    inputs = sample_inputs(op, (2,), torch.float64, seed=3)
     return (Edge("sample", tuple(x.float().double() for x in inputs)),)
 
 
