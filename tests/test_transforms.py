@@ -152,6 +152,32 @@ def test_compile_fullgraph_matches_eager(backend, dynamic, requires_grad):
                     torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
 
 
+#: Camera ops on the torch path in one graph, below: two projections and a closed-form
+#: unprojection. A Newton unprojection traces 24 steps each way there: OPENCV's and FOV's together
+#: with their projections took 5 minutes to compile (they pass: FOV's start is found by identity).
+CAMERA_OPS_COMPILED_TOGETHER = ("project_opencv", "project_fov", "unproject_eucm")
+
+
+@pytest.mark.heavy
+def test_camera_ops_compile_together_on_the_torch_path_with_dynamic_shapes():
+    """Several camera ops in one fullgraph, dynamic-shape graph with backward, on the torch path
+    (the one-graph test above compiles one camera op there): AOT's eager backend, against eager.
+    Two camera ops in one such graph once failed in Dynamo (a module-level float read by two
+    Functions: cameras._eps), and so did every unprojection's backward (Dynamo cannot wrap an Op
+    object inside a Function's backward: cameras._solved)."""
+    ops = [CASES_BY_NAME[name].op for name in CAMERA_OPS_COMPILED_TOGETHER]
+    torch._dynamo.reset()
+    compiled = torch.compile(_loss, fullgraph=True, dynamic=True, backend="aot_eager")
+    with torch_imgeom.use_backend("torch"):
+        for batch, seed in (((5,), 3), ((7,), 4)):
+            inputs = {op.name: sample_inputs(op, batch, torch.float64, seed=seed) for op in ops}
+            leaves = [x.requires_grad_(True) for v in inputs.values() for x in v]
+            got, eager = compiled(ops, inputs), _loss(ops, inputs)
+            torch.testing.assert_close(got, eager, rtol=1e-12, atol=0)
+            for a, b in zip(torch.autograd.grad(got, leaves), torch.autograd.grad(eager, leaves), strict=True):
+                torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
+
+
 def _aliased_cases():
     """Every op whose inputs can be one tensor twice (same trailing shape), each pair of them (and all
     three of a three-input op) passed the same tensor: ``rotate_angle_axis(x, x)``."""
@@ -162,10 +188,16 @@ def _aliased_cases():
         if len(shapes) == 3 and len(set(shapes)) == 1:
             groups.append((0, 1, 2))
         found += [(case.op, group) for group in groups]
-    return found
-
-
-ALIASED = _aliased_cases()
+    # Kept where one tensor for both is a point of the op's domain (a camera's (f, cx, cy) = X is;
+    # equirectangular's (w, h) = x has nan pixels), at both batches the test draws.
+    return [
+        (op, group)
+        for op, group in found
+        if all(
+            bool(torch.isfinite(op.reference(*_aliased_inputs(op, group, batch, seed, False)[0])).all())
+            for batch, seed in (((5,), 3), ((7,), 4))
+        )
+    ]
 
 
 def _aliased_inputs(op, group, batch, seed, requires_grad):
@@ -175,6 +207,9 @@ def _aliased_inputs(op, group, batch, seed, requires_grad):
         inputs[index] = inputs[group[0]]
     leaves = [x for k, x in enumerate(inputs) if k not in group[1:]]
     return inputs, leaves
+
+
+ALIASED = _aliased_cases()
 
 
 def _aliased_loss(cases, inputs, reference=False):
@@ -187,7 +222,7 @@ def _aliased_loss(cases, inputs, reference=False):
 
 def test_the_aliased_cases_cover_the_ops_that_take_one_tensor_twice():
     names = {op.name for op, _ in ALIASED}
-    assert {"rotate_angle_axis", "project_points_normalized", "project_simple_pinhole"} <= names
+    assert {"rotate_angle_axis", "project_points_normalized", "project_simple_pinhole", "weighted_cube"} <= names
     assert sum(op.name == "project_points_normalized" for op, _ in ALIASED) == 4  # three pairs, all three
 
 
@@ -200,9 +235,10 @@ def test_compile_with_one_tensor_for_several_inputs(backend):
     Inductor's (whose code for every op the one-graph compile test above checks); Inductor itself for
     ``rotate_angle_axis(x, x)``, the case reported."""
     torch._dynamo.reset()
+    aliased = [c for c in ALIASED if backend == "torch" or c[0].cpp]  # (the test op weighted_cube has no kernel)
     for compiler, cases in (
-        ("aot_eager", ALIASED),
-        ("inductor", [c for c in ALIASED if c[0].name == "rotate_angle_axis"]),
+        ("aot_eager", aliased),
+        ("inductor", [c for c in aliased if c[0].name == "rotate_angle_axis"]),
     ):
         compiled = torch.compile(_aliased_loss, fullgraph=True, dynamic=True, backend=compiler)
         with torch_imgeom.use_backend(backend):

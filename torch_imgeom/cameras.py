@@ -36,13 +36,22 @@ from typing import NamedTuple
 
 import torch
 
-from . import _cpp
+from . import _backend, _cpp
 from ._checks import Arg
 from ._function import traced
-from ._op import Edge, Op
+from ._op import REGISTRY, Edge, Op
 
 #: COLMAP's ``std::numeric_limits<double>::epsilon()``: its depth and radius thresholds.
 EPS = 2.220446049250313e-16
+
+
+def _eps() -> float:
+    """``EPS`` as a literal, for the formulas. Dynamo (``specialize_float=False``) makes a global
+    float a graph input, and two autograd.Function subgraphs of one graph that read it failed
+    ("lift_tracked_freevar_to_input should not be called on root SubgraphTracer"): two camera
+    ops in one ``torch.compile(dynamic=True)`` graph. A function's literal is a constant."""
+    return 2.220446049250313e-16
+
 
 #: ``distortion(k (*, K), u (*, 2)) -> (m (*, 2), J_u (*, 2, 2), J_k (*, 2, K))``: the distorted
 #: point (not the offset) and its Jacobians in ``u`` and in the model's extra parameters ``k``.
@@ -254,8 +263,19 @@ def _fov_start(k: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return target * factor.to(target.dtype)
 
 
-#: Newton's start of a distortion's inverse where it has a better one than the distorted point.
-_NEWTON_STARTS: dict[Callable, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {_fov_distortion: _fov_start}
+#: Newton's start of a distortion's inverse where it has a better one than the distorted point:
+#: ``(distortion, start)`` pairs, found by identity (a dict keyed by functions made Dynamo's guards
+#: fail on the frame that created them).
+_NEWTON_STARTS: tuple[tuple[Callable, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]], ...] = (
+    (_fov_distortion, _fov_start),
+)
+
+
+def _newton_start(distortion: Distortion, k: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    for owner, start in _NEWTON_STARTS:
+        if owner is distortion:
+            return start(k, target)
+    return target
 
 
 # --- the planes before the distortion -----------------------------------------------------
@@ -274,7 +294,7 @@ def _fisheye_plane(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """COLMAP's ``FisheyeFromNormal``: ``u atan(r) / r`` (``u`` itself for ``r <= eps``), and its
     Jacobian ``g I + (g'(r) / r) u u^T`` with ``g = atan(r) / r``."""
     r2 = (u * u).sum(-1, keepdim=True)
-    big = r2 > EPS * EPS
+    big = r2 > _eps() * _eps()
     r = torch.sqrt(torch.where(big, r2, torch.ones_like(r2)))
     # g by its series below r^2 = 1e-4 (first omitted term r^8 / 9 < 1.2e-17): the same value,
     # and autograd's derivatives of it (the tests' reference) stay accurate near the axis, where
@@ -291,7 +311,7 @@ def _normal_from_fisheye(uu: torch.Tensor) -> torch.Tensor:
     ``_fisheye_plane`` for ``theta < pi / 2``)."""
     theta = torch.sqrt((uu * uu).sum(-1, keepdim=True))
     tct = theta * torch.cos(theta)
-    ok = tct > EPS
+    ok = tct > _eps()
     return torch.where(ok, uu * torch.sin(theta) / torch.where(ok, tct, torch.ones_like(tct)), uu)
 
 
@@ -326,7 +346,7 @@ def _eucm_map(k: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     rho2 = beta * (xy * xy).sum(-1, keepdim=True) + Z * Z
     rho = torch.sqrt(torch.where(rho2 >= 0, rho2, torch.ones_like(rho2)))
     den = alpha * rho + (1 - alpha) * Z
-    valid = ((Z >= EPS) & (rho2 >= 0) & (den >= EPS)).squeeze(-1)
+    valid = ((Z >= _eps()) & (rho2 >= 0) & (den >= _eps())).squeeze(-1)  # noqa: SIM300 (Z is the tensor)
     m = xy / den
     dden = torch.cat([alpha * beta * xy / rho, alpha * Z / rho + (1 - alpha)], -1)  # d den / dX
     J_X = torch.cat([_eye2(xy), torch.zeros_like(xy).unsqueeze(-1)], -1) / den.unsqueeze(-1) - _outer(m / den, dden)
@@ -344,7 +364,7 @@ def _equirectangular_map(
     x, y, z = X[..., :1], X[..., 1:2], X[..., 2:]
     h2 = x * x + z * z
     h = torch.sqrt(h2)
-    valid = (h + y.abs() >= EPS).squeeze(-1)
+    valid = (h + y.abs() >= _eps()).squeeze(-1)
     theta, phi = torch.atan2(x, z), torch.atan2(-y, h)
     a, b = theta / (2 * math.pi) + 0.5, 0.5 - phi / math.pi
     dtheta = torch.cat([z / h2, torch.zeros_like(z), -x / h2], -1)
@@ -459,34 +479,30 @@ class Spec(NamedTuple):
     camera_map: CameraMap | None
 
 
-@dataclass
-class _LateOp:
-    """An op that the formulas of its own declaration call: ``op`` is set once ``Op(...)`` made it."""
-
-    op: Op | None = None
-
-
-def _solved(spec: Spec, unprojection: _LateOp, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """The unprojection through its op, so that the derivatives of anything
+def _solved(spec: Spec, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """The unprojection through its op (``unproject_<model>``), so that the derivatives of anything
     built on it are the IFT's. Where the C++ kernel runs, through it: tracing (torch.compile, the
     AOT dispatch of ``torch.library.opcheck``) sees one opaque op, not Newton's steps unrolled
     (24 of them, minutes to trace through two orders of autograd). On the torch path its Function;
     inside torch.compile (which cannot trace a Function within a Function's backward) the value
-    itself, first order only there."""
-    op = unprojection.op
-    assert op is not None, "_declare sets the op before any call"
-    compiling = torch.compiler.is_compiling()
-    if op.runs_on_cpp((params, x)):
-        return _cpp.raw(op.name)(params, x) if compiling else op.cpp_function.apply(params, x)
-    if compiling:
+    itself, first order only there. Compiling, only names and tensors are touched: Dynamo cannot
+    wrap the ``Op`` object inside a Function's backward ("SourcelessBuilder.create does not know
+    how to wrap")."""
+    name = f"unproject_{spec.name.lower()}"
+    if torch.compiler.is_compiling():
+        if _backend.runs_on_cpp(name, (params, x), spec.name in CPP_MODELS):
+            return _cpp.raw(name)(params, x)
         return _unproject_value(spec, params, x)
+    op = REGISTRY[name]
+    if op.runs_on_cpp((params, x)):
+        return op.cpp_function.apply(params, x)  # type: ignore[union-attr]
     return op.function.apply(params, x)
 
 
 def _normalized(spec: Spec, k: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, ...]:
     if spec.camera_map is not None:
         return spec.camera_map(k, X)
-    valid = X[..., 2] >= EPS
+    valid = X[..., 2] >= _eps()
     u, J = _pinhole_plane(X)
     if spec.kind == "fisheye":
         u, J_fisheye = _fisheye_plane(u)
@@ -566,7 +582,7 @@ def _unproject_value(spec: Spec, params: torch.Tensor, x: torch.Tensor) -> torch
     if spec.name == "EQUIRECTANGULAR":
         ray = _equirectangular_ray(params, x)
         z = ray[..., 2:]
-        ok = z > EPS
+        ok = z > _eps()
         uv = ray[..., :2] / torch.where(ok, z, one)
         return torch.where(ok, torch.cat([uv, one], -1), math.nan)
     if spec.name in ("SIMPLE_DIVISION", "DIVISION"):
@@ -583,12 +599,12 @@ def _unproject_value(spec: Spec, params: torch.Tensor, x: torch.Tensor) -> torch
 
 
 def _unproject_jacobians(
-    spec: Spec, unprojection: _LateOp, params: torch.Tensor, x: torch.Tensor
+    spec: Spec, params: torch.Tensor, x: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(U (*, 3), J_params (*, 3, P), J_x (*, 3, 2))`` by the implicit function theorem at the
     solution (the z row is 0). U comes from the op: the Jacobians' own derivatives are the
     implicit function theorem's too."""
-    U = _solved(spec, unprojection, params, x)
+    U = _solved(spec, params, x)
     return (U, *_inverse_jacobians(spec, params, U))
 
 
@@ -646,8 +662,7 @@ def _undistort(distortion: Distortion, k: torch.Tensor, target: torch.Tensor) ->
     torch.compile or a torch.func transform (no data-dependent control flow there) 24 steps,
     enough from the distorted point for the sample ranges (5 to 8 measured); the same where it
     is traced on fake tensors (``torch.library.opcheck``)."""
-    start = _NEWTON_STARTS.get(distortion)
-    x = target if start is None else start(k, target)
+    x = _newton_start(distortion, k, target)
     tol = 4 * torch.finfo(target.dtype).eps
     converged = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)
     tracing = traced(target)
@@ -679,7 +694,7 @@ def _eucm_unproject(k: torch.Tensor, ud: torch.Tensor) -> torch.Tensor:
     root = torch.sqrt(torch.where(radicand >= 0, radicand, torch.ones_like(radicand)))
     helper_den = alpha * root + gamma
     helper = (1 - alpha * alpha * beta * r2) / helper_den
-    ok = (radicand >= 0) & (helper_den >= EPS) & (helper >= EPS)
+    ok = (radicand >= 0) & (helper_den >= _eps()) & (helper >= _eps())
     uv = ud / torch.where(ok, helper, torch.ones_like(helper))
     return torch.where(ok, torch.cat([uv, torch.ones_like(r2)], -1), math.nan)
 
@@ -744,7 +759,6 @@ def _declare(model: Model) -> Model:
     lower = model.name.lower()
     matrix = "full" if model.name in FULL_MATRIX else "core"
     spec = model.spec
-    unprojection = _LateOp()  # its formulas solve through the op itself (_solved)
     P = model.num_params
     params_doc = ", ".join(model.params)
     # (lambdas, not bound methods: Dynamo traces a closure's call, not a method object in a Function)
@@ -790,8 +804,8 @@ def _declare(model: Model) -> Model:
         args=(Arg("params", (P,)), Arg("x", (2,))),
         out=(3,),
         value=lambda params, x: _unproject_value(spec, params, x),
-        vjp=lambda grad, needs, params, x: _unproject_vjp(spec, unprojection, grad, needs, params, x),
-        jacobians=lambda params, x: _unproject_jacobians(spec, unprojection, params, x),
+        vjp=lambda grad, needs, params, x: _unproject_vjp(spec, grad, needs, params, x),
+        jacobians=lambda params, x: _unproject_jacobians(spec, params, x),
         reference=lambda params, x: _unproject_reference(model, params, x),
         sample=lambda gen, batches: _sample_unproject(model, gen, batches),
         k32=256.0,
@@ -817,7 +831,6 @@ def _declare(model: Model) -> Model:
         (torch.Size([3]), torch.Size([3, {P}]), torch.Size([3, 2]))
     """,
     )
-    unprojection.op = unproject_op
     object.__setattr__(model, "project_op", project_op)
     object.__setattr__(model, "unproject_op", unproject_op)
     globals()[project_op.name.upper()] = project_op
@@ -838,10 +851,10 @@ def _project_vjp(
 
 
 def _unproject_vjp(
-    spec: Spec, unprojection: _LateOp, grad: torch.Tensor, needs: Sequence[bool], params: torch.Tensor, x: torch.Tensor
+    spec: Spec, grad: torch.Tensor, needs: Sequence[bool], params: torch.Tensor, x: torch.Tensor
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     # The solution through the op's Function: its derivatives (a second order) are the IFT's too.
-    J_params, J_x = _inverse_jacobians(spec, params, _solved(spec, unprojection, params, x))
+    J_params, J_x = _inverse_jacobians(spec, params, _solved(spec, params, x))
     g = grad.unsqueeze(-2)
     return (
         (g @ J_params).squeeze(-2) if needs[0] else None,
