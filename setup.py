@@ -129,6 +129,7 @@ def _extension_setup() -> dict:
             "csrc/imgeom_fisheye_kernels.cpp",
             "csrc/imgeom_unproject_kernels.cpp",
             "csrc/ba_kernels.cpp",
+            "csrc/ba_camera_kernels.cpp",
             "csrc/refine_kernels.cpp",
         ],
         depends=[

@@ -9,8 +9,10 @@ import pycolmap
 import pytest
 import torch
 
+import torch_imgeom
 from torch_imgeom import cameras, colmap, project_points_bal
 from torch_imgeom.ba import bundle_adjust, synthetic_problem
+from torch_imgeom.ba.cameras import ColmapCamera
 
 #: Every model COLMAP refines. On these datasets FULL_OPENCV (8 distortion terms) and FOV stop in
 #: different local minima or stages than pycolmap (ILL_POSED: ours reached a lower cost, checked as
@@ -477,3 +479,62 @@ def test_reduce_is_m_transpose_s_m_plus_damping(numbering):
         M = _dense_selection(column_unknown, size)
         expected = M.T @ full @ M + torch.diag(damping)
         torch.testing.assert_close(reduced.S.tril(), expected.tril(), rtol=1e-13, atol=1e-12)
+
+
+# --- the posed C++ kernels of ColmapCamera (csrc/ba_camera_kernels.cpp) -------------------------
+
+
+def _posed_inputs(name: str, dtype: torch.dtype, n: int = 203, seed: int = 3):
+    """Camera rows (w, t, params) and world points whose camera-frame points are the model's own
+    samples (every model's domain, random distortion), plus a few behind the camera (nan pixels)."""
+    from torch_imgeom._op import sample_inputs
+
+    model = cameras.model(name)
+    params, in_camera = sample_inputs(model.project_op, (n,), torch.float64, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    w = 0.4 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    t = 0.2 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    in_camera[::50] *= -1.0
+    R = torch_imgeom.angle_axis_to_rotation_matrix(w)
+    X = ((in_camera - t).unsqueeze(-2) @ R).squeeze(-2)  # R^T (P - t)
+    return torch.cat([w, t, params], -1).to(dtype), X.to(dtype)
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
+def test_the_posed_kernels_equal_the_composed_ops_for_every_model(dtype):
+    """ColmapCamera's one-pass kernel against the library's ops chained (its reference): values and
+    both Jacobians for every model, per-observation cameras and one camera for all points, nan in
+    the same places; the kernel runs where nothing needs derivatives, the ops where something does."""
+    tol = 64 * torch.finfo(dtype).eps
+    with_nan = 0  # cases with points behind the camera that the model cannot project
+    for name in cameras.CPP_MODELS:
+        camera = ColmapCamera(name)
+        rows, X = _posed_inputs(name, dtype)
+        for rows_used in (rows, rows[:1]):
+            assert camera._posed(rows_used, X, "_jacobians") is not None
+            fused = camera.project_jacobians(rows_used, X)
+            composed = camera.composed_project_jacobians(rows_used.expand(X.shape[0], -1), X)
+            assert [r.shape for r in fused] == [r.shape for r in composed]
+            for what, a, b in zip(("x", "J_camera", "J_X"), fused, composed, strict=True):
+                torch.testing.assert_close(
+                    a, b, rtol=tol, atol=tol * float(b.nan_to_num().abs().max()), equal_nan=True, msg=f"{name} {what}"
+                )
+            value = camera.project(rows_used, X)
+            torch.testing.assert_close(value, composed[0], rtol=tol, atol=0.0, equal_nan=True, msg=f"{name} value")
+            with_nan += int(bool(fused[0].isnan().any()))
+    assert with_nan >= 20  # most models have no pixel behind the camera (the division models do)
+    # where derivatives are needed the composed ops run, and carry them
+    rows, X = (x[1:50] for x in _posed_inputs("OPENCV", dtype))  # (all in front of the camera)
+    rows.requires_grad_(True)
+    camera = ColmapCamera("OPENCV")
+    assert camera._posed(rows, X, "") is None
+    camera.project(rows, X).sum().backward()
+    assert rows.grad is not None and torch.isfinite(rows.grad).all() and rows.grad.abs().sum() > 0
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
+def test_the_posed_raw_op_rejects_a_camera_row_of_the_wrong_size():
+    rows, X = _posed_inputs("SIMPLE_RADIAL", torch.float64)
+    with pytest.raises((ValueError, RuntimeError), match=r"camera"):
+        torch.ops.torch_imgeom.ba_project_simple_radial_jacobians(rows[:, :9], X)

@@ -12,7 +12,7 @@ from typing import Protocol
 
 import torch
 
-from .. import jacobians
+from .. import _backend, _cpp, jacobians
 from ..projection import project_points_bal, project_points_normalized
 from ..rotation import rotate_angle_axis
 
@@ -117,14 +117,40 @@ class ColmapCamera:
         self.name = f"COLMAP {self.camera_model.name} camera"  # type: ignore[attr-defined]
         self.num_intrinsics = self.camera_model.num_params  # type: ignore[attr-defined]
         self.num_params = 6 + self.num_intrinsics
+        name = self.camera_model.name  # type: ignore[attr-defined]
+        self._posed_kernel = f"ba_project_{name.lower()}" if name in camera_models.CPP_MODELS else None
+
+    def _posed(self, cameras: torch.Tensor, points: torch.Tensor, suffix: str) -> object | None:
+        """The model's posed C++ kernel (``csrc/ba_camera_kernels.cpp``: rotation, translation and
+        projection in one pass) where it runs: CPU float32/float64 tensors that need no derivatives
+        of their own, in eager mode. Else None: the composed ops below, differentiable at every
+        order, which the kernel is tested against."""
+        if self._posed_kernel is None or torch.compiler.is_compiling() or _cpp.needs_torch_formula((cameras, points)):
+            return None
+        if not _backend.runs_on_cpp(self._posed_kernel, (cameras, points), has_kernel=_backend.LOADED):
+            return None
+        return getattr(torch.ops.torch_imgeom, self._posed_kernel + suffix)
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        posed = self._posed(cameras, points, "")
+        if posed is not None:
+            return posed(cameras, points)  # type: ignore[operator]
         # the model's op: its C++ kernel where it has one (cameras.CPP_MODELS), else the torch path
         return self.camera_model.project(cameras[..., 6:], _camera_frame(cameras, points))  # type: ignore[attr-defined]
 
     def project_jacobians(
         self, cameras: torch.Tensor, points: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        posed = self._posed(cameras, points, "_jacobians")
+        if posed is not None:
+            return tuple(posed(cameras, points))  # type: ignore[operator]
+        return self.composed_project_jacobians(cameras, points)
+
+    def composed_project_jacobians(
+        self, cameras: torch.Tensor, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``project_jacobians`` from the library's ops: the rotation's Jacobians chained with the
+        model's (the posed kernel's reference, and the path where derivatives are needed)."""
         rotated, J_w, J_v = jacobians.rotate_angle_axis(cameras[..., 0:3], points)
         x, J_params, J_camera_point = self.camera_model.project_op.explicit_jacobians(  # type: ignore[attr-defined]
             cameras[..., 6:], rotated + cameras[..., 3:6]
