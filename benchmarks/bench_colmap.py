@@ -66,9 +66,10 @@ def projections(lines: list[str]) -> None:
     lines += [
         "## Projections, N = 1e6 (ms, best of 5)",
         "",
-        "| model | dtype | threads | ours value | ours value + Jacobians | ours fwd+bwd | torch path Jacobians "
-        "| kornia fwd+bwd | pycolmap img_from_cam | kornia / ours fwd+bwd | pycolmap / ours value |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| model | dtype | threads | ours value | ours value + Jacobians | ours value + Jacobians, out= "
+        "| ours fwd+bwd | torch path Jacobians | kornia fwd+bwd | pycolmap img_from_cam | kornia / ours fwd+bwd "
+        "| pycolmap / ours value | pycolmap value / ours value + Jacobians, out= |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, params in setups.items():
         model = cameras.model(name)
@@ -80,6 +81,14 @@ def projections(lines: list[str]) -> None:
                 torch.set_num_threads(threads)
                 value = best(lambda p=p, Xd=Xd, model=model: model.project(p, Xd))
                 jac = best(lambda p=p, Xd=Xd, model=model: model.project_op.explicit_jacobians(p, Xd))
+                # into buffers written before, as a Gauss-Newton loop reuses them: no first-touch page faults
+                buffers = tuple(torch.empty_like(r) for r in model.project_op.explicit_jacobians(p, Xd))
+                jac_out = best(
+                    lambda p=p, Xd=Xd, buffers=buffers, model=model: model.project_op.explicit_jacobians(
+                        p, Xd, out=buffers
+                    )
+                )
+                del buffers
 
                 def fwd_bwd(p=p, Xd=Xd, model=model) -> None:
                     Xr, pr = Xd.clone().requires_grad_(), p.clone().requires_grad_()
@@ -101,9 +110,10 @@ def projections(lines: list[str]) -> None:
                     best(lambda cam=cam, Xn=Xn: cam.img_from_cam(Xn)) if dtype == torch.float64 else float("nan")
                 )
                 lines.append(
-                    f"| {name} | {str(dtype)[6:]} | {threads} | {value * 1e3:.1f} | {jac * 1e3:.1f} | {both * 1e3:.1f} "
+                    f"| {name} | {str(dtype)[6:]} | {threads} | {value * 1e3:.1f} | {jac * 1e3:.1f} "
+                    f"| {jac_out * 1e3:.1f} | {both * 1e3:.1f} "
                     f"| {torch_path * 1e3:.0f} | {kornia_time * 1e3:.1f} | {colmap_time * 1e3:.1f} "
-                    f"| {kornia_time / both:.2f} | {colmap_time / value:.2f} |"
+                    f"| {kornia_time / both:.2f} | {colmap_time / value:.2f} | {colmap_time / jac_out:.2f} |"
                 )
                 print(lines[-1], flush=True)
     torch.set_num_threads(1)
