@@ -88,6 +88,13 @@ def test_backend_report_names_the_backend_that_runs(requested, device, dtype):
     assert str(dtype) in report or requested == "torch"
 
 
+def test_backend_report_rejects_what_is_not_a_dtype_or_device():
+    with pytest.raises(TypeError, match=r"backend_report: dtype must be a torch.dtype, got 'float32'"):
+        torch_imgeom.backend_report("cpu", "float32")
+    with pytest.raises(TypeError, match=r"backend_report: device must be a str or torch.device, got int"):
+        torch_imgeom.backend_report(0)
+
+
 @pytest.mark.heavy
 def test_environment_variable_chooses_the_backend():
     code = (

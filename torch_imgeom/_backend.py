@@ -124,7 +124,8 @@ def backend_report(device: torch.device | str = "cpu", dtype: torch.dtype = torc
         One line, starting with the backend that runs: ``'cpp'`` or ``'torch'``.
 
     Raises:
-        TypeError: backend 'cpp' was asked for, and ``device``/``dtype`` cannot run there (as a call raises).
+        TypeError: backend 'cpp' was asked for, and ``device``/``dtype`` cannot run there (as a call
+            raises); or ``dtype`` is not a ``torch.dtype``, or ``device`` not a str or ``torch.device``.
 
     Example:
         >>> import torch, torch_imgeom
@@ -134,6 +135,10 @@ def backend_report(device: torch.device | str = "cpu", dtype: torch.dtype = torc
         >>> torch_imgeom.backend_report(dtype=torch.float16).startswith("torch (")
         True
     """
+    if not isinstance(dtype, torch.dtype):
+        raise TypeError(f"backend_report: dtype must be a torch.dtype, got {dtype!r} ({type(dtype).__name__})")
+    if not isinstance(device, (str, torch.device)):
+        raise TypeError(f"backend_report: device must be a str or torch.device, got {type(device).__name__}")
     requested = current_backend()
     where = torch.device(device)
     if requested == "torch":
