@@ -538,3 +538,33 @@ def test_the_posed_raw_op_rejects_a_camera_row_of_the_wrong_size():
     rows, X = _posed_inputs("SIMPLE_RADIAL", torch.float64)
     with pytest.raises((ValueError, RuntimeError), match=r"camera"):
         torch.ops.torch_imgeom.ba_project_simple_radial_jacobians(rows[:, :9], X)
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="needs the C++ extension")
+def test_the_posed_kernels_take_strided_empty_and_threaded_batches():
+    """Strided camera rows and points give the contiguous result bit for bit, an empty batch empty
+    results of the right shapes, and 1 or 2 threads the same bits."""
+    threads = torch.get_num_threads()
+    try:
+        for name in ("OPENCV", "FOV", "EQUIRECTANGULAR"):
+            camera = ColmapCamera(name)
+            rows, X = _posed_inputs(name, torch.float64)
+            wide = torch.zeros(rows.shape[0], 2 * rows.shape[1], dtype=rows.dtype)
+            wide[:, ::2] = rows
+            strided_rows, strided_X = wide[:, ::2], X.t().contiguous().t()
+            assert not strided_rows.is_contiguous() and not strided_X.is_contiguous()
+            for a, b in zip(
+                camera.project_jacobians(strided_rows, strided_X), camera.project_jacobians(rows, X), strict=True
+            ):
+                assert torch.equal(a.nan_to_num(), b.nan_to_num()) and torch.equal(a.isnan(), b.isnan()), name
+            empty = camera.project_jacobians(rows[:0], X[:0])
+            assert [r.shape for r in empty] == [(0, 2), (0, 2, camera.num_params), (0, 2, 3)]
+            many_rows, many_X = rows.repeat(100, 1), X.repeat(100, 1)  # above the parallel grain
+            results = []
+            for n in (1, 2):
+                torch.set_num_threads(n)
+                results.append(camera.project_jacobians(many_rows, many_X))
+            for a, b in zip(*results, strict=True):
+                assert torch.equal(a.nan_to_num(), b.nan_to_num()), name
+    finally:
+        torch.set_num_threads(threads)
