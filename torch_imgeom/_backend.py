@@ -145,7 +145,7 @@ def backend_report(device: torch.device | str = "cpu", dtype: torch.dtype = torc
         return "torch (use_backend('torch') or TORCH_IMGEOM_BACKEND=torch asked for it)"
     if requested == "auto" and not LOADED:
         return f"torch (auto, the C++ extension is not loaded: {LOAD_ERROR})"
-    if where.type != "cpu" or dtype not in CPP_DTYPES:
+    if not cpp_supports(where, dtype):
         if requested == "cpp":  # as the call itself would
             raise TypeError(f"backend 'cpp' runs CPU tensors of dtype float32 or float64, got {dtype} on {where}")
         return f"torch (auto: the C++ kernels run CPU float32 and float64, not {dtype} on {where})"
@@ -176,9 +176,14 @@ def use_backend(name: str) -> Iterator[None]:
         _state.stack.pop()
 
 
-def cpp_can_run(inputs: Sequence[torch.Tensor]) -> bool:
+def cpp_supports(device: torch.device, dtype: torch.dtype) -> bool:
     """The C++ kernels take CPU tensors of float32 or float64."""
-    return all(x.device.type == "cpu" and x.dtype in CPP_DTYPES for x in inputs)
+    return device.type == "cpu" and dtype in CPP_DTYPES
+
+
+def cpp_can_run(inputs: Sequence[torch.Tensor]) -> bool:
+    """Whether every input is a tensor the C++ kernels take (``cpp_supports``)."""
+    return all(cpp_supports(x.device, x.dtype) for x in inputs)
 
 
 def runs_on_cpp(fn: str, inputs: Sequence[torch.Tensor], has_kernel: bool) -> bool:

@@ -41,9 +41,6 @@ from ._checks import Arg
 from ._function import traced
 from ._op import REGISTRY, Edge, Op
 
-#: COLMAP's ``std::numeric_limits<double>::epsilon()``: its depth and radius thresholds.
-EPS = 2.220446049250313e-16
-
 
 def _eps() -> float:
     """``EPS`` as a literal, for the formulas. Dynamo (``specialize_float=False``) makes a global
@@ -51,6 +48,10 @@ def _eps() -> float:
     ("lift_tracked_freevar_to_input should not be called on root SubgraphTracer"): two camera
     ops in one ``torch.compile(dynamic=True)`` graph. A function's literal is a constant."""
     return 2.220446049250313e-16
+
+
+#: COLMAP's ``std::numeric_limits<double>::epsilon()``: its depth and radius thresholds.
+EPS = _eps()
 
 
 #: ``distortion(k (*, K), u (*, 2)) -> (m (*, 2), J_u (*, 2, 2), J_k (*, 2, K))``: the distorted

@@ -127,7 +127,7 @@ class ColmapCamera:
         order, which the kernel is tested against."""
         if self._posed_kernel is None or torch.compiler.is_compiling() or _cpp.needs_torch_formula((cameras, points)):
             return None
-        if not _backend.runs_on_cpp(self._posed_kernel, (cameras, points), has_kernel=_backend.LOADED):
+        if not _backend.runs_on_cpp(self._posed_kernel, (cameras, points), has_kernel=True):
             return None
         return getattr(torch.ops.torch_imgeom, self._posed_kernel + suffix)
 
