@@ -252,6 +252,53 @@ def test_a_solve_leaves_the_thread_settings_as_it_found_them():
     assert result.converged
 
 
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+def test_overlapping_solves_share_one_thread_setting_until_the_last_leaves():
+    """Solve A enters, B enters, A leaves while B runs: B keeps torch on one thread (a thread
+    started now sees 1) and its kernels on the caller's two; only B's exit restores 2. Before,
+    A's exit restored 2 under B, and B (entering at 1) ran its kernels on one thread."""
+    import threading
+
+    from torch_imgeom._backend import threads_for_kernels
+
+    def fresh_thread_count() -> int:
+        out: list[int] = []
+        t = threading.Thread(target=lambda: out.append(torch.get_num_threads()))
+        t.start()
+        t.join()
+        return out[0]
+
+    before = torch.get_num_threads()
+    a_in, b_in, a_out, seen = threading.Event(), threading.Event(), threading.Event(), {}
+
+    def solve_a() -> None:
+        with threads_for_kernels(True):
+            a_in.set()
+            b_in.wait(30)
+        a_out.set()
+
+    def solve_b() -> None:
+        a_in.wait(30)
+        with threads_for_kernels(True):
+            b_in.set()
+            a_out.wait(30)
+            seen["torch"] = fresh_thread_count()
+            seen["kernels"] = torch.ops.torch_imgeom._set_kernel_threads(0)
+            torch.ops.torch_imgeom._set_kernel_threads(seen["kernels"])
+
+    try:
+        torch.set_num_threads(2)
+        workers = [threading.Thread(target=f) for f in (solve_a, solve_b)]
+        for t in workers:
+            t.start()
+        for t in workers:
+            t.join()
+        assert seen == {"torch": 1, "kernels": 2}
+        assert fresh_thread_count() == 2 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_solves_on_several_python_threads_at_once_agree_with_one_by_one():
     # The kernels' pool takes one job at a time; a second caller runs its chunks itself.
     import threading

@@ -204,6 +204,12 @@ def runs_on_cpp(fn: str, inputs: Sequence[torch.Tensor], has_kernel: bool) -> bo
     return True
 
 
+# Solves inside threads_for_kernels on several Python threads at once: how many, and the torch
+# thread count the first found (the last to leave restores it).
+_HELD_LOCK = threading.Lock()
+_held = {"solves": 0, "threads": 1}
+
+
 @contextlib.contextmanager
 def threads_for_kernels(active: bool) -> Iterator[None]:
     """Within: torch's own ops on one thread, this library's C++ kernels on the threads torch had.
@@ -211,17 +217,30 @@ def threads_for_kernels(active: bool) -> Iterator[None]:
     For loops of many mid-sized ops (bundle adjustment): with OpenMP every torch op ends at a
     barrier that waits for a descheduled thread whenever another process holds a core (2
     threads ran 3x slower than 1); the kernels' own pool (``csrc/imgeom_parallel.h``) never
-    waits for a late thread. ``torch.set_num_threads`` is process-wide: other Python threads'
-    torch ops run on one thread meanwhile. A no-op when not ``active`` or with one thread.
+    waits for a late thread. ``torch.set_num_threads`` is partly process-wide (MKL's count and
+    the count new threads start with), so solves on several Python threads at once share one
+    setting: the first in records torch's count, the last out restores it. Restoring it when
+    the first one left made the other's dense factorizations run on 2 MKL threads mid-solve,
+    and its bits depend on that. A no-op when not ``active`` or with one thread.
     """
-    threads = torch.get_num_threads()
-    if not active or not LOADED or threads <= 1:
+    if not active or not LOADED:
         yield
         return
-    previous = torch.ops.torch_imgeom._set_kernel_threads(threads)
-    torch.set_num_threads(1)
+    with _HELD_LOCK:
+        if _held["solves"] == 0:
+            _held["threads"] = torch.get_num_threads()
+        _held["solves"] += 1
+        threads = _held["threads"]
+        if threads > 1:
+            torch.set_num_threads(1)  # this thread's OpenMP count too, which is per thread
+    # the kernels' count is a per-thread override (csrc/imgeom_parallel.h)
+    previous = torch.ops.torch_imgeom._set_kernel_threads(threads) if threads > 1 else None
     try:
         yield
     finally:
-        torch.set_num_threads(threads)
-        torch.ops.torch_imgeom._set_kernel_threads(previous)
+        if previous is not None:
+            torch.ops.torch_imgeom._set_kernel_threads(previous)
+        with _HELD_LOCK:
+            _held["solves"] -= 1
+            if _held["solves"] == 0 and threads > 1:
+                torch.set_num_threads(threads)
