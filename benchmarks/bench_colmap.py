@@ -102,8 +102,9 @@ def projections(lines: list[str]) -> None:
 
                     def korn(Xd=Xd, K=K, p=p) -> None:
                         Xr, d = Xd.clone().requires_grad_(), p[4:].clone().requires_grad_()
-                        out = kornia.geometry.calibration.distort_points(Xr[:, :2] / Xr[:, 2:], K, d)
-                        out.sum().backward()
+                        # kornia distorts pixels of the undistorted pinhole
+                        pinhole = Xr[:, :2] / Xr[:, 2:] * p[:2] + p[2:4]
+                        kornia.geometry.calibration.distort_points(pinhole, K, d).sum().backward()
 
                     kornia_time = best(korn)
                 colmap_time = (
@@ -117,6 +118,109 @@ def projections(lines: list[str]) -> None:
                 )
                 print(lines[-1], flush=True)
     torch.set_num_threads(1)
+    lines.append("")
+
+
+def _kornia_opencv(params: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """OPENCV's pixels (*, 2) by kornia's ``distort_points`` (pixels of the undistorted pinhole in)."""
+    import kornia
+
+    zero, one = params[0] * 0, params[0] * 0 + 1
+    K = torch.stack(
+        [
+            torch.stack([params[0], zero, params[2]]),
+            torch.stack([zero, params[1], params[3]]),
+            torch.stack([zero, zero, one]),
+        ]
+    )
+    pinhole = X[..., :2] / X[..., 2:] * params[:2] + params[2:4]
+    return kornia.geometry.calibration.distort_points(pinhole[None], K, params[4:])[0]
+
+
+def _plain_fisheye(params: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """OPENCV_FISHEYE's pixels (*, 2) in plain torch ops, kornia's style (kornia has no fisheye):
+    COLMAP's theta (1 + k1 theta^2 + ... + k4 theta^8) / r scaling of u = (X / Z, Y / Z), r > 0."""
+    u = X[..., :2] / X[..., 2:]
+    r = u.norm(dim=-1, keepdim=True)
+    theta = torch.atan(r)
+    t2 = theta * theta
+    k1, k2, k3, k4 = params[4], params[5], params[6], params[7]
+    thetad = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    return u * (thetad / r) * params[:2] + params[2:4]
+
+
+AUTOGRAD_PEERS = {
+    "OPENCV": ("kornia distort_points", _kornia_opencv),
+    "OPENCV_FISHEYE": ("plain torch", _plain_fisheye),
+}
+
+
+def jacobians_vs_autograd(lines: list[str]) -> None:
+    """Value + both Jacobians per point, ours against a peer's function under autograd: the same
+    outputs by ``vmap(jacrev)`` (per-point J_params and J_X, the torch.func idiom), and the
+    cheapest route autograd has to part of them, J_X by two backward passes of one-hot
+    gradients (the parameters shared, so no per-point J_params). 1 thread."""
+    from torch.func import jacrev, vmap
+
+    X = _camera_points(seed=0)
+    torch.set_num_threads(1)
+    lines += [
+        "## Value + Jacobians against autograd, N = 1e6, 1 thread (ms)",
+        "",
+        "The peer is kornia's `distort_points` for OPENCV and a plain-torch fisheye in kornia's style for",
+        "OPENCV_FISHEYE (kornia has none). `vmap(jacrev)` gives the same outputs as ours (x, J_params",
+        "(N, 2, P), J_X (N, 2, 3)); two backward passes give only J_X (the parameters' gradient is summed",
+        "over the points). One run of each peer, best of 5 of ours.",
+        "",
+        "| model | peer | dtype | ours value + Jacobians | ours, out= | peer vmap(jacrev) | peer / ours "
+        "| peer J_X by 2 backward passes | peer / ours | max abs difference of x, J (relative) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, (peer_name, peer) in AUTOGRAD_PEERS.items():
+        model = cameras.model(name)
+        for dtype in (torch.float32, torch.float64):
+            p, Xd = PARAMS[name].to(dtype), X.to(dtype)
+            ours = best(lambda p=p, Xd=Xd, model=model: model.project_op.explicit_jacobians(p, Xd))
+            buffers = tuple(torch.empty_like(r) for r in model.project_op.explicit_jacobians(p, Xd))
+            ours_out = best(
+                lambda p=p, Xd=Xd, b=buffers, model=model: model.project_op.explicit_jacobians(p, Xd, out=b)
+            )
+            del buffers
+
+            def same_outputs(p=p, Xd=Xd, peer=peer):
+                def f(params, X):
+                    x = peer(params, X)
+                    return x, x
+
+                (J_params, J_X), x = vmap(jacrev(f, argnums=(0, 1), has_aux=True), in_dims=(None, 0))(p, Xd)
+                return x, J_params, J_X
+
+            def two_backward(p=p, Xd=Xd, peer=peer):
+                Xr, pr = Xd.clone().requires_grad_(), p.clone().requires_grad_()
+                x = peer(pr, Xr)
+                rows = [
+                    torch.autograd.grad(
+                        x, Xr, torch.zeros_like(x).index_fill_(-1, torch.tensor(i), 1), retain_graph=i == 0
+                    )[0]
+                    for i in range(2)
+                ]
+                return x, torch.stack(rows, -2)
+
+            start = time.perf_counter()
+            x_peer, Jp_peer, JX_peer = same_outputs()
+            vmapped = time.perf_counter() - start
+            backward = best(two_backward, repeat=1)
+            results = model.project_op.explicit_jacobians(p, Xd)
+            diff = max(
+                float((a - b).abs().max() / a.abs().max())
+                for a, b in zip(results, (x_peer, Jp_peer, JX_peer), strict=True)
+            )
+            lines.append(
+                f"| {name} | {peer_name} | {str(dtype)[6:]} | {ours * 1e3:.1f} | {ours_out * 1e3:.1f} "
+                f"| {vmapped * 1e3:.0f} | {vmapped / ours:.0f} | {backward * 1e3:.1f} | {backward / ours:.1f} "
+                f"| {diff:.1e} |"
+            )
+            print(lines[-1], flush=True)
     lines.append("")
 
 
@@ -280,15 +384,18 @@ def main() -> None:
     parser.add_argument("--full", action="store_true", help="bundle adjustment up to 1,000 images")
     parser.add_argument("--out", default=str(HERE / "results_colmap.md"))
     parser.add_argument("--skip-projections", action="store_true")
+    parser.add_argument("--skip-ba", action="store_true", help="the camera tables only")
     args = parser.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
     lines = ["# COLMAP cameras and bundle adjustment vs pycolmap", "", f"Machine: {os.cpu_count()} cores (shared).", ""]
     if not args.skip_projections:
         projections(lines)
+        jacobians_vs_autograd(lines)
         unprojections(lines)
-    rows = bundle_adjustment(lines, [40, 100, 200, 400] + ([1000] if args.full else []))
-    plot(rows, HERE / "results_colmap_ba.png")
-    lines.append("![time against images](results_colmap_ba.png)")
+    if not args.skip_ba:
+        rows = bundle_adjustment(lines, [40, 100, 200, 400] + ([1000] if args.full else []))
+        plot(rows, HERE / "results_colmap_ba.png")
+        lines.append("![time against images](results_colmap_ba.png)")
     pathlib.Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 
