@@ -36,6 +36,9 @@ TORCH_LIBRARY(torch_imgeom, m) {
   m.def("_set_kernel_threads(int n) -> int");
   // Whether the kernels run their lane loops (imgeom_lane_loops.h); returns the previous setting.
   m.def("_set_lanes(bool on) -> bool");
+  // Whether large outputs are written by non-temporal stores (imgeom_parallel.h's stream_outputs);
+  // returns the previous setting.
+  m.def("_set_streaming(bool on) -> bool");
 }
 
 namespace {
@@ -49,6 +52,7 @@ std::vector<std::string> signatures() {
 
 int64_t set_kernel_threads(int64_t n) { return ::imgeom::set_kernel_threads(static_cast<int>(n)); }
 bool set_lanes(bool on) { return ::imgeom::lanes_flag().exchange(on); }
+bool set_streaming(bool on) { return ::imgeom::streaming_flag().exchange(on); }
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { IMGEOM_OPS_HERE(IMGEOM_IMPL) }
@@ -56,6 +60,7 @@ TORCH_LIBRARY_IMPL(torch_imgeom, CompositeExplicitAutograd, m) {
   m.impl("_signatures", &signatures);
   m.impl("_set_kernel_threads", &set_kernel_threads);
   m.impl("_set_lanes", &set_lanes);
+  m.impl("_set_streaming", &set_streaming);
 }
 
 // `import torch_imgeom._C` loads this library, whose static initializers above register

@@ -225,6 +225,68 @@ inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m) {
   scatter(out, row, o, step, m, std::make_index_sequence<kLanesOf<V>>{});
 }
 
+// *to = v by a non-temporal store (to aligned to the vector's size).
+template <typename V>
+inline void stream_store(V* to, V v) {
+#if defined(__x86_64__) || defined(__i386__)
+  constexpr bool f32 = sizeof(ScalarOf<V>) == 4;
+  if constexpr (sizeof(V) == 32 && f32) {
+    _mm256_stream_ps(reinterpret_cast<float*>(to), reinterpret_cast<__m256>(v));
+  } else if constexpr (sizeof(V) == 32) {
+    _mm256_stream_pd(reinterpret_cast<double*>(to), reinterpret_cast<__m256d>(v));
+  } else if constexpr (sizeof(V) == 16 && f32) {
+    _mm_stream_ps(reinterpret_cast<float*>(to), reinterpret_cast<__m128>(v));
+  } else if constexpr (sizeof(V) == 16) {
+    _mm_stream_pd(reinterpret_cast<double*>(to), reinterpret_cast<__m128d>(v));
+  } else {
+    *to = v;
+  }
+#else
+  *to = v;
+#endif
+}
+
+// scatter for a block of m contiguous rows (step == row), by non-temporal stores where it is a
+// full, vector-aligned block (stream_outputs in imgeom_parallel.h says when). The block leaves
+// the lanes as whole vectors in memory order, from registers: rows of W k scalars by W x W
+// transposes (store_pieces' pieces), rows of 2, 3, 4 or 6 by transpose<R>; other rows, and
+// partial or unaligned blocks, by ordinary stores. (Through a buffer in L1 instead, the vector
+// reloads of rows stored as pieces and scalars stall on store forwarding.) The caller fences.
+template <typename V, typename T>
+inline void scatter_streamed(const V* out, int64_t row, T* o, int64_t m) {
+  constexpr int W = kLanesOf<V>;
+  if (m != W || reinterpret_cast<uintptr_t>(o) % sizeof(V) != 0) return scatter(out, row, o, row, m);
+  V* to = reinterpret_cast<V*>(o);
+  if (row == 1) return stream_store(to, out[0]);
+  if (row % W == 0) {
+    for (int64_t k = 0; k < row / W; ++k) {
+      V t[W];
+      for (int c = 0; c < W; ++c) t[c] = out[k * W + c];
+      transpose_square(t);
+      for (int l = 0; l < W; ++l) stream_store(to + l * (row / W) + k, t[l]);
+    }
+    return;
+  }
+  auto flat_rows = [&](auto rows) {
+    constexpr int R = decltype(rows)::value;
+    V flat[R];
+    transpose<R, false>(out, flat);
+    for (int k = 0; k < R; ++k) stream_store(to + k, flat[k]);
+  };
+  switch (row) {
+    case 2: return flat_rows(std::integral_constant<int, 2>{});
+    case 3: return flat_rows(std::integral_constant<int, 3>{});
+    case 4: return flat_rows(std::integral_constant<int, 4>{});
+    case 6: return flat_rows(std::integral_constant<int, 6>{});
+    default: return scatter(out, row, o, row, m);
+  }
+}
+template <typename V, typename T>
+inline void scatter_rows(const V* out, int64_t row, T* o, int64_t m, bool stream) {
+  if (stream) return scatter_streamed(out, row, o, m);
+  scatter(out, row, o, row, m);
+}
+
 // body(e, i0, m) for the blocks of elements [begin, end): e the elements i0 .. i0 + m - 1 in
 // lanes, with the Rodrigues coefficients of input 0 per block, or once when it is shared.
 template <class Op, typename T, size_t N, typename F>
@@ -245,13 +307,14 @@ inline void for_each_lane_block(const LaneInputs<T, N>& x, int64_t begin, int64_
 // The value of elements [begin, end) into o (out_row scalars each).
 template <class Op, typename T, size_t N>
 __attribute__((flatten)) void value_range(const LaneInputs<T, N>& x, T* o, int64_t out_row, int64_t begin,
-                                          int64_t end) {
+                                          int64_t end, bool stream = false) {
   using V = Vec<T>;
   V out[kMaxLaneRow] = {};  // zero: the rows an op leaves alone are still defined when scattered
   for_each_lane_block<Op>(x, begin, end, false, [&](const Elem<V, N>& e, int64_t i0, int64_t m) {
     Op::value(e, out);
-    scatter(out, out_row, o + i0 * out_row, out_row, m);
+    scatter_rows(out, out_row, o + i0 * out_row, m, stream);
   });
+  if (stream) stream_fence();
 }
 
 // The gradients of elements b0 .. b0 + m - 1 (a block of GradientSink): the grad of element i
@@ -280,16 +343,17 @@ __attribute__((flatten)) void vjp_block(const LaneInputs<T, N>& x, const T* g, i
 template <class Op, typename T, size_t N>
 __attribute__((flatten)) void jacobians_range(const LaneInputs<T, N>& x, T* o, int64_t out_row,
                                               const std::array<T*, N>& jac, const std::array<int64_t, N>& jac_row,
-                                              int64_t begin, int64_t end) {
+                                              int64_t begin, int64_t end, bool stream = false) {
   using V = Vec<T>;
   V out[kMaxLaneRow] = {}, jacs[N][kMaxLaneRow] = {};
   V* jac_ptrs[N];
   for (size_t j = 0; j < N; ++j) jac_ptrs[j] = jacs[j];
   for_each_lane_block<Op>(x, begin, end, true, [&](const Elem<V, N>& e, int64_t i0, int64_t m) {
     Op::jacobians(e, out, jac_ptrs);
-    scatter(out, out_row, o + i0 * out_row, out_row, m);
-    for (size_t j = 0; j < N; ++j) scatter(jacs[j], jac_row[j], jac[j] + i0 * jac_row[j], jac_row[j], m);
+    scatter_rows(out, out_row, o + i0 * out_row, m, stream);
+    for (size_t j = 0; j < N; ++j) scatter_rows(jacs[j], jac_row[j], jac[j] + i0 * jac_row[j], m, stream);
   });
+  if (stream) stream_fence();
 }
 
 // The vector of p[index(l)] over the lanes l < m (lanes past m - 1 repeat m - 1), in registers.

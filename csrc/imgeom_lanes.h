@@ -15,6 +15,9 @@
 #include <cstdint>
 #include <type_traits>
 #include <utility>
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>  // the non-temporal stores of imgeom_lane_loops.h's stream_store
+#endif
 
 #include "imgeom_sleef.h"
 

@@ -418,8 +418,10 @@ struct Kernels<Op, std::index_sequence<I...>> {
       if constexpr (Op::kLanes) {
         if (use_lanes(b, {row})) {
           const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
-          ::imgeom::parallel_for(0, b.numel, kGrain,
-                                 [&](int64_t begin, int64_t end) { IMGEOM_LANES(value_range<Op>(x, o, row, begin, end)); });
+          const bool stream = stream_outputs(out.nbytes(), sizeof(scalar_t));
+          ::imgeom::parallel_for(0, b.numel, kGrain, [&](int64_t begin, int64_t end) {
+            IMGEOM_LANES(value_range<Op>(x, o, row, begin, end, stream));
+          });
           return;
         }
       }
@@ -515,8 +517,11 @@ struct Kernels<Op, std::index_sequence<I...>> {
       if constexpr (Op::kLanes && Op::kLanesJacobians) {
         if (use_lanes(b, {row, jac_row[I]...})) {
           const LaneInputs<scalar_t, N> x = lane_inputs<scalar_t>(b, c);
+          int64_t bytes = value.nbytes();
+          for (const at::Tensor& J : jacs) bytes += J.nbytes();
+          const bool stream = stream_outputs(bytes, sizeof(scalar_t));
           ::imgeom::parallel_for(0, b.numel, kGrain, [&](int64_t begin, int64_t end) {
-            IMGEOM_LANES(jacobians_range<Op>(x, o, row, base, jac_row, begin, end));
+            IMGEOM_LANES(jacobians_range<Op>(x, o, row, base, jac_row, begin, end, stream));
           });
           return;
         }

@@ -189,6 +189,34 @@ inline void advise_huge_pages(void* data, size_t bytes) {
 #endif
 }
 
+// Whether the lane kernels write float64 outputs of at least 16 MB by non-temporal stores
+// (imgeom_lane_loops.h's scatter_streamed): unless TORCH_IMGEOM_STREAM=0 at start or
+// torch.ops.torch_imgeom._set_streaming(False) (benchmarks compare the two in one process).
+// Why: an ordinary store reads each line before writing it, twice the traffic for outputs that
+// leave the cache anyway. OPENCV's value and Jacobians at N = 1e6 into reused buffers (192 MB,
+// float64, 1 thread): 29.2 -> 21.7 ms; OPENCV_FISHEYE 46.3 -> 41.0 ms (A/B in one process). Not
+// float32: its kernels do twice the arithmetic per byte, and streaming measured no gain at 1
+// thread and 1.2-2x slower at 2.
+inline std::atomic<bool>& streaming_flag() {
+  static std::atomic<bool> on{[] {
+    const char* v = std::getenv("TORCH_IMGEOM_STREAM");
+    return !(v && v[0] == '0' && v[1] == 0);
+  }()};
+  return on;
+}
+inline bool stream_outputs(int64_t bytes, size_t scalar_size) {
+  return scalar_size == sizeof(double) && bytes >= (int64_t(16) << 20) &&
+         streaming_flag().load(std::memory_order_relaxed);
+}
+
+// Orders the non-temporal stores before what follows (they are weakly ordered): before a chunk's
+// results are handed to another thread.
+inline void stream_fence() {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_sfence();
+#endif
+}
+
 // at::empty, with huge pages advised for a large result (advise_huge_pages).
 inline at::Tensor empty_output(at::IntArrayRef sizes, const at::TensorOptions& options) {
   at::Tensor out = at::empty(sizes, options);

@@ -180,3 +180,42 @@ def test_per_camera_jacobians_of_the_normalized_projection(batches, dtype, threa
             assert torch.equal(a, b), f"jacobian output {i} differs from the materialized inputs"
     finally:
         torch.set_num_threads(before)
+
+
+def test_streaming_stores_give_the_same_bits():
+    """float64 outputs of 16 MB and more leave the lane kernels by non-temporal stores
+    (csrc/imgeom_parallel.h's stream_outputs; float32 never streams). For every C++ op on 2 threads
+    (chunk boundaries off the lane blocks): the value and the explicit Jacobians, fresh and into
+    out= buffers offset by one element (unaligned: ordinary stores), are bit-identical with
+    streaming off and on."""
+    set_streaming = torch.ops.torch_imgeom._set_streaming
+    before_threads, before = torch.get_num_threads(), set_streaming(True)
+    try:
+        torch.set_num_threads(2)
+        for case in CPP_CASES:
+            for dtype in (torch.float64,):
+                small = make_inputs(case, [(1000,)] * case.arity, dtype, seed=6)
+
+                def tiled(nbytes: int, small=small) -> tuple[torch.Tensor, ...]:
+                    """small's rows repeated to a little over 17 MB of results of nbytes per 1000 rows
+                    (an odd count: the last lane block partial)."""
+                    repeats = -(-(17 << 20) // nbytes) + 1
+                    return tuple(x.repeat(repeats, *([1] * (x.dim() - 1)))[:-3] for x in small)
+
+                with torch_imgeom.use_backend("cpp"):
+                    jac_bytes = sum(r.numel() for r in case.op.explicit_jacobians(*small)) * small[0].element_size()
+                    for_jacobians = tiled(jac_bytes)
+                    for_value = tiled(case.op(*small).numel() * small[0].element_size())
+                    results = {}
+                    for on in (False, True):
+                        set_streaming(on)
+                        fresh = case.op.explicit_jacobians(*for_jacobians)
+                        unaligned = tuple(torch.empty(r.numel() + 1, dtype=dtype)[1:].view(r.shape) for r in fresh)
+                        case.op.explicit_jacobians(*for_jacobians, out=unaligned)
+                        results[on] = (case.op(*for_value), *fresh, *unaligned)
+                        del fresh, unaligned
+                for i, (a, b) in enumerate(zip(results[False], results[True], strict=True)):
+                    assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), f"{case.name} {dtype} output {i}"
+    finally:
+        set_streaming(before)
+        torch.set_num_threads(before_threads)
