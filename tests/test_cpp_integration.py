@@ -41,15 +41,40 @@ def test_opcheck(name, kind):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_vmap_and_jacrev_on_cpp_match_the_jacobian_kernels(name):
-    fn, jac_fn = CASES_BY_NAME[name].fn, CASES_BY_NAME[name].jac
-    inputs = make_inputs(CASES_BY_NAME[name], [(4,)] * CASES_BY_NAME[name].arity, torch.float64, seed=13)
+def test_vmap_jacrev_and_jacfwd_on_cpp_run_the_kernels_and_match_them(name, monkeypatch):
+    """Under vmaps only (jacrev's basis, jacfwd's, over vmapped samples) the backward and the JVP
+    run the C++ kernels through their vmap rules, not the torch formulas (op.vjp, op.jvp_fn: each
+    call counted), and equal the explicit-Jacobian kernel. A second order (jacfwd of jacrev or of
+    jacfwd) takes the differentiable torch formulas again."""
+    case = CASES_BY_NAME[name]
+    fn, jac_fn = case.fn, case.jac
+    inputs = make_inputs(case, [(4,)] * case.arity, torch.float64, seed=13)
+    argnums = tuple(range(len(inputs)))
+    calls = {"vjp": 0, "jvp": 0}
+    vjp, jvp_fn = case.op.vjp, case.op.jvp_fn
+
+    def counted_vjp(*args):
+        calls["vjp"] += 1
+        return vjp(*args)
+
+    def counted_jvp(*args):
+        calls["jvp"] += 1
+        return jvp_fn(*args)
+
+    monkeypatch.setattr(case.op, "vjp", counted_vjp)
+    monkeypatch.setattr(case.op, "jvp_fn", counted_jvp)
     with torch_imgeom.use_backend("cpp"):
         torch.testing.assert_close(torch.func.vmap(fn)(*inputs), fn(*inputs), rtol=0, atol=0)
         _, *expected = jac_fn(*inputs)
-        got = torch.func.vmap(torch.func.jacrev(fn, argnums=tuple(range(len(inputs)))))(*inputs)
-    for J, E in zip(got, expected, strict=True):
-        torch.testing.assert_close(J.reshape(E.shape), E, rtol=1e-12, atol=1e-14)
+        for transform in (torch.func.jacrev, torch.func.jacfwd):
+            got = torch.func.vmap(transform(fn, argnums=argnums))(*inputs)
+            for J, E in zip(got, expected, strict=True):
+                torch.testing.assert_close(J.reshape(E.shape), E, rtol=1e-12, atol=1e-14)
+        assert calls == {"vjp": 0, "jvp": 0}
+        one = tuple(x[0] for x in inputs)
+        torch.func.jacfwd(torch.func.jacrev(fn))(*one)
+        torch.func.jacfwd(torch.func.jacfwd(fn))(*one)
+    assert calls["vjp"] > 0 and calls["jvp"] > 0
 
 
 def test_auto_runs_cpp_for_cpu_float_and_torch_otherwise():

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ._backend import LOADED
-from ._function import fold_vmap, functorch_jvp, in_functorch_transform
+from ._function import fold_vmap, functorch_jvp, in_functorch_transform, only_vmap_levels
 from ._linalg import sum_to
 
 if TYPE_CHECKING:
@@ -54,6 +54,21 @@ def needs_torch_formula(tensors: Sequence[torch.Tensor]) -> bool:
     return False
 
 
+def kernel_under_vmap() -> bool:
+    """Whether the kernels may run under the active transforms: vmaps only (``jacrev``'s basis
+    over vmapped samples) and no core dual numbers. No transform differentiates the result: the
+    kernels' vmap rules run them once over the folded batch, and their registered autograd
+    formulas (torch twins) differentiate them for a graph at the base."""
+    return only_vmap_levels() and torch.autograd.forward_ad._current_level < 0
+
+
+def kernel_jvp_may_run() -> bool:
+    """``kernel_under_vmap`` for a ``torch.func.jvp`` level's tangent, that level lowered: its
+    core forward-AD level is the transform's own (core forward AD has one level, so no user's
+    dual numbers live beside it)."""
+    return only_vmap_levels()
+
+
 def cpp_function(op: Op) -> type[torch.autograd.Function]:
     """The Function of eager calls on the C++ path: forward and first backward in C++."""
     kernel = raw(op.name)
@@ -69,14 +84,21 @@ def cpp_function(op: Op) -> type[torch.autograd.Function]:
     def backward(ctx: Any, grad_output: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         inputs = ctx.saved_tensors
         needs = tuple(ctx.needs_input_grad)
-        if needs_torch_formula((grad_output, *inputs)):  # create_graph, or a transform above
+        if (
+            needs_torch_formula((grad_output, *inputs)) and not kernel_under_vmap()
+        ):  # create_graph, or a transform above
             grads = op.vjp(grad_output, needs, *inputs)
             return tuple(sum_to(g, x) if n else None for g, x, n in zip(grads, inputs, needs, strict=True))
         grads = _as_tuple(backward_kernel(grad_output.contiguous(), *inputs))
         return tuple(g if n else None for g, n in zip(grads, needs, strict=True))
 
+    jacobians_kernel = raw(f"{op.name}_jacobians")
+
+    def kernel_jvp(tangents: Sequence[torch.Tensor | None], *inputs: torch.Tensor) -> torch.Tensor:
+        return op.jvp_of(_as_tuple(jacobians_kernel(*inputs))[1:], tangents, inputs)
+
     def forward_ad(ctx: Any, *tangents: torch.Tensor | None) -> torch.Tensor:
-        return functorch_jvp(op.jvp_fn, tangents, ctx.saved_tensors)
+        return functorch_jvp(op.jvp_fn, tangents, ctx.saved_tensors, kernel_jvp, kernel_jvp_may_run)
 
     class_name = "".join(part.title() for part in op.name.split("_")) + "CppFunction"
     cls = type(

@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 from torch._C._functorch import TransformType, _unwrap_for_grad, _wrap_for_grad, peek_interpreter_stack
-from torch._functorch.pyfunctorch import retrieve_current_functorch_interpreter
+from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters, retrieve_current_functorch_interpreter
 from torch._subclasses.fake_tensor import is_fake
 from torch.autograd import forward_ad
 
@@ -47,6 +47,13 @@ def in_functorch_transform() -> bool:
     return peek_interpreter_stack() is not None
 
 
+def only_vmap_levels() -> bool:
+    """Whether there are active ``torch.func`` transforms and all of them are ``vmap``s: nothing
+    above a result computed there differentiates it."""
+    stack = retrieve_all_functorch_interpreters()
+    return bool(stack) and all(i.key() == TransformType.Vmap for i in stack)
+
+
 def traced(x: torch.Tensor) -> bool:
     """Whether a computation on ``x`` is being traced (torch.compile, a torch.func transform, or
     fake tensors, as ``torch.library.opcheck``'s AOT dispatch traces them): no data-dependent
@@ -54,8 +61,18 @@ def traced(x: torch.Tensor) -> bool:
     return torch.compiler.is_compiling() or in_functorch_transform() or is_fake(x)
 
 
-def functorch_jvp(jvp: JvpFn, tangents: Sequence[torch.Tensor | None], saved: Sequence[torch.Tensor]) -> torch.Tensor:
-    """``jvp(tangents, *saved)``, differentiable by the forward-mode levels below the current one."""
+def functorch_jvp(
+    jvp: JvpFn,
+    tangents: Sequence[torch.Tensor | None],
+    saved: Sequence[torch.Tensor],
+    kernel_jvp: JvpFn | None = None,
+    kernel_may_run: Callable[[], bool] | None = None,
+) -> torch.Tensor:
+    """``jvp(tangents, *saved)``, differentiable by the forward-mode levels below the current one.
+
+    Below a ``torch.func.jvp`` level, ``kernel_jvp`` instead where ``kernel_may_run()`` says so
+    with that level lowered (vmaps only below: ``jacfwd`` over vmapped samples): the C++ path's
+    explicit-Jacobian kernel contracted with the tangents."""
     if not in_functorch_transform():
         return jvp(tuple(tangents), *saved)  # core forward AD (forward_ad.dual_level): one level only
     interpreter = retrieve_current_functorch_interpreter()
@@ -68,7 +85,10 @@ def functorch_jvp(jvp: JvpFn, tangents: Sequence[torch.Tensor | None], saved: Se
         return None if x is None else _unwrap_for_grad(x, level)
 
     with forward_ad._set_fwd_grad_enabled(True), interpreter.lower():
-        out = jvp(tuple(unwrap(t) for t in tangents), *(unwrap(x) for x in saved))
+        lowered_tangents = tuple(unwrap(t) for t in tangents)
+        lowered = tuple(unwrap(x) for x in saved)
+        fast = kernel_jvp is not None and kernel_may_run is not None and kernel_may_run()
+        out = (kernel_jvp if fast else jvp)(lowered_tangents, *lowered)  # type: ignore[misc]
     return _wrap_for_grad(out, level)
 
 
@@ -152,7 +172,15 @@ def autograd_function(
 def contract(jacobian: torch.Tensor, tangent: torch.Tensor, in_dims: int) -> torch.Tensor:
     """J @ vec(tangent): flatten the last ``in_dims`` dims of the tangent row by row."""
     flat = tangent.flatten(-in_dims) if in_dims > 1 else tangent
-    return (jacobian @ flat.unsqueeze(-1)).squeeze(-1)
+    columns = jacobian.shape[-1]
+    if columns > 4:
+        return (jacobian @ flat.unsqueeze(-1)).squeeze(-1)
+    # a few columns: their weighted sum, 2x faster than a batched matmul of tiny matrices
+    # (10,000 3x3 times 6 tangents: 1.3 ms against 2.6, under vmap 1.5 against 3.5)
+    out = jacobian[..., 0] * flat[..., 0:1]
+    for k in range(1, columns):
+        out = out + jacobian[..., k] * flat[..., k : k + 1]
+    return out
 
 
 def jvp_from_jacobians(

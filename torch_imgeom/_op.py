@@ -251,12 +251,17 @@ class Op:
         return tuple(out)
 
     def _jvp_from_jacobians(self, tangents: Sequence[torch.Tensor | None], *inputs: torch.Tensor) -> torch.Tensor:
-        _, *jacs = self.jacobians(*inputs)
+        return self.jvp_of(self.jacobians(*inputs)[1:], tangents, inputs)
+
+    def jvp_of(
+        self, jacs: Sequence[torch.Tensor], tangents: Sequence[torch.Tensor | None], inputs: Sequence[torch.Tensor]
+    ) -> torch.Tensor:
+        """The JVP ``sum_i J_i t_i`` from the Jacobians ``jacs`` (the explicit Jacobians' layout)."""
         if self.elementwise:
             terms = [j * t for j, t in zip(jacs, tangents, strict=True) if t is not None]
             return sum(terms[1:], terms[0])
         flat = jvp_from_jacobians(jacs, tangents, self.tail_dims)
-        return flat.reshape(*flat.shape[:-1], *self.out_tail(_sizes_of(self, inputs)))
+        return flat.reshape((*flat.shape[:-1], *self.out_tail(_sizes_of(self, inputs))))
 
     def __repr__(self) -> str:
         return f"Op({self.name!r})"
