@@ -6,7 +6,7 @@ PIP := $(PY) -m pip
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
 TORCH_SPEC := torch==2.13.0
 
-.PHONY: venv ext demo test bench lint typecheck cxx-warnings clean ceres lane-ab
+.PHONY: venv ext demo test bench bench-transforms lint typecheck cxx-warnings clean ceres lane-ab
 
 # The C++ extension torch_imgeom._C is built by the editable install (setup.py). Built
 # with --no-build-isolation against the torch above, never a freshly resolved one.
@@ -96,6 +96,12 @@ bench: ext $(VENV)/.bench-installed ceres
 	$(PY) benchmarks/bench_ba.py
 	$(PY) benchmarks/bench_solver_gradients.py
 	$(PY) benchmarks/bench_colmap.py
+
+# Every torch.func composition of every op on both backends, timed against the explicit Jacobians
+# (11 min here, so not part of `make bench`): benchmarks/results_transforms.md.
+bench-transforms: export TORCH_IMGEOM_FORCE_EXT = 1
+bench-transforms: ext
+	$(PY) benchmarks/bench_transforms.py
 
 # The lane loops on rows against the same math on structure-of-arrays planes (benchmarks/layout_floor.cc):
 # csrc's headers without torch's, linked to libtorch_cpu for SLEEF (--no-as-needed: only weak references).

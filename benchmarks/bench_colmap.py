@@ -24,20 +24,11 @@ import tempfile
 import time
 
 import torch
+from harness import best
 
 from torch_imgeom import cameras, colmap
 
 HERE = pathlib.Path(__file__).resolve().parent
-
-
-def best(fn, repeat: int = 5) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 #: The cameras of the projection and unprojection tables (the first two: both tables).

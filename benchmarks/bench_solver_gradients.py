@@ -22,6 +22,7 @@ import time
 
 import torch
 from bench_refine import _theseus_classes
+from harness import best
 
 import torch_imgeom
 from torch_imgeom.refine import refine_pose
@@ -125,15 +126,6 @@ def theseus_method(th, loss: str, mode: str):
     return run
 
 
-def _best_time(run, repeats: int = 5) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
 def speed_rows(B: int, N: int) -> list[str]:
     """refine_pose's backward against its forward solve at scale (the backend's choice: C++ on
     CPU): the solve alone, the forward when a gradient is wanted (the solve, then the Newton
@@ -159,7 +151,7 @@ def speed_rows(B: int, N: int) -> list[str]:
                 start = time.perf_counter()
                 torch.autograd.grad(quantity, x)
                 backwards.append(time.perf_counter() - start)
-            solve_time, forward, backward = _best_time(solve), min(forwards), min(backwards)
+            solve_time, forward, backward = best(solve, warm=False), min(forwards), min(backwards)
             rows.append(
                 f"| {loss} | {spread:g} | {float(iterations):.1f} | {solve_time:.3f} | {forward:.3f} | "
                 f"{backward:.3f} | {backward / solve_time:.2f} | {forward / solve_time:.2f} |"
