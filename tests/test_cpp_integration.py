@@ -45,7 +45,8 @@ def test_vmap_jacrev_and_jacfwd_on_cpp_run_the_kernels_and_match_them(name, monk
     """Under vmaps only (jacrev's basis, jacfwd's, over vmapped samples) the backward and the JVP
     run the C++ kernels through their vmap rules, not the torch formulas (op.vjp, op.jvp_fn: each
     call counted), and equal the explicit-Jacobian kernel. A second order (jacfwd of jacrev or of
-    jacfwd) takes the differentiable torch formulas again."""
+    jacfwd) takes the differentiable torch formulas again. A graph at the base goes through the
+    kernels' registered formulas (torch twins): autograd of the Jacobians equals the torch path's."""
     case = CASES_BY_NAME[name]
     fn, jac_fn = case.fn, case.jac
     inputs = make_inputs(case, [(4,)] * case.arity, torch.float64, seed=13)
@@ -75,6 +76,19 @@ def test_vmap_jacrev_and_jacfwd_on_cpp_run_the_kernels_and_match_them(name, monk
         torch.func.jacfwd(torch.func.jacrev(fn))(*one)
         torch.func.jacfwd(torch.func.jacfwd(fn))(*one)
     assert calls["vjp"] > 0 and calls["jvp"] > 0
+
+    # a graph at the base through those kernels (their registered formulas): autograd's gradient
+    # of the Jacobians equals the torch path's
+    for transform in (torch.func.jacrev, torch.func.jacfwd):
+        grads = {}
+        for backend in ("torch", "cpp"):
+            leaves = [x.detach().clone().requires_grad_(True) for x in inputs]
+            with torch_imgeom.use_backend(backend):
+                jacobians = torch.func.vmap(transform(fn, argnums=argnums))(*leaves)
+            loss = sum((J.nan_to_num() ** 2).sum() for J in jacobians)
+            grads[backend] = torch.autograd.grad(loss, leaves, allow_unused=True, materialize_grads=True)
+        for a, b in zip(grads["cpp"], grads["torch"], strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
 
 
 def test_auto_runs_cpp_for_cpu_float_and_torch_otherwise():

@@ -84,9 +84,8 @@ def cpp_function(op: Op) -> type[torch.autograd.Function]:
     def backward(ctx: Any, grad_output: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         inputs = ctx.saved_tensors
         needs = tuple(ctx.needs_input_grad)
-        if (
-            needs_torch_formula((grad_output, *inputs)) and not kernel_under_vmap()
-        ):  # create_graph, or a transform above
+        # create_graph, or a transform above: the differentiable torch formula, except under vmaps only
+        if needs_torch_formula((grad_output, *inputs)) and not kernel_under_vmap():
             grads = op.vjp(grad_output, needs, *inputs)
             return tuple(sum_to(g, x) if n else None for g, x, n in zip(grads, inputs, needs, strict=True))
         grads = _as_tuple(backward_kernel(grad_output.contiguous(), *inputs))
