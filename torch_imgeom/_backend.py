@@ -217,11 +217,11 @@ def threads_for_kernels(active: bool) -> Iterator[None]:
     For loops of many mid-sized ops (bundle adjustment): with OpenMP every torch op ends at a
     barrier that waits for a descheduled thread whenever another process holds a core (2
     threads ran 3x slower than 1); the kernels' own pool (``csrc/imgeom_parallel.h``) never
-    waits for a late thread. ``torch.set_num_threads`` is partly process-wide (MKL's count and
-    the count new threads start with), so solves on several Python threads at once share one
-    setting: the first in records torch's count, the last out restores it. Restoring it when
-    the first one left made the other's dense factorizations run on 2 MKL threads mid-solve,
-    and its bits depend on that. A no-op when not ``active`` or with one thread.
+    waits for a late thread. ``torch.set_num_threads`` is partly process-wide (the count new
+    threads start with, and what MKL reads), so solves on several Python threads at once share
+    one setting: the first in records torch's count, the last out restores it. Restoring it
+    when the first one left changed the setting under the other solve, which then gave other
+    bits than alone. A no-op when not ``active`` or with one thread.
     """
     if not active or not LOADED:
         yield
