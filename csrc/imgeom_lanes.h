@@ -23,6 +23,14 @@
 
 namespace imgeom {
 
+// Orders the non-temporal stores of imgeom_lane_loops.h's stream_store before what follows (they
+// are weakly ordered): before a chunk's results are handed to another thread.
+inline void stream_fence() {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_sfence();
+#endif
+}
+
 typedef float F4 __attribute__((vector_size(16)));
 typedef double D2 __attribute__((vector_size(16)));
 #ifdef IMGEOM_SLEEF

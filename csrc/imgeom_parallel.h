@@ -209,14 +209,6 @@ inline bool stream_outputs(int64_t bytes, size_t scalar_size) {
          streaming_flag().load(std::memory_order_relaxed);
 }
 
-// Orders the non-temporal stores before what follows (they are weakly ordered): before a chunk's
-// results are handed to another thread.
-inline void stream_fence() {
-#if defined(__x86_64__) || defined(__i386__)
-  __builtin_ia32_sfence();
-#endif
-}
-
 // at::empty, with huge pages advised for a large result (advise_huge_pages).
 inline at::Tensor empty_output(at::IntArrayRef sizes, const at::TensorOptions& options) {
   at::Tensor out = at::empty(sizes, options);
