@@ -62,13 +62,6 @@ def kernel_under_vmap() -> bool:
     return only_vmap_levels() and torch.autograd.forward_ad._current_level < 0
 
 
-def kernel_jvp_may_run() -> bool:
-    """``kernel_under_vmap`` for a ``torch.func.jvp`` level's tangent, that level lowered: its
-    core forward-AD level is the transform's own (core forward AD has one level, so no user's
-    dual numbers live beside it)."""
-    return only_vmap_levels()
-
-
 def cpp_function(op: Op) -> type[torch.autograd.Function]:
     """The Function of eager calls on the C++ path: forward and first backward in C++."""
     kernel = raw(op.name)
@@ -97,7 +90,7 @@ def cpp_function(op: Op) -> type[torch.autograd.Function]:
         return op.jvp_of(_as_tuple(jacobians_kernel(*inputs))[1:], tangents, inputs)
 
     def forward_ad(ctx: Any, *tangents: torch.Tensor | None) -> torch.Tensor:
-        return functorch_jvp(op.jvp_fn, tangents, ctx.saved_tensors, kernel_jvp, kernel_jvp_may_run)
+        return functorch_jvp(op.jvp_fn, tangents, ctx.saved_tensors, kernel_jvp)
 
     class_name = "".join(part.title() for part in op.name.split("_")) + "CppFunction"
     cls = type(

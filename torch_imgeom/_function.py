@@ -66,13 +66,13 @@ def functorch_jvp(
     tangents: Sequence[torch.Tensor | None],
     saved: Sequence[torch.Tensor],
     kernel_jvp: JvpFn | None = None,
-    kernel_may_run: Callable[[], bool] | None = None,
 ) -> torch.Tensor:
     """``jvp(tangents, *saved)``, differentiable by the forward-mode levels below the current one.
 
-    Below a ``torch.func.jvp`` level, ``kernel_jvp`` instead where ``kernel_may_run()`` says so
-    with that level lowered (vmaps only below: ``jacfwd`` over vmapped samples): the C++ path's
-    explicit-Jacobian kernel contracted with the tangents."""
+    Below a ``torch.func.jvp`` level with only vmaps under it (``jacfwd`` over vmapped samples),
+    ``kernel_jvp`` instead: the C++ path's explicit-Jacobian kernel contracted with the tangents.
+    Nothing differentiates the tangent there; its core forward-AD level is the transform's own
+    (core forward AD has one level, so no user's dual numbers live beside it)."""
     if not in_functorch_transform():
         return jvp(tuple(tangents), *saved)  # core forward AD (forward_ad.dual_level): one level only
     interpreter = retrieve_current_functorch_interpreter()
@@ -87,7 +87,7 @@ def functorch_jvp(
     with forward_ad._set_fwd_grad_enabled(True), interpreter.lower():
         lowered_tangents = tuple(unwrap(t) for t in tangents)
         lowered = tuple(unwrap(x) for x in saved)
-        fast = kernel_jvp is not None and kernel_may_run is not None and kernel_may_run()
+        fast = kernel_jvp is not None and only_vmap_levels()  # the stack with this level lowered
         out = (kernel_jvp if fast else jvp)(lowered_tangents, *lowered)  # type: ignore[misc]
     return _wrap_for_grad(out, level)
 
