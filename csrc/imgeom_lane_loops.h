@@ -113,15 +113,52 @@ inline bool load_rows(const T* p, int64_t row, V* out) {
     transpose<R, true>(flat, out);
   });
 }
+// *to = v by a non-temporal store (to aligned to the vector's size).
+template <typename V>
+inline void stream_store(V* to, V v) {
+#if defined(__x86_64__) || defined(__i386__)
+  constexpr bool f32 = sizeof(ScalarOf<V>) == 4;
+  if constexpr (sizeof(V) == 32 && f32) {
+    _mm256_stream_ps(reinterpret_cast<float*>(to), reinterpret_cast<__m256>(v));
+  } else if constexpr (sizeof(V) == 32) {
+    _mm256_stream_pd(reinterpret_cast<double*>(to), reinterpret_cast<__m256d>(v));
+  } else if constexpr (sizeof(V) == 16 && f32) {
+    _mm_stream_ps(reinterpret_cast<float*>(to), reinterpret_cast<__m128>(v));
+  } else if constexpr (sizeof(V) == 16) {
+    _mm_stream_pd(reinterpret_cast<double*>(to), reinterpret_cast<__m128d>(v));
+  } else {
+    *to = v;
+  }
+#else
+  *to = v;
+#endif
+}
+
+// How the lane loops put a vector of results at p: an ordinary store, or a non-temporal one
+// (p aligned to the vector's size; scatter_streamed).
+struct OrdinaryStore {
+  template <typename V, typename T>
+  void operator()(T* p, const V& v) const {
+    std::memcpy(p, &v, sizeof(V));
+  }
+};
+struct StreamingStore {
+  template <typename V, typename T>
+  void operator()(T* p, const V& v) const {
+    stream_store(reinterpret_cast<V*>(p), v);
+  }
+};
+// The component vectors of W consecutive rows of R scalars, as R vectors at o (one put each).
+template <int R, typename V, typename T, typename Put>
+inline void store_flat(const V* in, T* o, const Put& put) {
+  V flat[R];
+  transpose<R, false>(in, flat);
+  for (int k = 0; k < R; ++k) put(o + k * kLanesOf<V>, flat[k]);
+}
 // The inverse: component vectors stored as W consecutive rows of 2-4 scalars at o.
-template <typename V, typename T>
-inline bool store_rows(const V* in, int64_t row, T* o) {
-  return with_small_rows(row, [&](auto rows) {
-    constexpr int R = decltype(rows)::value;
-    V flat[R];
-    transpose<R, false>(in, flat);
-    for (int k = 0; k < R; ++k) std::memcpy(o + k * kLanesOf<V>, &flat[k], sizeof(V));  // one store each
-  });
+template <typename V, typename T, typename Put = OrdinaryStore>
+inline bool store_rows(const V* in, int64_t row, T* o, const Put& put = {}) {
+  return with_small_rows(row, [&](auto rows) { store_flat<decltype(rows)::value>(in, o, put); });
 }
 // The W x W transpose of W vectors, in place: for d = 1, 2, .. W / 2, swap the off-diagonal
 // d x d blocks of every 2d x 2d block (each level swaps bit d of the row index with bit d of the
@@ -151,15 +188,15 @@ inline void transpose_square(V* v) {
 // kW .. kW + W - 1, contiguous whatever the rows' stride, so component vectors kW .. kW + W - 1
 // are one W x W transpose away from W of them (one store per element and piece, instead of W
 // lane-by-lane extracts). Returns the W (row / W) components it stored.
-template <typename V, typename T>
-inline int64_t store_pieces(const V* in, int64_t row, T* o, int64_t step, int64_t m) {
+template <typename V, typename T, typename Put = OrdinaryStore>
+inline int64_t store_pieces(const V* in, int64_t row, T* o, int64_t step, int64_t m, const Put& put = {}) {
   constexpr int W = kLanesOf<V>;
   const int64_t pieces = row / W;
   for (int64_t k = 0; k < pieces; ++k) {
     V t[W];
     for (int c = 0; c < W; ++c) t[c] = in[k * W + c];
     transpose_square(t);
-    for (int64_t l = 0; l < m; ++l) std::memcpy(o + l * step + k * W, &t[l], sizeof(V));
+    for (int64_t l = 0; l < m; ++l) put(o + l * step + k * W, t[l]);
   }
   return pieces * W;
 }
@@ -225,27 +262,6 @@ inline void scatter(const V* out, int64_t row, T* o, int64_t step, int64_t m) {
   scatter(out, row, o, step, m, std::make_index_sequence<kLanesOf<V>>{});
 }
 
-// *to = v by a non-temporal store (to aligned to the vector's size).
-template <typename V>
-inline void stream_store(V* to, V v) {
-#if defined(__x86_64__) || defined(__i386__)
-  constexpr bool f32 = sizeof(ScalarOf<V>) == 4;
-  if constexpr (sizeof(V) == 32 && f32) {
-    _mm256_stream_ps(reinterpret_cast<float*>(to), reinterpret_cast<__m256>(v));
-  } else if constexpr (sizeof(V) == 32) {
-    _mm256_stream_pd(reinterpret_cast<double*>(to), reinterpret_cast<__m256d>(v));
-  } else if constexpr (sizeof(V) == 16 && f32) {
-    _mm_stream_ps(reinterpret_cast<float*>(to), reinterpret_cast<__m128>(v));
-  } else if constexpr (sizeof(V) == 16) {
-    _mm_stream_pd(reinterpret_cast<double*>(to), reinterpret_cast<__m128d>(v));
-  } else {
-    *to = v;
-  }
-#else
-  *to = v;
-#endif
-}
-
 // scatter for a block of m contiguous rows (step == row), by non-temporal stores where it is a
 // full, vector-aligned block (stream_outputs in imgeom_parallel.h says when). The block leaves
 // the lanes as whole vectors in memory order, from registers: rows of W k scalars by W x W
@@ -256,29 +272,14 @@ template <typename V, typename T>
 inline void scatter_streamed(const V* out, int64_t row, T* o, int64_t m) {
   constexpr int W = kLanesOf<V>;
   if (m != W || reinterpret_cast<uintptr_t>(o) % sizeof(V) != 0) return scatter(out, row, o, row, m);
-  V* to = reinterpret_cast<V*>(o);
-  if (row == 1) return stream_store(to, out[0]);
+  const StreamingStore put;
+  if (row == 1) return put(o, out[0]);
   if (row % W == 0) {
-    for (int64_t k = 0; k < row / W; ++k) {
-      V t[W];
-      for (int c = 0; c < W; ++c) t[c] = out[k * W + c];
-      transpose_square(t);
-      for (int l = 0; l < W; ++l) stream_store(to + l * (row / W) + k, t[l]);
-    }
-    return;
-  }
-  auto flat_rows = [&](auto rows) {
-    constexpr int R = decltype(rows)::value;
-    V flat[R];
-    transpose<R, false>(out, flat);
-    for (int k = 0; k < R; ++k) stream_store(to + k, flat[k]);
-  };
-  switch (row) {
-    case 2: return flat_rows(std::integral_constant<int, 2>{});
-    case 3: return flat_rows(std::integral_constant<int, 3>{});
-    case 4: return flat_rows(std::integral_constant<int, 4>{});
-    case 6: return flat_rows(std::integral_constant<int, 6>{});
-    default: return scatter(out, row, o, row, m);
+    store_pieces(out, row, o, row, m, put);
+  } else if (row == 6) {
+    store_flat<6>(out, o, put);
+  } else if (!store_rows(out, row, o, put)) {
+    scatter(out, row, o, row, m);
   }
 }
 template <typename V, typename T>
