@@ -91,6 +91,88 @@ def test_vmap_jacrev_and_jacfwd_on_cpp_run_the_kernels_and_match_them(name, monk
             torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
 
 
+def _counting_formulas(op, monkeypatch):
+    """Count the calls of the torch-path formulas op.vjp and op.jvp_fn."""
+    calls = {"vjp": 0, "jvp": 0}
+    vjp, jvp_fn = op.vjp, op.jvp_fn
+
+    def counted_vjp(*args):
+        calls["vjp"] += 1
+        return vjp(*args)
+
+    def counted_jvp(*args):
+        calls["jvp"] += 1
+        return jvp_fn(*args)
+
+    monkeypatch.setattr(op, "vjp", counted_vjp)
+    monkeypatch.setattr(op, "jvp_fn", counted_jvp)
+    return calls
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_grad_and_dual_numbers_on_cpp_run_the_kernels(name, monkeypatch):
+    """``torch.func.grad`` (vmapped or not) runs the backward kernel, and core dual numbers and
+    ``torch.func.jvp`` the explicit-Jacobian kernel: the torch formulas are not called. What
+    differentiates those again gets the same derivatives as the torch path: a second reverse level, create_graph at the
+    base, and autograd with create_graph inside ``grad`` (at grad's own level, through the
+    kernel's twin; a kernel result that level could not differentiate would be a silent zero)."""
+    case = CASES_BY_NAME[name]
+    fn = case.fn
+    inputs = make_inputs(case, [(4,)] * case.arity, torch.float64, seed=17)
+    argnums = tuple(range(len(inputs)))
+    weights = torch.randn(fn(*inputs).shape[1:], dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    tangents = [torch.randn(x.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2)) for x in inputs]
+
+    def scalar(*xs):
+        return (fn(*xs) * weights).sum()
+
+    def first_orders():
+        per_sample = torch.func.vmap(torch.func.grad(scalar, argnums))(*inputs)
+        batched = torch.func.grad(scalar, argnums)(*inputs)
+        with torch.autograd.forward_ad.dual_level():
+            duals = [torch.autograd.forward_ad.make_dual(x, t) for x, t in zip(inputs, tangents, strict=True)]
+            tangent = torch.autograd.forward_ad.unpack_dual(fn(*duals)).tangent
+        jvp_tangent = torch.func.jvp(fn, inputs, tuple(tangents))[1]
+        return (*per_sample, *batched, tangent, jvp_tangent)
+
+    def directional(*xs):  # <grad scalar, tangents>, by autograd inside the caller's grad
+        leaves = [x if x.requires_grad else x.requires_grad_(True) for x in xs]
+        first = torch.autograd.grad(scalar(*leaves), leaves, create_graph=True)
+        return sum((g * t).sum() for g, t in zip(first, tangents, strict=True))
+
+    def second_orders():
+        one = tuple(x[0] for x in inputs)
+        leaves = [x.detach().clone().requires_grad_(True) for x in inputs]
+        twice = torch.autograd.grad(directional(*leaves), leaves, allow_unused=True, materialize_grads=True)
+        inside_grad = torch.func.grad(directional, argnums)(*inputs)
+        # a graph at the base through torch.func.jvp and through core dual numbers, both of which
+        # run the explicit-Jacobian kernel (its registered twin differentiates it)
+        jvp_out = torch.func.jvp(fn, tuple(leaves), tuple(tangents))[1]
+        through_jvp = torch.autograd.grad((jvp_out**2).sum(), leaves, allow_unused=True, materialize_grads=True)
+        with torch.autograd.forward_ad.dual_level():
+            duals = [torch.autograd.forward_ad.make_dual(x, t) for x, t in zip(leaves, tangents, strict=True)]
+            dual_out = torch.autograd.forward_ad.unpack_dual(fn(*duals)).tangent
+        through_dual = torch.autograd.grad((dual_out**2).sum(), leaves, allow_unused=True, materialize_grads=True)
+        return (
+            *torch.func.jacrev(torch.func.jacrev(scalar, argnums), argnums)(*one),
+            *twice,
+            *inside_grad,
+            *through_jvp,
+            *through_dual,
+        )
+
+    with torch_imgeom.use_backend("torch"):
+        expected_first, expected_second = first_orders(), second_orders()
+    calls = _counting_formulas(case.op, monkeypatch)
+    with torch_imgeom.use_backend("cpp"):
+        got_first = first_orders()
+        assert calls == {"vjp": 0, "jvp": 0}
+        got_second = second_orders()
+    assert calls["vjp"] > 0  # the second derivatives: torch formula or twin
+    for got, expected in zip((*got_first, *got_second), (*expected_first, *expected_second), strict=True):
+        torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-12)
+
+
 def test_auto_runs_cpp_for_cpu_float_and_torch_otherwise():
     omega, v = make_inputs(CASES_BY_NAME["rotate_angle_axis"], [(4,), (4,)], torch.float32, seed=14)
     omega.requires_grad_(True)

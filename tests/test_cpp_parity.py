@@ -36,14 +36,20 @@ def assert_close(actual, expected, dtype, what, tolerance=None):
     assert error <= tolerance * scale, f"{what}: max error {error:.3e} at scale {scale:.3e}"
 
 
-def _grads_and_second_order(fn, inputs, seed):
-    """Value, first gradients (random cotangent) and second-order gradients of <grads, random>."""
+def _grads_and_second_order(fn, inputs, seed, probe_dtype=None):
+    """Value, first gradients (random cotangent) and second-order gradients of <grads, random>.
+    The random tensors are rounded to ``probe_dtype`` (default: the inputs'), so that a float64
+    run can take a float32 run's exact probes."""
+
+    def rounded(t, dtype):
+        return t.to(probe_dtype or dtype).to(dtype)
+
     leaves = [x.detach().clone().requires_grad_(True) for x in inputs]
     value = fn(*leaves)
     g = torch.Generator().manual_seed(seed)
-    cotangent = torch.randn(value.shape, generator=g, dtype=torch.float64).to(value.dtype).requires_grad_(True)
+    cotangent = rounded(torch.randn(value.shape, generator=g, dtype=torch.float64), value.dtype).requires_grad_(True)
     grads = torch.autograd.grad(value, leaves, cotangent, create_graph=True)
-    probes = [torch.randn(x.shape, generator=g, dtype=torch.float64).to(x.dtype) for x in leaves]
+    probes = [rounded(torch.randn(x.shape, generator=g, dtype=torch.float64), x.dtype) for x in leaves]
     second = sum((gr * p).sum() for gr, p in zip(grads, probes, strict=True))
     second_grads = torch.autograd.grad(second, [*leaves, cotangent], allow_unused=True)
     second_grads = [
@@ -65,11 +71,30 @@ def _compare_everything(name, inputs, dtype):
     cpp = _on("cpp", _grads_and_second_order, fn, inputs, 1)
     ref = _on("torch", _grads_and_second_order, fn, inputs, 1)
     assert_close(cpp[0], ref[0], dtype, f"{name} value")
-    for i, (a, b) in enumerate(zip(cpp[1], ref[1], strict=True)):
-        assert_close(a, b, dtype, f"{name} grad {i}")
-    solved = name.startswith("unproject_") and dtype == torch.float32
-    for i, (a, b) in enumerate(zip(cpp[2], ref[2], strict=True)):
-        assert_close(a, b, dtype, f"{name} second-order grad {i}", SECOND_ORDER_FLOAT32_UNPROJECT if solved else None)
+    if dtype == torch.float32:
+        # Both first orders come from the kernels' VJP and its torch twin, which round apart: a
+        # gradient of a shared (broadcast) input is a sum whose terms cancel, so two float32
+        # paths can differ by more than a few ulps of the sum while being equally accurate. Each
+        # is held against float64 on the same inputs and probes: C++ no less accurate than the
+        # torch path, to a few ulps. (project_division, shared camera: both 4-5 eps off the
+        # float64 gradient's scale, C++ the closer.)
+        exact = _on("torch", _grads_and_second_order, fn, [x.double() for x in inputs], 1, dtype)
+        solved = name.startswith("unproject_")
+        for order in (1, 2):
+            for i, (a, b, e) in enumerate(zip(cpp[order], ref[order], exact[order], strict=True)):
+                what = f"{name} {'grad' if order == 1 else 'second-order grad'} {i}"
+                if e.numel() == 0:
+                    continue
+                scale = max(e.abs().max().item(), 1.0)
+                ours, theirs = ((x.double() - e).abs().max().item() for x in (a, b))
+                tolerance = SECOND_ORDER_FLOAT32_UNPROJECT if solved and order == 2 else TOLERANCE[dtype]
+                bound = theirs + tolerance * scale
+                assert ours <= bound, f"{what}: {ours:.3e} off float64, the torch path {theirs:.3e} (scale {scale:.3e})"
+    else:
+        for i, (a, b) in enumerate(zip(cpp[1], ref[1], strict=True)):
+            assert_close(a, b, dtype, f"{name} grad {i}")
+        for i, (a, b) in enumerate(zip(cpp[2], ref[2], strict=True)):
+            assert_close(a, b, dtype, f"{name} second-order grad {i}")
     jac_cpp = _on("cpp", jac_fn, *inputs)
     jac_ref = _on("torch", jac_fn, *inputs)
     assert len(jac_cpp) == len(jac_ref)

@@ -25,6 +25,8 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
+from torch._C._functorch import TransformType
+from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
 
 from ._backend import LOADED
 from ._function import fold_vmap, functorch_jvp, in_functorch_transform, only_vmap_levels
@@ -62,6 +64,56 @@ def kernel_under_vmap() -> bool:
     return only_vmap_levels() and torch.autograd.forward_ad._current_level < 0
 
 
+def backward_under_one_grad_level() -> bool:
+    """Whether a backward runs for ``torch.func.grad`` (its level the innermost, no other
+    reverse or forward level, vmaps outside it, no core dual numbers): there the backward kernel
+    runs, through ``backward_kernel_function``. ``grad`` takes its gradient with create_graph,
+    but nothing differentiates that at its own level unless the function itself calls autograd
+    with create_graph, which the Function's twin then serves. Under more reverse levels (``grad``
+    of ``grad``), a forward level, or create_graph at the base, a second derivative is what the
+    call is for: the torch formula records it at once, where the twin would recompute it."""
+    if torch.autograd.forward_ad._current_level >= 0:
+        return False
+    stack = retrieve_all_functorch_interpreters()
+    if not stack or stack[-1].key() != TransformType.Grad:
+        return False
+    return all(i.key() == TransformType.Vmap for i in stack[:-1])
+
+
+def backward_kernel_function(op: Op, backward_kernel: Callable[..., Any]) -> type[torch.autograd.Function]:
+    """``(grad, *inputs) -> grads`` by the backward kernel, differentiable under reverse-mode
+    ``torch.func`` levels and vmaps: functorch runs its forward a level down (at the bottom, the
+    kernel's vmap rule folds every vmap into one call), and its backward differentiates the
+    torch twin of the same VJP. The registered autograd of the raw op serves a graph at the base
+    only: functorch refuses Functions without ``setup_context``, as ``torch.library``'s are."""
+
+    def forward(grad: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return _as_tuple(backward_kernel(grad.contiguous(), *inputs))
+
+    def contiguous_kernel(grad: torch.Tensor, *inputs: torch.Tensor) -> Any:
+        return backward_kernel(grad.contiguous(), *inputs)
+
+    kernel_rule = _vmap_rule(contiguous_kernel, [len(op.out_tail_symbols), *op.tail_dims], True)
+
+    def vmap(info: Any, in_dims: Sequence[int | None], *args: torch.Tensor) -> tuple:
+        # the raw op's own rule: one kernel call over the folded batch (a tuple, as forward's)
+        out, dims = kernel_rule(info, in_dims, *args)
+        return ((out,), (dims,)) if isinstance(out, torch.Tensor) else (out, dims)
+
+    setup_context, backward = _differentiate(vjp_twin_of(op))
+    class_name = "".join(part.title() for part in op.name.split("_")) + "CppBackward"
+    return type(
+        class_name,
+        (torch.autograd.Function,),
+        {
+            "forward": staticmethod(forward),
+            "setup_context": staticmethod(setup_context),
+            "backward": staticmethod(backward),
+            "vmap": staticmethod(vmap),
+        },
+    )
+
+
 def cpp_function(op: Op) -> type[torch.autograd.Function]:
     """The Function of eager calls on the C++ path: forward and first backward in C++."""
     kernel = raw(op.name)
@@ -74,20 +126,24 @@ def cpp_function(op: Op) -> type[torch.autograd.Function]:
         ctx.save_for_backward(*inputs)
         ctx.save_for_forward(*inputs)
 
+    differentiable_backward = backward_kernel_function(op, backward_kernel)
+
     def backward(ctx: Any, grad_output: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         inputs = ctx.saved_tensors
         needs = tuple(ctx.needs_input_grad)
-        # create_graph, or a transform above: the differentiable torch formula, except under vmaps only
-        if needs_torch_formula((grad_output, *inputs)) and not kernel_under_vmap():
+        if not needs_torch_formula((grad_output, *inputs)) or kernel_under_vmap():
+            grads = _as_tuple(backward_kernel(grad_output.contiguous(), *inputs))
+        elif backward_under_one_grad_level():  # the kernel, differentiable by its twin
+            grads = differentiable_backward.apply(grad_output, *inputs)
+        else:  # a second derivative to come: the differentiable torch formula
             grads = op.vjp(grad_output, needs, *inputs)
             return tuple(sum_to(g, x) if n else None for g, x, n in zip(grads, inputs, needs, strict=True))
-        grads = _as_tuple(backward_kernel(grad_output.contiguous(), *inputs))
         return tuple(g if n else None for g, n in zip(grads, needs, strict=True))
 
     jacobians_kernel = raw(f"{op.name}_jacobians")
 
     def kernel_jvp(tangents: Sequence[torch.Tensor | None], *inputs: torch.Tensor) -> torch.Tensor:
-        return op.jvp_of(_as_tuple(jacobians_kernel(*inputs))[1:], tangents, inputs)
+        return op.jvp_of(_as_tuple(jacobians_kernel(*inputs))[1:], tangents, inputs, under_vmaps_only=True)
 
     def forward_ad(ctx: Any, *tangents: torch.Tensor | None) -> torch.Tensor:
         return functorch_jvp(op.jvp_fn, tangents, ctx.saved_tensors, kernel_jvp)
@@ -146,6 +202,17 @@ def _fake_jacobians_out(op: Op) -> Callable[..., None]:
     return fake
 
 
+def vjp_twin_of(op: Op) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """``(grad, *inputs) -> grads`` in torch ops: what the backward kernel computes, each
+    gradient with its input's shape."""
+
+    def vjp_twin(grad: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        grads = op.vjp(grad, (True,) * len(inputs), *inputs)
+        return tuple(sum_to(g, x) for g, x in zip(grads, inputs, strict=True))  # type: ignore[misc]
+
+    return vjp_twin
+
+
 def _differentiate(fn: Callable[..., tuple[torch.Tensor, ...]]) -> tuple[Callable, Callable]:
     """(setup_context, backward) that differentiate ``fn``, the torch-path twin of a kernel."""
 
@@ -181,11 +248,7 @@ def register(op: Op) -> None:
 
     torch.library.register_autograd(qualified, backward_value, setup_context=setup_value)
 
-    def vjp_twin(grad: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        grads = op.vjp(grad, (True,) * len(inputs), *inputs)
-        return tuple(sum_to(g, x) for g, x in zip(grads, inputs, strict=True))  # type: ignore[misc]
-
-    setup, backward = _differentiate(vjp_twin)
+    setup, backward = _differentiate(vjp_twin_of(op))
     torch.library.register_autograd(f"{qualified}_backward", backward, setup_context=setup)
     setup, backward = _differentiate(op.torch_jacobians)
     torch.library.register_autograd(f"{qualified}_jacobians", backward, setup_context=setup)

@@ -27,7 +27,13 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
-from torch._C._functorch import TransformType, _unwrap_for_grad, _wrap_for_grad, peek_interpreter_stack
+from torch._C._functorch import (
+    TransformType,
+    _unwrap_for_grad,
+    _wrap_for_grad,
+    is_legacy_batchedtensor,
+    peek_interpreter_stack,
+)
 from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters, retrieve_current_functorch_interpreter
 from torch._subclasses.fake_tensor import is_fake
 from torch.autograd import forward_ad
@@ -47,11 +53,11 @@ def in_functorch_transform() -> bool:
     return peek_interpreter_stack() is not None
 
 
-def only_vmap_levels() -> bool:
-    """Whether there are active ``torch.func`` transforms and all of them are ``vmap``s: nothing
-    above a result computed there differentiates it."""
+def only_vmap_levels(allow_none: bool = False) -> bool:
+    """Whether there are active ``torch.func`` transforms (or, with ``allow_none``, none) and all
+    of them are ``vmap``s: no transform differentiates a result computed there."""
     stack = retrieve_all_functorch_interpreters()
-    return bool(stack) and all(i.key() == TransformType.Vmap for i in stack)
+    return (allow_none or bool(stack)) and all(i.key() == TransformType.Vmap for i in stack)
 
 
 def traced(x: torch.Tensor) -> bool:
@@ -70,11 +76,18 @@ def functorch_jvp(
     """``jvp(tangents, *saved)``, differentiable by the forward-mode levels below the current one.
 
     Below a ``torch.func.jvp`` level with only vmaps under it (``jacfwd`` over vmapped samples),
-    ``kernel_jvp`` instead: the C++ path's explicit-Jacobian kernel contracted with the tangents.
-    Nothing differentiates the tangent there; its core forward-AD level is the transform's own
-    (core forward AD has one level, so no user's dual numbers live beside it)."""
+    and for core dual numbers outside any transform, ``kernel_jvp`` instead: the C++ path's
+    explicit-Jacobian kernel contracted with the tangents. Nothing differentiates the tangent
+    there in forward mode; its core forward-AD level is the transform's own (core forward AD has
+    one level, so no user's dual numbers live beside it)."""
     if not in_functorch_transform():
-        return jvp(tuple(tangents), *saved)  # core forward AD (forward_ad.dual_level): one level only
+        # core forward AD (forward_ad.dual_level) has one level, and a custom jvp runs with it
+        # switched off: nothing differentiates the tangent in forward mode, so the kernel may
+        # compute it (a graph at the base differentiates the kernel by its registered twin).
+        # Not for the legacy vmap's batched tangents (gradcheck's batched forward grad), which
+        # the kernels have no batching rule for.
+        legacy = any(t is not None and is_legacy_batchedtensor(t) for t in (*tangents, *saved))
+        return (jvp if kernel_jvp is None or legacy else kernel_jvp)(tuple(tangents), *saved)
     interpreter = retrieve_current_functorch_interpreter()
     if interpreter.key() != TransformType.Jvp:
         # Core forward AD underneath a functorch transform: the tangent is of the lowest level.
@@ -87,7 +100,8 @@ def functorch_jvp(
     with forward_ad._set_fwd_grad_enabled(True), interpreter.lower():
         lowered_tangents = tuple(unwrap(t) for t in tangents)
         lowered = tuple(unwrap(x) for x in saved)
-        fast = kernel_jvp is not None and only_vmap_levels()  # the stack with this level lowered
+        # the stack with this level lowered: vmaps or nothing, so nothing differentiates the tangent
+        fast = kernel_jvp is not None and only_vmap_levels(allow_none=True)
         out = (kernel_jvp if fast else jvp)(lowered_tangents, *lowered)  # type: ignore[misc]
     return _wrap_for_grad(out, level)
 
@@ -183,10 +197,63 @@ def contract(jacobian: torch.Tensor, tangent: torch.Tensor, in_dims: int) -> tor
     return out
 
 
+class BatchedContract(torch.autograd.Function):
+    """``J @ t`` for J ``(*, R, C)`` and t ``(*, C)``, whose vmap rule keeps J unexpanded: where
+    only the tangent is vmapped (``jacfwd``'s basis beside the Jacobian of the samples), the vmapped
+    dim becomes the columns of one batched matmul, ``(*, R, C) @ (*, C, B)``. The generic rule
+    expands J over the basis and multiplies B x N matrices of one column: for project_points (2 x
+    12 over 16 basis tangents, N = 1e4) 19 against 4 ms. For the C++ path's kernel JVP, which runs
+    under vmaps only (no forward-mode rule here); differentiable at the base."""
+
+    @staticmethod
+    def forward(jacobian: torch.Tensor, tangent: torch.Tensor) -> torch.Tensor:
+        return (jacobian @ tangent.unsqueeze(-1)).squeeze(-1)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, torch.Tensor], output: torch.Tensor) -> None:  # noqa: ARG004
+        ctx.save_for_backward(*inputs)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        jacobian, tangent = ctx.saved_tensors
+        need_j, need_t = ctx.needs_input_grad
+        dj = sum_to(grad.unsqueeze(-1) * tangent.unsqueeze(-2), jacobian) if need_j else None
+        dt = sum_to((jacobian.mT @ grad.unsqueeze(-1)).squeeze(-1), tangent) if need_t else None
+        return dj, dt
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[int | None, int | None], jacobian: torch.Tensor, tangent: torch.Tensor) -> Any:
+        j_dim, t_dim = in_dims
+        if j_dim is None and t_dim is not None:
+            out = jacobian @ tangent.movedim(t_dim, -1)  # (*, R, B)
+            return out, out.dim() - 1
+        size = info.batch_size
+        ranks = [x.dim() - (d is not None) - tail for x, d, tail in ((jacobian, j_dim, 2), (tangent, t_dim, 1))]
+        top = max(ranks)
+        moved = []
+        for x, d, rank in ((jacobian, j_dim, ranks[0]), (tangent, t_dim, ranks[1])):
+            if d is not None:  # the vmapped dim first, padded to broadcast as (B, *batch)
+                x = x.movedim(d, 0)
+                x = x.reshape((size,) + (1,) * (top - rank) + tuple(x.shape[1:]))
+            moved.append(x)
+        return BatchedContract.apply(*moved), 0
+
+
+def contract_batched(jacobian: torch.Tensor, tangent: torch.Tensor, in_dims: int) -> torch.Tensor:
+    """``contract`` for the C++ path's kernel JVP (under vmaps only): ``BatchedContract`` above 4
+    columns."""
+    if jacobian.shape[-1] <= 4:
+        return contract(jacobian, tangent, in_dims)
+    return BatchedContract.apply(jacobian, tangent.flatten(-in_dims) if in_dims > 1 else tangent)
+
+
 def jvp_from_jacobians(
-    jacobians: Sequence[torch.Tensor], tangents: Sequence[torch.Tensor | None], in_dims: Sequence[int]
+    jacobians: Sequence[torch.Tensor],
+    tangents: Sequence[torch.Tensor | None],
+    in_dims: Sequence[int],
+    contract: Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor] = contract,
 ) -> torch.Tensor:
-    """Sum of J_i t_i over the inputs that have a tangent."""
+    """Sum of J_i t_i over the inputs that have a tangent (``contract`` multiplies one)."""
     out = None
     for jac, tan, nd in zip(jacobians, tangents, in_dims, strict=True):
         if tan is None:

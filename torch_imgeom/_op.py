@@ -34,7 +34,8 @@ import torch
 from . import _backend, _cpp
 from ._checks import Arg, Dim, Signature
 from ._checks import validate as validate_signature
-from ._function import JvpFn, ValueFn, VjpFn, autograd_function, jvp_from_jacobians
+from ._function import JvpFn, ValueFn, VjpFn, autograd_function, contract_batched, jvp_from_jacobians
+from ._function import contract as contract_plain
 
 JacobiansFn = Callable[..., tuple[torch.Tensor, ...]]
 #: ``sample(generator, batches) -> inputs``: well-conditioned float64 inputs, one batch
@@ -254,13 +255,20 @@ class Op:
         return self.jvp_of(self.jacobians(*inputs)[1:], tangents, inputs)
 
     def jvp_of(
-        self, jacs: Sequence[torch.Tensor], tangents: Sequence[torch.Tensor | None], inputs: Sequence[torch.Tensor]
+        self,
+        jacs: Sequence[torch.Tensor],
+        tangents: Sequence[torch.Tensor | None],
+        inputs: Sequence[torch.Tensor],
+        under_vmaps_only: bool = False,
     ) -> torch.Tensor:
-        """The JVP ``sum_i J_i t_i`` from the Jacobians ``jacs`` (the explicit Jacobians' layout)."""
+        """The JVP ``sum_i J_i t_i`` from the Jacobians ``jacs`` (the explicit Jacobians' layout);
+        ``under_vmaps_only``: nothing differentiates it in forward mode (the C++ kernel JVP), so a
+        vmapped tangent may meet J in one batched matmul (``contract_batched``)."""
         if self.elementwise:
             terms = [j * t for j, t in zip(jacs, tangents, strict=True) if t is not None]
             return sum(terms[1:], terms[0])
-        flat = jvp_from_jacobians(jacs, tangents, self.tail_dims)
+        contract = contract_batched if under_vmaps_only else contract_plain
+        flat = jvp_from_jacobians(jacs, tangents, self.tail_dims, contract)
         return flat.reshape((*flat.shape[:-1], *self.out_tail(_sizes_of(self, inputs))))
 
     def __repr__(self) -> str:
