@@ -1,6 +1,7 @@
 """The transform matrix, timed: every composition of ``torch_imgeom._compositions`` on every op, both backends.
 
     python benchmarks/bench_transforms.py [--n 10000] [--all-cameras] [--out benchmarks/results_transforms.md]
+                                          [--ops NAME ...] [--compositions NAME ...]
 
 Each cell is the time of one call of the composition over a batch of ``n`` samples (float64, 1
 thread; the composition run exactly as ``tests/test_transforms.py`` runs it, ``_compositions.run``),
@@ -49,9 +50,12 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=10_000)
     parser.add_argument("--all-cameras", action="store_true")
     parser.add_argument("--out", default=str(HERE / "results_transforms.md"))
+    parser.add_argument("--ops", nargs="+", help="only these ops (an A/B of a few cells)")
+    parser.add_argument("--compositions", nargs="+", help="only these compositions")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    names = [c.name for c in comp.COMPOSITIONS]
+    compositions = [c for c in comp.COMPOSITIONS if args.compositions is None or c.name in args.compositions]
+    names = [c.name for c in compositions]
     lines = [
         "# The transform matrix, timed",
         "",
@@ -64,7 +68,9 @@ def main() -> None:
         "|---|---|---|" + "---|" * len(names),
     ]
     worst: dict[tuple[str, str], tuple[float, str]] = {}
-    for op in ops(args.all_cameras):
+    for op in ops(args.all_cameras or args.ops is not None):
+        if args.ops is not None and op.name not in args.ops:
+            continue
         for backend in ("torch", "cpp") if op.cpp and torch_imgeom.has_cpp_extension() else ("torch",):
             with torch_imgeom.use_backend(backend):
                 cells = []
@@ -72,7 +78,7 @@ def main() -> None:
                 inputs = {n: sample_inputs(op, (n,), torch.float64, seed=0) for n in sizes}
                 explicit = {n: best(lambda xs=xs, op=op: op.explicit_jacobians(*xs)) for n, xs in inputs.items()}
                 probes = comp.probes_for(op, inputs[args.n], seed=1)
-                for c in comp.COMPOSITIONS:
+                for c in compositions:
                     n = max(1, args.n // SMALLER.get(c.family, 1))
                     xs = inputs[n]
                     repeat = 1 if c.family in SMALLER else 3
