@@ -136,8 +136,8 @@ def cpp_function(op: Op) -> type[torch.autograd.Function]:
         elif backward_under_one_grad_level():  # the kernel, differentiable by its twin
             grads = differentiable_backward.apply(grad_output, *inputs)
         else:  # a second derivative to come: the differentiable torch formula
-            grads = op.vjp(grad_output, needs, *inputs)
-            return tuple(sum_to(g, x) if n else None for g, x, n in zip(grads, inputs, needs, strict=True))
+            formula = op.vjp(grad_output, needs, *inputs)
+            return tuple(sum_to(g, x) if n else None for g, x, n in zip(formula, inputs, needs, strict=True))
         return tuple(g if n else None for g, n in zip(grads, needs, strict=True))
 
     jacobians_kernel = raw(f"{op.name}_jacobians")
