@@ -124,7 +124,7 @@ def _loss(ops, inputs):
 @pytest.mark.parametrize("dynamic", [False, True], ids=["static", "dynamic"])
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_compile_fullgraph_matches_eager(backend, dynamic, requires_grad):
-    """Every op with a kernel in one compiled graph, at two batch sizes: values and gradients."""
+    """Every op with a kernel in one compiled graph (dynamic: at two batch sizes): values and gradients."""
     camera = {m.project_op.name for m in cameras.MODELS.values()} | {
         m.unproject_op.name for m in cameras.MODELS.values()
     }
@@ -140,8 +140,11 @@ def test_compile_fullgraph_matches_eager(backend, dynamic, requires_grad):
         ops = [op for op in ops if op.name in few]
     torch._dynamo.reset()
     compiled = torch.compile(_loss, fullgraph=True, dynamic=dynamic)
+    # Dynamic shapes: one graph for two batches. Static: one batch, since a second batch only
+    # compiles the same graph again at other sizes (25 s of the torch path's 50 with grad).
+    draws = (((5,), 3), ((7,), 4)) if dynamic else (((5,), 3),)
     with torch_imgeom.use_backend(backend):
-        for batch, seed in (((5,), 3), ((7,), 4)):
+        for batch, seed in draws:
             inputs = {op.name: sample_inputs(op, batch, torch.float64, seed=seed) for op in ops}
             leaves = [x.requires_grad_(requires_grad) for v in inputs.values() for x in v]
             eager = _loss(ops, inputs)
