@@ -87,11 +87,11 @@ def backward_kernel_function(op: Op, backward_kernel: Callable[..., Any]) -> typ
     torch twin of the same VJP. The registered autograd of the raw op serves a graph at the base
     only: functorch refuses Functions without ``setup_context``, as ``torch.library``'s are."""
 
-    def forward(grad: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return _as_tuple(backward_kernel(grad.contiguous(), *inputs))
-
     def contiguous_kernel(grad: torch.Tensor, *inputs: torch.Tensor) -> Any:
         return backward_kernel(grad.contiguous(), *inputs)
+
+    def forward(grad: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return _as_tuple(contiguous_kernel(grad, *inputs))
 
     kernel_rule = _vmap_rule(contiguous_kernel, [len(op.out_tail_symbols), *op.tail_dims], True)
 

@@ -202,8 +202,10 @@ class BatchedContract(torch.autograd.Function):
     only the tangent is vmapped (``jacfwd``'s basis beside the Jacobian of the samples), the vmapped
     dim becomes the columns of one batched matmul, ``(*, R, C) @ (*, C, B)``. The generic rule
     expands J over the basis and multiplies B x N matrices of one column: for project_points (2 x
-    12 over 16 basis tangents, N = 1e4) 19 against 4 ms. For the C++ path's kernel JVP, which runs
-    under vmaps only (no forward-mode rule here); differentiable at the base."""
+    12 over 16 basis tangents, N = 1e4) the contraction alone took 19 against 4 ms, and its
+    ``vmap(jacfwd)`` 17.4 against 15.3 ms (jacfwd's own basis is most of the rest). For the C++
+    path's kernel JVP, which runs under vmaps only (no forward-mode rule here); differentiable at
+    the base."""
 
     @staticmethod
     def forward(jacobian: torch.Tensor, tangent: torch.Tensor) -> torch.Tensor:
