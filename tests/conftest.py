@@ -19,6 +19,17 @@ def _seeded_global_rng(request):
     torch.manual_seed(zlib.crc32(request.node.nodeid.encode()))
 
 
+@pytest.fixture(autouse=True)
+def _torch_threads_restored():
+    """torch's thread count as the test found it: a script's main() run in-process (the examples
+    call torch.set_num_threads) once left 1 thread to every later test of its worker, which moved
+    a bundle adjustment's bits and failed a tolerance set at 2."""
+    before = torch.get_num_threads()
+    yield
+    if torch.get_num_threads() != before:
+        torch.set_num_threads(before)
+
+
 @pytest.fixture(params=BACKENDS)
 def backend(request):
     """Run the test under each available backend (the C++ path when it is built).

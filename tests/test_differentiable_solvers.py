@@ -681,17 +681,22 @@ def test_bundle_adjust_covariance_is_the_dense_inverse(ba_problem, loss):
     s = (r * r).sum(-1)
     root = Loss(loss, 2.0).rho(s)[1].sqrt()
     J = (J * root[:, None, None]).flatten(0, 1)
-    dense = torch.linalg.inv(J.T @ J)
+    H = J.T @ J
+    dense = torch.linalg.inv(H)
+    # Normwise, as rounding allows: two exact methods (Schur complement blocks, a dense inverse)
+    # may differ by cond(H) eps of the largest entry. cond(H) is 2.5e8 (trivial) and 3.1e8 (huber),
+    # so 5e-8 and 7e-8; measured worst 3.6e-9 and 7.5e-9 (camera 2, at 1 thread; 1.7e-9 to 3e-9
+    # at 2). A wrong block is off by O(1). (An elementwise rtol of 1e-8 failed at 1 thread: a test
+    # run before this one in the same process had set torch's thread count to 1.)
+    bound = float(torch.linalg.cond(H)) * torch.finfo(H.dtype).eps * float(dense.abs().max())
     for k, c in enumerate([3, 2]):
         i = 9 * int(slot[c])
-        assert torch.allclose(
-            camera_cov[k], dense[i : i + 9, i : i + 9], rtol=1e-8, atol=1e-12 * float(dense.abs().max())
-        )
+        error = float((camera_cov[k] - dense[i : i + 9, i : i + 9]).abs().max())
+        assert error <= bound, f"camera {c}: {error:.3e} > {bound:.3e}"
     for k, p in enumerate([0, 5, 7]):
         i = 18 + 3 * p
-        assert torch.allclose(
-            point_cov[k], dense[i : i + 3, i : i + 3], rtol=1e-8, atol=1e-12 * float(dense.abs().max())
-        )
+        error = float((point_cov[k] - dense[i : i + 3, i : i + 3]).abs().max())
+        assert error <= bound, f"point {p}: {error:.3e} > {bound:.3e}"
     with pytest.raises(ValueError, match=r"camera \[0\] are fixed or unobserved"):
         result.covariance(cameras=[0])
     gauge = bundle_adjust(
