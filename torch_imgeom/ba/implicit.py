@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
+from .._linalg import squared_norm
 from ..lm import Loss
 from .cameras import CameraModel
 
@@ -86,7 +87,7 @@ class Problem:
     def cost(self, xc: torch.Tensor, xp: torch.Tensor) -> torch.Tensor:
         cameras, points = self.variables.assemble(xc, xp, self.cameras, self.points)
         r = self.model.project(cameras[self.camera_index], points[self.point_index]) - self.observations
-        s = (r * r).sum(-1)
+        s = squared_norm(r)
         rho = s if self.loss.trivial else self.loss.rho(s, self.scale)[0]
         return 0.5 * rho.sum()
 
@@ -289,7 +290,7 @@ class _GaussNewtonProblem(Problem):
             Jc = Jc[..., : self.variables.tangent]
             if not self.loss.trivial:
                 r = predicted - self.observations.detach()
-                drho = self.loss.rho((r * r).sum(-1), None if self.scale is None else self.scale.detach())[1]
+                drho = self.loss.rho(squared_norm(r), None if self.scale is None else self.scale.detach())[1]
                 root = drho.sqrt()[:, None, None]
                 Jc, Jp = Jc * root, Jp * root
             return Jc.transpose(-1, -2) @ Jc, Jc.transpose(-1, -2) @ Jp, Jp.transpose(-1, -2) @ Jp

@@ -12,6 +12,7 @@ from .. import cameras as camera_models
 from .. import jacobians
 from .._backend import runs_on_cpp
 from .._checks import check_bool, check_same_dtype_device, check_tensor
+from .._linalg import squared_norm
 from ..lm import Loss, SolverOptions, Status
 from ..lm.implicit import CostModel, Hessian, Pullback, wants_gradient
 from ..projection import project_points_normalized
@@ -303,7 +304,7 @@ class _PosePoints:
             iz = 1.0 / P[..., 2]
             r = P[..., :2] * iz.unsqueeze(-1) - xi
             w = torch.ones_like(iz) if keep is None else _take(keep.detach(), index, X.shape[0])
-            r2 = (r * r).sum(-1)
+            r2 = squared_norm(r)
             s = w * w * r2
             a = None if scale is None else scale.detach()
             if loss.trivial:
