@@ -4,6 +4,7 @@ paths: tests/test_transforms.py's test_compile_fullgraph_matches_eager)."""
 import os
 import subprocess
 import sys
+import threading
 
 import pytest
 import torch
@@ -171,6 +172,49 @@ def test_grad_and_dual_numbers_on_cpp_run_the_kernels(name, monkeypatch):
     assert calls["vjp"] > 0  # the second derivatives: torch formula or twin
     for got, expected in zip((*got_first, *got_second), (*expected_first, *expected_second), strict=True):
         torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["rotate_angle_axis", "project_opencv", "project_points"])
+def test_grad_on_cpp_with_a_shared_input_a_subset_of_argnums_and_threads(name):
+    """Hostile uses of the grad kernel path: an unvmapped (shared) input, gradients of one
+    argument only, non-contiguous inputs, under no_grad, and three Python threads at once
+    (bits equal to one at a time); each equal to the torch path."""
+    case = CASES_BY_NAME[name]
+    fn = case.fn
+    xs = make_inputs(case, [(6,)] * case.arity, torch.float64, seed=19)
+    weights = torch.randn(fn(*xs).shape[1:], dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+
+    def scalar(*a):
+        return (fn(*a) * weights).sum()
+
+    def results():
+        shared = torch.func.vmap(torch.func.grad(scalar, argnums=(0, 1)), in_dims=(0, None))(xs[0], xs[1][0])
+        strided = [x.mT.contiguous().mT if x.dim() > 2 else x for x in xs]
+        with torch.no_grad():
+            last_only = torch.func.grad(scalar, argnums=len(xs) - 1)(*strided)
+        return (*shared, last_only)
+
+    with torch_imgeom.use_backend("torch"):
+        expected = results()
+    with torch_imgeom.use_backend("cpp"):
+        alone = results()
+    for got, want in zip(alone, expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+
+    mismatches = []
+
+    def work():
+        with torch_imgeom.use_backend("cpp"):
+            for _ in range(5):
+                if not all(torch.equal(a, b) for a, b in zip(results(), alone, strict=True)):
+                    mismatches.append(1)
+
+    threads = [threading.Thread(target=work) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not mismatches
 
 
 def test_auto_runs_cpp_for_cpu_float_and_torch_otherwise():
