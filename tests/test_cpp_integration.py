@@ -52,19 +52,7 @@ def test_vmap_jacrev_and_jacfwd_on_cpp_run_the_kernels_and_match_them(name, monk
     fn, jac_fn = case.fn, case.jac
     inputs = make_inputs(case, [(4,)] * case.arity, torch.float64, seed=13)
     argnums = tuple(range(len(inputs)))
-    calls = {"vjp": 0, "jvp": 0}
-    vjp, jvp_fn = case.op.vjp, case.op.jvp_fn
-
-    def counted_vjp(*args):
-        calls["vjp"] += 1
-        return vjp(*args)
-
-    def counted_jvp(*args):
-        calls["jvp"] += 1
-        return jvp_fn(*args)
-
-    monkeypatch.setattr(case.op, "vjp", counted_vjp)
-    monkeypatch.setattr(case.op, "jvp_fn", counted_jvp)
+    calls = _counting_formulas(case.op, monkeypatch)
     with torch_imgeom.use_backend("cpp"):
         torch.testing.assert_close(torch.func.vmap(fn)(*inputs), fn(*inputs), rtol=0, atol=0)
         _, *expected = jac_fn(*inputs)
