@@ -70,12 +70,13 @@ def _analytic(op: Op, inputs: Inputs) -> list[torch.Tensor]:
     return [j.reshape(-1, *j.shape[-2:]) for j in jacs]
 
 
-def _per_sample_jacobian(op: Op, inputs: Inputs, argnum: int) -> torch.Tensor:
-    """Jacobian of the reference at each batch sample wrt input ``argnum``, (batch, out, in), by jacrev."""
+def _per_sample_jacobians(op: Op, inputs: Inputs) -> list[torch.Tensor]:
+    """Jacobians of the reference at each batch sample wrt every input, (batch, out, in) each, by
+    one jacrev over all of them (one pullback per output entry, not one per input)."""
     batch, expanded = _expanded(op, inputs)
     flat = [x.reshape(-1, *x.shape[len(batch) :]) for x in expanded]
-    jac = torch.func.vmap(torch.func.jacrev(op.reference, argnums=argnum))(*flat)
-    return jac.reshape(flat[0].shape[0], -1, flat[argnum][0].numel())
+    jacs = torch.func.vmap(torch.func.jacrev(op.reference, argnums=tuple(range(len(flat)))))(*flat)
+    return [j.reshape(flat[0].shape[0], -1, x[0].numel()) for j, x in zip(jacs, flat, strict=True)]
 
 
 def _finite_differences(op: Op, inputs: Inputs, argnum: int, step: float) -> torch.Tensor:
@@ -272,8 +273,8 @@ def measure(backend: str, op: Op, edge: Edge) -> Row:
     inputs = edge.inputs
     with use_backend(backend):
         jacrev_err = fd_err = 0.0
-        for i, j in enumerate(_analytic(op, inputs)):
-            ref = _per_sample_jacobian(op, inputs, i)
+        references = _per_sample_jacobians(op, inputs)
+        for i, (j, ref) in enumerate(zip(_analytic(op, inputs), references, strict=True)):
             fd = _finite_differences(op, inputs, i, edge.fd_step)
             jacrev_err = max(jacrev_err, _rowwise_rel(j, ref.reshape(j.shape)))
             fd_err = max(fd_err, _rowwise_rel(j, fd.reshape(j.shape)))
