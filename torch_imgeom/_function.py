@@ -229,16 +229,11 @@ class BatchedContract(torch.autograd.Function):
         if j_dim is None and t_dim is not None:
             out = jacobian @ tangent.movedim(t_dim, -1)  # (*, R, B)
             return out, out.dim() - 1
-        size = info.batch_size
-        ranks = [x.dim() - (d is not None) - tail for x, d, tail in ((jacobian, j_dim, 2), (tangent, t_dim, 1))]
-        top = max(ranks)
-        moved = []
-        for x, d, rank in ((jacobian, j_dim, ranks[0]), (tangent, t_dim, ranks[1])):
-            if d is not None:  # the vmapped dim first, padded to broadcast as (B, *batch)
-                x = x.movedim(d, 0)
-                x = x.reshape((size,) + (1,) * (top - rank) + tuple(x.shape[1:]))
-            moved.append(x)
-        return BatchedContract.apply(*moved), 0
+        return _fold_contract(info, in_dims, jacobian, tangent)  # J vmapped: into the batch
+
+
+#: BatchedContract's rule where J is vmapped: the vmapped dim folded into the broadcast batch.
+_fold_contract = fold_vmap(lambda jacobian, tangent: BatchedContract.apply(jacobian, tangent), (2, 1))
 
 
 def contract_batched(jacobian: torch.Tensor, tangent: torch.Tensor, in_dims: int) -> torch.Tensor:
