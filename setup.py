@@ -130,9 +130,11 @@ def _extension_setup() -> dict:
             "csrc/imgeom_unproject_kernels.cpp",
             "csrc/ba_kernels.cpp",
             "csrc/ba_camera_kernels.cpp",
+            "csrc/ba_minimizer.cpp",
             "csrc/refine_kernels.cpp",
         ],
         depends=[
+            "csrc/ba_kernels.h",
             "csrc/imgeom_math.h",
             "csrc/imgeom_loops.h",
             "csrc/imgeom_sleef.h",

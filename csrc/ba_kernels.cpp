@@ -7,6 +7,7 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include "ba_kernels.h"
 #include "imgeom_parallel.h"
 #include "imgeom_sleef.h"
 #include <torch/library.h>
@@ -430,6 +431,28 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
 }
 
 }  // namespace
+
+// ba_kernels.h: the kernels as ba_minimizer.cpp's loop calls them.
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> eliminate_dense(
+    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
+    const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras) {
+  return ba_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
+                      true);
+}
+
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> scale(
+    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
+    const Tensor& point_offsets, const Tensor& camera_scale, const Tensor& point_scale) {
+  return ba_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale);
+}
+
+std::tuple<Tensor, Tensor> back_substitute(const Tensor& Jc, const Tensor& Jp, const Tensor& r,
+                                           const Tensor& obs_camera, const Tensor& point_order,
+                                           const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& etr,
+                                           const Tensor& y_cameras) {
+  return ba_back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras);
+}
+
 }  // namespace ba
 }  // namespace imgeom
 

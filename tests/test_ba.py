@@ -15,7 +15,6 @@ import torch
 
 import torch_imgeom
 from torch_imgeom.ba import NormalizedCamera, bundle_adjust, bundle_adjust_bal, synthetic_problem, write_bal
-from torch_imgeom.ba import minimizer as ba_minimizer
 from torch_imgeom.bal import bal_project, load_bal
 from torch_imgeom.lm import Status
 
@@ -367,34 +366,7 @@ def test_a_point_round_off_from_a_camera_center_does_not_break_the_solve():
     assert result.status != Status.NUMERICAL_FAILURE or "not finite" in result.message
 
 
-def _poison_candidates(monkeypatch, which):
-    """Make the candidate costs ``which(call)`` infinite (call 1 is the start's cost)."""
-    original = ba_minimizer.Evaluator.cost
-    calls = [0]
-
-    def cost(self, cameras, points):
-        calls[0] += 1
-        return (math.inf, math.inf) if which(calls[0]) else original(self, cameras, points)
-
-    monkeypatch.setattr(ba_minimizer.Evaluator, "cost", cost)
-
-
-def test_non_finite_candidates_are_rejected_and_the_solve_recovers(monkeypatch):
-    problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
-    _poison_candidates(monkeypatch, lambda call: call in (2, 3))
-    result = bundle_adjust_bal(problem, **FIXED)
-    assert [h.step_is_successful for h in result.history[:4]] == [True, False, False, True]
-    assert not math.isfinite(result.history[1].cost) and not math.isfinite(result.history[2].cost)
-    assert result.converged and math.isfinite(result.final_cost)
-
-
-def test_non_finite_cost_at_every_trial_step_is_a_numerical_failure(monkeypatch):
-    # Not PARAMETER_TOLERANCE once the shrinking steps get tiny: no convergence was seen.
-    problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
-    _poison_candidates(monkeypatch, lambda call: call > 1)
-    result = bundle_adjust_bal(problem, **FIXED)
-    assert result.status == Status.NUMERICAL_FAILURE and not result.converged
-    assert torch.equal(result.cameras, problem.cameras) and torch.equal(result.points, problem.points)
+# Non-finite candidates, in both loops: tests/test_ba_cpp_loop.py.
 
 
 # --- bad input -------------------------------------------------------------------------------------

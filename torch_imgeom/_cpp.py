@@ -345,7 +345,13 @@ def register_bundle_adjustment_fakes() -> None:
             torch.empty((), dtype=torch.bool, device=Jc.device),
         )
 
+    def minimize(cameras, points, *rest):  # noqa: ANN001, ANN002, ANN202, ARG001
+        iterations = torch.library.get_ctx().new_dynamic_size()  # the solve decides
+        history = cameras.new_empty(iterations, 10, dtype=torch.float64)
+        return torch.empty_like(cameras), torch.empty_like(points), history, cameras.new_empty(5, dtype=torch.float64)
+
     for name, fake in (
+        ("minimize", minimize),
         ("eliminate", eliminate),
         ("eliminate_pairs", eliminate_pairs),
         ("back_substitute", back_substitute),

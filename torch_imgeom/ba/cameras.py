@@ -29,6 +29,9 @@ class CameraModel(Protocol):
     name: str
     num_params: int
     num_intrinsics: int
+    # Optional: ``cpp_projection``, the qualified name (``"namespace::name"``) of an op with a CPU
+    # kernel ``(cameras (O, P), points (O, 3)) -> (O, 2)`` and a ``name_jacobians`` twin
+    # ``-> (x, J_camera, J_point)``: with it the whole loop can run in C++ (minimizer.cpp_loop_runs).
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """Predicted image points ``(O, 2)`` of points ``(O, 3)`` by cameras ``(O, num_params)``."""
@@ -60,6 +63,7 @@ class BALCamera:
     name = "BAL camera"
     num_params = 9
     num_intrinsics = 3
+    cpp_projection = "torch_imgeom::project_points_bal"
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         return project_points_bal(cameras, points)
@@ -85,6 +89,7 @@ class NormalizedCamera:
     name = "normalized camera"
     num_params = 6
     num_intrinsics = 0
+    cpp_projection = None  # its op takes omega and t apart: the Python loop
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         return project_points_normalized(cameras[..., 0:3], cameras[..., 3:6], points)
@@ -119,6 +124,7 @@ class ColmapCamera:
         self.num_params = 6 + self.num_intrinsics
         name = self.camera_model.name  # type: ignore[attr-defined]
         self._posed_kernel = f"ba_project_{name.lower()}" if name in camera_models.CPP_MODELS else None
+        self.cpp_projection = f"torch_imgeom::{self._posed_kernel}" if self._posed_kernel else None
 
     def _posed(self, cameras: torch.Tensor, points: torch.Tensor, suffix: str) -> object | None:
         """The model's posed C++ kernel (``csrc/ba_camera_kernels.cpp``: rotation, translation and

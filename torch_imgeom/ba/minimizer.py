@@ -10,10 +10,16 @@ statuses are those of ``torch_imgeom.lm``, shared with the batched solver of ``r
 
 Every sum over observations or points goes through ``comm``, so that the same loop runs on
 one process or on points partitioned over ``torch.distributed`` ranks.
+
+On one process with ``dense_schur``, block unknowns, no callback and a camera model with C++
+kernels, the whole loop runs in C++ (``csrc/ba_minimizer.cpp``: the same steps, tests and
+statuses); this loop is its tested twin. ``cpp_loop_runs`` decides; ``run_loop_in_cpp = False``
+keeps every solve here.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 import time
 from collections.abc import Callable
@@ -21,13 +27,72 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .._backend import runs_on_cpp
 from .._linalg import squared_norm
 from ..lm import LevenbergMarquardtStrategy, Loss, SolverOptions, Status
+from ..lm.losses import LOSS_CODES
 from . import linear
 from .cameras import CameraModel
 from .comm import Communicator
 from .problem import Structure
 from .unknowns import BlockUnknowns, SharedUnknowns
+
+#: Whether a solve the C++ loop can take runs there (``cpp_loop_runs``); False: always this loop.
+run_loop_in_cpp = True
+
+
+class Reason(enum.IntEnum):
+    """Why the loop stopped, in more detail than its ``Status`` (the codes of csrc/ba_minimizer.cpp)."""
+
+    START_NOT_FINITE = 1
+    PARAMETER_STEP = 2
+    FUNCTION_CHANGE = 3
+    ACCEPTED_NOT_FINITE = 4
+    INVALID_STEPS = 5
+    ITERATIONS = 6
+    GRADIENT = 7
+    SHRANK_ON_NON_FINITE = 8
+    RADIUS = 9
+
+
+_MESSAGES = {
+    Reason.START_NOT_FINITE: "residuals or Jacobians are not finite at the start",
+    Reason.PARAMETER_STEP: "Parameter tolerance reached: |step| {:.3e}",
+    Reason.FUNCTION_CHANGE: "Function tolerance reached: |cost_change|/cost {:.3e}",
+    Reason.ACCEPTED_NOT_FINITE: "the Jacobian is not finite at the accepted point",
+    Reason.INVALID_STEPS: "{:.0f} invalid steps in a row (linear solver failures)",
+    Reason.ITERATIONS: "Maximum number of iterations reached: {:.0f}",
+    Reason.GRADIENT: "Gradient tolerance reached: {:.3e}",
+    Reason.SHRANK_ON_NON_FINITE: "the trust region shrank to nothing on non-finite candidates",
+    Reason.RADIUS: "Minimum trust region radius reached: {:.3e}",
+}
+
+
+def _stopped(status: Status, reason: Reason, value: float = 0.0) -> tuple[Status, str]:
+    """``(status, message)`` of a stop; the one table of messages for both loops."""
+    return status, _MESSAGES[reason].format(value)
+
+
+#: The options ``ba_minimize`` takes, in its order (csrc/ba_minimizer.cpp's ``Options``).
+_CPP_OPTIONS = (
+    "max_iterations",
+    "function_tolerance",
+    "gradient_tolerance",
+    "parameter_tolerance",
+    "initial_trust_region_radius",
+    "max_trust_region_radius",
+    "min_trust_region_radius",
+    "min_relative_decrease",
+    "min_diagonal",
+    "max_diagonal",
+    "jacobi_scaling",
+    "max_consecutive_invalid_steps",
+)
+
+
+def _cpp_projection(model: CameraModel) -> str | None:
+    """The qualified name of the model's C++ projection op, if it has one (``CameraModel``)."""
+    return getattr(model, "cpp_projection", None)
 
 
 @dataclass
@@ -185,7 +250,56 @@ class TrustRegionMinimizer:
 
     # --- the loop --------------------------------------------------------------------------
 
+    def cpp_loop_runs(self, cameras: torch.Tensor, points: torch.Tensor) -> bool:
+        """Whether this solve runs in C++ (``csrc/ba_minimizer.cpp``): one process, ``dense_schur``,
+        block unknowns, no callback (it would see every iteration as it happens), and a camera
+        model whose projection has C++ kernels that run for these tensors."""
+        e = self.e
+        projection = _cpp_projection(e.model)
+        return (
+            run_loop_in_cpp
+            and projection is not None
+            and self.solver == "dense_schur"
+            and self.callback is None
+            and e.comm.world_size == 1
+            and not e.unknowns.shared
+            and cameras.dtype in (torch.float32, torch.float64)
+            and linear.use_cpp(points)
+            and runs_on_cpp(projection, (cameras, points), has_kernel=True)
+        )
+
+    def minimize_in_cpp(self, cameras: torch.Tensor, points: torch.Tensor) -> MinimizerOutcome:
+        """The whole loop in one call of the C++ op ``ba_minimize``, projecting by the model's
+        ``cpp_projection`` op."""
+        e, o = self.e, self.options
+        s = e.s
+        solved_cameras, solved_points, history, summary = torch.ops.torch_imgeom.ba_minimize(
+            cameras, points, e.camera_index, e.point_index, e.observations, s.obs_camera, s.point_order,
+            s.point_offsets, s.active, e.free_cameras, e.free_points, e.tangent, _cpp_projection(e.model),
+            LOSS_CODES[e.loss.name], float(e.loss.scale), [float(getattr(o, name)) for name in _CPP_OPTIONS],
+        )  # fmt: skip
+        for row in history.tolist():
+            self.history.append(
+                IterationSummary(
+                    iteration=int(row[0]),
+                    cost=row[1],
+                    cost_change=row[2],
+                    gradient_max_norm=row[3],
+                    step_norm=row[4],
+                    relative_decrease=row[5],
+                    trust_region_radius=row[6],
+                    linear_solver_iterations=int(row[7]),
+                    step_is_successful=bool(row[8]),
+                    time=row[9],
+                )
+            )
+        initial, final, status, reason, value = summary.tolist()
+        status, message = _stopped(Status(int(status)), Reason(int(reason)), value)
+        return MinimizerOutcome(solved_cameras, solved_points, initial, final, status, message, self.history)
+
     def minimize(self, cameras: torch.Tensor, points: torch.Tensor) -> MinimizerOutcome:
+        if self.cpp_loop_runs(cameras, points):
+            return self.minimize_in_cpp(cameras, points)
         self.start = time.perf_counter()
         self.cameras, self.points = cameras.clone(), points.clone()
         dtype, device = cameras.dtype, cameras.device
@@ -206,7 +320,7 @@ class TrustRegionMinimizer:
         ones_p = here.Jp.new_ones(self.e.free_points.numel(), 3)
         unscaled = self.e.scaled(here, ones_c, ones_p)
         if unscaled is None:
-            return Status.NUMERICAL_FAILURE, "residuals or Jacobians are not finite at the start"
+            return _stopped(Status.NUMERICAL_FAILURE, Reason.START_NOT_FINITE)
         if self.options.jacobi_scaling:  # once, at the start: 1 / (1 + |column|), as Ceres
             self.camera_scale = 1.0 / (1.0 + torch.sqrt(unscaled.camera_norms))
             self.point_scale = 1.0 / (1.0 + torch.sqrt(unscaled.point_norms))
@@ -235,13 +349,10 @@ class TrustRegionMinimizer:
         # A tiny step onto a non-finite cost is no convergence (as in refine): the radius
         # shrinks on, to NUMERICAL_FAILURE at its minimum if no finite candidate turns up.
         if math.isfinite(candidate_cost) and step_norm <= o.parameter_tolerance * (self.x_norm + o.parameter_tolerance):
-            return Status.PARAMETER_TOLERANCE, f"Parameter tolerance reached: |step| {step_norm:.3e}"
+            return _stopped(Status.PARAMETER_TOLERANCE, Reason.PARAMETER_STEP, step_norm)
         cost_change = self.cost - candidate_cost
         if abs(cost_change) <= o.function_tolerance * self.cost:
-            return (
-                Status.FUNCTION_TOLERANCE,
-                f"Function tolerance reached: |cost_change|/cost {abs(cost_change) / self.cost:.3e}",
-            )
+            return _stopped(Status.FUNCTION_TOLERANCE, Reason.FUNCTION_CHANGE, abs(cost_change) / self.cost)
         relative_decrease = cost_change / model_cost_change
         if relative_decrease > o.min_relative_decrease:
             failure = self.handle_successful_step(candidate, candidate_cost, candidate_total)
@@ -308,7 +419,7 @@ class TrustRegionMinimizer:
     def handle_invalid_step(self, iteration: int) -> tuple[Status, str] | None:
         self.invalid_in_a_row += 1
         if self.invalid_in_a_row >= self.options.max_consecutive_invalid_steps:
-            return Status.NUMERICAL_FAILURE, f"{self.invalid_in_a_row} invalid steps in a row (linear solver failures)"
+            return _stopped(Status.NUMERICAL_FAILURE, Reason.INVALID_STEPS, self.invalid_in_a_row)
         self.strategy.step_rejected()
         self.candidate_finite = True
         self.record(iteration, 0.0, 0.0, 0.0, 0, False, gradient_max_norm=self.history[-1].gradient_max_norm)
@@ -321,7 +432,7 @@ class TrustRegionMinimizer:
         here = self.e.linearize(cameras, points)
         scaled = self.e.scaled(here, self.camera_scale, self.point_scale)
         if scaled is None:  # Ceres: "Residual and Jacobian evaluation failed" at an accepted point
-            return Status.NUMERICAL_FAILURE, "the Jacobian is not finite at the accepted point"
+            return _stopped(Status.NUMERICAL_FAILURE, Reason.ACCEPTED_NOT_FINITE)
         self.invalid_in_a_row = 0
         self.cameras, self.points, self.here, self.scaled = cameras, points, here, scaled
         self.cost, self.total_cost = candidate_cost, candidate_total
@@ -333,16 +444,13 @@ class TrustRegionMinimizer:
         o = self.options
         last = self.history[-1]
         if last.iteration >= o.max_iterations:
-            return Status.MAX_ITERATIONS, f"Maximum number of iterations reached: {last.iteration}"
+            return _stopped(Status.MAX_ITERATIONS, Reason.ITERATIONS, last.iteration)
         if step_is_successful and last.gradient_max_norm <= o.gradient_tolerance:
-            return Status.GRADIENT_TOLERANCE, f"Gradient tolerance reached: {last.gradient_max_norm:.3e}"
+            return _stopped(Status.GRADIENT_TOLERANCE, Reason.GRADIENT, last.gradient_max_norm)
         if last.trust_region_radius <= o.min_trust_region_radius:
             if not step_is_successful and not getattr(self, "candidate_finite", True):
-                return Status.NUMERICAL_FAILURE, "the trust region shrank to nothing on non-finite candidates"
-            return (
-                Status.MIN_TRUST_REGION_RADIUS,
-                f"Minimum trust region radius reached: {last.trust_region_radius:.3e}",
-            )
+                return _stopped(Status.NUMERICAL_FAILURE, Reason.SHRANK_ON_NON_FINITE)
+            return _stopped(Status.MIN_TRUST_REGION_RADIUS, Reason.RADIUS, last.trust_region_radius)
         return None
 
     # --- helpers -------------------------------------------------------------------------------

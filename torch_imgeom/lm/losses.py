@@ -9,6 +9,8 @@ import torch
 
 #: The losses both solvers take.
 LOSSES = ("trivial", "huber", "cauchy")
+#: The losses' codes in the C++ solvers (csrc/refine_kernels.cpp, csrc/ba_minimizer.cpp).
+LOSS_CODES = {"trivial": 0, "huber": 1, "cauchy": 2}
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from .._checks import check_bool, check_same_dtype_device, check_tensor
 from .._linalg import squared_norm
 from ..lm import Loss, SolverOptions, Status
 from ..lm.implicit import CostModel, Hessian, Pullback, wants_gradient
+from ..lm.losses import LOSS_CODES
 from ..projection import project_points_normalized
 from ..rotation import rotation_and_left_jacobian
 from .camera_pose import intrinsic_columns, refine_camera_pose
@@ -603,7 +604,7 @@ _CPP_OPTIONS = (
     "min_diagonal",
     "max_diagonal",
 )
-_LOSS_CODES = {"trivial": 0, "huber": 1, "cauchy": 2}
+_LOSS_CODES = LOSS_CODES
 
 
 def _refine_pose_cpp(

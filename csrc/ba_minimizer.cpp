@@ -1,0 +1,581 @@
+// Bundle adjustment's whole trust-region loop in C++: torch_imgeom/ba/minimizer.py's
+// TrustRegionMinimizer (Ceres's trust_region_minimizer.cc), step by named step, for one process,
+// the dense Schur solver and cameras whose every free column is its own unknown. The Python loop
+// is its tested twin (tests/test_ba_cpp_loop.py): same steps, same tests, same statuses.
+//
+// Why: on small problems the Python loop spends its time between kernels (dubrovnik-3-7: hundreds
+// of tensor ops of 10-50 us per solve). Here the per-observation work (residuals, the loss's
+// corrector, the costs) is plain loops, the kernels are called as C++ functions (ba_kernels.h)
+// and the projection is the camera model's own C++ op, reached through the dispatcher's CPU
+// kernel.
+//
+// Sums over observations are in double, per chunk of observations and then in chunk order
+// (deterministic for a thread count), and rounded to the problem's dtype as the Python loop's
+// torch sums are.
+#include <ATen/ATen.h>
+#include <ATen/core/dispatch/Dispatcher.h>
+#include <torch/library.h>
+
+#include "ba_kernels.h"
+#include "imgeom_parallel.h"
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <string>
+#include <vector>
+
+namespace imgeom {
+namespace ba {
+namespace {
+
+using at::Tensor;
+
+// torch_imgeom.lm.Status (the codes this loop returns)
+enum : int64_t {
+  RUNNING = 0,
+  FUNCTION_TOLERANCE = 1,
+  GRADIENT_TOLERANCE = 2,
+  PARAMETER_TOLERANCE = 3,
+  MIN_TRUST_REGION_RADIUS = 4,
+  MAX_ITERATIONS = 5,
+  NUMERICAL_FAILURE = 6,
+};
+
+// torch_imgeom.ba.minimizer.Reason: why the loop stopped, for its message (formatted in Python)
+enum : int64_t {
+  START_NOT_FINITE = 1,
+  PARAMETER_STEP = 2,
+  FUNCTION_CHANGE = 3,
+  ACCEPTED_NOT_FINITE = 4,
+  INVALID_STEPS = 5,
+  ITERATIONS = 6,
+  GRADIENT = 7,
+  SHRANK_ON_NON_FINITE = 8,
+  RADIUS = 9,
+};
+
+// The options ba_minimize takes, in this order (torch_imgeom/ba/minimizer.py's _CPP_OPTIONS).
+struct Options {
+  int64_t max_iterations;
+  double function_tolerance, gradient_tolerance, parameter_tolerance;
+  double initial_radius, max_radius, min_radius, min_relative_decrease, min_diagonal, max_diagonal;
+  bool jacobi_scaling;
+  int64_t max_consecutive_invalid_steps;
+};
+
+// The columns of one history row (IterationSummary's fields, in its order).
+constexpr int kHistoryColumns = 10;
+
+using ValueOp = c10::TypedOperatorHandle<Tensor(const Tensor&, const Tensor&)>;
+using JacobiansOp = c10::TypedOperatorHandle<std::tuple<Tensor, Tensor, Tensor>(const Tensor&, const Tensor&)>;
+
+// torch_imgeom.lm.Loss.rho in T: the scale's products rounded to T first, as torch rounds a
+// Python scalar in an op with a T tensor.
+template <typename T>
+struct Loss {
+  int kind;  // 0 trivial, 1 huber, 2 cauchy
+  T a, a2, two_a;
+  void operator()(T s, T& rho, T& drho) const {
+    if (kind == 1) {
+      const bool inside = s <= a2;
+      const T root = std::sqrt(inside ? a2 : s);
+      rho = inside ? s : two_a * root - a2;
+      drho = inside ? T(1) : a / root;
+    } else if (kind == 2) {
+      const T ratio = s / a2;
+      rho = a2 * std::log1p(ratio);
+      drho = T(1) / (T(1) + ratio);
+    } else {
+      rho = s;
+      drho = T(1);
+    }
+  }
+};
+
+inline double finite_or_inf(double v) { return std::isfinite(v) ? v : std::numeric_limits<double>::infinity(); }
+
+// Deterministic parallel sums over [0, n): f(i, sums) adds into K doubles; chunks in order.
+template <int K, typename F>
+std::array<double, K> chunked_sums(int64_t n, const F& f) {
+  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(::imgeom::kernel_threads(), (n + 1023) / 1024));
+  const int64_t size = (n + count - 1) / count;
+  std::vector<std::array<double, K>> part(count);
+  ::imgeom::parallel_for(0, count, 1, [&](int64_t c0, int64_t c1) {
+    for (int64_t c = c0; c < c1; ++c) {
+      std::array<double, K> acc{};
+      for (int64_t i = c * size; i < std::min(n, (c + 1) * size); ++i) f(i, acc);
+      part[c] = acc;
+    }
+  });
+  std::array<double, K> total{};
+  for (const auto& p : part)
+    for (int k = 0; k < K; ++k) total[k] += p[k];
+  return total;
+}
+
+template <typename T>
+struct Linearization {
+  double cost = 0;  // of the active observations
+  Tensor r, Jc, Jp;  // corrected by the loss; Jc (O, 2, nc): the tangent's columns
+};
+
+template <typename T>
+struct Scaled {
+  Tensor Jc, Jp, camera_norms, point_norms;  // (O, 2, nc), (O, 2, 3), (Cf * nc,), (Nf * 3,)
+  double gradient_max_norm = 0;
+  bool finite = false;
+};
+
+// Evaluator of minimizer.py: residuals, costs, Jacobians and Plus of the free parameters.
+template <typename T>
+struct Evaluator {
+  ValueOp value;
+  JacobiansOp jacobians;
+  Tensor camera_index, point_index, observations, obs_camera, point_order, point_offsets;
+  const bool* active;
+  const int64_t *free_cameras, *free_points;
+  int64_t O, Cf, Nf, P, nc;
+  Loss<T> loss;
+
+  std::pair<Tensor, Tensor> observed(const Tensor& cameras, const Tensor& points) const {
+    return {cameras.index_select(0, camera_index), points.index_select(0, point_index)};
+  }
+
+  // The residual of observation o from its prediction, its squared norm, and its cost.
+  void residual(const T* pred, const T* obs, int64_t o, T& r0, T& r1, T& s) const {
+    r0 = pred[2 * o] - obs[2 * o];
+    r1 = pred[2 * o + 1] - obs[2 * o + 1];
+    s = r0 * r0 + r1 * r1;
+  }
+
+  // (active cost, total cost), each inf where not finite
+  std::pair<double, double> cost(const Tensor& cameras, const Tensor& points) const {
+    const auto [c, p] = observed(cameras, points);
+    const Tensor pred = value.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p).contiguous();
+    const T *pp = pred.const_data_ptr<T>(), *op = observations.const_data_ptr<T>();
+    const auto sums = chunked_sums<2>(O, [&](int64_t o, std::array<double, 2>& acc) {
+      T r0, r1, s, rho, drho;
+      residual(pp, op, o, r0, r1, s);
+      if (loss.kind == 0) rho = s;
+      else loss(s, rho, drho);
+      const double cost = double(T(0.5) * rho);
+      acc[1] += cost;
+      if (active[o]) acc[0] += cost;
+    });
+    return {finite_or_inf(double(T(sums[0]))), finite_or_inf(double(T(sums[1])))};
+  }
+
+  // Corrected residuals and Jacobians (Ceres's loss corrector) and the cost of the active ones.
+  Linearization<T> linearize(const Tensor& cameras, const Tensor& points) const {
+    const auto [c, p] = observed(cameras, points);
+    auto [pred_out, J_out, Jp_out] = jacobians.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p);
+    TORCH_CHECK(J_out.dim() == 3 && J_out.size(0) == O && J_out.size(1) == 2 && J_out.size(2) == P &&
+                    Jp_out.dim() == 3 && Jp_out.size(0) == O && Jp_out.size(1) == 2 && Jp_out.size(2) == 3,
+                "ba_minimize: the projection's Jacobians have shapes ", J_out.sizes(), " and ", Jp_out.sizes(),
+                ", expected (", O, ", 2, ", P, ") and (", O, ", 2, 3)");
+    const Tensor pred = pred_out.contiguous(), Jfull = J_out.contiguous();
+    Linearization<T> L;
+    L.Jp = Jp_out.contiguous().clone();
+    L.r = at::empty({O, 2}, cameras.options());
+    L.Jc = at::empty({O, 2, nc}, cameras.options());
+    const T *pp = pred.const_data_ptr<T>(), *op = observations.const_data_ptr<T>(), *J = Jfull.const_data_ptr<T>();
+    T *r = L.r.template mutable_data_ptr<T>(), *Jc = L.Jc.template mutable_data_ptr<T>(),
+      *Jp = L.Jp.template mutable_data_ptr<T>();
+    const auto sums = chunked_sums<1>(O, [&](int64_t o, std::array<double, 1>& acc) {
+      T r0, r1, s, rho, drho = T(1);
+      residual(pp, op, o, r0, r1, s);
+      if (loss.kind == 0) rho = s;
+      else loss(s, rho, drho);
+      if (active[o]) acc[0] += double(T(0.5) * rho);
+      const T* Jo = J + o * 2 * P;
+      T* Jco = Jc + o * 2 * nc;
+      if (loss.kind == 0) {  // no corrector: the Python loop multiplies nothing either
+        r[2 * o] = r0;
+        r[2 * o + 1] = r1;
+        for (int64_t a = 0; a < nc; ++a) {
+          Jco[a] = Jo[a];
+          Jco[nc + a] = Jo[P + a];
+        }
+        return;
+      }
+      const T root = std::sqrt(drho);
+      r[2 * o] = r0 * root;
+      r[2 * o + 1] = r1 * root;
+      for (int64_t a = 0; a < nc; ++a) {
+        Jco[a] = Jo[a] * root;
+        Jco[nc + a] = Jo[P + a] * root;
+      }
+      for (int q = 0; q < 6; ++q) Jp[6 * o + q] *= root;
+    });
+    L.cost = finite_or_inf(double(T(sums[0])));
+    return L;
+  }
+
+  // The Jacobian's columns scaled; their squared norms and the gradient's max norm.
+  Scaled<T> scaled(const Linearization<T>& here, const Tensor& camera_scale, const Tensor& point_scale) const {
+    auto [Jcs, Jps, cn, pn, cg, pg, finite] = ::imgeom::ba::scale(
+        here.Jc, here.Jp, here.r, obs_camera, point_order, point_offsets, camera_scale.view({Cf, nc}),
+        point_scale.view({Nf, 3}));
+    Scaled<T> out;
+    out.Jc = Jcs;
+    out.Jp = Jps;
+    out.camera_norms = cn.view({-1});
+    out.point_norms = pn.view({-1});
+    out.finite = finite.template item<bool>() && std::isfinite(here.cost);
+    double m = 0;
+    for (const Tensor* g : {&cg, &pg}) {
+      const T* gp = g->const_data_ptr<T>();
+      for (int64_t i = 0; i < g->numel(); ++i) m = std::max(m, double(std::abs(gp[i])));
+    }
+    out.gradient_max_norm = m;
+    return out;
+  }
+
+  // x + delta on the free parameters (the tangent's columns of free cameras, free points)
+  std::pair<Tensor, Tensor> plus(const Tensor& cameras, const Tensor& points, const T* dc, const T* dp) const {
+    Tensor c = cameras.clone(), p = points.clone();
+    T *cp = c.mutable_data_ptr<T>(), *pp = p.mutable_data_ptr<T>();
+    for (int64_t k = 0; k < Cf; ++k)
+      for (int64_t a = 0; a < nc; ++a) cp[free_cameras[k] * P + a] += dc[k * nc + a];
+    for (int64_t k = 0; k < Nf; ++k)
+      for (int q = 0; q < 3; ++q) pp[free_points[k] * 3 + q] += dp[3 * k + q];
+    return {c, p};
+  }
+
+  // |x| over the free blocks (ambient: fixed intrinsics included), as Ceres
+  double norm(const Tensor& cameras, const Tensor& points) const {
+    const T *cp = cameras.const_data_ptr<T>(), *pp = points.const_data_ptr<T>();
+    double cam = 0, pts = 0;
+    for (int64_t k = 0; k < Cf; ++k)
+      for (int64_t a = 0; a < P; ++a) cam += double(cp[free_cameras[k] * P + a]) * double(cp[free_cameras[k] * P + a]);
+    for (int64_t k = 0; k < Nf; ++k)
+      for (int q = 0; q < 3; ++q) pts += double(pp[free_points[k] * 3 + q]) * double(pp[free_points[k] * 3 + q]);
+    return std::sqrt(double(T(cam)) + double(T(pts)));
+  }
+};
+
+// The LM strategy (torch_imgeom.lm.LevenbergMarquardtStrategy) in T, as the Python loop keeps it.
+template <typename T>
+struct Strategy {
+  T radius, decrease_factor = T(2);
+  T max_radius;
+  Tensor damping(const Tensor& norms, double lo, double hi) const {
+    Tensor out = at::empty_like(norms);
+    const T* n = norms.const_data_ptr<T>();
+    T* d = out.mutable_data_ptr<T>();
+    for (int64_t i = 0; i < norms.numel(); ++i) d[i] = std::min(std::max(n[i], T(lo)), T(hi)) / radius;
+    return out;
+  }
+  void step_accepted(double quality) {
+    const T c = T(2) * T(quality) - T(1);
+    radius = std::min(radius / std::max(T(1) - c * c * c, T(1.0 / 3.0)), max_radius);
+    decrease_factor = T(2);
+  }
+  void step_rejected() {
+    radius = radius / decrease_factor;
+    decrease_factor = T(2) * decrease_factor;
+  }
+};
+
+template <typename T>
+struct Minimizer {
+  const Evaluator<T>& e;
+  const Options& o;
+  std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
+  Tensor cameras, points, camera_scale, point_scale, factor, info;
+  Linearization<T> here;
+  Scaled<T> scaled;
+  Strategy<T> strategy;
+  double cost = 0, total_cost = 0, initial_cost = 0, x_norm = 0, gradient_max_norm = 0;
+  bool candidate_finite = true;
+  int64_t invalid_in_a_row = 0, status = RUNNING, reason = 0;
+  double reason_value = 0;
+  std::vector<std::array<double, kHistoryColumns>> history;
+
+  Minimizer(const Evaluator<T>& e_, const Options& o_, const Tensor& c, const Tensor& p) : e(e_), o(o_) {
+    cameras = c.clone();
+    points = p.clone();
+    strategy.radius = T(o.initial_radius);
+    strategy.max_radius = T(o.max_radius);
+  }
+
+  bool stop(int64_t s, int64_t why, double value = 0) {
+    status = s;
+    reason = why;
+    reason_value = value;
+    return true;
+  }
+
+  void record(int64_t iteration, double cost_change, double step_norm, double relative_decrease, int64_t linear,
+              bool successful, double row_cost, double row_gradient) {
+    const double t = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    history.push_back({double(iteration), row_cost, cost_change, row_gradient, step_norm, relative_decrease,
+                       double(strategy.radius), double(linear), successful ? 1.0 : 0.0, t});
+  }
+
+  void run() {
+    if (iteration_zero()) return;
+    initial_cost = total_cost;
+    while (!iterate()) {
+    }
+  }
+
+  // true when the solve stops
+  bool iteration_zero() {
+    here = e.linearize(cameras, points);
+    std::tie(cost, total_cost) = e.cost(cameras, points);
+    initial_cost = total_cost;
+    const auto opts = cameras.options();
+    Tensor ones_c = at::ones({e.Cf * e.nc}, opts), ones_p = at::ones({e.Nf * 3}, opts);
+    Scaled<T> unscaled = e.scaled(here, ones_c, ones_p);
+    if (!unscaled.finite) return stop(NUMERICAL_FAILURE, START_NOT_FINITE);
+    if (o.jacobi_scaling) {  // once, at the start: 1 / (1 + |column|), as Ceres
+      camera_scale = 1.0 / (1.0 + at::sqrt(unscaled.camera_norms));
+      point_scale = 1.0 / (1.0 + at::sqrt(unscaled.point_norms));
+      scaled = e.scaled(here, camera_scale, point_scale);
+    } else {
+      camera_scale = ones_c;
+      point_scale = ones_p;
+      scaled = unscaled;
+    }
+    x_norm = e.norm(cameras, points);
+    gradient_max_norm = scaled.gradient_max_norm;
+    record(0, 0, 0, 0, 0, true, total_cost, gradient_max_norm);
+    return finalize_iteration(true);
+  }
+
+  // The LM step on the scaled Jacobian, unscaled: false where it is invalid.
+  bool compute_trust_region_step(Tensor& delta_cameras, Tensor& delta_points, double& model_cost_change) {
+    const Tensor camera_damping = strategy.damping(scaled.camera_norms, o.min_diagonal, o.max_diagonal);
+    const Tensor point_damping = strategy.damping(scaled.point_norms, o.min_diagonal, o.max_diagonal);
+    auto [S, rhs, blocks, ftf, inv, etr] =
+        eliminate_dense(scaled.Jc, scaled.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets,
+                        camera_damping.view({e.Cf, e.nc}), point_damping.view({e.Nf, 3}), e.Cf);
+    Tensor y;
+    if (S.numel() == 0) {
+      y = rhs.clone();
+    } else {
+      // the factor column-major and kept (LAPACK's layout, no page faults at every step)
+      if (!factor.defined() || factor.sizes() != S.sizes()) {
+        factor = at::empty_strided(S.sizes(), {1, S.size(0)}, S.options());
+        info = at::empty({}, S.options().dtype(at::kInt));
+      }
+      at::linalg_cholesky_ex_out(factor, info, S);
+      if (info.item<int>() != 0) return false;
+      const Tensor half = at::linalg_solve_triangular(factor, rhs.unsqueeze(-1), /*upper=*/false);
+      y = at::linalg_solve_triangular(factor.mT(), half, /*upper=*/true).squeeze(-1);
+    }
+    const T* yp = y.const_data_ptr<T>();
+    for (int64_t i = 0; i < y.numel(); ++i)
+      if (!std::isfinite(yp[i])) return false;
+    auto [y_points, model] =
+        back_substitute(scaled.Jc, scaled.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets, inv, etr, y);
+    model_cost_change = model.template item<double>();
+    if (!(model_cost_change > 0.0)) return false;  // also false for nan
+    delta_cameras = -y * camera_scale;
+    delta_points = -y_points.view({-1}) * point_scale;
+    return true;
+  }
+
+  bool handle_invalid_step(int64_t iteration) {
+    invalid_in_a_row += 1;
+    if (invalid_in_a_row >= o.max_consecutive_invalid_steps)
+      return stop(NUMERICAL_FAILURE, INVALID_STEPS, double(invalid_in_a_row));
+    strategy.step_rejected();
+    candidate_finite = true;
+    record(iteration, 0, 0, 0, 0, false, total_cost, history.back()[3]);
+    return finalize_iteration(false);
+  }
+
+  // false: the Jacobian at the accepted point is not finite
+  bool handle_successful_step(const Tensor& c, const Tensor& p, double candidate_cost, double candidate_total) {
+    Linearization<T> next = e.linearize(c, p);
+    Scaled<T> next_scaled = e.scaled(next, camera_scale, point_scale);
+    if (!next_scaled.finite) return false;
+    invalid_in_a_row = 0;
+    cameras = c;
+    points = p;
+    here = std::move(next);
+    scaled = std::move(next_scaled);
+    cost = candidate_cost;
+    total_cost = candidate_total;
+    x_norm = e.norm(cameras, points);
+    gradient_max_norm = scaled.gradient_max_norm;
+    return true;
+  }
+
+  bool iterate() {
+    const int64_t iteration = int64_t(history.back()[0]) + 1;
+    Tensor dc, dp;
+    double model_cost_change = 0;
+    if (!compute_trust_region_step(dc, dp, model_cost_change)) return handle_invalid_step(iteration);
+    const T *dcp = dc.const_data_ptr<T>(), *dpp = dp.const_data_ptr<T>();
+    auto [c, p] = e.plus(cameras, points, dcp, dpp);
+    const auto [candidate_cost, candidate_total] = e.cost(c, p);
+    double dc2 = 0, dp2 = 0;
+    for (int64_t i = 0; i < dc.numel(); ++i) dc2 += double(dcp[i]) * double(dcp[i]);
+    for (int64_t i = 0; i < dp.numel(); ++i) dp2 += double(dpp[i]) * double(dpp[i]);
+    const double step_norm = std::sqrt(double(T(dc2)) + double(T(dp2)));
+    // A tiny step onto a non-finite cost is no convergence: the radius shrinks on.
+    if (std::isfinite(candidate_cost) && step_norm <= o.parameter_tolerance * (x_norm + o.parameter_tolerance))
+      return stop(PARAMETER_TOLERANCE, PARAMETER_STEP, step_norm);
+    const double cost_change = cost - candidate_cost;
+    if (std::abs(cost_change) <= o.function_tolerance * cost)
+      return stop(FUNCTION_TOLERANCE, FUNCTION_CHANGE, std::abs(cost_change) / cost);
+    const double relative_decrease = cost_change / model_cost_change;
+    bool successful;
+    if (relative_decrease > o.min_relative_decrease) {
+      if (!handle_successful_step(c, p, candidate_cost, candidate_total))
+        return stop(NUMERICAL_FAILURE, ACCEPTED_NOT_FINITE);
+      strategy.step_accepted(relative_decrease);
+      successful = true;
+    } else {
+      strategy.step_rejected();
+      successful = false;
+      candidate_finite = std::isfinite(candidate_cost);
+    }
+    record(iteration, cost_change, step_norm, relative_decrease, 1, successful,
+           successful ? total_cost : candidate_total, gradient_max_norm);
+    return finalize_iteration(successful);
+  }
+
+  bool finalize_iteration(bool step_is_successful) {
+    const auto& last = history.back();
+    if (last[0] >= double(o.max_iterations)) return stop(MAX_ITERATIONS, ITERATIONS, last[0]);
+    if (step_is_successful && last[3] <= o.gradient_tolerance) return stop(GRADIENT_TOLERANCE, GRADIENT, last[3]);
+    if (last[6] <= o.min_radius) {
+      if (!step_is_successful && !candidate_finite) return stop(NUMERICAL_FAILURE, SHRANK_ON_NON_FINITE);
+      return stop(MIN_TRUST_REGION_RADIUS, RADIUS, last[6]);
+    }
+    return false;
+  }
+};
+
+std::string shape_of(const Tensor& t) {
+  std::string s = "(";
+  for (int64_t d = 0; d < t.dim(); ++d) s += (d ? ", " : "") + std::to_string(t.size(d));
+  return s + (t.dim() == 1 ? ",)" : ")");
+}
+
+void check_shape(bool ok, const char* name, const Tensor& t, const std::string& expected) {
+  TORCH_CHECK_VALUE(ok, "ba_minimize: argument '", name, "' must have shape ", expected, ", got ", shape_of(t));
+}
+
+// One index tensor: int64, CPU, (n,) with entries in [lo, hi)
+void check_index(const char* name, const Tensor& t, int64_t n, int64_t lo, int64_t hi) {
+  TORCH_CHECK_TYPE(t.scalar_type() == at::kLong, "ba_minimize: argument '", name, "' must be int64, got ",
+                   t.scalar_type());
+  check_shape(t.dim() == 1 && (n < 0 || t.size(0) == n), name, t, "(" + (n < 0 ? std::string("n") : std::to_string(n)) + ",)");
+  const int64_t* p = t.const_data_ptr<int64_t>();
+  for (int64_t i = 0; i < t.numel(); ++i)
+    TORCH_CHECK_VALUE(p[i] >= lo && p[i] < hi, "ba_minimize: argument '", name, "'[", i, "] is ", p[i],
+                      ", expected ", lo, "..", hi - 1);
+}
+
+// The solve from (cameras, points), in the Structure's index arrays (torch_imgeom/ba/problem.py).
+// Returns (cameras, points, history (iterations, 10) float64, summary (5,) float64: initial
+// cost, final cost, status, reason, the reason's value).
+std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
+    const Tensor& cameras_in, const Tensor& points_in, const Tensor& camera_index_in, const Tensor& point_index_in,
+    const Tensor& observations_in, const Tensor& obs_camera_in, const Tensor& point_order_in,
+    const Tensor& point_offsets_in, const Tensor& active_in, const Tensor& free_cameras_in,
+    const Tensor& free_points_in, int64_t tangent, c10::string_view projection, int64_t loss, double loss_scale,
+    at::ArrayRef<double> options) {
+  for (const Tensor* t : {&cameras_in, &points_in, &camera_index_in, &point_index_in, &observations_in,
+                          &obs_camera_in, &point_order_in, &point_offsets_in, &active_in, &free_cameras_in,
+                          &free_points_in})
+    TORCH_CHECK(t->device().is_cpu(), "ba_minimize: tensors must be on the CPU, got ", t->device());
+  TORCH_CHECK_TYPE(cameras_in.scalar_type() == at::kFloat || cameras_in.scalar_type() == at::kDouble,
+                   "ba_minimize: argument 'cameras' must be float32 or float64, got ", cameras_in.scalar_type());
+  TORCH_CHECK_TYPE(points_in.scalar_type() == cameras_in.scalar_type() &&
+                       observations_in.scalar_type() == cameras_in.scalar_type(),
+                   "ba_minimize: 'points' and 'observations' must be of the cameras' dtype ",
+                   cameras_in.scalar_type(), ", got ", points_in.scalar_type(), " and ", observations_in.scalar_type());
+  check_shape(cameras_in.dim() == 2, "cameras", cameras_in, "(C, P)");
+  check_shape(points_in.dim() == 2 && points_in.size(1) == 3, "points", points_in, "(N, 3)");
+  const int64_t C = cameras_in.size(0), N = points_in.size(0), P = cameras_in.size(1);
+  check_shape(observations_in.dim() == 2 && observations_in.size(1) == 2, "observations", observations_in, "(O, 2)");
+  const int64_t O = observations_in.size(0);
+  TORCH_CHECK_VALUE(tangent >= 1 && tangent <= P, "ba_minimize: 'tangent' must be in 1..", P, ", got ", tangent);
+  check_index("camera_index", camera_index_in, O, 0, C);
+  check_index("point_index", point_index_in, O, 0, N);
+  check_index("free_cameras", free_cameras_in, -1, 0, C);
+  check_index("free_points", free_points_in, -1, 0, N);
+  const int64_t Cf = free_cameras_in.numel(), Nf = free_points_in.numel();
+  check_index("obs_camera", obs_camera_in, O, -1, Cf);
+  check_index("point_order", point_order_in, -1, 0, O);
+  check_index("point_offsets", point_offsets_in, Nf + 1, 0, point_order_in.numel() + 1);
+  TORCH_CHECK_TYPE(active_in.scalar_type() == at::kBool, "ba_minimize: argument 'active' must be bool, got ",
+                   active_in.scalar_type());
+  check_shape(active_in.dim() == 1 && active_in.size(0) == O, "active", active_in, "(" + std::to_string(O) + ",)");
+  TORCH_CHECK_VALUE(loss >= 0 && loss <= 2, "ba_minimize: 'loss' must be 0 (trivial), 1 (huber) or 2 (cauchy), got ",
+                    loss);
+  TORCH_CHECK_VALUE(loss == 0 || (loss_scale > 0 && std::isfinite(loss_scale)),
+                    "ba_minimize: 'loss_scale' must be positive and finite, got ", loss_scale);
+  TORCH_CHECK_VALUE(options.size() == 12, "ba_minimize: 'options' must have 12 entries, got ", options.size());
+  const Options o{int64_t(options[0]), options[1], options[2], options[3],     options[4],          options[5],
+                  options[6],          options[7], options[8], options[9], options[10] != 0.0, int64_t(options[11])};
+  // the camera model's ops, by qualified name: "torch_imgeom::project_points_bal" and its twin
+  // "torch_imgeom::project_points_bal_jacobians" (the schemas are checked by typed() below)
+  const std::string name(projection);
+  const auto handle = c10::Dispatcher::singleton().findSchema({name, ""});
+  const auto jacobians_handle = c10::Dispatcher::singleton().findSchema({name + "_jacobians", ""});
+  TORCH_CHECK_VALUE(handle.has_value() && jacobians_handle.has_value(), "ba_minimize: 'projection' must name ",
+                    "an op 'namespace::name' with a 'namespace::name_jacobians' twin, got '", name, "'");
+
+  const Tensor cameras = cameras_in.contiguous(), points = points_in.contiguous();
+  const Tensor active = active_in.contiguous(), free_cameras = free_cameras_in.contiguous(),
+               free_points = free_points_in.contiguous();
+  Tensor out_cameras, out_points;
+  std::vector<std::array<double, kHistoryColumns>> history;
+  std::array<double, 5> summary{};
+  AT_DISPATCH_FLOATING_TYPES(cameras.scalar_type(), "ba_minimize", [&] {
+    using T = scalar_t;
+    Evaluator<T> e{handle->typed<Tensor(const Tensor&, const Tensor&)>(),
+                   jacobians_handle->typed<std::tuple<Tensor, Tensor, Tensor>(const Tensor&, const Tensor&)>(),
+                   camera_index_in.contiguous(),
+                   point_index_in.contiguous(),
+                   observations_in.contiguous(),
+                   obs_camera_in.contiguous(),
+                   point_order_in.contiguous(),
+                   point_offsets_in.contiguous(),
+                   active.const_data_ptr<bool>(),
+                   free_cameras.const_data_ptr<int64_t>(),
+                   free_points.const_data_ptr<int64_t>(),
+                   O,
+                   Cf,
+                   Nf,
+                   P,
+                   tangent,
+                   Loss<T>{int(loss), T(loss_scale), T(loss_scale * loss_scale), T(2.0 * loss_scale)}};
+    Minimizer<T> m(e, o, cameras, points);
+    m.run();
+    out_cameras = m.cameras;
+    out_points = m.points;
+    history = std::move(m.history);
+    summary = {m.initial_cost, m.total_cost, double(m.status), double(m.reason), m.reason_value};
+  });
+  Tensor h = at::empty({int64_t(history.size()), kHistoryColumns}, at::kDouble);
+  double* hp = h.mutable_data_ptr<double>();
+  for (size_t i = 0; i < history.size(); ++i) std::copy(history[i].begin(), history[i].end(), hp + i * kHistoryColumns);
+  Tensor s = at::empty({5}, at::kDouble);
+  std::copy(summary.begin(), summary.end(), s.mutable_data_ptr<double>());
+  return {out_cameras, out_points, h, s};
+}
+
+}  // namespace
+}  // namespace ba
+}  // namespace imgeom
+
+TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
+  m.def(
+      "ba_minimize(Tensor cameras, Tensor points, Tensor camera_index, Tensor point_index, Tensor observations, "
+      "Tensor obs_camera, Tensor point_order, Tensor point_offsets, Tensor active, Tensor free_cameras, "
+      "Tensor free_points, int tangent, str projection, int loss, float loss_scale, float[] options) -> "
+      "(Tensor, Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { m.impl("ba_minimize", &imgeom::ba::ba_minimize); }

@@ -1,0 +1,434 @@
+"""bundle_adjust's whole trust-region loop in C++ (csrc/ba_minimizer.cpp) against its twin, the
+Python loop of torch_imgeom/ba/minimizer.py: the same steps, statuses and messages on shipped and
+synthetic problems, every loss, float32, fixed blocks and COLMAP models; which solves run it; the
+raw op's bad inputs; non-finite candidates through a projection op of the test's own."""
+
+import math
+import pathlib
+import re
+import threading
+
+import pytest
+import torch
+
+import torch_imgeom
+from torch_imgeom import bal, cameras
+from torch_imgeom.ba import bundle_adjust, bundle_adjust_bal, synthetic_problem
+from torch_imgeom.ba import minimizer as ba_minimizer
+from torch_imgeom.ba.cameras import BALCamera, ColmapCamera
+from torch_imgeom.lm import SolverOptions, Status
+
+pytestmark = pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DATA = ROOT / "examples" / "data"
+FIXED = {"fix_intrinsics": True, "fixed_cameras": [0]}
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return {
+        name: bal.load_bal(DATA / name)
+        for name in ("dubrovnik-3-7-pre.txt", "bal-ladybug-problem-49-7776-pre-shrink-1800.txt")
+    }
+
+
+@pytest.fixture
+def loops(monkeypatch):
+    """``run(solve)``: the solve by the C++ loop and by the Python loop, checking which ran."""
+    calls = []
+    original = ba_minimizer.TrustRegionMinimizer.minimize_in_cpp
+
+    def spy(self, cameras, points):
+        calls.append(1)
+        return original(self, cameras, points)
+
+    monkeypatch.setattr(ba_minimizer.TrustRegionMinimizer, "minimize_in_cpp", spy)
+
+    def run(solve):
+        calls.clear()
+        cpp = solve()
+        assert calls, "the C++ loop did not run"
+        monkeypatch.setattr(ba_minimizer, "run_loop_in_cpp", False)
+        calls.clear()
+        try:
+            python = solve()
+        finally:
+            monkeypatch.setattr(ba_minimizer, "run_loop_in_cpp", True)
+        assert not calls
+        return cpp, python
+
+    run.calls = calls
+    return run
+
+
+def _assert_same_solve(cpp, python, rtol, every_field=True):
+    """The same solve to rtol. A gradient (J^T r) and a step cancel terms larger than themselves:
+    they are held to rtol of their largest along the solve; a float32 solve (``every_field``
+    False) only in its costs, statuses and steps taken, its parameters to rtol of their scale."""
+    assert (cpp.status, cpp.iterations, cpp.message) == (python.status, python.iterations, python.message)
+    assert len(cpp.history) == len(python.history)
+    gradient = max(h.gradient_max_norm for h in python.history)
+    step = max(h.step_norm for h in python.history)
+    for a, b in zip(cpp.history, python.history, strict=True):
+        assert (a.iteration, a.step_is_successful, a.linear_solver_iterations) == (
+            b.iteration,
+            b.step_is_successful,
+            b.linear_solver_iterations,
+        )
+        # the costs agree to rtol (their sums take other orders); a cost change is a difference
+        # of costs, and the relative decrease that change over the model's
+        model_change = abs(b.cost_change / b.relative_decrease) if b.relative_decrease else math.inf
+        bounds = {
+            "cost": rtol * abs(b.cost),
+            "cost_change": rtol * abs(b.cost),
+            "gradient_max_norm": rtol * gradient,
+            "step_norm": rtol * step,
+            "relative_decrease": rtol * abs(b.cost) / model_change,
+        }
+        for name, bound in bounds.items():
+            if not every_field and name != "cost":
+                continue
+            x, y = getattr(a, name), getattr(b, name)
+            if math.isfinite(y):
+                assert x == pytest.approx(y, rel=rtol, abs=bound), name
+            else:
+                assert x == y, name
+        if every_field:
+            assert a.trust_region_radius == pytest.approx(b.trust_region_radius, rel=rtol)
+    assert cpp.initial_cost == pytest.approx(python.initial_cost, rel=rtol)  # sums in other orders
+    assert cpp.final_cost == pytest.approx(python.final_cost, rel=rtol)
+    scale = max(float(python.cameras.abs().max()), float(python.points.abs().max()))
+    torch.testing.assert_close(cpp.cameras, python.cameras, rtol=0, atol=rtol * scale)
+    torch.testing.assert_close(cpp.points, python.points, rtol=0, atol=rtol * scale)
+
+
+@pytest.mark.parametrize(
+    "name, settings",
+    [
+        ("dubrovnik-3-7-pre.txt", FIXED),
+        ("dubrovnik-3-7-pre.txt", {**FIXED, "loss": "huber", "loss_scale": 1.0}),
+        ("bal-ladybug-problem-49-7776-pre-shrink-1800.txt", FIXED),
+        ("bal-ladybug-problem-49-7776-pre-shrink-1800.txt", {"loss": "cauchy", "loss_scale": 2.0, "max_iterations": 6}),
+    ],
+)
+def test_the_cpp_loop_takes_the_python_loop_s_steps_on_shipped_problems(shipped, loops, name, settings):
+    cpp, python = loops(lambda: bundle_adjust_bal(shipped[name], **settings))
+    _assert_same_solve(cpp, python, rtol=1e-9)
+
+
+@pytest.mark.parametrize("loss", ["trivial", "huber", "cauchy"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_cpp_loop_takes_the_python_loop_s_steps_with_fixed_blocks(loops, loss, dtype):
+    problem, _ = synthetic_problem(num_cameras=5, num_points=120, noise=0.7, seed=3, dtype=dtype)
+    # float32: the sums' other orders move the costs by float32 rounding, and a tolerance test
+    # may then stop one loop an iteration before the other: fewer iterations, where neither stops
+    settings = dict(
+        loss=loss,
+        loss_scale=1.5,
+        fixed_cameras=[0, 3],
+        fixed_points=[1, 7, 50],
+        max_iterations=12 if dtype == torch.float64 else 4,
+    )
+    cpp, python = loops(lambda: bundle_adjust_bal(problem, **settings))
+    if dtype == torch.float64:
+        _assert_same_solve(cpp, python, rtol=1e-9)
+    else:  # one ulp of a loss's log1p moves a float32 step by cond(J) ulps
+        _assert_same_solve(cpp, python, rtol=1e-4, every_field=False)
+    assert python.history[-1].cost < python.history[0].cost
+
+
+@pytest.mark.parametrize("overrides", [{"jacobi_scaling": False}, {"max_iterations": 0}, {"max_iterations": 1}])
+def test_the_cpp_loop_follows_the_options(loops, overrides):
+    problem, _ = synthetic_problem(num_cameras=4, num_points=60, seed=5)
+    cpp, python = loops(lambda: bundle_adjust_bal(problem, **FIXED, **overrides))
+    _assert_same_solve(cpp, python, rtol=1e-9)
+    if "max_iterations" in overrides:
+        assert cpp.status == Status.MAX_ITERATIONS and cpp.iterations == overrides["max_iterations"] + 1
+
+
+@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV"])
+def test_the_cpp_loop_runs_colmap_models_as_the_python_loop(loops, model):
+    problem, _ = synthetic_problem(num_cameras=4, num_points=80, seed=11)
+    camera = ColmapCamera(model)
+    spec = cameras.model(model)
+    params = spec.default_params(500.0, 640, 480).to(torch.float64)
+    poses = problem.cameras[:, :6].clone()
+    poses[:, 3:5] = 0.0
+    poses[:, 5] = 6.0  # in front of the cameras (COLMAP's cameras look down +z)
+    truth = torch.cat([poses, params.expand(poses.shape[0], -1)], dim=-1)
+    points = problem.points * 0.3
+    g = torch.Generator().manual_seed(0)
+    observed = camera.project(truth[problem.camera_index], points[problem.point_index])
+    observed = observed + 0.5 * torch.randn(observed.shape, generator=g, dtype=torch.float64)
+    start = truth.clone()
+    start[:, :6] += 1e-3 * torch.randn(start[:, :6].shape, generator=g, dtype=torch.float64)
+
+    def solve():
+        return bundle_adjust(
+            start, points, problem.camera_index, problem.point_index, observed, camera_model=camera, **FIXED
+        )
+
+    cpp, python = loops(solve)
+    _assert_same_solve(cpp, python, rtol=1e-9)
+    assert cpp.converged
+
+
+def test_which_solves_run_in_cpp(loops):
+    problem, _ = synthetic_problem(num_cameras=3, num_points=30, seed=2)
+    args = (problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations)
+    ran = loops.calls
+
+    def runs_in_cpp(**settings):
+        ran.clear()
+        bundle_adjust(*args, **settings)
+        return bool(ran)
+
+    assert runs_in_cpp()
+    assert runs_in_cpp(fix_intrinsics=True, fixed_cameras=[0])
+    assert not runs_in_cpp(solver="iterative_schur")  # PCG: the Python loop
+    assert not runs_in_cpp(callback=lambda _summary: None)  # it sees every iteration as it happens
+    assert not runs_in_cpp(shared_intrinsics=torch.arange(3))  # shared unknowns
+    with torch_imgeom.use_backend("torch"):
+        assert not runs_in_cpp()
+    normalized = (problem.cameras[:, :6], problem.points, problem.camera_index, problem.point_index)
+    observed = torch_imgeom.project_points_normalized(
+        normalized[0][problem.camera_index, :3],
+        normalized[0][problem.camera_index, 3:],
+        problem.points[problem.point_index],
+    )
+    ran.clear()
+    bundle_adjust(*normalized, observed, camera_model="normalized", fixed_cameras=[0])
+    assert not ran  # its op takes omega and t apart
+
+
+def test_a_callback_sees_what_the_cpp_loop_reports(loops):
+    """The history the C++ loop returns is the one a callback sees in the Python loop."""
+    problem, _ = synthetic_problem(num_cameras=4, num_points=60, seed=4)
+    seen = []
+    with_callback = bundle_adjust_bal(problem, **FIXED, callback=seen.append)
+    loops.calls.clear()
+    without = bundle_adjust_bal(problem, **FIXED)
+    assert loops.calls
+    assert seen == with_callback.history and with_callback.final_cost == pytest.approx(without.final_cost, rel=1e-12)
+    assert [h.iteration for h in seen] == [h.iteration for h in without.history]
+    assert [h.cost for h in seen] == pytest.approx([h.cost for h in without.history], rel=1e-12)
+    assert all(b.time >= a.time >= 0 for a, b in zip(without.history, without.history[1:], strict=False))
+
+
+# --- non-finite candidates, through a projection op of this test's own ---------------------------------
+
+_LIBRARY = torch.library.Library("imgeom_test_loop", "DEF")
+_LIBRARY.define("poisoned(Tensor camera, Tensor X) -> Tensor")
+_LIBRARY.define("poisoned_jacobians(Tensor camera, Tensor X) -> (Tensor, Tensor, Tensor)")
+_POISON = {"calls": 0, "which": lambda _call: False}
+
+
+def _poisoned(camera, X):
+    _POISON["calls"] += 1
+    x = torch.ops.torch_imgeom.project_points_bal(camera, X)
+    return torch.full_like(x, math.inf) if _POISON["which"](_POISON["calls"]) else x
+
+
+def _poisoned_jacobians(camera, X):
+    return tuple(torch.ops.torch_imgeom.project_points_bal_jacobians(camera, X))
+
+
+_LIBRARY.impl("poisoned", _poisoned, "CPU")
+_LIBRARY.impl("poisoned_jacobians", _poisoned_jacobians, "CPU")
+
+
+class _PoisonedBAL(BALCamera):
+    """The BAL camera, its cost's projections (call 1: the start's) infinite where chosen."""
+
+    cpp_projection = "imgeom_test_loop::poisoned"
+
+    def project(self, cameras, points):
+        return _poisoned(cameras, points)
+
+
+def _solve_poisoned(which):
+    problem, _ = synthetic_problem(num_cameras=4, num_points=50, noise=0.5, seed=8)
+    _POISON.update(calls=0, which=which)
+    args = (problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations)
+    return problem, bundle_adjust(*args, camera_model=_PoisonedBAL(), **FIXED)
+
+
+def test_non_finite_candidates_are_rejected_in_both_loops(loops):
+    (_, cpp), (_, python) = loops(lambda: _solve_poisoned(lambda call: call in (2, 3)))
+    for result in (cpp, python):
+        assert [h.step_is_successful for h in result.history[:4]] == [True, False, False, True]
+        assert not math.isfinite(result.history[1].cost) and not math.isfinite(result.history[2].cost)
+        assert result.converged and math.isfinite(result.final_cost)
+    _assert_same_solve(cpp, python, rtol=1e-9)
+
+
+def test_non_finite_cost_at_every_trial_step_is_a_numerical_failure_in_both_loops(loops):
+    (problem, cpp), (_, python) = loops(lambda: _solve_poisoned(lambda call: call > 1))
+    for result in (cpp, python):
+        assert result.status == Status.NUMERICAL_FAILURE and not result.converged
+        assert "non-finite candidates" in result.message
+        assert torch.equal(result.cameras, problem.cameras) and torch.equal(result.points, problem.points)
+    _assert_same_solve(cpp, python, rtol=1e-9)
+
+
+def test_a_start_that_is_not_finite_stops_both_loops(loops):
+    (_, cpp), (_, python) = loops(lambda: _solve_poisoned(lambda _call: True))
+    for result in (cpp, python):
+        assert result.status == Status.NUMERICAL_FAILURE and math.isinf(result.initial_cost)
+    # the start's Jacobian (the jacobians op) is finite: the cost is what failed here
+    assert cpp.message == python.message
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_raw_op_passes_opcheck(dtype):
+    arguments = _raw_arguments()
+    for name in ("cameras", "points", "observations"):
+        arguments[name] = arguments[name].to(dtype)
+    op = torch.ops.torch_imgeom.ba_minimize.default
+    # test_aot_dispatch_dynamic compares two runs' outputs bit for bit, and the history's last
+    # column is wall time: everything else of two runs is equal
+    torch.library.opcheck(
+        op, tuple(arguments.values()), test_utils=("test_schema", "test_autograd_registration", "test_faketensor")
+    )
+    (c1, p1, h1, s1), (c2, p2, h2, s2) = op(*arguments.values()), op(*arguments.values())
+    assert torch.equal(c1, c2) and torch.equal(p1, p2) and torch.equal(s1, s2) and torch.equal(h1[:, :9], h2[:, :9])
+
+
+def test_a_nan_observation_stops_the_raw_op_at_the_start():
+    """bundle_adjust refuses non-finite observations; the raw op stops at iteration zero."""
+    arguments = _raw_arguments()
+    observations = arguments["observations"].clone()
+    observations[4, 1] = math.nan
+    cameras, points, history, summary = _raw(observations=observations)
+    assert Status(int(summary[2])) == Status.NUMERICAL_FAILURE
+    assert ba_minimizer.Reason(int(summary[3])) == ba_minimizer.Reason.START_NOT_FINITE
+    assert history.shape == (0, 10) and math.isinf(summary[0].item())
+    assert torch.equal(cameras, arguments["cameras"]) and torch.equal(points, arguments["points"])
+
+
+def test_solves_on_several_threads_give_the_bits_of_one_at_a_time():
+    problems = [synthetic_problem(num_cameras=4, num_points=80, seed=s)[0] for s in range(3)]
+    alone = [bundle_adjust_bal(p, **FIXED) for p in problems]
+    results = [None] * 3
+
+    def solve(i):
+        results[i] = bundle_adjust_bal(problems[i], **FIXED)
+
+    threads = [threading.Thread(target=solve, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(alone, results, strict=True):
+        assert torch.equal(a.cameras, b.cameras) and torch.equal(a.points, b.points)
+        assert a.iterations == b.iterations and a.final_cost == b.final_cost
+
+
+# --- the raw op -------------------------------------------------------------------------------------
+
+
+def _raw_arguments():
+    problem, _ = synthetic_problem(num_cameras=3, num_points=20, seed=1)
+    num_observations = problem.observations.shape[0]
+    order = torch.argsort(problem.point_index, stable=True)
+    offsets = torch.zeros(21, dtype=torch.int64)
+    offsets[1:] = torch.cumsum(torch.bincount(problem.point_index, minlength=20), 0)
+    options = [float(getattr(SolverOptions(), name)) for name in ba_minimizer._CPP_OPTIONS]
+    return dict(
+        cameras=problem.cameras,
+        points=problem.points,
+        camera_index=problem.camera_index,
+        point_index=problem.point_index,
+        observations=problem.observations,
+        obs_camera=problem.camera_index.clone(),
+        point_order=order,
+        point_offsets=offsets,
+        active=torch.ones(num_observations, dtype=torch.bool),
+        free_cameras=torch.arange(3),
+        free_points=torch.arange(20),
+        tangent=9,
+        projection="torch_imgeom::project_points_bal",
+        loss=0,
+        loss_scale=1.0,
+        options=options,
+    )
+
+
+def _raw(**changes):
+    arguments = {**_raw_arguments(), **changes}
+    return torch.ops.torch_imgeom.ba_minimize(*arguments.values())
+
+
+def test_the_raw_op_solves_what_bundle_adjust_solves():
+    cameras, points, history, summary = _raw()
+    arguments = _raw_arguments()
+    result = bundle_adjust(
+        *(arguments[k] for k in ("cameras", "points", "camera_index", "point_index", "observations"))
+    )
+    assert torch.equal(cameras, result.cameras) and torch.equal(points, result.points)
+    assert history.shape == (result.iterations, 10) and summary[1].item() == result.final_cost
+    assert Status(int(summary[2])) == result.status
+
+
+@pytest.mark.parametrize(
+    "changes, error, match",
+    [
+        (
+            {"cameras": torch.zeros(3, 9, 1, dtype=torch.float64)},
+            ValueError,
+            r"'cameras' must have shape \(C, P\), got \(3, 9, 1\)",
+        ),
+        ({"points": torch.zeros(20, 2, dtype=torch.float64)}, ValueError, r"'points' must have shape \(N, 3\)"),
+        ({"points": torch.zeros(20, 3)}, TypeError, "must be of the cameras' dtype"),
+        ({"cameras": torch.zeros(3, 9, dtype=torch.int64)}, TypeError, "'cameras' must be float32 or float64"),
+        ({"camera_index": torch.full((2,), 0)}, ValueError, r"'camera_index' must have shape \(\d+,\)"),
+        ({"point_order": torch.tensor([10**6])}, ValueError, r"'point_order'\[0\] is 1000000"),
+        ({"obs_camera": None}, ValueError, r"'obs_camera'\[0\] is 3, expected -1..2"),
+        ({"free_cameras": torch.tensor([0, 5])}, ValueError, r"'free_cameras'\[1\] is 5, expected 0..2"),
+        ({"camera_index": None}, TypeError, "'camera_index' must be int64"),
+        ({"active": None}, TypeError, "'active' must be bool"),
+        ({"tangent": 10}, ValueError, "'tangent' must be in 1..9, got 10"),
+        ({"projection": "torch_imgeom::no_such_op"}, ValueError, "'projection' must name an op"),
+        ({"projection": "torch_imgeom::project_points_normalized"}, RuntimeError, "schema|Tried to access"),
+        ({"loss": 7}, ValueError, "'loss' must be 0 .trivial., 1 .huber. or 2 .cauchy., got 7"),
+        ({"loss": 1, "loss_scale": -1.0}, ValueError, "'loss_scale' must be positive and finite"),
+        ({"options": [1.0, 2.0]}, ValueError, "'options' must have 12 entries, got 2"),
+    ],
+)
+def test_the_raw_op_names_what_is_wrong(changes, error, match):
+    arguments = _raw_arguments()
+    fixes = {
+        "obs_camera": lambda: torch.full_like(arguments["obs_camera"], 3),
+        "camera_index": lambda: arguments["camera_index"].to(torch.int32),
+        "active": lambda: torch.ones_like(arguments["active"], dtype=torch.uint8),
+    }
+    changes = {k: (fixes[k]() if v is None else v) for k, v in changes.items()}
+    with pytest.raises(error, match=match):
+        _raw(**changes)
+
+
+def test_the_cpp_sources_keep_the_python_codes():
+    """csrc/ba_minimizer.cpp keeps Status's and Reason's codes and the options' order."""
+    source = (ROOT / "csrc" / "ba_minimizer.cpp").read_text()
+    for marker, enum in (
+        ("// torch_imgeom.lm.Status", Status),
+        ("// torch_imgeom.ba.minimizer.Reason", ba_minimizer.Reason),
+    ):
+        block = source[source.index(marker) :]
+        codes = dict(re.findall(r"(\w+) = (\d+),", block[: block.index("};")]))
+        assert codes, marker
+        for name, value in codes.items():
+            assert enum[name] == int(value), name
+    assert set(ba_minimizer.Reason.__members__) == set(
+        re.findall(r"(\w+) = \d+,", source[source.index("// torch_imgeom.ba.minimizer.Reason") :].split("};")[0])
+    )
+    struct = source[source.index("struct Options {") :]
+    fields = re.findall(r"(\w+)[,;]", struct[: struct.index("};")])
+    aliases = {
+        "initial_radius": "initial_trust_region_radius",
+        "max_radius": "max_trust_region_radius",
+        "min_radius": "min_trust_region_radius",
+    }
+    assert [aliases.get(f, f) for f in fields] == list(ba_minimizer._CPP_OPTIONS)
+    assert set(ba_minimizer._CPP_OPTIONS) <= set(SolverOptions.names())
