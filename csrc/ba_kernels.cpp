@@ -453,6 +453,18 @@ std::tuple<Tensor, Tensor> back_substitute(const Tensor& Jc, const Tensor& Jp, c
   return ba_back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras);
 }
 
+Tensor schur_matvec(const Tensor& Jc, const Tensor& Jp, const Tensor& obs_camera, const Tensor& point_order,
+                    const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& ftf, const Tensor& x) {
+  return ba_schur_matvec(Jc, Jp, obs_camera, point_order, point_offsets, point_inverse, ftf, x);
+}
+
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> eliminate_points(
+    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
+    const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras) {
+  return ba_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
+                      false);
+}
+
 }  // namespace ba
 }  // namespace imgeom
 

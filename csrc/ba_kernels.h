@@ -28,5 +28,16 @@ std::tuple<at::Tensor, at::Tensor> back_substitute(const at::Tensor& Jc, const a
                                                    const at::Tensor& point_offsets, const at::Tensor& point_inverse,
                                                    const at::Tensor& etr, const at::Tensor& y_cameras);
 
+// ba_eliminate(..., dense=False): S not formed (empty), the rest as eliminate_dense.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> eliminate_points(
+    const at::Tensor& Jc, const at::Tensor& Jp, const at::Tensor& r, const at::Tensor& obs_camera,
+    const at::Tensor& point_order, const at::Tensor& point_offsets, const at::Tensor& camera_damping,
+    const at::Tensor& point_damping, int64_t num_cameras);
+
+// ba_schur_matvec: S x without forming S, (Cf * nc,).
+at::Tensor schur_matvec(const at::Tensor& Jc, const at::Tensor& Jp, const at::Tensor& obs_camera,
+                        const at::Tensor& point_order, const at::Tensor& point_offsets,
+                        const at::Tensor& point_inverse, const at::Tensor& ftf, const at::Tensor& x);
+
 }  // namespace ba
 }  // namespace imgeom

@@ -1,7 +1,8 @@
 // Bundle adjustment's whole trust-region loop in C++: torch_imgeom/ba/minimizer.py's
 // TrustRegionMinimizer (Ceres's trust_region_minimizer.cc), step by named step, for one process,
-// the dense Schur solver and cameras whose every free column is its own unknown. The Python loop
-// is its tested twin (tests/test_ba_cpp_loop.py): same steps, same tests, same statuses.
+// the dense or iterative Schur solver (linear.py's DenseSchur, IterativeSchur) and cameras whose
+// every free column is its own unknown. The Python loop is its tested twin
+// (tests/test_ba_cpp_loop.py): same steps, same tests, same statuses.
 //
 // Why: on small problems the Python loop spends its time between kernels (dubrovnik-3-7: hundreds
 // of tensor ops of 10-50 us per solve). Here the per-observation work (residuals, the loss's
@@ -63,7 +64,9 @@ struct Options {
   double function_tolerance, gradient_tolerance, parameter_tolerance;
   double initial_radius, max_radius, min_radius, min_relative_decrease, min_diagonal, max_diagonal;
   bool jacobi_scaling;
-  int64_t max_consecutive_invalid_steps;
+  int64_t max_consecutive_invalid_steps, max_linear_solver_iterations;
+  double eta;
+  int64_t residual_reset_period;
 };
 
 // The columns of one history row (IterationSummary's fields, in its order).
@@ -178,7 +181,7 @@ struct Evaluator {
                 ", expected (", O, ", 2, ", P, ") and (", O, ", 2, 3)");
     const Tensor pred = pred_out.contiguous(), Jfull = J_out.contiguous();
     Linearization<T> L;
-    L.Jp = Jp_out.contiguous().clone();
+    L.Jp = loss.kind == 0 ? Jp_out.contiguous() : Jp_out.contiguous().clone();  // the corrector scales it in place
     L.r = at::empty({O, 2}, cameras.options());
     L.Jc = at::empty({O, 2, nc}, cameras.options());
     const T *pp = pred.const_data_ptr<T>(), *op = observations.const_data_ptr<T>(), *J = Jfull.const_data_ptr<T>();
@@ -284,6 +287,7 @@ template <typename T>
 struct Minimizer {
   const Evaluator<T>& e;
   const Options& o;
+  bool dense;  // dense_schur, else iterative_schur
   std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
   Tensor cameras, points, camera_scale, point_scale, factor, info;
   Linearization<T> here;
@@ -295,7 +299,8 @@ struct Minimizer {
   double reason_value = 0;
   std::vector<std::array<double, kHistoryColumns>> history;
 
-  Minimizer(const Evaluator<T>& e_, const Options& o_, const Tensor& c, const Tensor& p) : e(e_), o(o_) {
+  Minimizer(const Evaluator<T>& e_, const Options& o_, bool dense_, const Tensor& c, const Tensor& p)
+      : e(e_), o(o_), dense(dense_) {
     cameras = c.clone();
     points = p.clone();
     strategy.radius = T(o.initial_radius);
@@ -347,15 +352,89 @@ struct Minimizer {
     return finalize_iteration(true);
   }
 
+  static double dot(const T* a, const T* b, int64_t n) {
+    double s = 0;
+    for (int64_t i = 0; i < n; ++i) s += double(a[i]) * double(b[i]);
+    return double(T(s));
+  }
+
+  // Ceres's ITERATIVE_SCHUR (linear.py's IterativeSchur.solve): conjugate gradients on the
+  // implicit S, the Schur-Jacobi preconditioner, the quadratic-model stopping rule (eta), the
+  // residual from scratch every residual_reset_period iterations. False on a breakdown.
+  bool conjugate_gradients(const Tensor& b, const Tensor& blocks, const Tensor& ftf, const Tensor& inv, Tensor& x,
+                           int64_t& iterations) {
+    const int64_t n = b.numel(), nc = e.nc;
+    x = at::zeros_like(b);
+    iterations = 0;
+    const T* bp = b.const_data_ptr<T>();
+    if (std::all_of(bp, bp + n, [](T v) { return v == T(0); })) return true;
+    const auto [factor, info] = at::linalg_cholesky_ex(blocks);
+    if (info.ne(0).any().template item<bool>()) return false;
+    const Tensor block_inverse = at::cholesky_inverse(factor).contiguous();
+    const T* B = block_inverse.const_data_ptr<T>();
+    auto matvec = [&](const Tensor& v) {
+      return schur_matvec(scaled.Jc, scaled.Jp, e.obs_camera, e.point_order, e.point_offsets, inv, ftf, v);
+    };
+    Tensor r = b.clone(), z = at::empty_like(b), p = at::zeros_like(b);
+    T *rp = r.mutable_data_ptr<T>(), *zp = z.mutable_data_ptr<T>(), *pp = p.mutable_data_ptr<T>(),
+      *xp = x.mutable_data_ptr<T>();
+    double rho = 1.0, Q0 = 0.0;
+    for (int64_t it = 1; it <= o.max_linear_solver_iterations; ++it) {
+      iterations = it;
+      for (int64_t k = 0; k < n / nc; ++k)  // z = M^-1 r, block by block
+        for (int64_t a = 0; a < nc; ++a) {
+          T acc = 0;
+          for (int64_t q = 0; q < nc; ++q) acc += B[(k * nc + a) * nc + q] * rp[k * nc + q];
+          zp[k * nc + a] = acc;
+        }
+      const double last_rho = rho;
+      rho = dot(rp, zp, n);
+      if (rho == 0.0 || std::isinf(rho)) return false;
+      if (it == 1) {
+        std::copy(zp, zp + n, pp);
+      } else {
+        const double beta = rho / last_rho;
+        if (beta == 0.0 || std::isinf(beta)) return false;
+        for (int64_t i = 0; i < n; ++i) pp[i] = zp[i] + T(beta) * pp[i];
+      }
+      const Tensor q = matvec(p);
+      const T* qp = q.const_data_ptr<T>();
+      const double pq = dot(pp, qp, n);
+      if (pq <= 0 || std::isinf(pq)) break;  // indefinite: no more progress (the step is used)
+      const double alpha = rho / pq;
+      if (std::isinf(alpha)) return false;
+      for (int64_t i = 0; i < n; ++i) xp[i] = xp[i] + T(alpha) * pp[i];
+      if (it % o.residual_reset_period == 0) {  // from scratch: the recurrence drifts
+        const Tensor Ax = matvec(x);
+        const T* ap = Ax.const_data_ptr<T>();
+        for (int64_t i = 0; i < n; ++i) rp[i] = bp[i] - ap[i];
+      } else {
+        for (int64_t i = 0; i < n; ++i) rp[i] = rp[i] - T(alpha) * qp[i];
+      }
+      double q1 = 0;  // -x'(b + r)
+      for (int64_t i = 0; i < n; ++i) q1 += double(xp[i]) * double(T(bp[i] + rp[i]));
+      const double Q1 = -double(T(q1));
+      const double zeta = double(it) * (Q1 - Q0) / Q1;
+      if (zeta < o.eta) break;
+      Q0 = Q1;
+    }
+    return true;
+  }
+
   // The LM step on the scaled Jacobian, unscaled: false where it is invalid.
-  bool compute_trust_region_step(Tensor& delta_cameras, Tensor& delta_points, double& model_cost_change) {
+  bool compute_trust_region_step(Tensor& delta_cameras, Tensor& delta_points, double& model_cost_change,
+                                 int64_t& linear_iterations) {
     const Tensor camera_damping = strategy.damping(scaled.camera_norms, o.min_diagonal, o.max_diagonal);
     const Tensor point_damping = strategy.damping(scaled.point_norms, o.min_diagonal, o.max_diagonal);
     auto [S, rhs, blocks, ftf, inv, etr] =
-        eliminate_dense(scaled.Jc, scaled.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets,
-                        camera_damping.view({e.Cf, e.nc}), point_damping.view({e.Nf, 3}), e.Cf);
+        (dense ? eliminate_dense : eliminate_points)(scaled.Jc, scaled.Jp, here.r, e.obs_camera, e.point_order,
+                                                     e.point_offsets, camera_damping.view({e.Cf, e.nc}),
+                                                     point_damping.view({e.Nf, 3}), e.Cf);
     Tensor y;
-    if (S.numel() == 0) {
+    linear_iterations = 1;
+    if (!dense) {
+      if (!conjugate_gradients(rhs, blocks, ftf, inv, y, linear_iterations)) return false;
+    } else if (S.numel() == 0) {
       y = rhs.clone();
     } else {
       // the factor column-major and kept (LAPACK's layout, no page faults at every step)
@@ -411,7 +490,8 @@ struct Minimizer {
     const int64_t iteration = int64_t(history.back()[0]) + 1;
     Tensor dc, dp;
     double model_cost_change = 0;
-    if (!compute_trust_region_step(dc, dp, model_cost_change)) return handle_invalid_step(iteration);
+    int64_t linear_iterations = 0;
+    if (!compute_trust_region_step(dc, dp, model_cost_change, linear_iterations)) return handle_invalid_step(iteration);
     const T *dcp = dc.const_data_ptr<T>(), *dpp = dp.const_data_ptr<T>();
     auto [c, p] = e.plus(cameras, points, dcp, dpp);
     const auto [candidate_cost, candidate_total] = e.cost(c, p);
@@ -437,7 +517,7 @@ struct Minimizer {
       successful = false;
       candidate_finite = std::isfinite(candidate_cost);
     }
-    record(iteration, cost_change, step_norm, relative_decrease, 1, successful,
+    record(iteration, cost_change, step_norm, relative_decrease, linear_iterations, successful,
            successful ? total_cost : candidate_total, gradient_max_norm);
     return finalize_iteration(successful);
   }
@@ -479,15 +559,22 @@ void check_index(const char* name, const Tensor& t, int64_t n, int64_t lo, int64
 // Returns (cameras, points, history (iterations, 10) float64, summary (5,) float64: initial
 // cost, final cost, status, reason, the reason's value).
 std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
-    const Tensor& cameras_in, const Tensor& points_in, const Tensor& camera_index_in, const Tensor& point_index_in,
-    const Tensor& observations_in, const Tensor& obs_camera_in, const Tensor& point_order_in,
-    const Tensor& point_offsets_in, const Tensor& active_in, const Tensor& free_cameras_in,
-    const Tensor& free_points_in, int64_t tangent, c10::string_view projection, int64_t loss, double loss_scale,
-    at::ArrayRef<double> options) {
-  for (const Tensor* t : {&cameras_in, &points_in, &camera_index_in, &point_index_in, &observations_in,
-                          &obs_camera_in, &point_order_in, &point_offsets_in, &active_in, &free_cameras_in,
-                          &free_points_in})
+    const Tensor& cameras_arg, const Tensor& points_arg, const Tensor& camera_index_arg, const Tensor& point_index_arg,
+    const Tensor& observations_arg, const Tensor& obs_camera_arg, const Tensor& point_order_arg,
+    const Tensor& point_offsets_arg, const Tensor& active_arg, const Tensor& free_cameras_arg,
+    const Tensor& free_points_arg, int64_t tangent, c10::string_view projection, c10::string_view solver,
+    int64_t loss, double loss_scale, at::ArrayRef<double> options) {
+  for (const Tensor* t : {&cameras_arg, &points_arg, &camera_index_arg, &point_index_arg, &observations_arg,
+                          &obs_camera_arg, &point_order_arg, &point_offsets_arg, &active_arg, &free_cameras_arg,
+                          &free_points_arg})
     TORCH_CHECK(t->device().is_cpu(), "ba_minimize: tensors must be on the CPU, got ", t->device());
+  // contiguous first: the checks and the loop read them as flat arrays
+  const Tensor cameras_in = cameras_arg.contiguous(), points_in = points_arg.contiguous(),
+               camera_index_in = camera_index_arg.contiguous(), point_index_in = point_index_arg.contiguous(),
+               observations_in = observations_arg.contiguous(), obs_camera_in = obs_camera_arg.contiguous(),
+               point_order_in = point_order_arg.contiguous(), point_offsets_in = point_offsets_arg.contiguous(),
+               active_in = active_arg.contiguous(), free_cameras_in = free_cameras_arg.contiguous(),
+               free_points_in = free_points_arg.contiguous();
   TORCH_CHECK_TYPE(cameras_in.scalar_type() == at::kFloat || cameras_in.scalar_type() == at::kDouble,
                    "ba_minimize: argument 'cameras' must be float32 or float64, got ", cameras_in.scalar_type());
   TORCH_CHECK_TYPE(points_in.scalar_type() == cameras_in.scalar_type() &&
@@ -515,9 +602,15 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
                     loss);
   TORCH_CHECK_VALUE(loss == 0 || (loss_scale > 0 && std::isfinite(loss_scale)),
                     "ba_minimize: 'loss_scale' must be positive and finite, got ", loss_scale);
-  TORCH_CHECK_VALUE(options.size() == 12, "ba_minimize: 'options' must have 12 entries, got ", options.size());
-  const Options o{int64_t(options[0]), options[1], options[2], options[3],     options[4],          options[5],
-                  options[6],          options[7], options[8], options[9], options[10] != 0.0, int64_t(options[11])};
+  TORCH_CHECK_VALUE(options.size() == 15, "ba_minimize: 'options' must have 15 entries, got ", options.size());
+  const Options o{int64_t(options[0]), options[1],  options[2],           options[3],           options[4],
+                  options[5],          options[6],  options[7],           options[8],           options[9],
+                  options[10] != 0.0,  int64_t(options[11]), int64_t(options[12]), options[13], int64_t(options[14])};
+  TORCH_CHECK_VALUE(o.residual_reset_period >= 1, "ba_minimize: 'residual_reset_period' must be positive, got ",
+                    o.residual_reset_period);
+  const bool dense = solver == "dense_schur";
+  TORCH_CHECK_VALUE(dense || solver == "iterative_schur",
+                    "ba_minimize: 'solver' must be 'dense_schur' or 'iterative_schur', got '", std::string(solver), "'");
   // the camera model's ops, by qualified name: "torch_imgeom::project_points_bal" and its twin
   // "torch_imgeom::project_points_bal_jacobians" (the schemas are checked by typed() below)
   const std::string name(projection);
@@ -526,9 +619,8 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
   TORCH_CHECK_VALUE(handle.has_value() && jacobians_handle.has_value(), "ba_minimize: 'projection' must name ",
                     "an op 'namespace::name' with a 'namespace::name_jacobians' twin, got '", name, "'");
 
-  const Tensor cameras = cameras_in.contiguous(), points = points_in.contiguous();
-  const Tensor active = active_in.contiguous(), free_cameras = free_cameras_in.contiguous(),
-               free_points = free_points_in.contiguous();
+  const Tensor &cameras = cameras_in, &points = points_in, &active = active_in, &free_cameras = free_cameras_in,
+               &free_points = free_points_in;
   Tensor out_cameras, out_points;
   std::vector<std::array<double, kHistoryColumns>> history;
   std::array<double, 5> summary{};
@@ -536,12 +628,12 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
     using T = scalar_t;
     Evaluator<T> e{handle->typed<Tensor(const Tensor&, const Tensor&)>(),
                    jacobians_handle->typed<std::tuple<Tensor, Tensor, Tensor>(const Tensor&, const Tensor&)>(),
-                   camera_index_in.contiguous(),
-                   point_index_in.contiguous(),
-                   observations_in.contiguous(),
-                   obs_camera_in.contiguous(),
-                   point_order_in.contiguous(),
-                   point_offsets_in.contiguous(),
+                   camera_index_in,
+                   point_index_in,
+                   observations_in,
+                   obs_camera_in,
+                   point_order_in,
+                   point_offsets_in,
                    active.const_data_ptr<bool>(),
                    free_cameras.const_data_ptr<int64_t>(),
                    free_points.const_data_ptr<int64_t>(),
@@ -551,7 +643,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
                    P,
                    tangent,
                    Loss<T>{int(loss), T(loss_scale), T(loss_scale * loss_scale), T(2.0 * loss_scale)}};
-    Minimizer<T> m(e, o, cameras, points);
+    Minimizer<T> m(e, o, dense, cameras, points);
     m.run();
     out_cameras = m.cameras;
     out_points = m.points;
@@ -574,7 +666,7 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
   m.def(
       "ba_minimize(Tensor cameras, Tensor points, Tensor camera_index, Tensor point_index, Tensor observations, "
       "Tensor obs_camera, Tensor point_order, Tensor point_offsets, Tensor active, Tensor free_cameras, "
-      "Tensor free_points, int tangent, str projection, int loss, float loss_scale, float[] options) -> "
+      "Tensor free_points, int tangent, str projection, str solver, int loss, float loss_scale, float[] options) -> "
       "(Tensor, Tensor, Tensor, Tensor)");
 }
 

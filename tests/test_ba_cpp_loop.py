@@ -3,6 +3,7 @@ Python loop of torch_imgeom/ba/minimizer.py: the same steps, statuses and messag
 synthetic problems, every loss, float32, fixed blocks and COLMAP models; which solves run it; the
 raw op's bad inputs; non-finite candidates through a projection op of the test's own."""
 
+import importlib.util
 import math
 import pathlib
 import re
@@ -62,10 +63,12 @@ def loops(monkeypatch):
     return run
 
 
-def _assert_same_solve(cpp, python, rtol, every_field=True):
+def _assert_same_solve(cpp, python, rtol, every_field=True, step_rtol=None):
     """The same solve to rtol. A gradient (J^T r) and a step cancel terms larger than themselves:
-    they are held to rtol of their largest along the solve; a float32 solve (``every_field``
-    False) only in its costs, statuses and steps taken, its parameters to rtol of their scale."""
+    they are held to rtol of their largest along the solve (``step_rtol`` for the steps of
+    conjugate gradients, whose recurrences lose digits with the condition number); a float32
+    solve (``every_field`` False) only in its costs, statuses and steps taken, its parameters
+    to rtol of their scale."""
     assert (cpp.status, cpp.iterations, cpp.message) == (python.status, python.iterations, python.message)
     assert len(cpp.history) == len(python.history)
     gradient = max(h.gradient_max_norm for h in python.history)
@@ -83,7 +86,7 @@ def _assert_same_solve(cpp, python, rtol, every_field=True):
             "cost": rtol * abs(b.cost),
             "cost_change": rtol * abs(b.cost),
             "gradient_max_norm": rtol * gradient,
-            "step_norm": rtol * step,
+            "step_norm": (step_rtol or rtol) * step,
             "relative_decrease": rtol * abs(b.cost) / model_change,
         }
         for name, bound in bounds.items():
@@ -95,7 +98,8 @@ def _assert_same_solve(cpp, python, rtol, every_field=True):
             else:
                 assert x == y, name
         if every_field:
-            assert a.trust_region_radius == pytest.approx(b.trust_region_radius, rel=rtol)
+            # the radius grows by a function of the relative decrease: held as the steps are
+            assert a.trust_region_radius == pytest.approx(b.trust_region_radius, rel=step_rtol or rtol)
     assert cpp.initial_cost == pytest.approx(python.initial_cost, rel=rtol)  # sums in other orders
     assert cpp.final_cost == pytest.approx(python.final_cost, rel=rtol)
     scale = max(float(python.cameras.abs().max()), float(python.points.abs().max()))
@@ -107,6 +111,8 @@ def _assert_same_solve(cpp, python, rtol, every_field=True):
     "name, settings",
     [
         ("dubrovnik-3-7-pre.txt", FIXED),
+        ("dubrovnik-3-7-pre.txt", {**FIXED, "solver": "iterative_schur"}),
+        ("bal-ladybug-problem-49-7776-pre-shrink-1800.txt", {"solver": "iterative_schur"}),
         ("dubrovnik-3-7-pre.txt", {**FIXED, "loss": "huber", "loss_scale": 1.0}),
         ("bal-ladybug-problem-49-7776-pre-shrink-1800.txt", FIXED),
         ("bal-ladybug-problem-49-7776-pre-shrink-1800.txt", {"loss": "cauchy", "loss_scale": 2.0, "max_iterations": 6}),
@@ -114,12 +120,15 @@ def _assert_same_solve(cpp, python, rtol, every_field=True):
 )
 def test_the_cpp_loop_takes_the_python_loop_s_steps_on_shipped_problems(shipped, loops, name, settings):
     cpp, python = loops(lambda: bundle_adjust_bal(shipped[name], **settings))
-    _assert_same_solve(cpp, python, rtol=1e-9)
+    # conjugate gradients: the two loops' steps part by 1e-14 at the first, 6e-7 at the 7th of
+    # shrink-1800 (37 CG iterations before it), while the costs agree to 1e-11
+    _assert_same_solve(cpp, python, rtol=1e-9, step_rtol=1e-5 if "solver" in settings else None)
 
 
+@pytest.mark.parametrize("solver", ["dense_schur", "iterative_schur"])
 @pytest.mark.parametrize("loss", ["trivial", "huber", "cauchy"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_the_cpp_loop_takes_the_python_loop_s_steps_with_fixed_blocks(loops, loss, dtype):
+def test_the_cpp_loop_takes_the_python_loop_s_steps_with_fixed_blocks(loops, loss, dtype, solver):
     problem, _ = synthetic_problem(num_cameras=5, num_points=120, noise=0.7, seed=3, dtype=dtype)
     # float32: the sums' other orders move the costs by float32 rounding, and a tolerance test
     # may then stop one loop an iteration before the other: fewer iterations, where neither stops
@@ -129,6 +138,7 @@ def test_the_cpp_loop_takes_the_python_loop_s_steps_with_fixed_blocks(loops, los
         fixed_cameras=[0, 3],
         fixed_points=[1, 7, 50],
         max_iterations=12 if dtype == torch.float64 else 4,
+        solver=solver,
     )
     cpp, python = loops(lambda: bundle_adjust_bal(problem, **settings))
     if dtype == torch.float64:
@@ -138,7 +148,17 @@ def test_the_cpp_loop_takes_the_python_loop_s_steps_with_fixed_blocks(loops, los
     assert python.history[-1].cost < python.history[0].cost
 
 
-@pytest.mark.parametrize("overrides", [{"jacobi_scaling": False}, {"max_iterations": 0}, {"max_iterations": 1}])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"jacobi_scaling": False},
+        {"max_iterations": 0},
+        {"max_iterations": 1},
+        # PCG: one iteration per step, a reset at every one, a tight eta
+        {"solver": "iterative_schur", "max_linear_solver_iterations": 1},
+        {"solver": "iterative_schur", "residual_reset_period": 1, "eta": 1e-3},
+    ],
+)
 def test_the_cpp_loop_follows_the_options(loops, overrides):
     problem, _ = synthetic_problem(num_cameras=4, num_points=60, seed=5)
     cpp, python = loops(lambda: bundle_adjust_bal(problem, **FIXED, **overrides))
@@ -186,7 +206,9 @@ def test_which_solves_run_in_cpp(loops):
 
     assert runs_in_cpp()
     assert runs_in_cpp(fix_intrinsics=True, fixed_cameras=[0])
-    assert not runs_in_cpp(solver="iterative_schur")  # PCG: the Python loop
+    assert runs_in_cpp(solver="iterative_schur")
+    if importlib.util.find_spec("cholespy") is not None:
+        assert not runs_in_cpp(solver="sparse_schur")  # CHOLMOD through Python
     assert not runs_in_cpp(callback=lambda _summary: None)  # it sees every iteration as it happens
     assert not runs_in_cpp(shared_intrinsics=torch.arange(3))  # shared unknowns
     with torch_imgeom.use_backend("torch"):
@@ -349,6 +371,7 @@ def _raw_arguments():
         free_points=torch.arange(20),
         tangent=9,
         projection="torch_imgeom::project_points_bal",
+        solver="dense_schur",
         loss=0,
         loss_scale=1.0,
         options=options,
@@ -393,7 +416,12 @@ def test_the_raw_op_solves_what_bundle_adjust_solves():
         ({"projection": "torch_imgeom::project_points_normalized"}, RuntimeError, "schema|Tried to access"),
         ({"loss": 7}, ValueError, "'loss' must be 0 .trivial., 1 .huber. or 2 .cauchy., got 7"),
         ({"loss": 1, "loss_scale": -1.0}, ValueError, "'loss_scale' must be positive and finite"),
-        ({"options": [1.0, 2.0]}, ValueError, "'options' must have 12 entries, got 2"),
+        ({"options": [1.0, 2.0]}, ValueError, "'options' must have 15 entries, got 2"),
+        (
+            {"solver": "sparse_schur"},
+            ValueError,
+            "'solver' must be 'dense_schur' or 'iterative_schur', got 'sparse_schur'",
+        ),
     ],
 )
 def test_the_raw_op_names_what_is_wrong(changes, error, match):
@@ -432,3 +460,21 @@ def test_the_cpp_sources_keep_the_python_codes():
     }
     assert [aliases.get(f, f) for f in fields] == list(ba_minimizer._CPP_OPTIONS)
     assert set(ba_minimizer._CPP_OPTIONS) <= set(SolverOptions.names())
+
+
+def test_strided_inputs_give_the_bits_of_contiguous_ones(loops):
+    """Views that are not contiguous (every other row, a transpose) reach the C++ loop as they are."""
+    problem, _ = synthetic_problem(num_cameras=4, num_points=60, seed=9)
+    contiguous = (problem.cameras, problem.points, problem.camera_index, problem.point_index, problem.observations)
+    strided = (
+        torch.stack([problem.cameras, problem.cameras], 1)[:, 0],
+        problem.points.T.contiguous().T,
+        torch.stack([problem.camera_index, problem.point_index], 1)[:, 0],
+        torch.stack([problem.point_index, problem.camera_index], 1)[:, 0],
+        problem.observations.T.contiguous().T,
+    )
+    assert not any(t.is_contiguous() for t in strided)
+    loops.calls.clear()
+    a, b = bundle_adjust(*contiguous, **FIXED), bundle_adjust(*strided, **FIXED)
+    assert len(loops.calls) == 2
+    assert torch.equal(a.cameras, b.cameras) and torch.equal(a.points, b.points) and a.final_cost == b.final_cost

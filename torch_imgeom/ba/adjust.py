@@ -347,15 +347,18 @@ def bundle_adjust(
         if comm.world_size > 1:  # contiguous blocks of points per rank, and their observations
             owner = torch.arange(N, device=device) * comm.world_size // max(N, 1)
             owned = owner == comm.rank
-        local = owned[point_index]
-        seen_cameras = torch.bincount(camera_index, minlength=C) > 0
-        structure = build_structure(
-            C, N, camera_index[local], point_index[local], camera_fixed, point_fixed | ~owned, tangent, seen_cameras
-        )
+        if comm.world_size > 1:  # this rank's points, and every camera any rank sees
+            local = owned[point_index]
+            seen_cameras = torch.bincount(camera_index, minlength=C) > 0
+            structure = build_structure(
+                C, N, camera_index[local], point_index[local], camera_fixed, point_fixed | ~owned, tangent, seen_cameras
+            )
+            local_observations = camera_index[local], point_index[local], observations[local]
+        else:  # one process: the whole problem (the same structure, built once)
+            structure = whole
+            local_observations = camera_index, point_index, observations
         unknowns = _shared_unknowns(structure, column_fixed, groups, model.num_intrinsics, columns) if sharing else None
-        evaluator = Evaluator(
-            model, structure, camera_index[local], point_index[local], observations[local], robust, comm, unknowns
-        )
+        evaluator = Evaluator(model, structure, *local_observations, robust, comm, unknowns)
         counts = torch.bincount(point_index, minlength=N)
         result = BundleAdjustmentResult(
             cameras=cameras.clone(),

@@ -11,7 +11,7 @@ statuses are those of ``torch_imgeom.lm``, shared with the batched solver of ``r
 Every sum over observations or points goes through ``comm``, so that the same loop runs on
 one process or on points partitioned over ``torch.distributed`` ranks.
 
-On one process with ``dense_schur``, block unknowns, no callback and a camera model with C++
+On one process with ``dense_schur`` or ``iterative_schur``, block unknowns, no callback and a camera model with C++
 kernels, the whole loop runs in C++ (``csrc/ba_minimizer.cpp``: the same steps, tests and
 statuses); this loop is its tested twin. ``cpp_loop_runs`` decides; ``run_loop_in_cpp = False``
 keeps every solve here.
@@ -87,6 +87,9 @@ _CPP_OPTIONS = (
     "max_diagonal",
     "jacobi_scaling",
     "max_consecutive_invalid_steps",
+    "max_linear_solver_iterations",
+    "eta",
+    "residual_reset_period",
 )
 
 
@@ -251,7 +254,7 @@ class TrustRegionMinimizer:
     # --- the loop --------------------------------------------------------------------------
 
     def cpp_loop_runs(self, cameras: torch.Tensor, points: torch.Tensor) -> bool:
-        """Whether this solve runs in C++ (``csrc/ba_minimizer.cpp``): one process, ``dense_schur``,
+        """Whether this solve runs in C++ (``csrc/ba_minimizer.cpp``): one process, dense or iterative Schur,
         block unknowns, no callback (it would see every iteration as it happens), and a camera
         model whose projection has C++ kernels that run for these tensors."""
         e = self.e
@@ -259,7 +262,7 @@ class TrustRegionMinimizer:
         return (
             run_loop_in_cpp
             and projection is not None
-            and self.solver == "dense_schur"
+            and self.solver in ("dense_schur", "iterative_schur")
             and self.callback is None
             and e.comm.world_size == 1
             and not e.unknowns.shared
@@ -275,7 +278,7 @@ class TrustRegionMinimizer:
         s = e.s
         solved_cameras, solved_points, history, summary = torch.ops.torch_imgeom.ba_minimize(
             cameras, points, e.camera_index, e.point_index, e.observations, s.obs_camera, s.point_order,
-            s.point_offsets, s.active, e.free_cameras, e.free_points, e.tangent, _cpp_projection(e.model),
+            s.point_offsets, s.active, e.free_cameras, e.free_points, e.tangent, _cpp_projection(e.model), self.solver,
             LOSS_CODES[e.loss.name], float(e.loss.scale), [float(getattr(o, name)) for name in _CPP_OPTIONS],
         )  # fmt: skip
         for row in history.tolist():
