@@ -45,6 +45,9 @@ FILES = {
     "dubrovnik-3-7": ("dubrovnik-3-7-pre.txt", ["fixed"]),
 }
 SOLVERS = ["dense_schur", "iterative_schur"]
+# Small synthetic problems (cameras, points), where a solve is milliseconds and the time between
+# kernels shows (the issue's 5-20 cameras)
+SMALL = [(5, 200), (10, 400), (20, 800)]
 GROWTH = [(50, 10_000), (100, 25_000), (200, 50_000), (500, 100_000), (1000, 250_000), (2000, 500_000)]
 GROWTH_ITERATIONS = 5
 
@@ -121,29 +124,44 @@ def _timed(args: list[str]) -> dict:
 # --- 1. shipped problems ---------------------------------------------------------------------
 
 
+def compare(name: str, path: pathlib.Path, problem: object, modes: list[str], repeats: int) -> list[dict]:
+    """Ceres and ours on one problem, every mode, solver and thread count, interleaved run by run."""
+    rows = []
+    for mode in modes:
+        for solver in SOLVERS:
+            for threads in (1, 2):
+                ceres, ours = [], []
+                for _ in range(repeats):  # interleaved: both see the same machine load
+                    ceres.append(run_ceres(path, mode, solver, threads))
+                    ours.append(run_ours(problem, mode, solver, threads))
+                c = min(ceres, key=lambda r: r["time"])
+                o = min(ours, key=lambda r: r["time"])
+                rows.append(
+                    {"problem": name, "mode": mode, "solver": solver, "threads": threads, "ceres": c, "ours": o}
+                )
+                print(
+                    f"{name:20s} {mode:5s} {solver:15s} {threads}t  ceres {1e3 * c['time']:9.2f} ms "
+                    f"({c['final_cost']:.9e}, {c['iterations']})  ours {1e3 * o['time']:9.2f} ms "
+                    f"({o['final_cost']:.9e}, {o['iterations']})  ceres/ours {c['time'] / o['time']:5.2f}",
+                    flush=True,
+                )
+    return rows
+
+
 def shipped(repeats: int) -> list[dict]:
+    """The shipped BAL problems, then the small synthetic ones (written as BAL files for Ceres)."""
+    from torch_imgeom.ba import synthetic_problem, write_bal
     from torch_imgeom.bal import load_bal
 
     rows = []
     for name, (file, modes) in FILES.items():
-        problem = load_bal(DATA / file)
-        for mode in modes:
-            for solver in SOLVERS:
-                for threads in (1, 2):
-                    ceres, ours = [], []
-                    for _ in range(repeats):  # interleaved: both see the same machine load
-                        ceres.append(run_ceres(DATA / file, mode, solver, threads))
-                        ours.append(run_ours(problem, mode, solver, threads))
-                    c = min(ceres, key=lambda r: r["time"])
-                    o = min(ours, key=lambda r: r["time"])
-                    row = {"problem": name, "mode": mode, "solver": solver, "threads": threads, "ceres": c, "ours": o}
-                    rows.append(row)
-                    print(
-                        f"{name:20s} {mode:5s} {solver:15s} {threads}t  ceres {c['time']:7.3f}s "
-                        f"({c['final_cost']:.9e}, {c['iterations']})  ours {o['time']:7.3f}s "
-                        f"({o['final_cost']:.9e}, {o['iterations']})  ceres/ours {c['time'] / o['time']:5.2f}",
-                        flush=True,
-                    )
+        rows += compare(name, DATA / file, load_bal(DATA / file), modes, repeats)
+    with tempfile.TemporaryDirectory() as tmp:
+        for cameras, points in SMALL:
+            problem, _ = synthetic_problem(cameras, points, seed=0)
+            path = pathlib.Path(tmp) / f"synthetic-{cameras}-{points}.txt"
+            write_bal(problem, path)
+            rows += compare(f"synthetic {cameras} x {points}", path, problem, ["full", "fixed"], repeats)
     return rows
 
 
@@ -288,10 +306,12 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
     ]
     if shipped_rows:
         lines += [
-            "## Shipped BAL problems",
+            "## Shipped BAL problems, and small synthetic ones",
+            "",
+            "`synthetic C x N`: `synthetic_problem(C, N, seed=0)`, written as a BAL file for Ceres.",
             "",
             "| problem | mode | solver | threads | Ceres final (iterations) | ours final (iterations) "
-            "| Ceres s | ours s | ceres/ours |",
+            "| Ceres ms | ours ms | ceres/ours |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in shipped_rows:
@@ -299,7 +319,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
             lines.append(
                 f"| {r['problem']} | {r['mode']} | {r['solver']} | {r['threads']} "
                 f"| {c['final_cost']:.9e} ({c['iterations']}) | {o['final_cost']:.9e} ({o['iterations']}) "
-                f"| {c['time']:.3f} | {o['time']:.3f} | {c['time'] / o['time']:.2f} |"
+                f"| {1e3 * c['time']:.2f} | {1e3 * o['time']:.2f} | {c['time'] / o['time']:.2f} |"
             )
         lines.append("")
     if peer_rows:

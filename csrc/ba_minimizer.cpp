@@ -100,6 +100,40 @@ struct Loss {
 
 inline double finite_or_inf(double v) { return std::isfinite(v) ? v : std::numeric_limits<double>::infinity(); }
 
+// The reduced camera systems up to this size are factored here, above it by LAPACK: a small
+// one's LAPACK calls (cholesky_ex and two solve_triangular, with their views) cost more than
+// its arithmetic (dubrovnik-3-7: n = 12).
+constexpr int64_t kSmallSystem = 64;
+
+// y = S^-1 b for S (n x n, its lower triangle read) by Cholesky (Banachiewicz), in T as LAPACK
+// would work; false where S is not positive definite (a pivot <= 0 or nan).
+template <typename T>
+bool cholesky_solve_small(const T* S, const T* b, int64_t n, T* y) {
+  std::vector<T> L(n * n, T(0));
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t j = 0; j <= i; ++j) {
+      T sum = S[i * n + j];
+      for (int64_t k = 0; k < j; ++k) sum -= L[i * n + k] * L[j * n + k];
+      if (i == j) {
+        if (!(sum > T(0))) return false;
+        L[i * n + i] = std::sqrt(sum);
+      } else {
+        L[i * n + j] = sum / L[j * n + j];
+      }
+    }
+  for (int64_t i = 0; i < n; ++i) {  // L z = b
+    T sum = b[i];
+    for (int64_t k = 0; k < i; ++k) sum -= L[i * n + k] * y[k];
+    y[i] = sum / L[i * n + i];
+  }
+  for (int64_t i = n - 1; i >= 0; --i) {  // L^T y = z
+    T sum = y[i];
+    for (int64_t k = i + 1; k < n; ++k) sum -= L[k * n + i] * y[k];
+    y[i] = sum / L[i * n + i];
+  }
+  return true;
+}
+
 // Deterministic parallel sums over [0, n): f(i, sums) adds into K doubles; chunks in order.
 template <int K, typename F>
 std::array<double, K> chunked_sums(int64_t n, const F& f) {
@@ -143,8 +177,20 @@ struct Evaluator {
   int64_t O, Cf, Nf, P, nc;
   Loss<T> loss;
 
+  // The camera and the point of each observation: a plain gather (index_select's dispatch and
+  // checks were a tenth of a small solve; the indices are checked once, by ba_minimize)
   std::pair<Tensor, Tensor> observed(const Tensor& cameras, const Tensor& points) const {
-    return {cameras.index_select(0, camera_index), points.index_select(0, point_index)};
+    Tensor c = at::empty({O, P}, cameras.options()), p = at::empty({O, 3}, points.options());
+    const T *cs = cameras.const_data_ptr<T>(), *ps = points.const_data_ptr<T>();
+    T *cd = c.mutable_data_ptr<T>(), *pd = p.mutable_data_ptr<T>();
+    const int64_t *ci = camera_index.const_data_ptr<int64_t>(), *pi = point_index.const_data_ptr<int64_t>();
+    ::imgeom::parallel_for(0, O, 4096, [&](int64_t o0, int64_t o1) {
+      for (int64_t o = o0; o < o1; ++o) {
+        std::copy(cs + ci[o] * P, cs + (ci[o] + 1) * P, cd + o * P);
+        std::copy(ps + pi[o] * 3, ps + (pi[o] + 1) * 3, pd + o * 3);
+      }
+    });
+    return {c, p};
   }
 
   // The residual of observation o from its prediction, its squared norm, and its cost.
@@ -436,6 +482,10 @@ struct Minimizer {
       if (!conjugate_gradients(rhs, blocks, ftf, inv, y, linear_iterations)) return false;
     } else if (S.numel() == 0) {
       y = rhs.clone();
+    } else if (S.size(0) <= kSmallSystem) {
+      y = at::empty_like(rhs);
+      if (!cholesky_solve_small(S.template const_data_ptr<T>(), rhs.template const_data_ptr<T>(), S.size(0), y.mutable_data_ptr<T>()))
+        return false;
     } else {
       // the factor column-major and kept (LAPACK's layout, no page faults at every step)
       if (!factor.defined() || factor.sizes() != S.sizes()) {

@@ -69,7 +69,9 @@ def _assert_same_solve(cpp, python, rtol, every_field=True, step_rtol=None):
     conjugate gradients, whose recurrences lose digits with the condition number); a float32
     solve (``every_field`` False) only in its costs, statuses and steps taken, its parameters
     to rtol of their scale."""
-    assert (cpp.status, cpp.iterations, cpp.message) == (python.status, python.iterations, python.message)
+    assert (cpp.status, cpp.iterations) == (python.status, python.iterations)
+    # the message's number (a cost change, a step) is itself rounding in float32
+    assert cpp.message == python.message if every_field else cpp.message.split(":")[0] == python.message.split(":")[0]
     assert len(cpp.history) == len(python.history)
     gradient = max(h.gradient_max_norm for h in python.history)
     step = max(h.step_norm for h in python.history)

@@ -183,7 +183,10 @@ class Op:
         self.validate(inputs)
         compiling = torch.compiler.is_compiling()
         if self.runs_on_cpp(inputs):
-            if compiling:  # Dynamo traces the dispatcher op (fake kernel, registered autograd)
+            # Dynamo traces the dispatcher op (fake kernel, registered autograd); with nothing to
+            # differentiate (no_grad, no transform, no tangent), the kernel without the Function
+            # around it (0.3-0.8 ms less per call: a solver's setup, inference)
+            if compiling or not _cpp.needs_torch_formula(inputs):
                 return _cpp.raw(self.name)(*inputs)
             return self.cpp_function.apply(*inputs)  # type: ignore[union-attr]
         if compiling:

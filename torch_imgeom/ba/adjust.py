@@ -400,7 +400,7 @@ def bundle_adjust(
     result.time = time.perf_counter() - start
     if sharing:
         return result  # covariance() raises: shared unknowns are not implemented there
-    variables = Variables.of(camera_fixed, point_fixed, camera_index, point_index, tangent)
+    variables = Variables.of_structure(whole)
     result._covariance = CovarianceProblem(
         model, variables, camera_index, point_index, robust, cameras.detach(), points.detach(), observations.detach()
     )

@@ -27,6 +27,7 @@ from torch.autograd.function import once_differentiable
 from .._linalg import squared_norm
 from ..lm import Loss
 from .cameras import CameraModel
+from .problem import Structure
 
 
 @dataclass
@@ -40,25 +41,12 @@ class Variables:
     point_slot: torch.Tensor  # (N,)
 
     @classmethod
-    def of(
-        cls,
-        camera_fixed: torch.Tensor,
-        point_fixed: torch.Tensor,
-        camera_index: torch.Tensor,
-        point_index: torch.Tensor,
-        tangent: int,
-    ) -> Variables:
-        """The free cameras and points that some observation sees."""
-        C, N = camera_fixed.numel(), point_fixed.numel()
-        seen_c = torch.bincount(camera_index, minlength=C) > 0
-        seen_p = torch.bincount(point_index, minlength=N) > 0
-        free_c = (~camera_fixed & seen_c).nonzero().squeeze(-1)
-        free_p = (~point_fixed & seen_p).nonzero().squeeze(-1)
-        slot_c = torch.full((C,), -1, dtype=torch.int64, device=camera_fixed.device)
-        slot_c[free_c] = torch.arange(free_c.numel(), device=camera_fixed.device)
-        slot_p = torch.full((N,), -1, dtype=torch.int64, device=camera_fixed.device)
-        slot_p[free_p] = torch.arange(free_p.numel(), device=camera_fixed.device)
-        return cls(free_c, free_p, tangent, slot_c, slot_p)
+    def of_structure(cls, s: Structure) -> Variables:
+        """The free cameras and points that some observation sees: a whole problem's
+        ``Structure`` numbers them so already (``camera_slot``, ``point_slot``)."""
+        free_c = (s.camera_slot >= 0).nonzero().squeeze(-1)
+        free_p = (s.point_slot >= 0).nonzero().squeeze(-1)
+        return cls(free_c, free_p, s.tangent, s.camera_slot, s.point_slot)
 
     def assemble(
         self, xc: torch.Tensor, xp: torch.Tensor, cameras: torch.Tensor, points: torch.Tensor
