@@ -168,13 +168,13 @@ def _check_problem(
             )
         if idx.device != observations.device:
             raise ValueError(f"{fn}: argument '{name}' must be on {observations.device}, got {idx.device}")
-        bad = ((idx < 0) | (idx >= count)).nonzero().flatten()
-        if bad.numel():
-            i = int(bad[0])
+        # the cheap test first (the setup of a small solve is most of its time); the culprit after
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= count):
+            i = int(((idx < 0) | (idx >= count)).nonzero().flatten()[0])
             raise ValueError(f"{fn}: observation {i} has {name} {int(idx[i])}, expected 0..{count - 1}")
     for name, value in (("observations", observations), ("cameras", cameras), ("points", points)):
-        bad = (~torch.isfinite(value)).any(-1).nonzero().flatten()
-        if bad.numel():
+        if not bool(torch.isfinite(value).all()):
+            bad = (~torch.isfinite(value)).any(-1).nonzero().flatten()
             raise ValueError(f"{fn}: {name} row {int(bad[0])} is not finite ({bad.numel()} such rows)")
 
 
@@ -436,7 +436,8 @@ def _behind(
     point_index: torch.Tensor,
 ) -> int:
     """Observations whose point is behind its camera (the model's own depth, ``<= 0``)."""
-    return int((model.depth(cameras[camera_index], points[point_index]) <= 0).sum())
+    observed = cameras.index_select(0, camera_index), points.index_select(0, point_index)
+    return int((model.depth(*observed) <= 0).sum())
 
 
 def bundle_adjust_bal(problem: Any, **kwargs: Any) -> BundleAdjustmentResult:
