@@ -135,6 +135,7 @@ def _extension_setup() -> dict:
         ],
         depends=[
             "csrc/ba_kernels.h",
+            "csrc/lm_status.h",
             "csrc/imgeom_math.h",
             "csrc/imgeom_loops.h",
             "csrc/imgeom_sleef.h",

@@ -19,6 +19,7 @@
 
 #include "ba_kernels.h"
 #include "imgeom_parallel.h"
+#include "lm_status.h"
 
 #include <algorithm>
 #include <array>
@@ -33,17 +34,6 @@ namespace ba {
 namespace {
 
 using at::Tensor;
-
-// torch_imgeom.lm.Status (the codes this loop returns)
-enum : int64_t {
-  RUNNING = 0,
-  FUNCTION_TOLERANCE = 1,
-  GRADIENT_TOLERANCE = 2,
-  PARAMETER_TOLERANCE = 3,
-  MIN_TRUST_REGION_RADIUS = 4,
-  MAX_ITERATIONS = 5,
-  NUMERICAL_FAILURE = 6,
-};
 
 // torch_imgeom.ba.minimizer.Reason: why the loop stopped, for its message (formatted in Python)
 enum : int64_t {

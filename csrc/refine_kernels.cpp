@@ -15,6 +15,7 @@
 #include "imgeom_math.h"
 #include "imgeom_parallel.h"
 #include "imgeom_sleef.h"
+#include "lm_status.h"
 
 #include <algorithm>
 #include <cmath>
@@ -59,19 +60,6 @@ bool use_avx2() {
   return false;
 #endif
 }
-
-// torch_imgeom.lm.Status
-enum : int64_t {
-  RUNNING = 0,
-  FUNCTION_TOLERANCE = 1,
-  GRADIENT_TOLERANCE = 2,
-  PARAMETER_TOLERANCE = 3,
-  MIN_TRUST_REGION_RADIUS = 4,
-  MAX_ITERATIONS = 5,
-  NUMERICAL_FAILURE = 6,
-  TOO_FEW_RESIDUALS = 7,
-  SKIPPED = 9,
-};
 
 // torch_imgeom.lm.SolverOptions, in this order (refine/pose.py passes them).
 struct Options {

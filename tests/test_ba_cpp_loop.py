@@ -439,20 +439,13 @@ def test_the_raw_op_names_what_is_wrong(changes, error, match):
 
 
 def test_the_cpp_sources_keep_the_python_codes():
-    """csrc/ba_minimizer.cpp keeps Status's and Reason's codes and the options' order."""
+    """csrc/ba_minimizer.cpp keeps Reason's codes (Status's: csrc/lm_status.h, tested with
+    refine's) and the options' order."""
     source = (ROOT / "csrc" / "ba_minimizer.cpp").read_text()
-    for marker, enum in (
-        ("// torch_imgeom.lm.Status", Status),
-        ("// torch_imgeom.ba.minimizer.Reason", ba_minimizer.Reason),
-    ):
-        block = source[source.index(marker) :]
-        codes = dict(re.findall(r"(\w+) = (\d+),", block[: block.index("};")]))
-        assert codes, marker
-        for name, value in codes.items():
-            assert enum[name] == int(value), name
-    assert set(ba_minimizer.Reason.__members__) == set(
-        re.findall(r"(\w+) = \d+,", source[source.index("// torch_imgeom.ba.minimizer.Reason") :].split("};")[0])
-    )
+    assert '#include "lm_status.h"' in source
+    block = source[source.index("// torch_imgeom.ba.minimizer.Reason") :]
+    codes = dict(re.findall(r"(\w+) = (\d+),", block[: block.index("};")]))
+    assert codes == {reason.name: str(int(reason)) for reason in ba_minimizer.Reason}
     struct = source[source.index("struct Options {") :]
     fields = re.findall(r"(\w+)[,;]", struct[: struct.index("};")])
     aliases = {

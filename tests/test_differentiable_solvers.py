@@ -586,14 +586,15 @@ def test_options_object_and_overrides():
 
 
 def test_the_cpp_solver_s_codes_are_lm_s():
-    """csrc/refine_kernels.cpp keeps Status's codes and the options' order: checked against lm/."""
-    source = (Path(__file__).parents[1] / "csrc" / "refine_kernels.cpp").read_text()
-    enum = source[source.index("// torch_imgeom.lm.Status") :]
+    """csrc/lm_status.h keeps Status's codes, csrc/refine_kernels.cpp the options' order: checked against lm/."""
+    csrc = Path(__file__).parents[1] / "csrc"
+    source = (csrc / "refine_kernels.cpp").read_text()
+    assert '#include "lm_status.h"' in source
+    enum = (csrc / "lm_status.h").read_text()
+    enum = enum[enum.index("// torch_imgeom.lm.Status") :]
     enum = enum[: enum.index("};")]
     codes = dict(re.findall(r"(\w+) = (\d+),", enum))
-    assert codes, "the Status enum was not found"
-    for name, value in codes.items():
-        assert Status[name] == int(value), name
+    assert codes == {status.name: str(int(status)) for status in Status}, "csrc/lm_status.h differs from Status"
     struct = source[source.index("struct Options {") :]
     struct = struct[: struct.index("};")]
     fields = re.findall(r"(\w+)[,;]", struct)

@@ -31,6 +31,7 @@ from .._backend import runs_on_cpp
 from .._linalg import squared_norm
 from ..lm import LevenbergMarquardtStrategy, Loss, SolverOptions, Status
 from ..lm.losses import LOSS_CODES
+from ..lm.options import CPP_OPTIONS
 from . import linear
 from .cameras import CameraModel
 from .comm import Communicator
@@ -75,16 +76,7 @@ def _stopped(status: Status, reason: Reason, value: float = 0.0) -> tuple[Status
 
 #: The options ``ba_minimize`` takes, in its order (csrc/ba_minimizer.cpp's ``Options``).
 _CPP_OPTIONS = (
-    "max_iterations",
-    "function_tolerance",
-    "gradient_tolerance",
-    "parameter_tolerance",
-    "initial_trust_region_radius",
-    "max_trust_region_radius",
-    "min_trust_region_radius",
-    "min_relative_decrease",
-    "min_diagonal",
-    "max_diagonal",
+    *CPP_OPTIONS,
     "jacobi_scaling",
     "max_consecutive_invalid_steps",
     "max_linear_solver_iterations",

@@ -123,3 +123,19 @@ class SolverOptions:
     def names(cls) -> tuple[str, ...]:
         """The option names, for keyword arguments."""
         return tuple(f.name for f in fields(cls))
+
+
+#: The options both C++ solvers take first, in this order (csrc/refine_kernels.cpp's and
+#: csrc/ba_minimizer.cpp's ``Options``; bundle adjustment's add its own after them).
+CPP_OPTIONS = (
+    "max_iterations",
+    "function_tolerance",
+    "gradient_tolerance",
+    "parameter_tolerance",
+    "initial_trust_region_radius",
+    "max_trust_region_radius",
+    "min_trust_region_radius",
+    "min_relative_decrease",
+    "min_diagonal",
+    "max_diagonal",
+)

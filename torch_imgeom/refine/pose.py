@@ -16,6 +16,7 @@ from .._linalg import squared_norm
 from ..lm import Loss, SolverOptions, Status
 from ..lm.implicit import CostModel, Hessian, Pullback, wants_gradient
 from ..lm.losses import LOSS_CODES
+from ..lm.options import CPP_OPTIONS
 from ..projection import project_points_normalized
 from ..rotation import rotation_and_left_jacobian
 from .camera_pose import intrinsic_columns, refine_camera_pose
@@ -592,18 +593,7 @@ def _refine_pose_torch(
 
 
 #: The options of ``levenberg_marquardt`` that the C++ solve takes (chunk_size: memory only).
-_CPP_OPTIONS = (
-    "max_iterations",
-    "function_tolerance",
-    "gradient_tolerance",
-    "parameter_tolerance",
-    "initial_trust_region_radius",
-    "max_trust_region_radius",
-    "min_trust_region_radius",
-    "min_relative_decrease",
-    "min_diagonal",
-    "max_diagonal",
-)
+_CPP_OPTIONS = CPP_OPTIONS
 _LOSS_CODES = LOSS_CODES
 
 
