@@ -183,6 +183,14 @@ struct Evaluator {
     return {c, p};
   }
 
+  // A projection op's value: (O, 2) of the cameras' dtype, or an error naming what it returned.
+  void check_prediction(const Tensor& pred, const Tensor& cameras) const {
+    TORCH_CHECK_VALUE(pred.dim() == 2 && pred.size(0) == O && pred.size(1) == 2, "ba_minimize: the projection returned ",
+                      pred.sizes(), ", expected (", O, ", 2)");
+    TORCH_CHECK_TYPE(pred.scalar_type() == cameras.scalar_type(), "ba_minimize: the projection returned ",
+                     pred.scalar_type(), ", expected the cameras' ", cameras.scalar_type());
+  }
+
   // The residual of observation o from its prediction, its squared norm, and its cost.
   void residual(const T* pred, const T* obs, int64_t o, T& r0, T& r1, T& s) const {
     r0 = pred[2 * o] - obs[2 * o];
@@ -194,6 +202,7 @@ struct Evaluator {
   std::pair<double, double> cost(const Tensor& cameras, const Tensor& points) const {
     const auto [c, p] = observed(cameras, points);
     const Tensor pred = value.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p).contiguous();
+    check_prediction(pred, cameras);
     const T *pp = pred.const_data_ptr<T>(), *op = observations.const_data_ptr<T>();
     const auto sums = chunked_sums<2>(O, [&](int64_t o, std::array<double, 2>& acc) {
       T r0, r1, s, rho, drho;
@@ -216,6 +225,10 @@ struct Evaluator {
                 "ba_minimize: the projection's Jacobians have shapes ", J_out.sizes(), " and ", Jp_out.sizes(),
                 ", expected (", O, ", 2, ", P, ") and (", O, ", 2, 3)");
     const Tensor pred = pred_out.contiguous(), Jfull = J_out.contiguous();
+    check_prediction(pred, cameras);
+    TORCH_CHECK_TYPE(Jfull.scalar_type() == cameras.scalar_type() && Jp_out.scalar_type() == cameras.scalar_type(),
+                     "ba_minimize: the projection's Jacobians are ", Jfull.scalar_type(), " and ", Jp_out.scalar_type(),
+                     ", expected the cameras' ", cameras.scalar_type());
     Linearization<T> L;
     L.Jp = loss.kind == 0 ? Jp_out.contiguous() : Jp_out.contiguous().clone();  // the corrector scales it in place
     L.r = at::empty({O, 2}, cameras.options());

@@ -260,6 +260,15 @@ def _poisoned_jacobians(camera, X):
 
 _LIBRARY.impl("poisoned", _poisoned, "CPU")
 _LIBRARY.impl("poisoned_jacobians", _poisoned_jacobians, "CPU")
+# a projection whose value has the wrong shape (its Jacobians are right), and one of another dtype
+_LIBRARY.define("flat(Tensor camera, Tensor X) -> Tensor")
+_LIBRARY.define("flat_jacobians(Tensor camera, Tensor X) -> (Tensor, Tensor, Tensor)")
+_LIBRARY.impl("flat", lambda camera, X: _poisoned(camera, X)[:, 0].contiguous(), "CPU")
+_LIBRARY.impl("flat_jacobians", _poisoned_jacobians, "CPU")
+_LIBRARY.define("single(Tensor camera, Tensor X) -> Tensor")
+_LIBRARY.define("single_jacobians(Tensor camera, Tensor X) -> (Tensor, Tensor, Tensor)")
+_LIBRARY.impl("single", lambda camera, X: _poisoned(camera, X).float(), "CPU")
+_LIBRARY.impl("single_jacobians", lambda camera, X: tuple(t.float() for t in _poisoned_jacobians(camera, X)), "CPU")
 
 
 class _PoisonedBAL(BALCamera):
@@ -416,6 +425,12 @@ def test_the_raw_op_solves_what_bundle_adjust_solves():
         ({"tangent": 10}, ValueError, "'tangent' must be in 1..9, got 10"),
         ({"projection": "torch_imgeom::no_such_op"}, ValueError, "'projection' must name an op"),
         ({"projection": "torch_imgeom::project_points_normalized"}, RuntimeError, "schema|Tried to access"),
+        ({"projection": "imgeom_test_loop::flat"}, ValueError, r"the projection returned \[\d+\], expected \(\d+, 2\)"),
+        (
+            {"projection": "imgeom_test_loop::single"},
+            TypeError,
+            "the projection returned Float, expected the cameras' Double",
+        ),
         ({"loss": 7}, ValueError, "'loss' must be 0 .trivial., 1 .huber. or 2 .cauchy., got 7"),
         ({"loss": 1, "loss_scale": -1.0}, ValueError, "'loss_scale' must be positive and finite"),
         ({"options": [1.0, 2.0]}, ValueError, "'options' must have 15 entries, got 2"),
