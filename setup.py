@@ -136,6 +136,8 @@ def _extension_setup() -> dict:
         depends=[
             "csrc/ba_kernels.h",
             "csrc/lm_status.h",
+            "csrc/lm_cholesky.h",
+            "csrc/imgeom_shapes.h",
             "csrc/imgeom_math.h",
             "csrc/imgeom_loops.h",
             "csrc/imgeom_sleef.h",

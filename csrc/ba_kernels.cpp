@@ -38,7 +38,7 @@ namespace avx2 {
 namespace {
 
 using at::Tensor;
-using generic::Chunks;
+using ::imgeom::Chunks;
 
 bool use_avx2() {
 #ifdef IMGEOM_BA_AVX2

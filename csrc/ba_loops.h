@@ -33,16 +33,7 @@ bool spd_inverse3(const T* A, T* inv) {
   return true;
 }
 
-struct Chunks {
-  int64_t count;
-  int64_t size;
-  Chunks(int64_t n) {
-    count = std::max<int64_t>(1, std::min<int64_t>(::imgeom::kernel_threads(), (n + 63) / 64));
-    size = (n + count - 1) / count;
-  }
-  int64_t begin(int64_t c, int64_t n) const { return std::min(n, c * size); }
-  int64_t end(int64_t c, int64_t n) const { return std::min(n, (c + 1) * size); }
-};
+using ::imgeom::Chunks;
 
 template <typename T, int NC>
 void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restrict r, const int64_t* __restrict cam,

@@ -19,6 +19,8 @@
 
 #include "ba_kernels.h"
 #include "imgeom_parallel.h"
+#include "imgeom_shapes.h"
+#include "lm_cholesky.h"
 #include "lm_status.h"
 
 #include <algorithm>
@@ -95,45 +97,16 @@ inline double finite_or_inf(double v) { return std::isfinite(v) ? v : std::numer
 // its arithmetic (dubrovnik-3-7: n = 12).
 constexpr int64_t kSmallSystem = 64;
 
-// y = S^-1 b for S (n x n, its lower triangle read) by Cholesky (Banachiewicz), in T as LAPACK
-// would work; false where S is not positive definite (a pivot <= 0 or nan).
-template <typename T>
-bool cholesky_solve_small(const T* S, const T* b, int64_t n, T* y) {
-  std::vector<T> L(n * n, T(0));
-  for (int64_t i = 0; i < n; ++i)
-    for (int64_t j = 0; j <= i; ++j) {
-      T sum = S[i * n + j];
-      for (int64_t k = 0; k < j; ++k) sum -= L[i * n + k] * L[j * n + k];
-      if (i == j) {
-        if (!(sum > T(0))) return false;
-        L[i * n + i] = std::sqrt(sum);
-      } else {
-        L[i * n + j] = sum / L[j * n + j];
-      }
-    }
-  for (int64_t i = 0; i < n; ++i) {  // L z = b
-    T sum = b[i];
-    for (int64_t k = 0; k < i; ++k) sum -= L[i * n + k] * y[k];
-    y[i] = sum / L[i * n + i];
-  }
-  for (int64_t i = n - 1; i >= 0; --i) {  // L^T y = z
-    T sum = y[i];
-    for (int64_t k = i + 1; k < n; ++k) sum -= L[k * n + i] * y[k];
-    y[i] = sum / L[i * n + i];
-  }
-  return true;
-}
-
-// Deterministic parallel sums over [0, n): f(i, sums) adds into K doubles; chunks in order.
+// Deterministic parallel sums over [0, n): f(i, sums) adds into K doubles, per chunk of at least
+// 1024 observations (a chunk's sum costs little next to waking a thread), chunks summed in order.
 template <int K, typename F>
 std::array<double, K> chunked_sums(int64_t n, const F& f) {
-  const int64_t count = std::max<int64_t>(1, std::min<int64_t>(::imgeom::kernel_threads(), (n + 1023) / 1024));
-  const int64_t size = (n + count - 1) / count;
-  std::vector<std::array<double, K>> part(count);
-  ::imgeom::parallel_for(0, count, 1, [&](int64_t c0, int64_t c1) {
+  const ::imgeom::Chunks ch(n, 1024);
+  std::vector<std::array<double, K>> part(ch.count);
+  ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
     for (int64_t c = c0; c < c1; ++c) {
       std::array<double, K> acc{};
-      for (int64_t i = c * size; i < std::min(n, (c + 1) * size); ++i) f(i, acc);
+      for (int64_t i = ch.begin(c, n); i < ch.end(c, n); ++i) f(i, acc);
       part[c] = acc;
     }
   });
@@ -143,13 +116,11 @@ std::array<double, K> chunked_sums(int64_t n, const F& f) {
   return total;
 }
 
-template <typename T>
 struct Linearization {
   double cost = 0;  // of the active observations
   Tensor r, Jc, Jp;  // corrected by the loss; Jc (O, 2, nc): the tangent's columns
 };
 
-template <typename T>
 struct Scaled {
   Tensor Jc, Jp, camera_norms, point_norms;  // (O, 2, nc), (O, 2, 3), (Cf * nc,), (Nf * 3,)
   double gradient_max_norm = 0;
@@ -217,7 +188,7 @@ struct Evaluator {
   }
 
   // Corrected residuals and Jacobians (Ceres's loss corrector) and the cost of the active ones.
-  Linearization<T> linearize(const Tensor& cameras, const Tensor& points) const {
+  Linearization linearize(const Tensor& cameras, const Tensor& points) const {
     const auto [c, p] = observed(cameras, points);
     auto [pred_out, J_out, Jp_out] = jacobians.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p);
     TORCH_CHECK(J_out.dim() == 3 && J_out.size(0) == O && J_out.size(1) == 2 && J_out.size(2) == P &&
@@ -229,7 +200,7 @@ struct Evaluator {
     TORCH_CHECK_TYPE(Jfull.scalar_type() == cameras.scalar_type() && Jp_out.scalar_type() == cameras.scalar_type(),
                      "ba_minimize: the projection's Jacobians are ", Jfull.scalar_type(), " and ", Jp_out.scalar_type(),
                      ", expected the cameras' ", cameras.scalar_type());
-    Linearization<T> L;
+    Linearization L;
     L.Jp = loss.kind == 0 ? Jp_out.contiguous() : Jp_out.contiguous().clone();  // the corrector scales it in place
     L.r = at::empty({O, 2}, cameras.options());
     L.Jc = at::empty({O, 2, nc}, cameras.options());
@@ -267,11 +238,11 @@ struct Evaluator {
   }
 
   // The Jacobian's columns scaled; their squared norms and the gradient's max norm.
-  Scaled<T> scaled(const Linearization<T>& here, const Tensor& camera_scale, const Tensor& point_scale) const {
+  Scaled scaled(const Linearization& here, const Tensor& camera_scale, const Tensor& point_scale) const {
     auto [Jcs, Jps, cn, pn, cg, pg, finite] = ::imgeom::ba::scale(
         here.Jc, here.Jp, here.r, obs_camera, point_order, point_offsets, camera_scale.view({Cf, nc}),
         point_scale.view({Nf, 3}));
-    Scaled<T> out;
+    Scaled out;
     out.Jc = Jcs;
     out.Jp = Jps;
     out.camera_norms = cn.view({-1});
@@ -339,8 +310,8 @@ struct Minimizer {
   bool dense;  // dense_schur, else iterative_schur
   std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
   Tensor cameras, points, camera_scale, point_scale, factor, info;
-  Linearization<T> here;
-  Scaled<T> scaled;
+  Linearization here;
+  Scaled scaled;
   Strategy<T> strategy;
   double cost = 0, total_cost = 0, initial_cost = 0, x_norm = 0, gradient_max_norm = 0;
   bool candidate_finite = true;
@@ -384,7 +355,7 @@ struct Minimizer {
     initial_cost = total_cost;
     const auto opts = cameras.options();
     Tensor ones_c = at::ones({e.Cf * e.nc}, opts), ones_p = at::ones({e.Nf * 3}, opts);
-    Scaled<T> unscaled = e.scaled(here, ones_c, ones_p);
+    Scaled unscaled = e.scaled(here, ones_c, ones_p);
     if (!unscaled.finite) return stop(NUMERICAL_FAILURE, START_NOT_FINITE);
     if (o.jacobi_scaling) {  // once, at the start: 1 / (1 + |column|), as Ceres
       camera_scale = 1.0 / (1.0 + at::sqrt(unscaled.camera_norms));
@@ -487,7 +458,7 @@ struct Minimizer {
       y = rhs.clone();
     } else if (S.size(0) <= kSmallSystem) {
       y = at::empty_like(rhs);
-      if (!cholesky_solve_small(S.template const_data_ptr<T>(), rhs.template const_data_ptr<T>(), S.size(0), y.mutable_data_ptr<T>()))
+      if (!::imgeom::cholesky_solve<0>(S.template const_data_ptr<T>(), rhs.template const_data_ptr<T>(), S.size(0), y.mutable_data_ptr<T>()))
         return false;
     } else {
       // the factor column-major and kept (LAPACK's layout, no page faults at every step)
@@ -524,8 +495,8 @@ struct Minimizer {
 
   // false: the Jacobian at the accepted point is not finite
   bool handle_successful_step(const Tensor& c, const Tensor& p, double candidate_cost, double candidate_total) {
-    Linearization<T> next = e.linearize(c, p);
-    Scaled<T> next_scaled = e.scaled(next, camera_scale, point_scale);
+    Linearization next = e.linearize(c, p);
+    Scaled next_scaled = e.scaled(next, camera_scale, point_scale);
     if (!next_scaled.finite) return false;
     invalid_in_a_row = 0;
     cameras = c;
@@ -587,14 +558,8 @@ struct Minimizer {
   }
 };
 
-std::string shape_of(const Tensor& t) {
-  std::string s = "(";
-  for (int64_t d = 0; d < t.dim(); ++d) s += (d ? ", " : "") + std::to_string(t.size(d));
-  return s + (t.dim() == 1 ? ",)" : ")");
-}
-
 void check_shape(bool ok, const char* name, const Tensor& t, const std::string& expected) {
-  TORCH_CHECK_VALUE(ok, "ba_minimize: argument '", name, "' must have shape ", expected, ", got ", shape_of(t));
+  TORCH_CHECK_VALUE(ok, "ba_minimize: argument '", name, "' must have shape ", expected, ", got ", ::imgeom::fmt_shape(t.sizes()));
 }
 
 // One index tensor: int64, CPU, (n,) with entries in [lo, hi)

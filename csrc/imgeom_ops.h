@@ -26,6 +26,7 @@
 #include "imgeom_lane_inputs.h"
 #include "imgeom_loops.h"
 #include "imgeom_math.h"
+#include "imgeom_shapes.h"
 
 namespace imgeom {
 
@@ -118,14 +119,6 @@ inline Signature parse_signature(const std::string& fn, const std::string& args,
 }
 
 // --- messages: the same words as torch_imgeom/_checks.py ----------------------------------
-
-inline std::string fmt_shape(at::IntArrayRef shape) {
-  std::ostringstream out;
-  out << "(";
-  for (size_t i = 0; i < shape.size(); ++i) out << (i ? ", " : "") << shape[i];
-  out << (shape.size() == 1 ? ",)" : ")");
-  return out.str();
-}
 
 inline std::string fmt_expected(const std::vector<std::string>& tail) {
   std::string out = "(*";

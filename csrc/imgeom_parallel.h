@@ -151,6 +151,20 @@ inline void run_chunks(int64_t count, const F& fn) {
   detail::Pool::get().run(count, static_cast<int>(std::min<int64_t>(kernel_threads(), count)), f);
 }
 
+// [0, n) split into at most one chunk per thread of at least `grain` items each (one chunk when
+// n < grain), for loops that give every chunk its own accumulator and sum them in chunk order:
+// the split depends on n, the grain and the thread count only, so the sums are deterministic.
+struct Chunks {
+  int64_t count;
+  int64_t size;
+  explicit Chunks(int64_t n, int64_t grain = 64) {
+    count = std::max<int64_t>(1, std::min<int64_t>(kernel_threads(), (n + grain - 1) / grain));
+    size = (n + count - 1) / count;
+  }
+  int64_t begin(int64_t c, int64_t n) const { return std::min(n, c * size); }
+  int64_t end(int64_t c, int64_t n) const { return std::min(n, (c + 1) * size); }
+};
+
 // at::parallel_for's contract: f(b, e) over [begin, end) in blocks of at least `grain`
 // (the last may be shorter), here 4 blocks per thread at most so that late threads balance.
 template <typename F>

@@ -13,8 +13,10 @@
 #include <torch/library.h>
 
 #include "imgeom_math.h"
+#include "imgeom_shapes.h"
 #include "imgeom_parallel.h"
 #include "imgeom_sleef.h"
+#include "lm_cholesky.h"
 #include "lm_status.h"
 
 #include <algorithm>
@@ -130,35 +132,6 @@ struct Camera {
   }
 };
 
-// Solve (M) x = rhs for symmetric positive definite 6x6 M by Cholesky; false if not SPD.
-template <typename A>
-bool cholesky_solve6(const A* M, const A* rhs, A* x) {
-  A L[36] = {};
-  for (int i = 0; i < 6; ++i)
-    for (int j = 0; j <= i; ++j) {
-      A s = M[i * 6 + j];
-      for (int p = 0; p < j; ++p) s -= L[i * 6 + p] * L[j * 6 + p];
-      if (i == j) {
-        if (!(s > A(0))) return false;
-        L[i * 6 + i] = std::sqrt(s);
-      } else {
-        L[i * 6 + j] = s / L[j * 6 + j];
-      }
-    }
-  A y[6];
-  for (int i = 0; i < 6; ++i) {
-    A s = rhs[i];
-    for (int p = 0; p < i; ++p) s -= L[i * 6 + p] * y[p];
-    y[i] = s / L[i * 6 + i];
-  }
-  for (int i = 5; i >= 0; --i) {
-    A s = y[i];
-    for (int p = i + 1; p < 6; ++p) s -= L[p * 6 + i] * x[p];
-    x[i] = s / L[i * 6 + i];
-  }
-  return true;
-}
-
 // One camera's solve, as _Minimizer.run does it for one row of the batch. SKIPPED: a point of
 // the mask is behind the camera at the start and the mask keeps 3 points or more (refine_pose
 // reports it as POINTS_BEHIND_CAMERA).
@@ -194,7 +167,7 @@ void solve_camera(const Camera<T>& cam, const Options& o, T* x, T& initial_cost,
       M[a * 6 + a] += std::min(std::max(here.JtJ[a * 6 + a], A(o.min_diagonal)), A(o.max_diagonal)) / radius;
       minus_g[a] = -here.g[a];
     }
-    bool valid = cholesky_solve6(M, minus_g, step);
+    bool valid = cholesky_solve<6>(M, minus_g, 6, step);
     for (int a = 0; a < 6 && valid; ++a) valid = std::isfinite(step[a]);
     if (!valid) std::fill(step, step + 6, A(0));
     T candidate[6];
@@ -255,27 +228,21 @@ void check(bool ok, const std::string& message, const char* op = "refine_pose_lm
   TORCH_CHECK_VALUE(ok, op, ": ", message);
 }
 
-std::string shape_of(const at::Tensor& t) {
-  std::string s = "(";
-  for (int64_t d = 0; d < t.dim(); ++d) s += (d ? ", " : "") + std::to_string(t.size(d));
-  return s + (t.dim() == 1 ? ",)" : ")");
-}
-
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> refine_pose_lm(
     const at::Tensor& x0, const at::Tensor& X, const at::Tensor& obs, const at::Tensor& keep, const at::Tensor& mask,
     int64_t loss, double loss_scale, at::ArrayRef<double> options) {
-  check(x0.dim() == 2 && x0.size(1) == 6, "argument 'x0' must have shape (B, 6), got " + shape_of(x0));
+  check(x0.dim() == 2 && x0.size(1) == 6, "argument 'x0' must have shape (B, 6), got " + fmt_shape(x0.sizes()));
   const int64_t B = x0.size(0);
   check(X.dim() == 3 && X.size(0) == B && X.size(2) == 3,
-        "argument 'X' must have shape (" + std::to_string(B) + ", N, 3), got " + shape_of(X));
+        "argument 'X' must have shape (" + std::to_string(B) + ", N, 3), got " + fmt_shape(X.sizes()));
   const int64_t N = X.size(1);
   const std::string bn = "(" + std::to_string(B) + ", " + std::to_string(N);
   check(obs.dim() == 3 && obs.size(0) == B && obs.size(1) == N && obs.size(2) == 2,
-        "argument 'x' must have shape " + bn + ", 2), got " + shape_of(obs));
+        "argument 'x' must have shape " + bn + ", 2), got " + fmt_shape(obs.sizes()));
   check(keep.dim() == 2 && keep.size(0) == B && keep.size(1) == N,
-        "argument 'keep' must have shape " + bn + "), got " + shape_of(keep));
+        "argument 'keep' must have shape " + bn + "), got " + fmt_shape(keep.sizes()));
   check(mask.numel() == 0 || (mask.dim() == 2 && mask.size(0) == B && mask.size(1) == N),
-        "argument 'mask' must have shape " + bn + ") or be empty, got " + shape_of(mask));
+        "argument 'mask' must have shape " + bn + ") or be empty, got " + fmt_shape(mask.sizes()));
   check(options.size() == 10, "'options' must have 10 entries, got " + std::to_string(options.size()));
   check(loss >= 0 && loss <= 2, "'loss' must be 0 (trivial), 1 (huber) or 2 (cauchy), got " + std::to_string(loss));
   check(loss_scale > 0, "'loss_scale' must be positive");
@@ -316,16 +283,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> refine_po
 std::pair<int64_t, int64_t> check_backward_inputs(const char* op, const at::Tensor& pose, const at::Tensor& index,
                                                   const at::Tensor& X, const at::Tensor& obs, const at::Tensor& keep,
                                                   int64_t loss, double loss_scale) {
-  check(X.dim() == 3 && X.size(2) == 3, "argument 'X' must have shape (B, N, 3), got " + shape_of(X), op);
+  check(X.dim() == 3 && X.size(2) == 3, "argument 'X' must have shape (B, N, 3), got " + fmt_shape(X.sizes()), op);
   const int64_t B = X.size(0), N = X.size(1);
   const std::string bn = "(" + std::to_string(B) + ", " + std::to_string(N);
   check(obs.dim() == 3 && obs.size(0) == B && obs.size(1) == N && obs.size(2) == 2,
-        "argument 'x' must have shape " + bn + ", 2), got " + shape_of(obs), op);
+        "argument 'x' must have shape " + bn + ", 2), got " + fmt_shape(obs.sizes()), op);
   check(keep.dim() == 2 && keep.size(0) == B && keep.size(1) == N,
-        "argument 'keep' must have shape " + bn + "), got " + shape_of(keep), op);
-  check(pose.dim() == 2 && pose.size(1) == 6, "argument 'pose' must have shape (K, 6), got " + shape_of(pose), op);
+        "argument 'keep' must have shape " + bn + "), got " + fmt_shape(keep.sizes()), op);
+  check(pose.dim() == 2 && pose.size(1) == 6, "argument 'pose' must have shape (K, 6), got " + fmt_shape(pose.sizes()), op);
   check(index.dim() == 1 && index.size(0) == pose.size(0),
-        "argument 'index' must have shape (" + std::to_string(pose.size(0)) + ",), got " + shape_of(index), op);
+        "argument 'index' must have shape (" + std::to_string(pose.size(0)) + ",), got " + fmt_shape(index.sizes()), op);
   check(loss >= 0 && loss <= 2, "'loss' must be 0 (trivial), 1 (huber) or 2 (cauchy), got " + std::to_string(loss), op);
   check(loss_scale > 0, "'loss_scale' must be positive", op);
   TORCH_CHECK_TYPE(pose.scalar_type() == at::kFloat || pose.scalar_type() == at::kDouble, op,
@@ -391,9 +358,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> refine_pose_pullback(
   const auto [B, N] = check_backward_inputs(name, pose, index, X, obs, keep, loss, loss_scale);
   const int64_t K = pose.size(0);
   check(lam.dim() == 2 && lam.size(0) == K && lam.size(1) == 6,
-        "argument 'lam' must have shape (" + std::to_string(K) + ", 6), got " + shape_of(lam), name);
+        "argument 'lam' must have shape (" + std::to_string(K) + ", 6), got " + fmt_shape(lam.sizes()), name);
   check(cost_bar.dim() == 1 && cost_bar.size(0) == K,
-        "argument 'cost_bar' must have shape (" + std::to_string(K) + ",), got " + shape_of(cost_bar), name);
+        "argument 'cost_bar' must have shape (" + std::to_string(K) + ",), got " + fmt_shape(cost_bar.sizes()), name);
   for (const at::Tensor* t : {&lam, &cost_bar}) {
     TORCH_CHECK_TYPE(t->scalar_type() == pose.scalar_type(), name, ": arguments must share one dtype");
     TORCH_CHECK(t->device().is_cpu(), name, ": tensors must be on the CPU, got ", t->device());
