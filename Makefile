@@ -54,28 +54,37 @@ test: export TORCH_IMGEOM_FORCE_EXT = 1
 test: ext lint typecheck cxx-warnings
 	$(PY) -m pytest -n 2
 
-# csrc/ itself is checked by the extension's build (-Werror above, under venv). benchmarks/layout_floor.cc,
+# csrc/ itself is checked by the extension's build (-Werror above, under venv). benchmarks/ops/layout_floor.cc,
 # which includes csrc's headers without torch, compiles without a warning in both its modes (make lane-ab's
 # too), two at a time (xargs fails when either does); -Wno-psabi as in setup.py.
 cxx-warnings: venv
-	printf '%s\n' -UIMGEOM_OLD_LANE_LOOPS '-DIMGEOM_OLD_LANE_LOOPS="../csrc/imgeom_lane_loops.h"' | xargs -d '\n' -P 2 -I{} \
-		g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi {} benchmarks/layout_floor.cc
+	printf '%s\n' -UIMGEOM_OLD_LANE_LOOPS '-DIMGEOM_OLD_LANE_LOOPS="../../csrc/imgeom_lane_loops.h"' | xargs -d '\n' -P 2 -I{} \
+		g++ -std=c++17 -fsyntax-only -Wall -Wextra -Werror -Wno-psabi {} benchmarks/ops/layout_floor.cc
 
 typecheck: venv
 	$(VENV)/bin/mypy torch_imgeom
 
-# Op benchmarks (C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), then
-# benchmarks/bench_refine.py (batched refinement), benchmarks/profile_floors.py (each kernel's
-# floor: lanes vs one element at a time, in L2 vs the traffic bound), benchmarks/layout_floor.cc (rows vs
-# structure-of-arrays planes: forward, backward, Jacobians), then benchmarks/bench_ba.py (bundle
-# adjustment vs native Ceres, built by `ceres`, and peers; growth to 500k points), then
-# benchmarks/bench_solver_gradients.py (gradients through refine_pose: our backward modes vs theseus's), then
-# benchmarks/bench_colmap.py (COLMAP's cameras and bundle adjustment vs pycolmap and kornia);
-# writes benchmarks/results*.md and the plots.
-# roma and pypose (peers of the rotation ops in benchmarks/run.py) go in with --no-deps: both
+# `make bench`, a folder per subject under benchmarks/ (README.md there), each script's results beside it:
+# ops/bench_ops.py (every op: C++ vs torch path vs kornia vs torch.compile vs vmap(jacrev)), which runs
+# refine/bench_refine.py (batched refinement); ops/profile_floors.py (each kernel's floor: lanes vs one
+# element at a time, in L2 vs the traffic bound); ops/layout_floor.cc (rows vs structure-of-arrays planes);
+# ba/bench_ba.py (bundle adjustment vs native Ceres, built by `ceres`, peers in peers/, growth to 500k
+# points); refine/bench_solver_gradients.py (gradients through refine_pose: our backward modes vs
+# theseus's); colmap/bench_colmap.py (COLMAP's cameras and bundle adjustment vs pycolmap and kornia).
+# By default every script's --quick run (N <= 1e4, B = 100, the shipped BA problems, two camera models
+# for the floors, 40 and 100 images), into build/bench/<subject>/; `make bench FULL=1` runs them whole
+# (the growth, the peers, N = 1e6: over 45 minutes) and writes the committed results in benchmarks/.
+ifeq ($(FULL),1)
+BENCH_OUT := benchmarks
+BENCH_QUICK :=
+else
+BENCH_OUT := build/bench
+BENCH_QUICK := --quick
+endif
+# roma and pypose (peers of the rotation ops in benchmarks/ops/bench_ops.py) go in with --no-deps: both
 # declare torch, and pypose declares pytest and imports packaging (undeclared); those two come with
 # the test extra above (pytest requires packaging), roma imports torch only.
-# theseus (a peer in benchmarks/peers_ba.py and bench_refine.py) goes in with --no-deps, or pip would replace torch;
+# theseus (a peer in benchmarks/peers/peers_ba.py and bench_refine.py) goes in with --no-deps, or pip would replace torch;
 # its CHOLMOD solver is scikit-sparse 0.4 (0.5 dropped what theseus imports), built against
 # libsuitesparse-dev, which `ceres` installs. If it fails to build, the benchmark reports theseus
 # unavailable and goes on.
@@ -84,58 +93,59 @@ $(VENV)/.bench-installed: $(VENV)/.installed | ceres
 	$(PIP) install --quiet --no-deps roma==1.8.0 pypose==0.9.5
 	$(PIP) install --quiet Cython==3.3.2 urdf-parser-py==0.0.4 PyYAML lxml && \
 		$(PIP) install --quiet --no-deps --no-build-isolation scikit-sparse==0.4.16 theseus-ai==0.2.3 \
-			torchlie==0.1.0 torchkin==0.1.1 || echo "theseus not installed: benchmarks/peers_ba.py reports it unavailable"
+			torchlie==0.1.0 torchkin==0.1.1 || echo "theseus not installed: benchmarks/peers/peers_ba.py reports it unavailable"
 	touch $@
 
 bench: export TORCH_IMGEOM_FORCE_EXT = 1
 bench: ext $(VENV)/.bench-installed ceres
-	$(PY) benchmarks/run.py
-	$(PY) benchmarks/profile_floors.py
-	$(MAKE) benchmarks/layout_floor
-	benchmarks/layout_floor > benchmarks/results_layout.md
-	$(PY) benchmarks/bench_ba.py
-	$(PY) benchmarks/bench_solver_gradients.py
-	$(PY) benchmarks/bench_colmap.py
+	$(PY) benchmarks/ops/bench_ops.py $(BENCH_QUICK) --output-dir $(BENCH_OUT)/ops --refine-dir $(BENCH_OUT)/refine
+	$(PY) benchmarks/ops/profile_floors.py $(BENCH_QUICK) --output $(BENCH_OUT)/ops/results_floors.md
+	$(MAKE) benchmarks/ops/layout_floor
+	benchmarks/ops/layout_floor > $(BENCH_OUT)/ops/results_layout.md
+	$(PY) benchmarks/ba/bench_ba.py $(BENCH_QUICK) --out $(BENCH_OUT)/ba/results_ba.md
+	$(PY) benchmarks/refine/bench_solver_gradients.py $(BENCH_QUICK) --out $(BENCH_OUT)/refine/results_solver_gradients.md
+	$(PY) benchmarks/colmap/bench_colmap.py $(BENCH_QUICK) --out $(BENCH_OUT)/colmap/results_colmap.md
+	@echo "make bench: results in $(BENCH_OUT)/"
 
 # Every torch.func composition of every op on both backends, timed against the explicit Jacobians
-# (11 min here, so not part of `make bench`): benchmarks/results_transforms.md.
+# (11 min here, so not part of `make bench`): benchmarks/ops/results_transforms.md.
 bench-transforms: export TORCH_IMGEOM_FORCE_EXT = 1
 bench-transforms: ext
-	$(PY) benchmarks/bench_transforms.py
+	$(PY) benchmarks/ops/bench_transforms.py
 
-# The lane loops on rows against the same math on structure-of-arrays planes (benchmarks/layout_floor.cc):
+# The lane loops on rows against the same math on structure-of-arrays planes (benchmarks/ops/layout_floor.cc):
 # csrc's headers without torch's, linked to libtorch_cpu for SLEEF (--no-as-needed: only weak references).
 TORCH_LIB = $$($(PY) -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'lib'))")
 LAYOUT_FLOOR_FLAGS = -std=c++17 -O3 -fno-math-errno -ffp-contract=off -Wall -Wextra -Werror -Wno-psabi
 LAYOUT_FLOOR_LIBS = -Wl,--no-as-needed -L$(TORCH_LIB) -ltorch_cpu -Wl,-rpath,$(TORCH_LIB)
-benchmarks/layout_floor: benchmarks/layout_floor.cc $(EXT_SOURCES) | venv
+benchmarks/ops/layout_floor: benchmarks/ops/layout_floor.cc $(EXT_SOURCES) | venv
 	$(CXX) $(LAYOUT_FLOOR_FLAGS) -o $@ $< $(LAYOUT_FLOOR_LIBS)
 
 # `make lane-ab OLD=<git revision>`: that revision's csrc/imgeom_lane_loops.h against this checkout's, in
-# one process (benchmarks/layout_floor.cc's last table).
+# one process (benchmarks/ops/layout_floor.cc's last table).
 OLD ?= HEAD
 lane-ab: venv
 	mkdir -p build
 	git show $(OLD):csrc/imgeom_lane_loops.h > build/lane_loops_old.h
 	$(CXX) $(LAYOUT_FLOOR_FLAGS) -DIMGEOM_OLD_LANE_LOOPS='"$(CURDIR)/build/lane_loops_old.h"' -o build/lane_ab \
-		benchmarks/layout_floor.cc $(LAYOUT_FLOOR_LIBS)
+		benchmarks/ops/layout_floor.cc $(LAYOUT_FLOOR_LIBS)
 	build/lane_ab
 
-# Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ceres_bal.cc;
-# results in benchmarks/ceres_reference.md). Debian's libceres-dev (Ceres 2.1) ships no
+# Native Ceres Solver baseline for BAL bundle adjustment (benchmarks/ba/ceres_bal.cc;
+# results in benchmarks/ba/ceres_reference.md). Debian's libceres-dev (Ceres 2.1) ships no
 # pkg-config file, only a CMake config; linking -lceres is enough (libceres.so carries its
 # own dependencies), -lglog since the driver calls glog. Eigen's headers are in /usr/include/eigen3.
 CERES_CXXFLAGS := -std=c++17 -O3 -DNDEBUG -I/usr/include/eigen3
 CERES_LDLIBS := -lceres -lglog -lpthread
 
-benchmarks/ceres_bal: benchmarks/ceres_bal.cc
+benchmarks/ba/ceres_bal: benchmarks/ba/ceres_bal.cc
 	$(CXX) $(CERES_CXXFLAGS) -o $@ $< $(CERES_LDLIBS)
 
 # Installs libceres-dev only when its header is missing, then builds the driver.
 ceres:
 	test -f /usr/include/ceres/ceres.h || apt-get install -y libceres-dev || \
 		(apt-get update && apt-get install -y libceres-dev)
-	$(MAKE) benchmarks/ceres_bal
+	$(MAKE) benchmarks/ba/ceres_bal
 
 lint: venv
 	$(VENV)/bin/ruff format --check .

@@ -1,4 +1,4 @@
-"""One row of a targets table, shared by run.py and bench_refine.py (they write the same table)."""
+"""One row of a targets table, shared by ops/bench_ops.py and refine/bench_refine.py (they write the same table)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 // What the lane loops (imgeom_lane_loops.h) take besides an op's math: shared by imgeom_ops.h and
-// benchmarks/layout_floor.cc, which runs the same loops without torch.
+// benchmarks/ops/layout_floor.cc, which runs the same loops without torch.
 #pragma once
 
 #include <array>

@@ -205,7 +205,7 @@ inline int64_t store_pieces(const V* in, int64_t row, T* o, int64_t step, int64_
 // by shuffles for a full block of contiguous rows of 2-4 scalars, else lane by lane. (Rows of W or
 // more scalars loaded in pieces, as store_pieces stores them, measured mixed: 0.92x for BAL's camera
 // rows of 9 with memcpy; with load_vector 1.07-1.11x there but 0.86-0.90x for project_points in
-// double, whose loop compiled differently: benchmarks/profile.md.)
+// double, whose loop compiled differently: benchmarks/ops/profile.md.)
 template <typename V, typename T>
 inline void load_block(const T* p, int64_t stride, int64_t row, int64_t m, V* out) {
   if (m == kLanesOf<V> && stride == row && load_rows(p, row, out)) return;

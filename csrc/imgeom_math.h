@@ -845,7 +845,7 @@ struct ProjectiveOp : OpTraits {
   // 0.98-1.39x, forward+backward 0.99-1.13x). Their Jacobians in lanes lost (0.68-0.99x) with
   // rows of 8 and 24 entries going out lane by lane, and still do not pay in pieces of W
   // (store_pieces: float 1.02-1.12x, double 0.79-0.93x), so they run one element at a time
-  // (benchmarks/profile.md).
+  // (benchmarks/ops/profile.md).
   static constexpr bool kLanes = true;
   static constexpr bool kLanesJacobians = false;
   static std::vector<int64_t> out_tail(const int64_t*) { return {2}; }

@@ -179,7 +179,7 @@ inline void parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f) 
 
 // Advise transparent huge pages for the 2 MB-aligned interior of a fresh output of at least
 // 8 MB, before its first write. Why: first-touch page faults of fresh 4 kB pages dominated the
-// large kernels (a fresh 128 MB fill ~95 ms against ~17 ms on 2 MB pages, benchmarks/profile.md);
+// large kernels (a fresh 128 MB fill ~95 ms against ~17 ms on 2 MB pages, benchmarks/ops/profile.md);
 // with the kernel's THP mode "madvise" nothing else asks for them. Only this buffer is
 // advised; TORCH_IMGEOM_HUGEPAGES=0 turns it off.
 inline bool huge_pages_enabled() {

@@ -20,7 +20,7 @@ from torch_imgeom.lm import Status
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT / "examples" / "data"
-TRACES = ROOT / "benchmarks" / "ceres_traces"
+TRACES = ROOT / "benchmarks" / "ba" / "ceres_traces"
 LADYBUG = DATA / "problem-49-7776-pre.txt"
 SHRINK = DATA / "bal-ladybug-problem-49-7776-pre-shrink-1800.txt"
 DUBROVNIK = DATA / "dubrovnik-3-7-pre.txt"
@@ -33,7 +33,7 @@ def problems():
 
 
 # (file, fixed, solver, initial, final, iterations): Ceres 2.2.0 for dense_schur (the issue's table),
-# native Ceres 2.1 for iterative_schur with SCHUR_JACOBI (benchmarks/ceres_reference.md).
+# native Ceres 2.1 for iterative_schur with SCHUR_JACOBI (benchmarks/ba/ceres_reference.md).
 CERES = [
     (LADYBUG, False, "dense_schur", 8.509124607e05, 1.334431840e04, 32),
     (LADYBUG, True, "dense_schur", 8.509124607e05, 1.636727490e04, 7),
@@ -199,7 +199,7 @@ def test_robust_losses_resist_outliers():
         result = bundle_adjust_bal(p, loss=loss, loss_scale=2.0, max_iterations=100, **FIXED)
         # Plain least squares bends the scene toward the outliers down a long valley and does
         # not settle in 100 iterations; the robust losses must, at native Ceres 2.1's cost
-        # (benchmarks/ceres_bal on this problem written by write_bal: huber in 64 iterations).
+        # (benchmarks/ba/ceres_bal on this problem written by write_bal: huber in 64 iterations).
         assert result.converged or loss == "trivial", (loss, result.message)
         if loss in CERES_ROBUST:
             # Huber creeps down the valley by ~1e-6 of the cost per step until function_tolerance

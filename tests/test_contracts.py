@@ -781,17 +781,85 @@ def test_the_installed_version_is_the_package_s():
 # --- what the comments and docs name exists -----------------------------------------------------
 
 
-def test_every_test_file_a_comment_or_doc_names_exists():
-    """Comments and docs that point at a test file point at one that exists (eight once named
-    test_ops_generated.py, test_cpp.py, test_series.py and test_compile.py, none of them real)."""
-    named: dict[str, list[str]] = {}
-    sources = [ROOT / "README.md", ROOT / "Makefile", ROOT / "setup.py", ROOT / "pyproject.toml"]
+#: the repository's files a path names: a top folder, then a file with an extension (build outputs such as
+#: benchmarks/ba/ceres_bal have none, and are named as make targets)
+_NAMED_PATH = re.compile(
+    r"(?<![\w./-])((?:benchmarks|csrc|docs|examples|tests|torch_imgeom)/[\w./-]*\w\.(?:py|md|cc|h|cpp|png|json|csv))\b"
+)
+#: paths in other projects' trees, named as theirs
+_OTHER_PROJECTS = {"examples/snavely_reprojection_error.h"}  # Ceres's, in benchmarks/ba/ceres_bal.cc
+
+
+def _project_texts() -> list:
+    sources = [ROOT / "README.md", ROOT / "Makefile", ROOT / "setup.py", ROOT / "pyproject.toml", ROOT / ".ci" / "run"]
     for folder, patterns in (("torch_imgeom", ("*.py",)), ("csrc", ("*.h", "*.cpp")), ("docs", ("*.md",)),
                              ("tests", ("*.py",)), ("benchmarks", ("*.py", "*.md", "*.cc")),
                              ("examples", ("*.py",))):  # fmt: skip
         for pattern in patterns:
             sources += sorted((ROOT / folder).rglob(pattern))
-    for path in sources:
+    return sources
+
+
+def test_every_repository_path_a_comment_or_doc_names_exists():
+    """Comments, docs and scripts that name a file of this repository by its path name one that
+    exists (benchmarks/ moved into folders by subject: 144 paths were rewritten at once)."""
+    named: dict[str, list[str]] = {}
+    for path in _project_texts():
+        for name in _NAMED_PATH.findall(path.read_text(errors="replace")):
+            named.setdefault(name, []).append(str(path.relative_to(ROOT)))
+    assert "benchmarks/ba/results_ba.md" in named and "csrc/ba_minimizer.cpp" in named  # the scan reads the files
+    missing = {name: where for name, where in named.items() if not (ROOT / name).exists()}
+    assert set(missing) == _OTHER_PROJECTS, missing
+
+
+def test_every_benchmark_script_starts_from_its_folder():
+    """Each script under benchmarks/ finds what it imports from its own folder (harness.py, targets.py
+    one level up, examples/, the peers) and parses its arguments, --quick included where `make bench`
+    passes it: one process runs every script's `--help`."""
+    outside = {"ceres_bal_pyceres.py"}  # runs in a throwaway venv with pyceres and without torch (its docstring)
+    scripts = sorted(path for path in (ROOT / "benchmarks").glob("*/*.py") if path.name not in outside)
+    assert len(scripts) >= 10, scripts
+    code = textwrap.dedent(
+        """
+        import contextlib, io, runpy, sys
+        ops_folder, paths = sys.argv[1], sys.argv[2:]
+        for path in paths:
+            saved = list(sys.path)
+            sys.path.insert(0, path.rsplit("/", 1)[0])  # as `python path` puts the script's folder first
+            sys.argv = [path, "--help"]
+            out = io.StringIO()
+            try:
+                with contextlib.redirect_stdout(out):
+                    runpy.run_path(path, run_name="__main__")
+            except SystemExit as stop:
+                assert stop.code in (0, None), (path, stop.code)
+            print(path, "--quick" in out.getvalue())
+            sys.path[:] = saved
+        # every registry op reachable as the op benchmarks call it (the camera models' ops are not
+        # attributes of torch_imgeom: make bench stopped at project_simple_pinhole once)
+        sys.path.insert(0, ops_folder)
+        import bench_ops
+        from torch_imgeom._op import REGISTRY
+        assert all(callable(bench_ops.public(name)) for name in REGISTRY)
+        """
+    )
+    command = [sys.executable, "-c", code, str(ROOT / "benchmarks" / "ops"), *map(str, scripts)]
+    run = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    quick = dict(line.rsplit(" ", 1) for line in run.stdout.splitlines())
+    assert len(quick) == len(scripts), run.stdout
+    makefile = (ROOT / "Makefile").read_text()
+    for path, has_quick in quick.items():
+        name = str(pathlib.Path(path).relative_to(ROOT))
+        if f"$(PY) {name} $(BENCH_QUICK)" in makefile:
+            assert has_quick == "True", f"make bench passes --quick to {name}, which does not take it"
+
+
+def test_every_test_file_a_comment_or_doc_names_exists():
+    """Comments and docs that point at a test file point at one that exists (eight once named
+    test_ops_generated.py, test_cpp.py, test_series.py and test_compile.py, none of them real)."""
+    named: dict[str, list[str]] = {}
+    for path in _project_texts():
         for name in re.findall(r"\btest_[a-z0-9_]+\.py\b", path.read_text(errors="replace")):
             named.setdefault(name, []).append(str(path.relative_to(ROOT)))
     assert "test_contracts.py" in named and "test_transforms.py" in named  # the scan reads the files

@@ -15,7 +15,7 @@ autograd): their derivatives are taken of the torch-path formulas.
 Every function takes ``out=(value, J_1, ..., J_k)``, keyword only: the results written into
 the caller's tensors, which a Gauss-Newton or LM loop allocates once and reuses. A large fresh
 result costs page faults on its first write: the rotation matrix's ``J`` at N = 1e6 took 30-413 ms
-fresh across runs and 34 ms into reused buffers (``benchmarks/results.md``, ``jac out=``).
+fresh across runs and 34 ms into reused buffers (``benchmarks/ops/results.md``, ``jac out=``).
 ``out=`` results are not differentiable: an input that requires grad (under grad mode), a dual
 tensor or a ``torch.func`` transform raises.
 

@@ -8,7 +8,7 @@ against central differences of Newton-polished solutions to 1e-6, measured 1e-9)
 runs at its own default tolerances (ours: Ceres's; theseus: its defaults, 50 iterations); the
 error is per problem, ``|g - g_ref| / |g_ref|``, reported as median and max.
 
-    python benchmarks/bench_solver_gradients.py [--batch 256] [--points 25]
+    python benchmarks/refine/bench_solver_gradients.py [--batch 256] [--points 25]
         [--speed-batch 10000] [--speed-points 100] [--out FILE.md]
 """
 
@@ -18,14 +18,17 @@ import argparse
 import importlib.metadata
 import math
 import pathlib
+import sys
 import time
 
 import torch
 from bench_refine import _theseus_classes
-from harness import best
 
 import torch_imgeom
 from torch_imgeom.refine import refine_pose
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # benchmarks/: harness.py, targets.py
+from harness import best
 
 F64 = torch.float64
 TIGHT = {"function_tolerance": 1e-300, "gradient_tolerance": 1e-14, "parameter_tolerance": 1e-14, "max_iterations": 100}
@@ -89,7 +92,7 @@ def theseus_method(th, loss: str, mode: str):
         def _linearize_impl(s, radius):
             return torch.where(s <= radius, torch.ones_like(s), torch.sqrt(radius / s))
 
-    # theseus's normalized reprojection cost, as benchmarks/bench_refine.py builds it (Jacobians by hand).
+    # theseus's normalized reprojection cost, as benchmarks/refine/bench_refine.py builds it (Jacobians by hand).
     Reprojection = _theseus_classes(th)[1]
 
     def run(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, float, float]:
@@ -182,7 +185,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed-batch", type=int, default=10000, help="0: no speed section")
     parser.add_argument("--speed-points", type=int, default=100)
     parser.add_argument("--out", default=str(pathlib.Path(__file__).with_name("results_solver_gradients.md")))
+    parser.add_argument("--quick", action="store_true", help="--batch 64 --speed-batch 1000")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.batch, args.speed_batch = 64, 1000
     torch.set_num_threads(1)
     p = problems(args.batch, args.points)
     rows = []
@@ -215,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     header = [
         "# Gradients through pose refinement: torch_imgeom vs theseus",
         "",
-        f"`python benchmarks/bench_solver_gradients.py --batch {args.batch} --points {args.points}`: "
+        f"`python benchmarks/refine/bench_solver_gradients.py --batch {args.batch} --points {args.points}`: "
         f"B = {args.batch} noisy pose problems (10 % outliers), N = {args.points}, float64, 1 thread, torch "
         f"{torch.__version__}. Gradient of `sum(v_R * R) + sum(v_t * t)` of the refined pose with respect to the "
         "observations; error per problem against torch_imgeom's implicit gradient at tight tolerances (itself "
@@ -229,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     if args.speed_batch:
         rows += speed_rows(args.speed_batch, args.speed_points)
+    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(args.out).write_text("\n".join(header + rows) + "\n")
     print(f"wrote {args.out}")
     return 0

@@ -1,6 +1,6 @@
 """Benchmark: batched pose refinement against per-problem solvers.
 
-    python benchmarks/bench_refine.py [--sizes 100 1000 10000] [--points 100] [--max-jacrev B] [--quick]
+    python benchmarks/refine/bench_refine.py [--sizes 100 1000 10000] [--points 100] [--max-jacrev B] [--quick]
         [--output results_refine.md] [--targets-json PATH] [--threads 1] [--repeats 3]
 
 B synthetic cameras x 100 points (examples/pose_refinement.py, Gaussian noise 1e-3 in
@@ -44,8 +44,8 @@ Every method runs on one thread (``--threads``) so the per-problem loops are lik
 A method whose time, predicted linearly from the previous B, would pass its limit (theseus:
 60 s) is skipped at that B with a note.
 
-Writes benchmarks/results_refine.md (``--output``, with its targets table) and
-refine_time_vs_B.png beside it; ``--targets-json`` also writes the target rows for run.py.
+Writes benchmarks/refine/results_refine.md (``--output``, with its targets table) and
+refine_time_vs_B.png beside it; ``--targets-json`` also writes the target rows for ops/bench_ops.py.
 """
 
 import argparse
@@ -68,10 +68,10 @@ from torch_imgeom import jacobians
 from torch_imgeom.refine import levenberg_marquardt, refine_pose
 
 HERE = pathlib.Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "examples"))
+sys.path.insert(0, str(HERE.parents[1] / "examples"))
 from pose_refinement import jacrev_pose_residuals, make_pose_problems  # noqa: E402
 
-sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))  # benchmarks/: harness.py, targets.py
 from targets import target_row  # noqa: E402
 
 TOLERANCES = {"function_tolerance": 1e-6, "gradient_tolerance": 1e-10, "parameter_tolerance": 1e-8}
@@ -387,7 +387,9 @@ def main(argv=None):
     )
     parser.add_argument("--quick", action="store_true", help="B = 100 only, one run each (the latency: a median of 21)")
     parser.add_argument("--output", type=pathlib.Path, default=HERE / "results_refine.md")
-    parser.add_argument("--targets-json", type=pathlib.Path, help="also write the target rows here (for run.py)")
+    parser.add_argument(
+        "--targets-json", type=pathlib.Path, help="also write the target rows here (for ops/bench_ops.py)"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--repeats", type=int, default=3, help="best of this many runs for runs under 20 s")
     args = parser.parse_args(argv)
@@ -508,7 +510,7 @@ def target_rows(table, methods, sizes, threads, latency=None):
 def write_results(path, table, skipped, methods, sizes, points, loads, targets, repeats):
     best = f"best of {repeats} for runs under 20 s (one run above)" if repeats > 1 else "one run each"
     lines = [
-        "## Batched pose refinement (`benchmarks/bench_refine.py`)",
+        "## Batched pose refinement (`benchmarks/refine/bench_refine.py`)",
         "",
         f"B cameras x {points} points, float64, noise 1e-3 (normalized units), the same starts for every "
         f"method; {platform.machine()}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}. "

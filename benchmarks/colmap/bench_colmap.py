@@ -1,6 +1,6 @@
 """COLMAP's cameras and bundle adjustment, side by side with pycolmap 4.2.1 (and kornia's distortion).
 
-    python benchmarks/bench_colmap.py [--full] [--out benchmarks/results_colmap.md]
+    python benchmarks/colmap/bench_colmap.py [--full] [--out benchmarks/colmap/results_colmap.md]
 
 1. Projections at N = 1e6 (OPENCV, OPENCV_FISHEYE; float32 and float64; 1 and 2 threads): our
    C++ kernels (value; value + both Jacobians; forward + backward of a sum), the torch path's
@@ -20,13 +20,16 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import sys
 import tempfile
 import time
 
 import torch
-from harness import best
 
 from torch_imgeom import cameras, colmap
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # benchmarks/: harness.py, targets.py
+from harness import best
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -40,10 +43,14 @@ PARAMS = {
 }
 
 
-def _camera_points(seed: int, n: int = 1_000_000) -> torch.Tensor:
-    """``n`` camera points in front of the camera, within ~40 degrees of the axis, float64."""
+#: points per projection table (``--quick``: 1e5)
+POINTS = {"n": 1_000_000}
+
+
+def _camera_points(seed: int) -> torch.Tensor:
+    """``POINTS["n"]`` camera points in front of the camera, within ~40 degrees of the axis, float64."""
     g = torch.Generator().manual_seed(seed)
-    X = torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.3
+    X = torch.randn(POINTS["n"], 3, generator=g, dtype=torch.float64) * 0.3
     X[:, 2] = 1 + X[:, 2].abs()
     return X
 
@@ -55,7 +62,7 @@ def projections(lines: list[str]) -> None:
     X = _camera_points(seed=0)
     setups = {name: PARAMS[name] for name in ("OPENCV", "OPENCV_FISHEYE")}
     lines += [
-        "## Projections, N = 1e6 (ms, best of 5)",
+        f"## Projections, N = {POINTS['n']:.0e} (ms, best of 5)",
         "",
         "| model | dtype | threads | ours value | ours value + Jacobians | ours value + Jacobians, out= "
         "| ours fwd+bwd | torch path Jacobians | kornia fwd+bwd | pycolmap img_from_cam | kornia / ours fwd+bwd "
@@ -156,7 +163,7 @@ def jacobians_vs_autograd(lines: list[str]) -> None:
     X = _camera_points(seed=0)
     torch.set_num_threads(1)
     lines += [
-        "## Value + Jacobians against autograd, N = 1e6, 1 thread (ms)",
+        f"## Value + Jacobians against autograd, N = {POINTS['n']:.0e}, 1 thread (ms)",
         "",
         "The peer is kornia's `distort_points` for OPENCV and a plain-torch fisheye in kornia's style for",
         "OPENCV_FISHEYE (kornia has none). `vmap(jacrev)` gives the same outputs as ours (x, J_params",
@@ -227,7 +234,7 @@ def unprojections(lines: list[str]) -> None:
     X = _camera_points(seed=1)
     setups = PARAMS
     lines += [
-        "## Unprojections, N = 1e6, 1 thread (ms, best of 3)",
+        f"## Unprojections, N = {POINTS['n']:.0e}, 1 thread (ms, best of 3)",
         "",
         "| model | dtype | ours value | ours value + Jacobians | ours fwd+bwd | torch path value "
         "| pycolmap cam_from_img | kornia undistort fwd+bwd | pycolmap / ours value | torch path / ours value "
@@ -373,10 +380,16 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--full", action="store_true", help="bundle adjustment up to 1,000 images")
+    parser.add_argument(
+        "--quick", action="store_true", help="projection tables at N = 1e5, bundle adjustment of 40 and 100 images only"
+    )
     parser.add_argument("--out", default=str(HERE / "results_colmap.md"))
     parser.add_argument("--skip-projections", action="store_true")
     parser.add_argument("--skip-ba", action="store_true", help="the camera tables only")
     args = parser.parse_args()
+    if args.quick:
+        POINTS["n"] = 100_000
+    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "2")
     lines = ["# COLMAP cameras and bundle adjustment vs pycolmap", "", f"Machine: {os.cpu_count()} cores (shared).", ""]
     if not args.skip_projections:
@@ -384,8 +397,9 @@ def main() -> None:
         jacobians_vs_autograd(lines)
         unprojections(lines)
     if not args.skip_ba:
-        rows = bundle_adjustment(lines, [40, 100, 200, 400] + ([1000] if args.full else []))
-        plot(rows, HERE / "results_colmap_ba.png")
+        sizes = [40, 100] if args.quick else [40, 100, 200, 400] + ([1000] if args.full else [])
+        rows = bundle_adjustment(lines, sizes)
+        plot(rows, pathlib.Path(args.out).parent / "results_colmap_ba.png")
         lines.append("![time against images](results_colmap_ba.png)")
     pathlib.Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")

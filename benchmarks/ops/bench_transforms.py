@@ -1,6 +1,6 @@
 """The transform matrix, timed: every composition of ``torch_imgeom._compositions`` on every op, both backends.
 
-    python benchmarks/bench_transforms.py [--n 10000] [--all-cameras] [--out benchmarks/results_transforms.md]
+    python benchmarks/ops/bench_transforms.py [--n 10000] [--all-cameras] [--out benchmarks/ops/results_transforms.md]
                                           [--ops NAME ...] [--compositions NAME ...]
 
 Each cell is the time of one call of the composition over a batch of ``n`` samples (float64, 1
@@ -17,16 +17,18 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import sys
 
 import torch
-from harness import best
 
 import torch_imgeom
 from torch_imgeom import _compositions as comp
 from torch_imgeom._op import REGISTRY, sample_inputs
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # benchmarks/: harness.py, targets.py
+from harness import CAMERA_REPRESENTATIVES, best, is_camera_model_op
+
 HERE = pathlib.Path(__file__).resolve().parent
-CAMERA_REPRESENTATIVES = ("project_opencv", "unproject_opencv")
 #: the batch divisor of a family (the rest: 1)
 SMALLER = {"second": 10, "third": 100}
 
@@ -34,12 +36,7 @@ SMALLER = {"second": 10, "third": 100}
 def ops(all_cameras: bool) -> list:
     chosen = []
     for op in REGISTRY.values():
-        camera = op.name.startswith(("project_", "unproject_")) and op.name not in (
-            "project_points",
-            "project_points_normalized",
-            "project_points_bal",
-        )
-        if camera and not all_cameras and op.name not in CAMERA_REPRESENTATIVES:
+        if is_camera_model_op(op.name) and not all_cameras and op.name not in CAMERA_REPRESENTATIVES:
             continue
         chosen.append(op)
     return chosen
@@ -62,7 +59,7 @@ def main() -> None:
         f"Batch of {args.n} samples (second orders: {args.n // 10}, third: {args.n // 100}), float64, 1 thread, "
         "best of 3 (second and third orders: one run after a warm one). "
         "Each cell: the composition's time over the explicit Jacobians' (`jacobians.<op>`) on the same batch "
-        "and backend; `explicit` in ms. `benchmarks/bench_transforms.py` made it.",
+        "and backend; `explicit` in ms. `benchmarks/ops/bench_transforms.py` made it.",
         "",
         "| op | backend | explicit ms | " + " | ".join(names) + " |",
         "|---|---|---|" + "---|" * len(names),

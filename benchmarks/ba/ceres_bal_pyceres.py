@@ -8,8 +8,8 @@ does. Slow (a Python call per residual block and evaluation) but for a reference
 
 Needs numpy and pyceres only, never torch; run it in a throwaway environment:
     python3 -m venv /tmp/pyceres-venv && /tmp/pyceres-venv/bin/pip install pyceres
-    /tmp/pyceres-venv/bin/python benchmarks/ceres_bal_pyceres.py examples/data/problem-49-7776-pre.txt \
-        --trace benchmarks/ceres_traces/problem-49-7776-pre-full-dense_schur-pyceres.csv
+    /tmp/pyceres-venv/bin/python benchmarks/ba/ceres_bal_pyceres.py examples/data/problem-49-7776-pre.txt \
+        --trace benchmarks/ba/ceres_traces/problem-49-7776-pre-full-dense_schur-pyceres.csv
 Output lines as ceres_bal's: iterations, termination, initial cost, final cost, time.
 """
 

@@ -1,9 +1,9 @@
-"""Runs the native Ceres baseline (benchmarks/ceres_bal) over the shipped BAL problems.
+"""Runs the native Ceres baseline (benchmarks/ba/ceres_bal) over the shipped BAL problems.
 
 Prints a markdown table (initial and final cost, iterations, termination, best-of-N wall
 time of ceres::Solve, /proc/loadavg before and after each configuration) and, with
---traces, writes the per-iteration "iter," lines of selected runs to benchmarks/ceres_traces/.
-Build the driver first: `make ceres`. Results: benchmarks/ceres_reference.md.
+--traces, writes the per-iteration "iter," lines of selected runs to benchmarks/ba/ceres_traces/.
+Build the driver first: `make ceres`. Results: benchmarks/ba/ceres_reference.md.
 """
 
 import argparse
@@ -11,10 +11,10 @@ import pathlib
 import subprocess
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-BIN = ROOT / "benchmarks" / "ceres_bal"
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+BIN = ROOT / "benchmarks" / "ba" / "ceres_bal"
 DATA = ROOT / "examples" / "data"
-TRACES = ROOT / "benchmarks" / "ceres_traces"
+TRACES = ROOT / "benchmarks" / "ba" / "ceres_traces"
 FILES = ["problem-49-7776-pre.txt", "bal-ladybug-problem-49-7776-pre-shrink-1800.txt", "dubrovnik-3-7-pre.txt"]
 MODES = {"full": [], "fixed": ["--fix-intrinsics", "--fix-first-camera"]}
 SOLVERS = ["dense_schur", "iterative_schur", "sparse_schur"]
@@ -47,7 +47,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--traces", action="store_true", help="write benchmarks/ceres_traces/*.csv")
+    parser.add_argument("--traces", action="store_true", help="write benchmarks/ba/ceres_traces/*.csv")
     args = parser.parse_args()
     if not BIN.exists():
         sys.exit(f"{BIN} missing: run `make ceres` first")

@@ -17,7 +17,7 @@
 // "last_iteration: N" (summary.iterations.size() - 1), "termination: NAME", and last the three
 // lines "initial cost: %.9e", "final cost: %.9e", "time: %.6f s" (wall seconds of ceres::Solve).
 //
-// Build: make benchmarks/ceres_bal (needs libceres-dev; `make ceres` installs it when missing).
+// Build: make benchmarks/ba/ceres_bal (needs libceres-dev; `make ceres` installs it when missing).
 
 #include <chrono>
 #include <cstdio>

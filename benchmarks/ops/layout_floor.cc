@@ -7,7 +7,7 @@
 //            and block, one vector store per output component, nothing moved between lanes;
 //
 // against the memory-traffic bound (the bytes read and written over this run's copy bandwidth, as
-// benchmarks/run.py computes it). Matrix arguments (A, P, H) are shared by the batch, as in run.py.
+// benchmarks/ops/bench_ops.py computes it). Matrix arguments (A, P, H) are shared by the batch, as in bench_ops.py.
 // planes and rows give the same bits (checked here), so the comparison is of layouts only.
 //
 // The same for the backward (vjp_block: the inputs and the incoming gradient read, a gradient written
@@ -16,7 +16,7 @@
 // Jacobian kernel runs in lanes, kLanesJacobians). The forward+backward table adds the two, as the
 // targets of issue 9 count them.
 //
-// Built and run by `make bench` (the Makefile's benchmarks/layout_floor target; it links torch's
+// Built and run by `make bench` (the Makefile's benchmarks/ops/layout_floor target; it links torch's
 // libtorch_cpu for SLEEF's sin and cos, as the extension does). Prints a markdown table.
 //
 // `make lane-ab OLD=<git revision>` builds it with that revision's csrc/imgeom_lane_loops.h as a second
@@ -32,11 +32,11 @@
 #include <string>
 #include <vector>
 
-#include "../csrc/imgeom_lane_inputs.h"
-#include "../csrc/imgeom_math.h"
+#include "../../csrc/imgeom_lane_inputs.h"
+#include "../../csrc/imgeom_math.h"
 
 namespace imgeom {
-#include "../csrc/imgeom_lanes_avx2.h"  // the lane loops' AVX2 copy, as the extension compiles it
+#include "../../csrc/imgeom_lanes_avx2.h"  // the lane loops' AVX2 copy, as the extension compiles it
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
 #ifdef IMGEOM_OLD_LANE_LOOPS

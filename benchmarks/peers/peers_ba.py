@@ -43,7 +43,7 @@ its own ``pycolmap.pyceres`` options, so no standalone pyceres). scikit-sparse m
 other declared requirements (differentiable-robot-model, pybind11, pytest, semantic-version) are
 not needed to import it or run its LM; torchkin's import needs urdf-parser-py.
 
-Usage: ``python benchmarks/peers_ba.py FILE [--fix-intrinsics] [--fix-first-camera] [--threads N]
+Usage: ``python benchmarks/peers/peers_ba.py FILE [--fix-intrinsics] [--fix-first-camera] [--threads N]
 [--peers pycolmap,theseus] [--max-iterations N] [--theseus-damping L] [--json]``, one line per peer.
 """
 
