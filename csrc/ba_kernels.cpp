@@ -233,12 +233,12 @@ std::tuple<Tensor, Tensor> ba_back_substitute(const Tensor& Jc_in, const Tensor&
         z1 += Jo[nc + a] * yc[k * nc + a];
       }
     };
-    Chunks ch(Nf);
+    const Chunks ch = Chunks::balanced(Nf, 64, [&](int64_t p) { return off[p + 1] - off[p] + 1; });  // by observations
     std::vector<double> part(ch.count, 0.0);
     ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
         double acc = 0;
-        for (int64_t p = ch.begin(c, Nf); p < ch.end(c, Nf); ++p) {
+        for (int64_t p = ch.begin(c); p < ch.end(c); ++p) {
           scalar_t v[3] = {et[3 * p], et[3 * p + 1], et[3 * p + 2]};
           for (int64_t i = off[p]; i < off[p + 1]; ++i) {
             const int64_t ob = order[i];
@@ -303,12 +303,12 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
         for (int64_t q = 0; q < nc; ++q) s += Fp[k * nc * nc + a * nc + q] * xv[k * nc + q];
         o[k * nc + a] = s;
       }
-    Chunks ch(Nf);
+    const Chunks ch = Chunks::balanced(Nf, 64, [&](int64_t p) { return off[p + 1] - off[p] + 1; });  // by observations
     std::vector<scalar_t> part(ch.count * Cf * nc, scalar_t(0));
     ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
         scalar_t* acc = part.data() + c * Cf * nc;
-        for (int64_t p = ch.begin(c, Nf); p < ch.end(c, Nf); ++p) {
+        for (int64_t p = ch.begin(c); p < ch.end(c); ++p) {
           scalar_t u[3] = {0, 0, 0};
           for (int64_t i = off[p]; i < off[p + 1]; ++i) {
             const int64_t ob = order[i], k = cam[ob];
@@ -377,7 +377,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
         scalar_t* nrm = part_norm.data() + c * Cf * nc;
         scalar_t* grd = part_grad.data() + c * Cf * nc;
         bool ok = true;
-        for (int64_t o = ch.begin(c, O); o < ch.end(c, O); ++o) {
+        for (int64_t o = ch.begin(c); o < ch.end(c); ++o) {
           const int64_t k = cam[o];
           const scalar_t r0 = rv[2 * o], r1 = rv[2 * o + 1];
           ok = ok && std::isfinite(r0) && std::isfinite(r1);

@@ -56,7 +56,7 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
       for (int64_t c = c0; c < c1; ++c) {
         T* __restrict F = part_ftf.data() + c * Cf * nc * nc;
         T* __restrict b = part_ftr.data() + c * dim;
-        for (int64_t o = ch.begin(c, O); o < ch.end(c, O); ++o) {
+        for (int64_t o = ch.begin(c); o < ch.end(c); ++o) {
           const int64_t k = cam[o];
           if (k < 0) continue;
           const T* __restrict J = Jc + o * jrow;
@@ -79,8 +79,13 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
     for (int64_t k = 0; k < Cf; ++k)
       for (int a = 0; a < nc; ++a) ftf[k * nc * nc + a * nc + a] += Dc2[k * nc + a];
   }
-  // The points, one by one.
-  Chunks ch(Nf);
+  // The points, one by one, in chunks of equal work: a point of k observations updates k (k + 1) / 2
+  // camera pairs of S (3 nc^2 flops each; only the k diagonal ones without S) and does about
+  // 18 nc + 18 flops per observation.
+  const Chunks ch = Chunks::balanced(Nf, 64, [&](int64_t p) {
+    const int64_t k = offsets[p + 1] - offsets[p];
+    return (dense || sparse ? k * (k + 1) / 2 : k) * 3 * nc * nc + k * (18 * nc + 18);
+  });
   const int64_t s_size = dense ? dim * dim : (sparse ? num_pairs * nc * nc : 0);
   auto slot = [&](int64_t ki, int64_t kj) -> int64_t {  // the pair's block, -1 if not listed
     const int64_t* first = pair_columns + pair_offsets[ki];
@@ -99,7 +104,7 @@ void eliminate(const T* __restrict Jc, const T* __restrict Jp, const T* __restri
       T* b = part_rhs.data() + c * dim;
       T* B = part_blocks.data() + c * Cf * nc * nc;
       T* Sc = !(dense || sparse) ? nullptr : (c == 0 ? S : part_S.data() + (c - 1) * s_size);
-      for (int64_t p = ch.begin(c, Nf); p < ch.end(c, Nf); ++p) {
+      for (int64_t p = ch.begin(c); p < ch.end(c); ++p) {
         const int64_t first = offsets[p], last = offsets[p + 1];
         T V[9] = {Dp2[3 * p], 0, 0, 0, Dp2[3 * p + 1], 0, 0, 0, Dp2[3 * p + 2]};
         T e[3] = {0, 0, 0};

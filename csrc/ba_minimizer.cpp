@@ -106,7 +106,7 @@ std::array<double, K> chunked_sums(int64_t n, const F& f) {
   ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
     for (int64_t c = c0; c < c1; ++c) {
       std::array<double, K> acc{};
-      for (int64_t i = ch.begin(c, n); i < ch.end(c, n); ++i) f(i, acc);
+      for (int64_t i = ch.begin(c); i < ch.end(c); ++i) f(i, acc);
       part[c] = acc;
     }
   });

@@ -153,16 +153,43 @@ inline void run_chunks(int64_t count, const F& fn) {
 
 // [0, n) split into at most one chunk per thread of at least `grain` items each (one chunk when
 // n < grain), for loops that give every chunk its own accumulator and sum them in chunk order:
-// the split depends on n, the grain and the thread count only, so the sums are deterministic.
+// the split depends on n, the grain, the thread count and the items' costs only, so the sums are
+// deterministic. Equal item counts, or (balanced) equal shares of a cost per item: a static split
+// is only as fast as its costliest chunk (bundle adjustment's points: Ladybug's first half of the
+// points holds 77% of the Schur complement's work, which capped 2 threads at 1.3x).
 struct Chunks {
   int64_t count;
-  int64_t size;
-  explicit Chunks(int64_t n, int64_t grain = 64) {
-    count = std::max<int64_t>(1, std::min<int64_t>(kernel_threads(), (n + grain - 1) / grain));
-    size = (n + count - 1) / count;
+  std::vector<int64_t> bounds;  // count + 1: chunk c is [bounds[c], bounds[c + 1])
+
+  explicit Chunks(int64_t n, int64_t grain = 64) : count(chunk_count(n, grain)), bounds(count + 1) {
+    const int64_t size = (n + count - 1) / count;
+    for (int64_t c = 0; c <= count; ++c) bounds[c] = std::min(n, c * size);
   }
-  int64_t begin(int64_t c, int64_t n) const { return std::min(n, c * size); }
-  int64_t end(int64_t c, int64_t n) const { return std::min(n, (c + 1) * size); }
+
+  // cost(i) >= 0 of item i; each chunk gets about total / count of it (items stay in order).
+  template <typename F>
+  static Chunks balanced(int64_t n, int64_t grain, const F& cost) {
+    Chunks ch(n, grain);
+    if (ch.count == 1) return ch;
+    double total = 0;
+    for (int64_t i = 0; i < n; ++i) total += static_cast<double>(cost(i));
+    double before = 0;
+    int64_t c = 1;
+    for (int64_t i = 0; i < n && c < ch.count; ++i) {
+      while (c < ch.count && before >= total * static_cast<double>(c) / static_cast<double>(ch.count)) ch.bounds[c++] = i;
+      before += static_cast<double>(cost(i));
+    }
+    for (; c < ch.count; ++c) ch.bounds[c] = n;
+    return ch;
+  }
+
+  int64_t begin(int64_t c) const { return bounds[c]; }
+  int64_t end(int64_t c) const { return bounds[c + 1]; }
+
+ private:
+  static int64_t chunk_count(int64_t n, int64_t grain) {
+    return std::max<int64_t>(1, std::min<int64_t>(kernel_threads(), (n + grain - 1) / grain));
+  }
 };
 
 // at::parallel_for's contract: f(b, e) over [begin, end) in blocks of at least `grain`

@@ -24,6 +24,7 @@ TRACES = ROOT / "benchmarks" / "ba" / "ceres_traces"
 LADYBUG = DATA / "problem-49-7776-pre.txt"
 SHRINK = DATA / "bal-ladybug-problem-49-7776-pre-shrink-1800.txt"
 DUBROVNIK = DATA / "dubrovnik-3-7-pre.txt"
+F64 = torch.float64
 FIXED = {"fix_intrinsics": True, "fixed_cameras": [0]}
 
 
@@ -225,6 +226,48 @@ def test_threads_change_rounding_only():
         torch.set_num_threads(before)
     assert results[0].iterations == results[1].iterations
     assert results[0].final_cost == pytest.approx(results[1].final_cost, rel=1e-9)
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+def test_the_point_kernels_split_skewed_tracks_by_work_and_cover_every_point():
+    """The per-point kernels split the points into chunks of equal work (csrc/imgeom_parallel.h's
+    Chunks::balanced), not equal counts: with one point of 300 observations among 600 of two, every
+    thread count gives 1 thread's results (a point dropped or counted twice would not) and the same
+    bits every time."""
+    ops = torch.ops.torch_imgeom
+    g = torch.Generator().manual_seed(11)
+    C, nc = 6, 9
+    tracks = [300] + [2] * 600 + [40] * 3
+    cam = torch.cat([torch.arange(k) % C for k in tracks])
+    cam[5::97] = -1  # some observations of fixed cameras
+    offsets = torch.tensor([0, *torch.tensor(tracks).cumsum(0).tolist()])
+    num_obs, Nf = int(offsets[-1]), len(tracks)
+    order = torch.randperm(num_obs, generator=g)  # observations stored in another order than the points'
+    obs_camera = torch.empty_like(cam)
+    obs_camera[order] = cam
+    Jc, Jp = (torch.randn(num_obs, 2, k, generator=g, dtype=F64) for k in (nc, 3))
+    r = torch.randn(num_obs, 2, generator=g, dtype=F64)
+    Dc, Dp = torch.rand(C, nc, generator=g, dtype=F64) + 0.5, torch.rand(Nf, 3, generator=g, dtype=F64) + 0.5
+    y = torch.randn(C * nc, generator=g, dtype=F64)
+
+    def kernels() -> list[torch.Tensor]:
+        S, rhs, blocks, ftf, inv, etr = ops.ba_eliminate(Jc, Jp, r, obs_camera, order, offsets, Dc, Dp, C, True)
+        _, rhs_i, blocks_i, *_ = ops.ba_eliminate(Jc, Jp, r, obs_camera, order, offsets, Dc, Dp, C, False)
+        points, model = ops.ba_back_substitute(Jc, Jp, r, obs_camera, order, offsets, inv, etr, y)
+        matvec = ops.ba_schur_matvec(Jc, Jp, obs_camera, order, offsets, inv, ftf, y)
+        return [S, rhs, blocks, inv, etr, rhs_i, blocks_i, points, model, matvec]
+
+    previous = ops._set_kernel_threads(1)
+    try:
+        one = kernels()
+        for threads in (2, 3, 8):
+            ops._set_kernel_threads(threads)
+            first, again = kernels(), kernels()
+            for a, b, ref in zip(first, again, one, strict=True):
+                assert torch.equal(a, b), threads
+                torch.testing.assert_close(a, ref, rtol=1e-12, atol=1e-12 * float(ref.abs().max()))
+    finally:
+        ops._set_kernel_threads(previous)
 
 
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
