@@ -102,7 +102,7 @@ bench: ext $(VENV)/.bench-installed ceres
 	$(PY) benchmarks/ops/profile_floors.py $(BENCH_QUICK) --output $(BENCH_OUT)/ops/results_floors.md
 	$(MAKE) benchmarks/ops/layout_floor
 	benchmarks/ops/layout_floor > $(BENCH_OUT)/ops/results_layout.md
-	$(PY) benchmarks/ba/bench_ba.py $(BENCH_QUICK) --out $(BENCH_OUT)/ba/results_ba.md
+	$(PY) benchmarks/ba/bench_ba.py $(BENCH_QUICK) --out $(BENCH_OUT)/ba/results_ba.md --json $(BENCH_OUT)/ba/results_ba.json
 	$(PY) benchmarks/refine/bench_solver_gradients.py $(BENCH_QUICK) --out $(BENCH_OUT)/refine/results_solver_gradients.md
 	$(PY) benchmarks/colmap/bench_colmap.py $(BENCH_QUICK) --out $(BENCH_OUT)/colmap/results_colmap.md
 	@echo "make bench: results in $(BENCH_OUT)/"

@@ -294,6 +294,25 @@ def plot_growth(rows: list[dict], path: pathlib.Path) -> None:
 # --- report ----------------------------------------------------------------------------------
 
 
+def _scaling_table(shipped_rows: list[dict]) -> list[str]:
+    """1 thread's time over 2 threads' for each side, where both were measured (the issue's target:
+    >= 1.7x on Ladybug full; docs/bundle_adjustment.md says where it stops)."""
+    by = {(r["problem"], r["mode"], r["solver"], r["threads"]): r for r in shipped_rows}
+    lines = [
+        "### 2 threads against 1 (1-thread time / 2-thread time, same run)",
+        "",
+        "| problem | mode | solver | Ceres | ours |",
+        "|---|---|---|---|---|",
+    ]
+    for (problem, mode, solver, threads), one in by.items():
+        two = by.get((problem, mode, solver, 2))
+        if threads != 1 or two is None:
+            continue
+        ceres, ours = (one[side]["time"] / two[side]["time"] for side in ("ceres", "ours"))
+        lines.append(f"| {problem} | {mode} | {solver} | {ceres:.2f} | {ours:.2f} |")
+    return [*lines, ""] if len(lines) > 4 else []
+
+
 def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[dict]) -> str:
     lines = [
         "# Bundle adjustment: torch_imgeom.ba vs native Ceres",
@@ -321,7 +340,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
                 f"| {c['final_cost']:.9e} ({c['iterations']}) | {o['final_cost']:.9e} ({o['iterations']}) "
                 f"| {1e3 * c['time']:.2f} | {1e3 * o['time']:.2f} | {c['time'] / o['time']:.2f} |"
             )
-        lines.append("")
+        lines += ["", *_scaling_table(shipped_rows)]
     if peer_rows:
         lines += [
             "## Peers (1 thread)",
