@@ -15,6 +15,7 @@
 // torch sums are.
 #include <ATen/ATen.h>
 #include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/native/BatchLinearAlgebra.h>
 #include <torch/library.h>
 
 #include "ba_kernels.h"
@@ -309,7 +310,7 @@ struct Minimizer {
   const Options& o;
   bool dense;  // dense_schur, else iterative_schur
   std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
-  Tensor cameras, points, camera_scale, point_scale, factor, info;
+  Tensor cameras, points, camera_scale, point_scale;
   Linearization here;
   Scaled scaled;
   Strategy<T> strategy;
@@ -461,15 +462,20 @@ struct Minimizer {
       if (!::imgeom::cholesky_solve<0>(S.template const_data_ptr<T>(), rhs.template const_data_ptr<T>(), S.size(0), y.mutable_data_ptr<T>()))
         return false;
     } else {
-      // the factor column-major and kept (LAPACK's layout, no page faults at every step)
-      if (!factor.defined() || factor.sizes() != S.sizes()) {
-        factor = at::empty_strided(S.sizes(), {1, S.size(0)}, S.options());
-        info = at::empty({}, S.options().dtype(at::kInt));
-      }
-      at::linalg_cholesky_ex_out(factor, info, S);
-      if (info.item<int>() != 0) return false;
-      const Tensor half = at::linalg_solve_triangular(factor, rhs.unsqueeze(-1), /*upper=*/false);
-      y = at::linalg_solve_triangular(factor.mT(), half, /*upper=*/true).squeeze(-1);
+      // LAPACK's potrf on S in place (S is this step's own): S's row-major lower triangle is, read
+      // column-major, the upper triangle of the same symmetric matrix (uplo 'U', no copy), then
+      // U^T z = rhs and U y = z. Why not linalg_cholesky_ex: it zeroes the factor's other triangle
+      // row by row across a column-major layout (apply_triu_tril, about 2 ms of a 60 ms Ladybug
+      // iteration, serial), and each triangular solve was a dispatch with its own checks.
+      TORCH_CHECK(S.is_contiguous() && S.size(0) <= std::numeric_limits<int>::max(), "ba_minimize: S layout");
+      const int n = static_cast<int>(S.size(0));
+      T* U = S.template mutable_data_ptr<T>();
+      int status = 0;
+      at::native::lapackCholesky<T>('U', n, U, n, &status);
+      if (status != 0) return false;
+      y = rhs.clone();
+      at::native::blasTriangularSolve<T>('L', 'U', 'T', 'N', n, 1, U, n, y.mutable_data_ptr<T>(), n);
+      at::native::blasTriangularSolve<T>('L', 'U', 'N', 'N', n, 1, U, n, y.mutable_data_ptr<T>(), n);
     }
     const T* yp = y.const_data_ptr<T>();
     for (int64_t i = 0; i < y.numel(); ++i)
