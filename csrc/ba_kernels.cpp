@@ -40,6 +40,11 @@ namespace {
 using at::Tensor;
 using ::imgeom::Chunks;
 
+// The points in chunks of equal observation counts, for loops that cost the same per observation.
+Chunks points_by_observations(const int64_t* offsets, int64_t Nf) {
+  return Chunks::balanced(Nf, 64, [&](int64_t p) { return offsets[p + 1] - offsets[p] + 1; });
+}
+
 bool use_avx2() {
 #ifdef IMGEOM_BA_AVX2
   return avx2_enabled();
@@ -233,7 +238,7 @@ std::tuple<Tensor, Tensor> ba_back_substitute(const Tensor& Jc_in, const Tensor&
         z1 += Jo[nc + a] * yc[k * nc + a];
       }
     };
-    const Chunks ch = Chunks::balanced(Nf, 64, [&](int64_t p) { return off[p + 1] - off[p] + 1; });  // by observations
+    const Chunks ch = points_by_observations(off, Nf);
     std::vector<double> part(ch.count, 0.0);
     ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
@@ -303,7 +308,7 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
         for (int64_t q = 0; q < nc; ++q) s += Fp[k * nc * nc + a * nc + q] * xv[k * nc + q];
         o[k * nc + a] = s;
       }
-    const Chunks ch = Chunks::balanced(Nf, 64, [&](int64_t p) { return off[p + 1] - off[p] + 1; });  // by observations
+    const Chunks ch = points_by_observations(off, Nf);
     std::vector<scalar_t> part(ch.count * Cf * nc, scalar_t(0));
     ::imgeom::parallel_for(0, ch.count, 1, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {

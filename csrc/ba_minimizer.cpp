@@ -94,8 +94,9 @@ struct Loss {
 inline double finite_or_inf(double v) { return std::isfinite(v) ? v : std::numeric_limits<double>::infinity(); }
 
 // The reduced camera systems up to this size are factored here, above it by LAPACK: a small
-// one's LAPACK calls (cholesky_ex and two solve_triangular, with their views) cost more than
-// its arithmetic (dubrovnik-3-7: n = 12).
+// one's LAPACK calls cost more than its arithmetic (dubrovnik-3-7, n = 12: measured when that
+// path was cholesky_ex and two solve_triangular with their views; the direct potrf/trsm calls
+// that replaced them are not timed against this one at small n).
 constexpr int64_t kSmallSystem = 64;
 
 // Deterministic parallel sums over [0, n): f(i, sums) adds into K doubles, per chunk of at least
