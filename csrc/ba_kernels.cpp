@@ -350,9 +350,12 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
 
 // Scaled Jacobians (columns times camera_scale / point_scale), the squared column norms of the
 // scaled Jacobian, the gradient J^T r of the unscaled one, and whether everything is finite.
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
+// in_place: the scaled Jacobians overwrite Jc_in and Jp_in (contiguous), and are returned. Safe:
+// each entry is read (for the checks, the norms and the gradient) before its own slot is written.
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_scale(
     const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera, const Tensor& point_order,
-    const Tensor& point_offsets, const Tensor& camera_scale_in, const Tensor& point_scale_in) {
+    const Tensor& point_offsets, const Tensor& camera_scale_in, const Tensor& point_scale_in, bool in_place) {
+  TORCH_CHECK(!in_place || (Jc_in.is_contiguous() && Jp_in.is_contiguous()), "ba_scale: in place needs contiguous Jacobians");
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
   check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
   const int64_t O = Jc.size(0), nc = Jc.size(2), Nf = point_offsets.size(0) - 1;
@@ -364,7 +367,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
         "residuals (O, 2), camera_scale and point_scale of J_camera's dtype");
   check_indices(obs_camera, point_order, point_offsets, Cf);
   const Tensor cs = camera_scale_in.contiguous(), ps = point_scale_in.contiguous();
-  Tensor Jcs = at::empty_like(Jc), Jps = at::empty_like(Jp);
+  Tensor Jcs = in_place ? Jc : at::empty_like(Jc), Jps = in_place ? Jp : at::empty_like(Jp);
   Tensor cnorm = at::zeros({Cf, nc}, Jc.options()), pnorm = at::zeros({Nf, 3}, Jc.options());
   Tensor cgrad = at::zeros({Cf, nc}, Jc.options()), pgrad = at::zeros({Nf, 3}, Jc.options());
   bool finite = true;
@@ -435,6 +438,12 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
   return {Jcs, Jps, cnorm, pnorm, cgrad, pgrad, at::scalar_tensor(finite, at::kBool)};
 }
 
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
+    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
+    const Tensor& point_offsets, const Tensor& camera_scale, const Tensor& point_scale) {
+  return run_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale, false);
+}
+
 }  // namespace
 
 // ba_kernels.h: the kernels as ba_minimizer.cpp's loop calls them.
@@ -445,10 +454,12 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> eliminate_dense(
                       true);
 }
 
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> scale(
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor> scale_in_place(
     const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
     const Tensor& point_offsets, const Tensor& camera_scale, const Tensor& point_scale) {
-  return ba_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale);
+  auto [Jcs, Jps, cn, pn, cg, pg, finite] =
+      run_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale, true);
+  return {cn, pn, cg, pg, finite};
 }
 
 std::tuple<Tensor, Tensor> back_substitute(const Tensor& Jc, const Tensor& Jp, const Tensor& r,

@@ -16,8 +16,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     const at::Tensor& point_order, const at::Tensor& point_offsets, const at::Tensor& camera_damping,
     const at::Tensor& point_damping, int64_t num_cameras);
 
-// ba_scale: (scaled Jc, scaled Jp, camera norms, point norms, camera gradient, point gradient, finite).
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> scale(
+// ba_scale with the scaled Jacobians written over Jc and Jp (contiguous), where the op returns
+// new tensors: (camera norms, point norms, camera gradient, point gradient, finite). The loop's
+// Jacobians are its own, and a copy of them was the largest allocation of a large solve.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> scale_in_place(
     const at::Tensor& Jc, const at::Tensor& Jp, const at::Tensor& r, const at::Tensor& obs_camera,
     const at::Tensor& point_order, const at::Tensor& point_offsets, const at::Tensor& camera_scale,
     const at::Tensor& point_scale);

@@ -120,14 +120,20 @@ std::array<double, K> chunked_sums(int64_t n, const F& f) {
 
 struct Linearization {
   double cost = 0;  // of the active observations
-  Tensor r, Jc, Jp;  // corrected by the loss; Jc (O, 2, nc): the tangent's columns
+  Tensor r, Jc, Jp;  // corrected by the loss; Jc (O, 2, nc): the tangent's columns; scaled in place
 };
 
-struct Scaled {
-  Tensor Jc, Jp, camera_norms, point_norms;  // (O, 2, nc), (O, 2, 3), (Cf * nc,), (Nf * 3,)
+// What scaling a Linearization's columns found.
+struct Scaling {
+  Tensor camera_norms, point_norms;  // of the scaled columns, squared: (Cf * nc,), (Nf * 3,)
   double gradient_max_norm = 0;
   bool finite = false;
 };
+
+// Observations per projection call. The cameras and points gathered for a call and the op's
+// outputs (its Jacobian has every camera column) exist for one block at a time: made for all
+// observations at once they were 416 bytes per observation in float64, 830 MB at 2M.
+constexpr int64_t kProjectionBlock = 16384;
 
 // Evaluator of minimizer.py: residuals, costs, Jacobians and Plus of the free parameters.
 template <typename T>
@@ -140,14 +146,15 @@ struct Evaluator {
   int64_t O, Cf, Nf, P, nc;
   Loss<T> loss;
 
-  // The camera and the point of each observation: a plain gather (index_select's dispatch and
+  // The camera and the point of observations [b0, b1): a plain gather (index_select's dispatch and
   // checks were a tenth of a small solve; the indices are checked once, by ba_minimize)
-  std::pair<Tensor, Tensor> observed(const Tensor& cameras, const Tensor& points) const {
-    Tensor c = at::empty({O, P}, cameras.options()), p = at::empty({O, 3}, points.options());
+  std::pair<Tensor, Tensor> observed(const Tensor& cameras, const Tensor& points, int64_t b0, int64_t b1) const {
+    const int64_t n = b1 - b0;
+    Tensor c = at::empty({n, P}, cameras.options()), p = at::empty({n, 3}, points.options());
     const T *cs = cameras.const_data_ptr<T>(), *ps = points.const_data_ptr<T>();
     T *cd = c.mutable_data_ptr<T>(), *pd = p.mutable_data_ptr<T>();
-    const int64_t *ci = camera_index.const_data_ptr<int64_t>(), *pi = point_index.const_data_ptr<int64_t>();
-    ::imgeom::parallel_for(0, O, 4096, [&](int64_t o0, int64_t o1) {
+    const int64_t *ci = camera_index.const_data_ptr<int64_t>() + b0, *pi = point_index.const_data_ptr<int64_t>() + b0;
+    ::imgeom::parallel_for(0, n, 4096, [&](int64_t o0, int64_t o1) {
       for (int64_t o = o0; o < o1; ++o) {
         std::copy(cs + ci[o] * P, cs + (ci[o] + 1) * P, cd + o * P);
         std::copy(ps + pi[o] * 3, ps + (pi[o] + 1) * 3, pd + o * 3);
@@ -156,10 +163,17 @@ struct Evaluator {
     return {c, p};
   }
 
-  // A projection op's value: (O, 2) of the cameras' dtype, or an error naming what it returned.
-  void check_prediction(const Tensor& pred, const Tensor& cameras) const {
-    TORCH_CHECK_VALUE(pred.dim() == 2 && pred.size(0) == O && pred.size(1) == 2, "ba_minimize: the projection returned ",
-                      pred.sizes(), ", expected (", O, ", 2)");
+  // f(b0, b1) for each block of kProjectionBlock observations, in order.
+  template <typename F>
+  void by_block(F&& f) const {
+    for (int64_t b0 = 0; b0 < O; b0 += kProjectionBlock) f(b0, std::min(O, b0 + kProjectionBlock));
+  }
+
+  // A projection op's value for n observations: (n, 2) of the cameras' dtype, or an error naming
+  // what it returned.
+  void check_prediction(const Tensor& pred, int64_t n, const Tensor& cameras) const {
+    TORCH_CHECK_VALUE(pred.dim() == 2 && pred.size(0) == n && pred.size(1) == 2, "ba_minimize: the projection returned ",
+                      pred.sizes(), ", expected (", n, ", 2)");
     TORCH_CHECK_TYPE(pred.scalar_type() == cameras.scalar_type(), "ba_minimize: the projection returned ",
                      pred.scalar_type(), ", expected the cameras' ", cameras.scalar_type());
   }
@@ -173,9 +187,13 @@ struct Evaluator {
 
   // (active cost, total cost), each inf where not finite
   std::pair<double, double> cost(const Tensor& cameras, const Tensor& points) const {
-    const auto [c, p] = observed(cameras, points);
-    const Tensor pred = value.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p).contiguous();
-    check_prediction(pred, cameras);
+    Tensor pred = at::empty({O, 2}, cameras.options());
+    by_block([&](int64_t b0, int64_t b1) {
+      const auto [c, p] = observed(cameras, points, b0, b1);
+      const Tensor v = value.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p).contiguous();
+      check_prediction(v, b1 - b0, cameras);
+      std::copy_n(v.const_data_ptr<T>(), 2 * (b1 - b0), pred.mutable_data_ptr<T>() + 2 * b0);
+    });
     const T *pp = pred.const_data_ptr<T>(), *op = observations.const_data_ptr<T>();
     const auto sums = chunked_sums<2>(O, [&](int64_t o, std::array<double, 2>& acc) {
       T r0, r1, s, rho, drho;
@@ -190,23 +208,48 @@ struct Evaluator {
   }
 
   // Corrected residuals and Jacobians (Ceres's loss corrector) and the cost of the active ones.
-  Linearization linearize(const Tensor& cameras, const Tensor& points) const {
-    const auto [c, p] = observed(cameras, points);
-    auto [pred_out, J_out, Jp_out] = jacobians.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p);
-    TORCH_CHECK(J_out.dim() == 3 && J_out.size(0) == O && J_out.size(1) == 2 && J_out.size(2) == P &&
-                    Jp_out.dim() == 3 && Jp_out.size(0) == O && Jp_out.size(1) == 2 && Jp_out.size(2) == 3,
-                "ba_minimize: the projection's Jacobians have shapes ", J_out.sizes(), " and ", Jp_out.sizes(),
-                ", expected (", O, ", 2, ", P, ") and (", O, ", 2, 3)");
-    const Tensor pred = pred_out.contiguous(), Jfull = J_out.contiguous();
-    check_prediction(pred, cameras);
-    TORCH_CHECK_TYPE(Jfull.scalar_type() == cameras.scalar_type() && Jp_out.scalar_type() == cameras.scalar_type(),
-                     "ba_minimize: the projection's Jacobians are ", Jfull.scalar_type(), " and ", Jp_out.scalar_type(),
-                     ", expected the cameras' ", cameras.scalar_type());
-    Linearization L;
-    L.Jp = loss.kind == 0 ? Jp_out.contiguous() : Jp_out.contiguous().clone();  // the corrector scales it in place
-    L.r = at::empty({O, 2}, cameras.options());
+  // The projection's prediction, J_camera's tangent columns and J_point of every observation,
+  // block by block, into pred (O, 2), L.Jc (O, 2, nc) and L.Jp (O, 2, 3).
+  void project_with_jacobians(const Tensor& cameras, const Tensor& points, Tensor& pred, Linearization& L) const {
+    pred = at::empty({O, 2}, cameras.options());
     L.Jc = at::empty({O, 2, nc}, cameras.options());
-    const T *pp = pred.const_data_ptr<T>(), *op = observations.const_data_ptr<T>(), *J = Jfull.const_data_ptr<T>();
+    L.Jp = at::empty({O, 2, 3}, cameras.options());
+    T *pd = pred.mutable_data_ptr<T>(), *Jc = L.Jc.template mutable_data_ptr<T>(),
+      *Jp = L.Jp.template mutable_data_ptr<T>();
+    by_block([&](int64_t b0, int64_t b1) {
+      const int64_t n = b1 - b0;
+      const auto [c, p] = observed(cameras, points, b0, b1);
+      auto [pred_out, J_out, Jp_out] = jacobians.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p);
+      TORCH_CHECK(J_out.dim() == 3 && J_out.size(0) == n && J_out.size(1) == 2 && J_out.size(2) == P &&
+                      Jp_out.dim() == 3 && Jp_out.size(0) == n && Jp_out.size(1) == 2 && Jp_out.size(2) == 3,
+                  "ba_minimize: the projection's Jacobians have shapes ", J_out.sizes(), " and ", Jp_out.sizes(),
+                  ", expected (", n, ", 2, ", P, ") and (", n, ", 2, 3)");
+      const Tensor v = pred_out.contiguous(), Jfull = J_out.contiguous(), Jpb = Jp_out.contiguous();
+      check_prediction(v, n, cameras);
+      TORCH_CHECK_TYPE(Jfull.scalar_type() == cameras.scalar_type() && Jpb.scalar_type() == cameras.scalar_type(),
+                       "ba_minimize: the projection's Jacobians are ", Jfull.scalar_type(), " and ", Jpb.scalar_type(),
+                       ", expected the cameras' ", cameras.scalar_type());
+      std::copy_n(v.const_data_ptr<T>(), 2 * n, pd + 2 * b0);
+      std::copy_n(Jpb.const_data_ptr<T>(), 6 * n, Jp + 6 * b0);
+      const T* J = Jfull.const_data_ptr<T>();
+      ::imgeom::parallel_for(0, n, 4096, [&](int64_t o0, int64_t o1) {
+        for (int64_t o = o0; o < o1; ++o) {
+          const T* Jo = J + o * 2 * P;
+          T* Jco = Jc + (b0 + o) * 2 * nc;
+          std::copy_n(Jo, nc, Jco);
+          std::copy_n(Jo + P, nc, Jco + nc);
+        }
+      });
+    });
+  }
+
+  Linearization linearize(const Tensor& cameras, const Tensor& points) const {
+    Linearization L;
+    Tensor pred;
+    project_with_jacobians(cameras, points, pred, L);
+    L.r = at::empty({O, 2}, cameras.options());
+    const T* pp = pred.const_data_ptr<T>();
+    const T* op = observations.const_data_ptr<T>();
     T *r = L.r.template mutable_data_ptr<T>(), *Jc = L.Jc.template mutable_data_ptr<T>(),
       *Jp = L.Jp.template mutable_data_ptr<T>();
     const auto sums = chunked_sums<1>(O, [&](int64_t o, std::array<double, 1>& acc) {
@@ -215,41 +258,31 @@ struct Evaluator {
       if (loss.kind == 0) rho = s;
       else loss(s, rho, drho);
       if (active[o]) acc[0] += double(T(0.5) * rho);
-      const T* Jo = J + o * 2 * P;
-      T* Jco = Jc + o * 2 * nc;
       if (loss.kind == 0) {  // no corrector: the Python loop multiplies nothing either
         r[2 * o] = r0;
         r[2 * o + 1] = r1;
-        for (int64_t a = 0; a < nc; ++a) {
-          Jco[a] = Jo[a];
-          Jco[nc + a] = Jo[P + a];
-        }
         return;
       }
       const T root = std::sqrt(drho);
       r[2 * o] = r0 * root;
       r[2 * o + 1] = r1 * root;
-      for (int64_t a = 0; a < nc; ++a) {
-        Jco[a] = Jo[a] * root;
-        Jco[nc + a] = Jo[P + a] * root;
-      }
+      T* Jco = Jc + o * 2 * nc;
+      for (int64_t a = 0; a < 2 * nc; ++a) Jco[a] *= root;
       for (int q = 0; q < 6; ++q) Jp[6 * o + q] *= root;
     });
     L.cost = finite_or_inf(double(T(sums[0])));
     return L;
   }
 
-  // The Jacobian's columns scaled; their squared norms and the gradient's max norm.
-  Scaled scaled(const Linearization& here, const Tensor& camera_scale, const Tensor& point_scale) const {
-    auto [Jcs, Jps, cn, pn, cg, pg, finite] = ::imgeom::ba::scale(
-        here.Jc, here.Jp, here.r, obs_camera, point_order, point_offsets, camera_scale.view({Cf, nc}),
+  // L's Jacobian columns scaled in place; their squared norms and the gradient's max norm.
+  Scaling scale(Linearization& L, const Tensor& camera_scale, const Tensor& point_scale) const {
+    auto [cn, pn, cg, pg, finite] = ::imgeom::ba::scale_in_place(
+        L.Jc, L.Jp, L.r, obs_camera, point_order, point_offsets, camera_scale.view({Cf, nc}),
         point_scale.view({Nf, 3}));
-    Scaled out;
-    out.Jc = Jcs;
-    out.Jp = Jps;
+    Scaling out;
     out.camera_norms = cn.view({-1});
     out.point_norms = pn.view({-1});
-    out.finite = finite.template item<bool>() && std::isfinite(here.cost);
+    out.finite = finite.template item<bool>() && std::isfinite(L.cost);
     double m = 0;
     for (const Tensor* g : {&cg, &pg}) {
       const T* gp = g->const_data_ptr<T>();
@@ -312,8 +345,8 @@ struct Minimizer {
   bool dense;  // dense_schur, else iterative_schur
   std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
   Tensor cameras, points, camera_scale, point_scale;
-  Linearization here;
-  Scaled scaled;
+  Linearization here;  // its Jacobian scaled by (camera_scale, point_scale)
+  Scaling scaling;
   Strategy<T> strategy;
   double cost = 0, total_cost = 0, initial_cost = 0, x_norm = 0, gradient_max_norm = 0;
   bool candidate_finite = true;
@@ -357,19 +390,20 @@ struct Minimizer {
     initial_cost = total_cost;
     const auto opts = cameras.options();
     Tensor ones_c = at::ones({e.Cf * e.nc}, opts), ones_p = at::ones({e.Nf * 3}, opts);
-    Scaled unscaled = e.scaled(here, ones_c, ones_p);
+    // Scaling by ones leaves the Jacobian's values as they are (x * 1 is x) and measures its columns.
+    const Scaling unscaled = e.scale(here, ones_c, ones_p);
     if (!unscaled.finite) return stop(NUMERICAL_FAILURE, START_NOT_FINITE);
     if (o.jacobi_scaling) {  // once, at the start: 1 / (1 + |column|), as Ceres
       camera_scale = 1.0 / (1.0 + at::sqrt(unscaled.camera_norms));
       point_scale = 1.0 / (1.0 + at::sqrt(unscaled.point_norms));
-      scaled = e.scaled(here, camera_scale, point_scale);
+      scaling = e.scale(here, camera_scale, point_scale);
     } else {
       camera_scale = ones_c;
       point_scale = ones_p;
-      scaled = unscaled;
+      scaling = unscaled;
     }
     x_norm = e.norm(cameras, points);
-    gradient_max_norm = scaled.gradient_max_norm;
+    gradient_max_norm = scaling.gradient_max_norm;
     record(0, 0, 0, 0, 0, true, total_cost, gradient_max_norm);
     return finalize_iteration(true);
   }
@@ -395,7 +429,7 @@ struct Minimizer {
     const Tensor block_inverse = at::cholesky_inverse(factor).contiguous();
     const T* B = block_inverse.const_data_ptr<T>();
     auto matvec = [&](const Tensor& v) {
-      return schur_matvec(scaled.Jc, scaled.Jp, e.obs_camera, e.point_order, e.point_offsets, inv, ftf, v);
+      return schur_matvec(here.Jc, here.Jp, e.obs_camera, e.point_order, e.point_offsets, inv, ftf, v);
     };
     Tensor r = b.clone(), z = at::empty_like(b), p = at::zeros_like(b);
     T *rp = r.mutable_data_ptr<T>(), *zp = z.mutable_data_ptr<T>(), *pp = p.mutable_data_ptr<T>(),
@@ -446,10 +480,10 @@ struct Minimizer {
   // The LM step on the scaled Jacobian, unscaled: false where it is invalid.
   bool compute_trust_region_step(Tensor& delta_cameras, Tensor& delta_points, double& model_cost_change,
                                  int64_t& linear_iterations) {
-    const Tensor camera_damping = strategy.damping(scaled.camera_norms, o.min_diagonal, o.max_diagonal);
-    const Tensor point_damping = strategy.damping(scaled.point_norms, o.min_diagonal, o.max_diagonal);
+    const Tensor camera_damping = strategy.damping(scaling.camera_norms, o.min_diagonal, o.max_diagonal);
+    const Tensor point_damping = strategy.damping(scaling.point_norms, o.min_diagonal, o.max_diagonal);
     auto [S, rhs, blocks, ftf, inv, etr] =
-        (dense ? eliminate_dense : eliminate_points)(scaled.Jc, scaled.Jp, here.r, e.obs_camera, e.point_order,
+        (dense ? eliminate_dense : eliminate_points)(here.Jc, here.Jp, here.r, e.obs_camera, e.point_order,
                                                      e.point_offsets, camera_damping.view({e.Cf, e.nc}),
                                                      point_damping.view({e.Nf, 3}), e.Cf);
     Tensor y;
@@ -482,7 +516,7 @@ struct Minimizer {
     for (int64_t i = 0; i < y.numel(); ++i)
       if (!std::isfinite(yp[i])) return false;
     auto [y_points, model] =
-        back_substitute(scaled.Jc, scaled.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets, inv, etr, y);
+        back_substitute(here.Jc, here.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets, inv, etr, y);
     model_cost_change = model.template item<double>();
     if (!(model_cost_change > 0.0)) return false;  // also false for nan
     delta_cameras = -y * camera_scale;
@@ -502,18 +536,19 @@ struct Minimizer {
 
   // false: the Jacobian at the accepted point is not finite
   bool handle_successful_step(const Tensor& c, const Tensor& p, double candidate_cost, double candidate_total) {
-    Linearization next = e.linearize(c, p);
-    Scaled next_scaled = e.scaled(next, camera_scale, point_scale);
-    if (!next_scaled.finite) return false;
+    // The old Jacobians go before the new ones are made (peak memory): the solve stops on a
+    // non-finite one, and nothing reads the old ones after an accepted step either way.
+    here = Linearization();
+    here = e.linearize(c, p);
+    scaling = e.scale(here, camera_scale, point_scale);
+    if (!scaling.finite) return false;
     invalid_in_a_row = 0;
     cameras = c;
     points = p;
-    here = std::move(next);
-    scaled = std::move(next_scaled);
     cost = candidate_cost;
     total_cost = candidate_total;
     x_norm = e.norm(cameras, points);
-    gradient_max_norm = scaled.gradient_max_norm;
+    gradient_max_norm = scaling.gradient_max_norm;
     return true;
   }
 

@@ -150,6 +150,18 @@ def test_the_cpp_loop_takes_the_python_loop_s_steps_with_fixed_blocks(loops, los
     assert python.history[-1].cost < python.history[0].cost
 
 
+@pytest.mark.parametrize("solver", ["dense_schur", "iterative_schur"])
+def test_the_cpp_loop_projects_a_large_problem_block_by_block_as_the_python_loop_at_once(loops, solver):
+    # ba_minimizer.cpp projects kProjectionBlock (16384) observations per call: 2 blocks and a
+    # part, with a loss whose corrector rescales the Jacobian rows copied out of each block
+    problem, _ = synthetic_problem(num_cameras=8, num_points=9000, noise=0.7, seed=4)
+    assert 2 * 16384 < problem.num_observations < 3 * 16384
+    settings = dict(solver=solver, loss="huber", loss_scale=1.5, max_iterations=3, fixed_points=[5, 6000])
+    cpp, python = loops(lambda: bundle_adjust_bal(problem, **FIXED, **settings))
+    _assert_same_solve(cpp, python, rtol=1e-9, step_rtol=1e-5 if solver == "iterative_schur" else None)
+    assert cpp.history[-1].cost < cpp.history[0].cost
+
+
 @pytest.mark.parametrize(
     "overrides",
     [
