@@ -367,3 +367,50 @@ def test_c_whitespace_separates_and_other_whitespace_does_not():
 def test_out_of_range_numbers_are_named(position, token, dtype, match):
     with pytest.raises(ValueError, match=match):
         parse_bal(with_token(position, token), dtype=dtype)
+
+
+def _outcome(text, dtype=torch.float64):
+    try:
+        problem = parse_bal(text, source="t.txt", dtype=dtype)
+    except ValueError as exc:
+        return str(exc)
+    return [getattr(problem, k) for k in ("cameras", "points", "camera_index", "point_index", "observations")]
+
+
+# Every token slot spoiled each way, two errors at once (which one is named must not depend on
+# where a piece ends), blank runs and a missing final newline.
+PIECE_CASES = [
+    (TINY, torch.float64),
+    (TINY.replace("\n", "\n\n  \n").rstrip("\n"), torch.float64),
+    (TINY.replace("1 1 5.0", "1 -1 5.0").replace("0 0 1.0", "9 0 1.0"), torch.float64),
+    # a bad observation early and a bad camera index late: the indices are named first
+    (TINY.replace("1.0 2.0", "1.0 x").replace("1 1 5.0", "1.5 1 5.0"), torch.float64),
+    # beyond float16 early, not a number late: the syntax error is named
+    (with_token(15, "70000").replace(" -6\n", " -6q\n"), torch.float16),
+    # beyond float16 early, beyond float64 late: the float64 overflow is named
+    (with_token(15, "70000").rstrip("\n") + "e999\n", torch.float16),
+    *(
+        (with_token(position, token), dtype)
+        for position in range(39)
+        for token, dtype in (
+            ("x", torch.float64),
+            ("1.5", torch.float64),
+            ("1e999", torch.float64),
+            ("70000", torch.float16),
+            ("99999999999999999999", torch.float64),
+        )
+    ),
+]
+
+
+@pytest.mark.parametrize("piece", [1, 2, 5, 13])
+def test_a_text_parses_piece_by_piece_as_it_does_whole(monkeypatch, piece):
+    whole = [_outcome(text, dtype) for text, dtype in PIECE_CASES]
+    assert sum(isinstance(w, str) for w in whole) >= 100  # most spoiled ones fail, each its own way
+    monkeypatch.setattr("torch_imgeom.bal._PIECE_CHARS", piece)
+    for (text, dtype), expected in zip(PIECE_CASES, whole, strict=True):
+        got = _outcome(text, dtype)
+        if isinstance(expected, str):
+            assert got == expected, text
+        else:
+            assert not isinstance(got, str) and all(map(torch.equal, got, expected)), text

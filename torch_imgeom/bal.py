@@ -18,7 +18,7 @@ import gzip
 import os
 import re
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -94,11 +94,31 @@ def _check_dtype(fn: str, dtype: object) -> torch.dtype:
     )
 
 
-def _tokenize(text: str) -> list[str]:
-    """The whitespace-separated tokens, whitespace as in C (so a stray character stays in a token)."""
+def _tokenizer(text: str) -> Callable[[str], list[str]]:
+    """How to split ``text`` into tokens, whitespace as in C (so a stray character stays in a token)."""
     if text.isascii() and not any(c in text for c in _NOT_C_SPACE):
-        return text.split()  # the same tokens, ~5x faster
-    return _C_TOKEN.findall(text)
+        return str.split  # the same tokens, ~5x faster
+    return _C_TOKEN.findall
+
+
+#: Characters of text tokenized at a time. The token list of a whole file was its largest
+#: allocation (a 2M-observation file's 9.5M tokens made about 1.3 GB of str objects and lists):
+#: the text is tokenized and converted a piece at a time instead.
+_PIECE_CHARS = 1 << 20
+#: C's whitespace, where a piece may end: the pieces' tokens are then the text's tokens.
+_C_SPACE = re.compile(r"[ \t\n\r\v\f]")
+
+
+def _pieces(text: str, tokenize: Callable[[str], list[str]]) -> Iterator[list[str]]:
+    """The tokens of ``text``, a list per piece of about ``_PIECE_CHARS`` characters."""
+    start = 0
+    while start < len(text):
+        end = start + _PIECE_CHARS
+        if end < len(text):
+            at = _C_SPACE.search(text, end)
+            end = len(text) if at is None else at.start()
+        yield tokenize(text[start:end])
+        start = end
 
 
 _EXPONENT_FORMAT = re.compile(r"[+-]?\d*\.(\d*)[eE][+-](\d+)")
@@ -141,36 +161,79 @@ def _numbers(tokens: list[str], position: Positions, kind: type, source: str, wh
     raise AssertionError("unreachable: the joined tokens did not match but every token does")
 
 
-def _indices(tokens: list[str], position: Positions, source: str, what: str) -> torch.Tensor:
-    """The int64 tensor of ``tokens``; a ValueError names the first token out of int64's range."""
-    values = _numbers(tokens, position, int, source, what)
-    try:
-        return torch.tensor(values, dtype=torch.int64)
-    except (ValueError, OverflowError, RuntimeError):  # torch: "Overflow when unpacking long long"
-        i = next((i for i, v in enumerate(values) if not -(2**63) <= v < 2**63), None)
-        if i is None:
-            raise
-        raise ValueError(f"{source}: {what} must fit in int64, got {tokens[i]!r} at token {position(i)}") from None
+class _Section:
+    """One kind of value of a BAL file (``what``: the indices, observations, ...), converted a piece
+    at a time into ``values``, with the first error of each kind in file order. The kinds rank as a
+    whole-file conversion checks them: a token that is not a number, then a number beyond float64
+    (or int64), then one beyond ``dtype``, so the error named does not depend on the pieces."""
 
+    def __init__(self, what: str, count: int, kind: type, dtype: torch.dtype, source: str) -> None:
+        self.what, self.kind, self.dtype, self.source = what, kind, dtype, source
+        self.values = torch.empty(count, dtype=torch.int64 if kind is int else dtype)
+        self.filled = 0
+        self.errors: list[ValueError | None] = [None, None, None]
 
-def _floats(tokens: list[str], position: Positions, source: str, what: str, dtype: torch.dtype) -> torch.Tensor:
-    """The ``dtype`` tensor of ``tokens`` (parsed in float64); a ValueError names a value it cannot hold."""
-    values = torch.tensor(_numbers(tokens, position, float, source, what), dtype=torch.float64)
-    bad = (~torch.isfinite(values)).nonzero()
-    if bad.numel():  # a syntactically fine number beyond float64, such as 1e999
-        i = int(bad[0])
-        raise ValueError(
-            f"{source}: {what} contain non-finite values, got {tokens[i]!r} at token {position(i)} (overflows float64)"
+    def add(self, tokens: list[str], position: Positions) -> None:
+        """Convert the section's next ``tokens``; ``position(i)``: where ``tokens[i]`` sits in the file."""
+        at, self.filled = self.filled, self.filled + len(tokens)
+        try:
+            numbers = _numbers(tokens, position, self.kind, self.source, self.what)
+        except ValueError as exc:
+            self._error(0, exc)
+            return
+        converted = (
+            self._indices(numbers, tokens, position) if self.kind is int else self._floats(numbers, tokens, position)
         )
-    converted = values.to(dtype)
-    bad = (~torch.isfinite(converted)).nonzero()
-    if bad.numel():
-        i = int(bad[0])
-        raise ValueError(
-            f"{source}: {what} do not fit in {dtype}, got {tokens[i]!r} at token {position(i)} "
-            f"(largest finite {torch.finfo(dtype).max:g})"
-        )
-    return converted
+        if converted is not None and all(e is None for e in self.errors):
+            self.values[at : self.filled] = converted
+
+    def error(self) -> ValueError | None:
+        """The error to raise for this section, if any."""
+        return next((e for e in self.errors if e is not None), None)
+
+    def _error(self, rank: int, exc: ValueError) -> None:
+        if self.errors[rank] is None:
+            self.errors[rank] = exc
+
+    def _indices(self, values: list[int], tokens: list[str], position: Positions) -> torch.Tensor | None:
+        try:
+            return torch.tensor(values, dtype=torch.int64)
+        except (ValueError, OverflowError, RuntimeError):  # torch: "Overflow when unpacking long long"
+            i = next((i for i, v in enumerate(values) if not -(2**63) <= v < 2**63), None)
+            if i is None:
+                raise
+            self._error(
+                1,
+                ValueError(f"{self.source}: {self.what} must fit in int64, got {tokens[i]!r} at token {position(i)}"),
+            )
+            return None
+
+    def _floats(self, numbers: list[float], tokens: list[str], position: Positions) -> torch.Tensor | None:
+        values = torch.tensor(numbers, dtype=torch.float64)  # parsed in float64, then converted
+        bad = (~torch.isfinite(values)).nonzero()
+        if bad.numel():  # a syntactically fine number beyond float64, such as 1e999
+            i = int(bad[0])
+            self._error(
+                1,
+                ValueError(
+                    f"{self.source}: {self.what} contain non-finite values, got {tokens[i]!r} at token "
+                    f"{position(i)} (overflows float64)"
+                ),
+            )
+            return None
+        converted = values.to(self.dtype)
+        bad = (~torch.isfinite(converted)).nonzero()
+        if bad.numel():
+            i = int(bad[0])
+            self._error(
+                2,
+                ValueError(
+                    f"{self.source}: {self.what} do not fit in {self.dtype}, got {tokens[i]!r} at token "
+                    f"{position(i)} (largest finite {torch.finfo(self.dtype).max:g})"
+                ),
+            )
+            return None
+        return converted
 
 
 def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch.float64) -> BALProblem:
@@ -214,44 +277,71 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
         ValueError: <string>: observations must be numbers, got '1_000.5' at token 5 (BAL numbers are ASCII decimal)
     """
     dtype = _check_dtype("parse_bal", dtype)
-    tokens = _tokenize(text)
-    if len(tokens) < 3:
+    tokenize = _tokenizer(text)
+    # First pass: how many tokens, the header and the last two, so that a truncated file or
+    # trailing data is named before the values are read (as a whole-file parse would).
+    total, head, tail = 0, [], []
+    for tokens in _pieces(text, tokenize):
+        total += len(tokens)
+        head += tokens[: 3 - len(head)]
+        tail = (tail + tokens[-2:])[-2:]
+    if total < 3:
         raise ValueError(f"{source}: truncated: expected a header 'num_cameras num_points num_observations'")
-    n_cam, n_pt, n_obs = _numbers(tokens[:3], range(3).__getitem__, int, source, "the header counts")
+    n_cam, n_pt, n_obs = _numbers(head, range(3).__getitem__, int, source, "the header counts")
     if n_cam < 1 or n_pt < 1 or n_obs < 1:
         raise ValueError(f"{source}: header counts must be positive, got {n_cam} {n_pt} {n_obs}")
     obs_end = 3 + 4 * n_obs
     cam_end = obs_end + 9 * n_cam
     expected = cam_end + 3 * n_pt
-    if len(tokens) < expected:
-        got = len(tokens)
-        if got < obs_end:
-            where = f"observation {(got - 3) // 4} of {n_obs}"
-        elif got < cam_end:
-            where = f"camera {(got - obs_end) // 9} of {n_cam}"
+    if total < expected:
+        if total < obs_end:
+            where = f"observation {(total - 3) // 4} of {n_obs}"
+        elif total < cam_end:
+            where = f"camera {(total - obs_end) // 9} of {n_cam}"
         else:
-            where = f"point {(got - cam_end) // 3} of {n_pt}"
+            where = f"point {(total - cam_end) // 3} of {n_pt}"
         raise ValueError(
-            f"{source}: truncated: header {n_cam} {n_pt} {n_obs} needs {expected} tokens, got {got} (ends in {where})"
+            f"{source}: truncated: header {n_cam} {n_pt} {n_obs} needs {expected} tokens, got {total} (ends in {where})"
         )
     if text and not text[-1].isspace():
-        _check_last_token(tokens, source)
-    if len(tokens) > expected:
+        _check_last_token(tail, source)
+    if total > expected:
         raise ValueError(
-            f"{source}: {len(tokens) - expected} tokens of trailing data after the {expected} that header "
+            f"{source}: {total - expected} tokens of trailing data after the {expected} that header "
             f"{n_cam} {n_pt} {n_obs} needs (wrong counts?)"
         )
-    obs = tokens[3:obs_end]
-    cam_idx = _indices(obs[0::4], range(3, obs_end, 4).__getitem__, source, "camera indices")
-    pt_idx = _indices(obs[1::4], range(4, obs_end, 4).__getitem__, source, "point indices")
-    # Observation rows are "camera point x y": keep x and y, interleaved in file order (the first error is named).
-    xy_tokens = obs[:]
-    del xy_tokens[0::4]  # the camera indices
-    del xy_tokens[0::3]  # the point indices
-    xy = _floats(xy_tokens, lambda i: 5 + 4 * (i // 2) + i % 2, source, "observations", dtype)
-    cameras = _floats(tokens[obs_end:cam_end], range(obs_end, cam_end).__getitem__, source, "camera parameters", dtype)
-    points = _floats(tokens[cam_end:], range(cam_end, expected).__getitem__, source, "point coordinates", dtype)
-    for name, idx, count in (("camera", cam_idx, n_cam), ("point", pt_idx, n_pt)):
+    # Second pass: the values. The first error of a kind is kept, and the sections are named in
+    # this order, whatever the pieces: camera indices, point indices, observations, cameras, points.
+    cam_idx = _Section("camera indices", n_obs, int, dtype, source)
+    pt_idx = _Section("point indices", n_obs, int, dtype, source)
+    xy = _Section("observations", 2 * n_obs, float, dtype, source)
+    cameras = _Section("camera parameters", 9 * n_cam, float, dtype, source)
+    points = _Section("point coordinates", 3 * n_pt, float, dtype, source)
+    start, pending = 0, []  # where pending[0] sits in the file; tokens of an observation row cut by a piece
+    for tokens in _pieces(text, tokenize):
+        tokens, pending = pending + tokens, []
+        end = start + len(tokens)
+        lo, hi = max(start, 3), min(end, obs_end)
+        if lo < hi:  # observation rows "camera point x y", lo at a row's start
+            whole = hi if hi == obs_end else lo + (hi - lo) // 4 * 4
+            rows, pending = tokens[lo - start : whole - start], tokens[whole - start : hi - start]
+            cam_idx.add(rows[0::4], lambda i, lo=lo: lo + 4 * i)
+            pt_idx.add(rows[1::4], lambda i, lo=lo: lo + 1 + 4 * i)
+            del rows[0::4]  # the camera indices
+            del rows[0::3]  # the point indices: x and y stay, interleaved in file order
+            xy.add(rows, lambda i, lo=lo: lo + 2 + 4 * (i // 2) + i % 2)
+            if pending:
+                start = whole
+                continue
+        for section, first, last in ((cameras, obs_end, cam_end), (points, cam_end, expected)):
+            lo, hi = max(start, first), min(end, last)
+            if lo < hi:
+                section.add(tokens[lo - start : hi - start], lambda i, lo=lo: lo + i)
+        start = end
+    for section in (cam_idx, pt_idx, xy, cameras, points):
+        if (error := section.error()) is not None:
+            raise error
+    for name, idx, count in (("camera", cam_idx.values, n_cam), ("point", pt_idx.values, n_pt)):
         bad = ((idx < 0) | (idx >= count)).nonzero().flatten()
         if bad.numel():
             i = int(bad[0])
@@ -260,11 +350,11 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
                 f"({bad.numel()} such observations)"
             )
     return BALProblem(
-        cameras=cameras.reshape(n_cam, 9),
-        points=points.reshape(n_pt, 3),
-        camera_index=cam_idx,
-        point_index=pt_idx,
-        observations=xy.reshape(n_obs, 2),
+        cameras=cameras.values.reshape(n_cam, 9),
+        points=points.values.reshape(n_pt, 3),
+        camera_index=cam_idx.values,
+        point_index=pt_idx.values,
+        observations=xy.values.reshape(n_obs, 2),
     )
 
 
@@ -328,7 +418,9 @@ def load_bal(path: str | os.PathLike[str], *, dtype: torch.dtype = torch.float64
     source = os.fspath(path)
     with open(path, "rb") as f:
         data, compression = _decompress(f.read(), source)
-    return parse_bal(_decode(data, source, compression), source=source, dtype=dtype)
+    text = _decode(data, source, compression)
+    del data  # the bytes are a second copy of the text
+    return parse_bal(text, source=source, dtype=dtype)
 
 
 def bal_project(camera: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
