@@ -161,6 +161,16 @@ def _numbers(tokens: list[str], position: Positions, kind: type, source: str, wh
     raise AssertionError("unreachable: the joined tokens did not match but every token does")
 
 
+def _every(stride: int, first: int) -> Positions:
+    """Tokens ``first, first + stride, ...`` of the file."""
+    return lambda i: first + stride * i
+
+
+def _xy_positions(first: int) -> Positions:
+    """The x and y tokens of observation rows that start at token ``first``."""
+    return lambda i: first + 2 + 4 * (i // 2) + i % 2
+
+
 class _Section:
     """One kind of value of a BAL file (``what``: the indices, observations, ...), converted a piece
     at a time into ``values``, with the first error of each kind in file order. The kinds rank as a
@@ -280,7 +290,7 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
     tokenize = _tokenizer(text)
     # First pass: how many tokens, the header and the last two, so that a truncated file or
     # trailing data is named before the values are read (as a whole-file parse would).
-    total, head, tail = 0, [], []
+    total, head, tail = 0, list[str](), list[str]()
     for tokens in _pieces(text, tokenize):
         total += len(tokens)
         head += tokens[: 3 - len(head)]
@@ -317,7 +327,7 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
     xy = _Section("observations", 2 * n_obs, float, dtype, source)
     cameras = _Section("camera parameters", 9 * n_cam, float, dtype, source)
     points = _Section("point coordinates", 3 * n_pt, float, dtype, source)
-    start, pending = 0, []  # where pending[0] sits in the file; tokens of an observation row cut by a piece
+    start, pending = 0, list[str]()  # where pending[0] sits in the file; tokens of an observation row cut by a piece
     for tokens in _pieces(text, tokenize):
         tokens, pending = pending + tokens, []
         end = start + len(tokens)
@@ -325,18 +335,18 @@ def parse_bal(text: str, *, source: str = "<string>", dtype: torch.dtype = torch
         if lo < hi:  # observation rows "camera point x y", lo at a row's start
             whole = hi if hi == obs_end else lo + (hi - lo) // 4 * 4
             rows, pending = tokens[lo - start : whole - start], tokens[whole - start : hi - start]
-            cam_idx.add(rows[0::4], lambda i, lo=lo: lo + 4 * i)
-            pt_idx.add(rows[1::4], lambda i, lo=lo: lo + 1 + 4 * i)
+            cam_idx.add(rows[0::4], _every(4, lo))
+            pt_idx.add(rows[1::4], _every(4, lo + 1))
             del rows[0::4]  # the camera indices
             del rows[0::3]  # the point indices: x and y stay, interleaved in file order
-            xy.add(rows, lambda i, lo=lo: lo + 2 + 4 * (i // 2) + i % 2)
+            xy.add(rows, _xy_positions(lo))
             if pending:
                 start = whole
                 continue
         for section, first, last in ((cameras, obs_end, cam_end), (points, cam_end, expected)):
             lo, hi = max(start, first), min(end, last)
             if lo < hi:
-                section.add(tokens[lo - start : hi - start], lambda i, lo=lo: lo + i)
+                section.add(tokens[lo - start : hi - start], _every(1, lo))
         start = end
     for section in (cam_idx, pt_idx, xy, cameras, points):
         if (error := section.error()) is not None:

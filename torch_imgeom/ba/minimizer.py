@@ -319,11 +319,13 @@ class TrustRegionMinimizer:
         if self.options.jacobi_scaling:  # once, at the start: 1 / (1 + |column|), as Ceres
             self.camera_scale = 1.0 / (1.0 + torch.sqrt(unscaled.camera_norms))
             self.point_scale = 1.0 / (1.0 + torch.sqrt(unscaled.point_norms))
+            del unscaled  # a copy of the Jacobian: not alive beside the scaled one (peak memory)
             scaled = self.e.scaled(here, self.camera_scale, self.point_scale)
             assert scaled is not None
         else:
             self.camera_scale, self.point_scale, scaled = ones_c, ones_p, unscaled
-        self.here, self.scaled = here, scaled
+        # the residuals, not the linearization: its unscaled Jacobian is not read again
+        self.residuals, self.scaled = here.r, scaled
         self.x_norm = self.e.norm(self.cameras, self.points)
         self.gradient_max_norm = self.gradient_norm(scaled)
         self.record(0, 0.0, 0.0, 0.0, 0, True)
@@ -375,7 +377,7 @@ class TrustRegionMinimizer:
     def compute_trust_region_step(self) -> tuple[torch.Tensor, torch.Tensor, float, int] | None:
         """The LM step on the scaled Jacobian, unscaled; None where it is invalid."""
         sc = self.scaled
-        Jc, Jp, r = sc.Jc, sc.Jp, self.here.r
+        Jc, Jp, r = sc.Jc, sc.Jp, self.residuals
         s = self.e.s
         comm = self.e.comm
         unknowns = self.e.unknowns
@@ -424,12 +426,15 @@ class TrustRegionMinimizer:
         self, candidate: tuple[torch.Tensor, torch.Tensor], candidate_cost: float, candidate_total: float
     ) -> tuple[Status, str] | None:
         cameras, points = candidate
+        # The old Jacobians go before the new ones are made (peak memory): the solve stops on a
+        # non-finite one, and nothing reads the old ones after an accepted step either way.
+        del self.residuals, self.scaled
         here = self.e.linearize(cameras, points)
         scaled = self.e.scaled(here, self.camera_scale, self.point_scale)
         if scaled is None:  # Ceres: "Residual and Jacobian evaluation failed" at an accepted point
             return _stopped(Status.NUMERICAL_FAILURE, Reason.ACCEPTED_NOT_FINITE)
         self.invalid_in_a_row = 0
-        self.cameras, self.points, self.here, self.scaled = cameras, points, here, scaled
+        self.cameras, self.points, self.residuals, self.scaled = cameras, points, here.r, scaled
         self.cost, self.total_cost = candidate_cost, candidate_total
         self.x_norm = self.e.norm(cameras, points)
         self.gradient_max_norm = self.gradient_norm(scaled)
