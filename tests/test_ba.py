@@ -590,3 +590,47 @@ def test_write_bal_round_trips(tmp_path):
     again = load_bal(tmp_path / "p.txt")
     for name in ("cameras", "points", "camera_index", "point_index", "observations"):
         assert torch.equal(getattr(again, name), getattr(problem, name)), name
+
+
+# The peak memory a solve adds, per observation (float64, 3 iterations, fixed intrinsics), in a
+# process of its own: the high-water mark reset (/proc/self/clear_refs) after a warm-up solve.
+_PEAK_SCRIPT = """
+import gc, sys, torch
+from torch_imgeom.ba import bundle_adjust_bal, synthetic_problem
+def status(key):
+    return next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith(key))
+problem, _ = synthetic_problem(num_cameras=20, num_points=25000, seed=4)
+small, _ = synthetic_problem(num_cameras=3, num_points=30, seed=4)
+settings = dict(fix_intrinsics=True, fixed_cameras=[0], solver=sys.argv[1], max_iterations=3)
+bundle_adjust_bal(small, **settings)
+gc.collect()
+before = status("VmRSS")
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")
+bundle_adjust_bal(problem, **settings)
+print((status("VmHWM") - before) / problem.num_observations)
+"""
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/clear_refs"), reason="needs Linux's /proc/self/clear_refs")
+@pytest.mark.parametrize(
+    "solver, bound",
+    [
+        # the C++ loop: one Jacobian (2 x 9 doubles: 144 bytes), residuals and predictions (32),
+        # the structure's index arrays (25) and the camera gather for the behind-camera count (96),
+        # measured 315-345; holding an unscaled and a scaled Jacobian and projecting every
+        # observation at once, as it did, is 720 or more
+        ("iterative_schur", 450),
+        # the Python loop: its linearization makes the full Jacobian, its tangent columns and the
+        # loss-corrected copies (about 420), measured 583; with the old step's Jacobians alive, 830
+        ("sparse_schur", 700),
+    ],
+)
+def test_a_solve_s_peak_memory_holds_one_linearization(solver, bound):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run = subprocess.run(
+        [sys.executable, "-c", _PEAK_SCRIPT, solver], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600
+    )
+    assert run.returncode == 0, run.stderr
+    per_observation = float(run.stdout.split()[-1])
+    assert 0 < per_observation < bound, f"{solver}: {per_observation:.0f} bytes per observation"
