@@ -612,6 +612,7 @@ print((status("VmHWM") - before) / problem.num_observations)
 """
 
 
+@pytest.mark.heavy
 @pytest.mark.skipif(not os.path.exists("/proc/self/clear_refs"), reason="needs Linux's /proc/self/clear_refs")
 @pytest.mark.parametrize(
     "solver, bound",
