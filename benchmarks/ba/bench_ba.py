@@ -313,7 +313,26 @@ def _scaling_table(shipped_rows: list[dict]) -> list[str]:
     return [*lines, ""] if len(lines) > 4 else []
 
 
-def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[dict]) -> str:
+def _stamp() -> str:
+    """This run's date and commit, which each section of the JSON records."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "an unknown commit"
+    return f"{datetime.date.today()} at {commit}"
+
+
+def _measured(section: str, dates: dict[str, str]) -> list[str]:
+    """The line that says when a section was measured: a section kept by --reuse is older."""
+    when = dates.get(section)
+    if when == _stamp():
+        return []
+    return [f"Kept from an earlier run (`--reuse`): measured {when or 'at a date and commit not recorded'}.", ""]
+
+
+def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[dict], dates: dict[str, str]) -> str:
     lines = [
         "# Bundle adjustment: torch_imgeom.ba vs native Ceres",
         "",
@@ -327,6 +346,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
         lines += [
             "## Shipped BAL problems, and small synthetic ones",
             "",
+            *_measured("shipped", dates),
             "`synthetic C x N`: `synthetic_problem(C, N, seed=0)`, written as a BAL file for Ceres.",
             "",
             "| problem | mode | solver | threads | Ceres final (iterations) | ours final (iterations) "
@@ -345,6 +365,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
         lines += [
             "## Peers (1 thread)",
             "",
+            *_measured("peers", dates),
             "| problem | mode | peer | initial | final | iterations | s | note |",
             "|---|---|---|---|---|---|---|---|",
         ]
@@ -361,6 +382,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
         lines += [
             "## Growth",
             "",
+            *_measured("growth", dates),
             f"Synthetic problems (`synthetic_problem(C, N, seed=0)`, 2 to 6 views per point), `iterative_schur`, "
             f"1 thread, camera 0 and intrinsics fixed, each side in its own process. 'solve s': the solve of "
             f"{GROWTH_ITERATIONS} LM iterations (PCG iterations in brackets: they grow along the solve, and the "
@@ -425,10 +447,15 @@ def main() -> int:
     growth_rows = growth(args.max_growth_points) if args.growth else kept.get("growth", [])
     if growth_rows and args.growth:
         plot_growth(growth_rows, pathlib.Path(args.out).parent / "results_ba_growth.png")
-    pathlib.Path(args.out).write_text(report(shipped_rows, peer_rows, growth_rows))
+    today, kept_dates = _stamp(), kept.get("dates", {})
+    dates = {
+        name: today if ran else kept_dates.get(name, "")
+        for name, ran in (("shipped", args.shipped), ("peers", args.peers), ("growth", args.growth))
+    }
+    pathlib.Path(args.out).write_text(report(shipped_rows, peer_rows, growth_rows, dates))
     if args.json:
         pathlib.Path(args.json).write_text(
-            json.dumps({"shipped": shipped_rows, "peers": peer_rows, "growth": growth_rows})
+            json.dumps({"shipped": shipped_rows, "peers": peer_rows, "growth": growth_rows, "dates": dates})
         )
     print(f"wrote {args.out}")
     return 0
