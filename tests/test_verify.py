@@ -40,3 +40,17 @@ def test_verify_cpp_without_extension_is_an_error(monkeypatch, capsys):
     monkeypatch.setattr(verify, "has_cpp_extension", lambda: False)
     assert verify.main(["--backend", "cpp"]) == 2
     assert "not available" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not has_cpp_extension(), reason="needs the C++ extension")
+@pytest.mark.parametrize("name", ["sinc", "affine_transform"])
+def test_a_row_measured_with_the_other_backend_s_references_is_the_row_measured_afresh(name):
+    """main computes what the reference gives on an edge (jacrev, compositions) once for both
+    backends: the reference does not depend on the backend, so the cpp row with the torch row's
+    references equals the cpp row measured from nothing."""
+    op = OPS[name]
+    edge = verify.rows_of(op)[-1]
+    shared: dict = {}
+    verify.measure("torch", op, edge, shared)
+    assert set(shared) == {"jacrev", "compositions"} and shared["compositions"]
+    assert verify.measure("cpp", op, edge, shared) == verify.measure("cpp", op, edge)

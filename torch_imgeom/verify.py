@@ -34,6 +34,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -208,12 +209,17 @@ def _vjp_error(op: Op, inputs: Inputs) -> float:
     return worst
 
 
-def _composition_errors(op: Op, edge: Edge) -> dict[str, float]:
-    """Worst relative error of each composition family on the edge inputs, float64."""
+def _composition_errors(
+    op: Op, edge: Edge, references: dict[str, tuple[torch.Tensor, ...]] | None = None
+) -> dict[str, float]:
+    """Worst relative error of each composition family on the edge inputs, float64.
+
+    ``references``: the reference's results by the composition that computes them, filled here
+    (the reference does not depend on the backend: ``main`` passes one dict to both)."""
     _, expanded = _expanded(op, edge.inputs)
     probes = _compositions.probes_for(op, tuple(expanded), seed=17)
     worst: dict[str, float] = {}
-    references: dict[str, tuple[torch.Tensor, ...]] = {}  # by the composition that computes them
+    references = {} if references is None else references
     for composition in _compositions.COMPOSITIONS:
         if composition.family not in FAMILY_HEADERS:
             continue
@@ -268,19 +274,26 @@ class Row:
         )
 
 
-def measure(backend: str, op: Op, edge: Edge) -> Row:
-    """All the checks of one table row."""
+def measure(backend: str, op: Op, edge: Edge, references: dict[str, Any] | None = None) -> Row:
+    """All the checks of one table row.
+
+    ``references``: a dict for what the op's reference gives on ``edge`` (its ``jacrev`` Jacobians
+    and its compositions), filled on first use. Those do not depend on the backend, and they were
+    half of a row's time: ``main`` computes them once for both backends."""
     inputs = edge.inputs
+    cache = {} if references is None else references
     with use_backend(backend):
         jacrev_err = fd_err = 0.0
-        references = _per_sample_jacobians(op, inputs)
-        for i, (j, ref) in enumerate(zip(_analytic(op, inputs), references, strict=True)):
+        if "jacrev" not in cache:
+            cache["jacrev"] = _per_sample_jacobians(op, inputs)
+        references_jacrev = cache["jacrev"]
+        for i, (j, ref) in enumerate(zip(_analytic(op, inputs), references_jacrev, strict=True)):
             fd = _finite_differences(op, inputs, i, edge.fd_step)
             jacrev_err = max(jacrev_err, _rowwise_rel(j, ref.reshape(j.shape)))
             fd_err = max(fd_err, _rowwise_rel(j, fd.reshape(j.shape)))
         second_err = _second_order_error(op, inputs) if edge.second_order else 0.0
         gc, ggc = _gradcheck(op, edge)
-        families = _composition_errors(op, edge) if edge.differentiable else {}
+        families = _composition_errors(op, edge, cache.setdefault("compositions", {})) if edge.differentiable else {}
         return Row(
             backend,
             op.name,
@@ -345,12 +358,13 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     failures = 0
     ops = [op for op in registry() if not args.op or op.name in args.op]
+    references: dict[tuple[str, int], dict[str, Any]] = {}  # per (op, edge): shared by the backends
     for backend in backends:
         for op in ops:
             if backend == "cpp" and not op.cpp:
                 continue
-            for edge in rows_of(op):
-                row = measure(backend, op, edge)
+            for k, edge in enumerate(rows_of(op)):
+                row = measure(backend, op, edge, references.setdefault((op.name, k), {}))
                 failures += not row.ok
                 fam = "".join(f" {_fmt(row.families.get(f)):>7}" for f in FAMILY_HEADERS)
                 print(
