@@ -207,11 +207,10 @@ struct Evaluator {
     return {finite_or_inf(double(T(sums[0]))), finite_or_inf(double(T(sums[1])))};
   }
 
-  // Corrected residuals and Jacobians (Ceres's loss corrector) and the cost of the active ones.
-  // The projection's prediction, J_camera's tangent columns and J_point of every observation,
-  // block by block, into pred (O, 2), L.Jc (O, 2, nc) and L.Jp (O, 2, 3).
-  void project_with_jacobians(const Tensor& cameras, const Tensor& points, Tensor& pred, Linearization& L) const {
-    pred = at::empty({O, 2}, cameras.options());
+  // The projection's prediction (O, 2), returned, and J_camera's tangent columns and J_point of
+  // every observation into L.Jc (O, 2, nc) and L.Jp (O, 2, 3), block by block.
+  Tensor project_with_jacobians(const Tensor& cameras, const Tensor& points, Linearization& L) const {
+    Tensor pred = at::empty({O, 2}, cameras.options());
     L.Jc = at::empty({O, 2, nc}, cameras.options());
     L.Jp = at::empty({O, 2, 3}, cameras.options());
     T *pd = pred.mutable_data_ptr<T>(), *Jc = L.Jc.template mutable_data_ptr<T>(),
@@ -241,12 +240,13 @@ struct Evaluator {
         }
       });
     });
+    return pred;
   }
 
+  // Corrected residuals and Jacobians (Ceres's loss corrector) and the cost of the active ones.
   Linearization linearize(const Tensor& cameras, const Tensor& points) const {
     Linearization L;
-    Tensor pred;
-    project_with_jacobians(cameras, points, pred, L);
+    const Tensor pred = project_with_jacobians(cameras, points, L);
     L.r = at::empty({O, 2}, cameras.options());
     const T* pp = pred.const_data_ptr<T>();
     const T* op = observations.const_data_ptr<T>();

@@ -281,19 +281,20 @@ def measure(backend: str, op: Op, edge: Edge, references: dict[str, Any] | None 
     and its compositions), filled on first use. Those do not depend on the backend, and they were
     half of a row's time: ``main`` computes them once for both backends."""
     inputs = edge.inputs
-    cache = {} if references is None else references
+    references = {} if references is None else references
     with use_backend(backend):
         jacrev_err = fd_err = 0.0
-        if "jacrev" not in cache:
-            cache["jacrev"] = _per_sample_jacobians(op, inputs)
-        references_jacrev = cache["jacrev"]
-        for i, (j, ref) in enumerate(zip(_analytic(op, inputs), references_jacrev, strict=True)):
+        if "jacrev" not in references:
+            references["jacrev"] = _per_sample_jacobians(op, inputs)
+        for i, (j, ref) in enumerate(zip(_analytic(op, inputs), references["jacrev"], strict=True)):
             fd = _finite_differences(op, inputs, i, edge.fd_step)
             jacrev_err = max(jacrev_err, _rowwise_rel(j, ref.reshape(j.shape)))
             fd_err = max(fd_err, _rowwise_rel(j, fd.reshape(j.shape)))
         second_err = _second_order_error(op, inputs) if edge.second_order else 0.0
         gc, ggc = _gradcheck(op, edge)
-        families = _composition_errors(op, edge, cache.setdefault("compositions", {})) if edge.differentiable else {}
+        families = (
+            _composition_errors(op, edge, references.setdefault("compositions", {})) if edge.differentiable else {}
+        )
         return Row(
             backend,
             op.name,

@@ -324,15 +324,18 @@ def _stamp() -> str:
     return f"{datetime.date.today()} at {commit}"
 
 
-def _measured(section: str, dates: dict[str, str]) -> list[str]:
-    """The line that says when a section was measured: a section kept by --reuse is older."""
+def _measured(section: str, dates: dict[str, str], now: str) -> list[str]:
+    """The line that says when a section was measured, unless ``now`` (this run's ``_stamp``):
+    a section kept by --reuse is older."""
     when = dates.get(section)
-    if when == _stamp():
+    if when == now:
         return []
     return [f"Kept from an earlier run (`--reuse`): measured {when or 'at a date and commit not recorded'}.", ""]
 
 
-def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[dict], dates: dict[str, str]) -> str:
+def report(
+    shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[dict], dates: dict[str, str], now: str
+) -> str:
     lines = [
         "# Bundle adjustment: torch_imgeom.ba vs native Ceres",
         "",
@@ -346,7 +349,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
         lines += [
             "## Shipped BAL problems, and small synthetic ones",
             "",
-            *_measured("shipped", dates),
+            *_measured("shipped", dates, now),
             "`synthetic C x N`: `synthetic_problem(C, N, seed=0)`, written as a BAL file for Ceres.",
             "",
             "| problem | mode | solver | threads | Ceres final (iterations) | ours final (iterations) "
@@ -365,7 +368,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
         lines += [
             "## Peers (1 thread)",
             "",
-            *_measured("peers", dates),
+            *_measured("peers", dates, now),
             "| problem | mode | peer | initial | final | iterations | s | note |",
             "|---|---|---|---|---|---|---|---|",
         ]
@@ -382,7 +385,7 @@ def report(shipped_rows: list[dict], peer_rows: list[dict], growth_rows: list[di
         lines += [
             "## Growth",
             "",
-            *_measured("growth", dates),
+            *_measured("growth", dates, now),
             f"Synthetic problems (`synthetic_problem(C, N, seed=0)`, 2 to 6 views per point), `iterative_schur`, "
             f"1 thread, camera 0 and intrinsics fixed, each side in its own process. 'solve s': the solve of "
             f"{GROWTH_ITERATIONS} LM iterations (PCG iterations in brackets: they grow along the solve, and the "
@@ -452,7 +455,7 @@ def main() -> int:
         name: today if ran else kept_dates.get(name, "")
         for name, ran in (("shipped", args.shipped), ("peers", args.peers), ("growth", args.growth))
     }
-    pathlib.Path(args.out).write_text(report(shipped_rows, peer_rows, growth_rows, dates))
+    pathlib.Path(args.out).write_text(report(shipped_rows, peer_rows, growth_rows, dates, today))
     if args.json:
         pathlib.Path(args.json).write_text(
             json.dumps({"shipped": shipped_rows, "peers": peer_rows, "growth": growth_rows, "dates": dates})
