@@ -19,6 +19,7 @@
 #include <torch/library.h>
 
 #include "ba_kernels.h"
+#include "imgeom_math.h"
 #include "imgeom_parallel.h"
 #include "imgeom_shapes.h"
 #include "lm_cholesky.h"
@@ -29,7 +30,9 @@
 #include <chrono>
 #include <cmath>
 #include <limits>
+#include <optional>
 #include <string>
+#include <tuple>
 #include <vector>
 
 namespace imgeom {
@@ -600,19 +603,20 @@ struct Minimizer {
   }
 };
 
-void check_shape(bool ok, const char* name, const Tensor& t, const std::string& expected) {
-  TORCH_CHECK_VALUE(ok, "ba_minimize: argument '", name, "' must have shape ", expected, ", got ", ::imgeom::fmt_shape(t.sizes()));
+void check_shape(bool ok, const char* name, const Tensor& t, const std::string& expected,
+                 const char* fn = "ba_minimize") {
+  TORCH_CHECK_VALUE(ok, fn, ": argument '", name, "' must have shape ", expected, ", got ", ::imgeom::fmt_shape(t.sizes()));
 }
 
 // One index tensor: int64, CPU, (n,) with entries in [lo, hi)
-void check_index(const char* name, const Tensor& t, int64_t n, int64_t lo, int64_t hi) {
-  TORCH_CHECK_TYPE(t.scalar_type() == at::kLong, "ba_minimize: argument '", name, "' must be int64, got ",
-                   t.scalar_type());
-  check_shape(t.dim() == 1 && (n < 0 || t.size(0) == n), name, t, "(" + (n < 0 ? std::string("n") : std::to_string(n)) + ",)");
+void check_index(const char* name, const Tensor& t, int64_t n, int64_t lo, int64_t hi,
+                 const char* fn = "ba_minimize") {
+  TORCH_CHECK_TYPE(t.scalar_type() == at::kLong, fn, ": argument '", name, "' must be int64, got ", t.scalar_type());
+  check_shape(t.dim() == 1 && (n < 0 || t.size(0) == n), name, t, "(" + (n < 0 ? std::string("n") : std::to_string(n)) + ",)", fn);
   const int64_t* p = t.const_data_ptr<int64_t>();
   for (int64_t i = 0; i < t.numel(); ++i)
-    TORCH_CHECK_VALUE(p[i] >= lo && p[i] < hi, "ba_minimize: argument '", name, "'[", i, "] is ", p[i],
-                      ", expected ", lo, "..", hi - 1);
+    TORCH_CHECK_VALUE(p[i] >= lo && p[i] < hi, fn, ": argument '", name, "'[", i, "] is ", p[i], ", expected ", lo,
+                      "..", hi - 1);
 }
 
 // The solve from (cameras, points), in the Structure's index arrays (torch_imgeom/ba/problem.py).
@@ -718,6 +722,138 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
   return {out_cameras, out_points, h, s};
 }
 
+
+// torch_imgeom/ba/problem.py's build_structure in one pass over the observations (its torch twin
+// is about 25 small tensor ops: a quarter of a small solve's setup). The same arrays, the same
+// numbering: slots in camera and point order, each point's observations in observation order.
+// Returns (camera_slot, point_slot, obs_camera, obs_point, point_order, point_offsets, active,
+// free_cameras, free_points, counts: unobserved cameras, unobserved points, points seen once
+// (free, with one observation), active observations).
+std::vector<Tensor> ba_structure(const Tensor& camera_index_arg, const Tensor& point_index_arg,
+                                 const Tensor& camera_fixed_arg, const Tensor& point_fixed_arg,
+                                 const std::optional<Tensor>& seen_cameras_arg) {
+  const char* fn = "ba_structure";
+  auto check_vector = [&](const char* name, const Tensor& t, at::ScalarType type) {
+    TORCH_CHECK(t.device().is_cpu(), fn, ": argument '", name, "' must be on the CPU, got ", t.device());
+    TORCH_CHECK_TYPE(t.scalar_type() == type, fn, ": argument '", name, "' must be ", type, ", got ", t.scalar_type());
+    TORCH_CHECK_VALUE(t.dim() == 1, fn, ": argument '", name, "' must have shape (n,), got ",
+                      ::imgeom::fmt_shape(t.sizes()));
+  };
+  check_vector("camera_index", camera_index_arg, at::kLong);
+  check_vector("point_index", point_index_arg, at::kLong);
+  check_vector("camera_fixed", camera_fixed_arg, at::kBool);
+  check_vector("point_fixed", point_fixed_arg, at::kBool);
+  const int64_t O = camera_index_arg.numel(), C = camera_fixed_arg.numel(), N = point_fixed_arg.numel();
+  TORCH_CHECK_VALUE(point_index_arg.numel() == O, fn, ": argument 'point_index' must have shape (", O,
+                    ",) like 'camera_index', got ", ::imgeom::fmt_shape(point_index_arg.sizes()));
+  const Tensor camera_index = camera_index_arg.contiguous(), point_index = point_index_arg.contiguous();
+  const Tensor camera_fixed = camera_fixed_arg.contiguous(), point_fixed = point_fixed_arg.contiguous();
+  check_index("camera_index", camera_index, O, 0, C, fn);
+  check_index("point_index", point_index, O, 0, N, fn);
+  const int64_t *ci = camera_index.const_data_ptr<int64_t>(), *pi = point_index.const_data_ptr<int64_t>();
+  const bool *cfix = camera_fixed.const_data_ptr<bool>(), *pfix = point_fixed.const_data_ptr<bool>();
+  const auto longs = at::TensorOptions().dtype(at::kLong);
+
+  std::vector<int64_t> point_count(N, 0);
+  std::vector<char> camera_seen(C, 0);
+  for (int64_t o = 0; o < O; ++o) {
+    camera_seen[ci[o]] = 1;
+    point_count[pi[o]] += 1;
+  }
+  if (seen_cameras_arg.has_value()) {
+    const Tensor& seen = *seen_cameras_arg;
+    check_vector("seen_cameras", seen, at::kBool);
+    TORCH_CHECK_VALUE(seen.numel() == C, fn, ": argument 'seen_cameras' must have shape (", C,
+                      ",) like 'camera_fixed', got ", ::imgeom::fmt_shape(seen.sizes()));
+    const Tensor s = seen.contiguous();
+    std::copy_n(s.const_data_ptr<bool>(), C, camera_seen.begin());
+  }
+  Tensor camera_slot = at::empty({C}, longs), point_slot = at::empty({N}, longs);
+  int64_t *cslot = camera_slot.mutable_data_ptr<int64_t>(), *pslot = point_slot.mutable_data_ptr<int64_t>();
+  int64_t Cf = 0, Nf = 0, unobserved_cameras = 0, unobserved_points = 0, seen_once = 0;
+  for (int64_t c = 0; c < C; ++c) {
+    cslot[c] = !cfix[c] && camera_seen[c] ? Cf++ : -1;
+    unobserved_cameras += !cfix[c] && !camera_seen[c];
+  }
+  for (int64_t p = 0; p < N; ++p) {
+    pslot[p] = !pfix[p] && point_count[p] > 0 ? Nf++ : -1;
+    unobserved_points += !pfix[p] && point_count[p] == 0;
+    seen_once += !pfix[p] && point_count[p] == 1;
+  }
+  Tensor free_cameras = at::empty({Cf}, longs), free_points = at::empty({Nf}, longs);
+  int64_t *fc = free_cameras.mutable_data_ptr<int64_t>(), *fp = free_points.mutable_data_ptr<int64_t>();
+  for (int64_t c = 0; c < C; ++c)
+    if (cslot[c] >= 0) fc[cslot[c]] = c;
+  for (int64_t p = 0; p < N; ++p)
+    if (pslot[p] >= 0) fp[pslot[p]] = p;
+
+  // the observations of free points grouped by point slot, in observation order (a counting sort:
+  // argsort(stable=True) of the torch twin)
+  Tensor obs_camera = at::empty({O}, longs), obs_point = at::empty({O}, longs), active = at::empty({O}, at::kBool);
+  Tensor point_offsets = at::empty({Nf + 1}, longs);
+  int64_t *oc = obs_camera.mutable_data_ptr<int64_t>(), *op = obs_point.mutable_data_ptr<int64_t>(),
+          *offsets = point_offsets.mutable_data_ptr<int64_t>();
+  bool* act = active.mutable_data_ptr<bool>();
+  offsets[0] = 0;
+  for (int64_t p = 0, k = 0; p < N; ++p)
+    if (pslot[p] >= 0) offsets[k + 1] = offsets[k] + point_count[p], ++k;
+  int64_t num_active = 0;
+  for (int64_t o = 0; o < O; ++o) {
+    oc[o] = cslot[ci[o]];
+    op[o] = pslot[pi[o]];
+    act[o] = oc[o] >= 0 || op[o] >= 0;
+    num_active += act[o];
+  }
+  Tensor point_order = at::empty({offsets[Nf]}, longs);
+  int64_t* order = point_order.mutable_data_ptr<int64_t>();
+  std::vector<int64_t> next(offsets, offsets + Nf);
+  for (int64_t o = 0; o < O; ++o)
+    if (op[o] >= 0) order[next[op[o]]++] = o;
+  Tensor counts = at::empty({4}, longs);
+  int64_t* cp = counts.mutable_data_ptr<int64_t>();
+  cp[0] = unobserved_cameras;
+  cp[1] = unobserved_points;
+  cp[2] = seen_once;
+  cp[3] = num_active;
+  return {camera_slot, point_slot, obs_camera, obs_point, point_order, point_offsets, active, free_cameras, free_points, counts};
+}
+
+// Observations whose point is behind its camera: sign * (R(w) X + t)_z <= 0 for cameras whose
+// first 6 parameters are w, t (the models' depth, torch_imgeom/ba/cameras.py: sign -1 for BAL's
+// camera, which looks down -z). One pass, no gathered copies; the Rodrigues rotation of
+// imgeom_math.h, as the rotate_angle_axis op's. The count as a 0-dim int64 tensor.
+Tensor ba_count_behind(const Tensor& cameras_arg, const Tensor& points_arg, const Tensor& camera_index_arg,
+                        const Tensor& point_index_arg, double sign) {
+  const char* fn = "ba_count_behind";
+  TORCH_CHECK(cameras_arg.device().is_cpu() && points_arg.device().is_cpu(), fn, ": tensors must be on the CPU");
+  TORCH_CHECK_TYPE(cameras_arg.scalar_type() == at::kFloat || cameras_arg.scalar_type() == at::kDouble, fn,
+                   ": argument 'cameras' must be float32 or float64, got ", cameras_arg.scalar_type());
+  TORCH_CHECK_TYPE(points_arg.scalar_type() == cameras_arg.scalar_type(), fn,
+                   ": argument 'points' must be of the cameras' dtype ", cameras_arg.scalar_type(), ", got ",
+                   points_arg.scalar_type());
+  check_shape(cameras_arg.dim() == 2 && cameras_arg.size(1) >= 6, "cameras", cameras_arg, "(C, P) with P >= 6", fn);
+  check_shape(points_arg.dim() == 2 && points_arg.size(1) == 3, "points", points_arg, "(N, 3)", fn);
+  TORCH_CHECK_VALUE(sign == 1.0 || sign == -1.0, fn, ": 'sign' must be 1 or -1, got ", sign);
+  const Tensor cameras = cameras_arg.contiguous(), points = points_arg.contiguous();
+  const Tensor camera_index = camera_index_arg.contiguous(), point_index = point_index_arg.contiguous();
+  const int64_t O = camera_index.numel(), P = cameras.size(1);
+  check_index("camera_index", camera_index, O, 0, cameras.size(0), fn);
+  check_index("point_index", point_index, O, 0, points.size(0), fn);
+  const int64_t *ci = camera_index.const_data_ptr<int64_t>(), *pi = point_index.const_data_ptr<int64_t>();
+  int64_t behind = 0;
+  AT_DISPATCH_FLOATING_TYPES(cameras.scalar_type(), "ba_count_behind", [&] {
+    using T = scalar_t;
+    const T *cs = cameras.const_data_ptr<T>(), *ps = points.const_data_ptr<T>();
+    for (int64_t o = 0; o < O; ++o) {
+      const T* camera = cs + ci[o] * P;
+      T X[3];
+      ::imgeom::rotate_with(::imgeom::rodrigues(camera, false), camera, ps + pi[o] * 3, X);
+      behind += T(sign) * (X[2] + camera[5]) <= T(0);
+    }
+  });
+  return at::scalar_tensor(behind, at::TensorOptions().dtype(at::kLong));
+}
+
 }  // namespace
 }  // namespace ba
 }  // namespace imgeom
@@ -728,6 +864,14 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
       "Tensor obs_camera, Tensor point_order, Tensor point_offsets, Tensor active, Tensor free_cameras, "
       "Tensor free_points, int tangent, str projection, str solver, int loss, float loss_scale, float[] options) -> "
       "(Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "ba_structure(Tensor camera_index, Tensor point_index, Tensor camera_fixed, Tensor point_fixed, "
+      "Tensor? seen_cameras=None) -> Tensor[]");
+  m.def("ba_count_behind(Tensor cameras, Tensor points, Tensor camera_index, Tensor point_index, float sign) -> Tensor");
 }
 
-TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { m.impl("ba_minimize", &imgeom::ba::ba_minimize); }
+TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) {
+  m.impl("ba_minimize", &imgeom::ba::ba_minimize);
+  m.impl("ba_structure", &imgeom::ba::ba_structure);
+  m.impl("ba_count_behind", &imgeom::ba::ba_count_behind);
+}

@@ -500,3 +500,154 @@ def test_strided_inputs_give_the_bits_of_contiguous_ones(loops):
     a, b = bundle_adjust(*contiguous, **FIXED), bundle_adjust(*strided, **FIXED)
     assert len(loops.calls) == 2
     assert torch.equal(a.cameras, b.cameras) and torch.equal(a.points, b.points) and a.final_cost == b.final_cost
+
+
+# --- the setup in C++: the structure and the behind-camera count ---------------------------------
+
+
+def _structure_cases():
+    """(C, N, camera_index, point_index, camera_fixed, point_fixed, seen_cameras): random problems with
+    fixed, unseen and once-seen blocks, every observation fixed, none at all, and a rank's override."""
+    g = torch.Generator().manual_seed(3)
+    cases = []
+    for C, N, num_obs, seen in (
+        (4, 9, 40, False),
+        (7, 30, 25, False),
+        (3, 5, 0, False),
+        (6, 12, 30, True),
+        (1, 1, 3, False),
+    ):
+        ci, pi = torch.randint(0, C, (num_obs,), generator=g), torch.randint(0, N, (num_obs,), generator=g)
+        for fix_c, fix_p in ((0.0, 0.0), (0.4, 0.3), (1.0, 1.0), (0.0, 1.0)):
+            camera_fixed = torch.rand(C, generator=g) < fix_c
+            point_fixed = torch.rand(N, generator=g) < fix_p
+            seen_cameras = torch.rand(C, generator=g) < 0.7 if seen else None
+            cases.append((C, N, ci, pi, camera_fixed, point_fixed, seen_cameras))
+    return cases
+
+
+def test_the_structure_op_builds_the_torch_twin_s_structure():
+    """ba_structure (one pass in C++) gives build_structure's torch twin's tensors and counts exactly:
+    the numbering, each point's observations in observation order, the derived counts."""
+    from torch_imgeom.ba import problem
+
+    for C, N, ci, pi, camera_fixed, point_fixed, seen in _structure_cases():
+        args = (C, N, ci, pi, camera_fixed, point_fixed, 9, seen)
+        cpp, twin = problem.build_structure(*args, kernel=True), problem.build_structure(*args, kernel=False)
+        for name in problem.Structure.__dataclass_fields__:
+            if name == "cache":
+                continue
+            a, b = getattr(cpp, name), getattr(twin, name)
+            if isinstance(b, torch.Tensor):
+                assert a.dtype == b.dtype and torch.equal(a, b), name
+            else:
+                assert a == b, name
+        assert cpp.num_residuals == twin.num_residuals and cpp.num_free_cameras == twin.num_free_cameras
+
+
+@pytest.mark.parametrize(
+    "changes, error, match",
+    [
+        (
+            {"camera_index": torch.tensor([0, 5])},
+            ValueError,
+            r"ba_structure: argument 'camera_index'\[1\] is 5, expected 0..2",
+        ),
+        (
+            {"point_index": torch.tensor([0, -1])},
+            ValueError,
+            r"ba_structure: argument 'point_index'\[1\] is -1, expected 0..3",
+        ),
+        (
+            {"point_index": torch.tensor([0, 1, 2])},
+            ValueError,
+            r"'point_index' must have shape \(2,\) like 'camera_index', got \(3,\)",
+        ),
+        ({"camera_index": torch.tensor([0, 1], dtype=torch.int32)}, TypeError, "'camera_index' must be Long, got Int"),
+        ({"camera_fixed": torch.zeros(3)}, TypeError, "'camera_fixed' must be Bool, got Float"),
+        (
+            {"point_fixed": torch.zeros(2, 2, dtype=torch.bool)},
+            ValueError,
+            r"'point_fixed' must have shape \(n,\), got \(2, 2\)",
+        ),
+        (
+            {"seen_cameras": torch.ones(2, dtype=torch.bool)},
+            ValueError,
+            r"'seen_cameras' must have shape \(3,\) like 'camera_fixed'",
+        ),
+    ],
+)
+def test_the_structure_op_names_what_is_wrong(changes, error, match):
+    arguments = {
+        "camera_index": torch.tensor([0, 1]),
+        "point_index": torch.tensor([0, 3]),
+        "camera_fixed": torch.zeros(3, dtype=torch.bool),
+        "point_fixed": torch.zeros(4, dtype=torch.bool),
+        "seen_cameras": None,
+    }
+    torch.ops.torch_imgeom.ba_structure(*arguments.values())  # the good call runs
+    with pytest.raises(error, match=match):
+        torch.ops.torch_imgeom.ba_structure(*{**arguments, **changes}.values())
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_setup_ops_pass_opcheck(dtype):
+    C, N, ci, pi, camera_fixed, point_fixed, seen = _structure_cases()[5]
+    torch.library.opcheck(torch.ops.torch_imgeom.ba_structure.default, (ci, pi, camera_fixed, point_fixed, seen))
+    g = torch.Generator().manual_seed(4)
+    cameras, points = torch.randn(C, 9, generator=g, dtype=dtype), torch.randn(N, 3, generator=g, dtype=dtype)
+    torch.library.opcheck(torch.ops.torch_imgeom.ba_count_behind.default, (cameras, points, ci, pi, -1.0))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("model", [BALCamera(), ColmapCamera("OPENCV"), torch_imgeom.ba.cameras.NormalizedCamera()])
+def test_the_behind_count_op_counts_the_model_s_depths(model, dtype):
+    """ba_count_behind counts where the model's own depth (its torch formula) is <= 0: about half
+    of the observations here, with rotations up to pi, a zero one and points at depth 0."""
+    from torch_imgeom.ba.adjust import _behind
+
+    g = torch.Generator().manual_seed(5)
+    C, N, num_obs = 6, 40, 300
+    cameras = torch.randn(C, model.num_params, generator=g, dtype=torch.float64)
+    cameras[:, :3] *= (
+        3.0 / cameras[:, :3].norm(dim=-1, keepdim=True) * torch.rand(C, 1, generator=g, dtype=torch.float64)
+    )
+    cameras[0, :6] = 0.0  # no rotation: the depth is the point's z
+    points = torch.randn(N, 3, generator=g, dtype=torch.float64)
+    points[:4, 2] = 0.0  # on camera 0's plane: depth 0 counts as behind
+    cameras, points = cameras.to(dtype), points.to(dtype)
+    ci, pi = torch.randint(0, C, (num_obs,), generator=g), torch.randint(0, N, (num_obs,), generator=g)
+    ci[:4], pi[:4] = 0, torch.arange(4)
+    expected = int((model.depth(cameras[ci], points[pi]) <= 0).sum())
+    assert 0.3 * num_obs < expected < 0.7 * num_obs
+    assert int(torch.ops.torch_imgeom.ba_count_behind(cameras, points, ci, pi, model.depth_sign)) == expected
+    assert _behind(model, cameras, points, ci, pi, kernel=True) == expected
+
+
+def test_the_behind_count_op_names_what_is_wrong():
+    cameras, points, index = (
+        torch.zeros(2, 9, dtype=torch.float64),
+        torch.zeros(3, 3, dtype=torch.float64),
+        torch.tensor([0, 1]),
+    )
+    count = torch.ops.torch_imgeom.ba_count_behind
+    assert int(count(cameras, points, index, index, 1.0)) == 2  # depth 0: behind
+    for args, error, match in (
+        (
+            (cameras.float(), points, index, index, 1.0),
+            TypeError,
+            "'points' must be of the cameras' dtype Float, got Double",
+        ),
+        ((cameras.int(), points, index, index, 1.0), TypeError, "'cameras' must be float32 or float64, got Int"),
+        (
+            (cameras[:, :5], points, index, index, 1.0),
+            ValueError,
+            r"'cameras' must have shape \(C, P\) with P >= 6, got \(2, 5\)",
+        ),
+        ((cameras, points[:, :2], index, index, 1.0), ValueError, r"'points' must have shape \(N, 3\), got \(3, 2\)"),
+        ((cameras, points, index + 1, index, 1.0), ValueError, r"'camera_index'\[1\] is 2, expected 0..1"),
+        ((cameras, points, index, index[:1], 1.0), ValueError, r"'point_index' must have shape \(2,\), got \(1,\)"),
+        ((cameras, points, index, index, 0.5), ValueError, "'sign' must be 1 or -1, got 0.5"),
+    ):
+        with pytest.raises(error, match=match):
+            count(*args)

@@ -350,8 +350,31 @@ def register_bundle_adjustment_fakes() -> None:
         history = cameras.new_empty(iterations, 10, dtype=torch.float64)
         return torch.empty_like(cameras), torch.empty_like(points), history, cameras.new_empty(5, dtype=torch.float64)
 
+    def structure(camera_index, point_index, camera_fixed, point_fixed, seen_cameras=None):  # noqa: ANN001, ANN202, ARG001
+        ctx = torch.library.get_ctx()
+        num_obs = camera_index.shape[0]
+        free_cameras, free_points, ordered = ctx.new_dynamic_size(), ctx.new_dynamic_size(), ctx.new_dynamic_size()
+        longs = {"dtype": torch.int64, "device": camera_index.device}
+        return [
+            torch.empty(camera_fixed.shape[0], **longs),
+            torch.empty(point_fixed.shape[0], **longs),
+            torch.empty(num_obs, **longs),
+            torch.empty(num_obs, **longs),
+            torch.empty(ordered, **longs),
+            torch.empty(free_points + 1, **longs),
+            torch.empty(num_obs, dtype=torch.bool, device=camera_index.device),
+            torch.empty(free_cameras, **longs),
+            torch.empty(free_points, **longs),
+            torch.empty(4, **longs),
+        ]
+
+    def count_behind(cameras, points, camera_index, point_index, sign):  # noqa: ANN001, ANN202, ARG001
+        return torch.empty((), dtype=torch.int64, device=cameras.device)
+
     for name, fake in (
         ("minimize", minimize),
+        ("structure", structure),
+        ("count_behind", count_behind),
         ("eliminate", eliminate),
         ("eliminate_pairs", eliminate_pairs),
         ("back_substitute", back_substitute),

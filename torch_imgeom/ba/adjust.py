@@ -340,9 +340,10 @@ def bundle_adjust(
     import time
 
     start = time.perf_counter()
-    with torch.no_grad(), threads_for_kernels(use_cpp(points)):
+    kernel = use_cpp(points)
+    with torch.no_grad(), threads_for_kernels(kernel):
         # Global facts first (every rank has the whole problem): what is observed at all.
-        whole = build_structure(C, N, camera_index, point_index, camera_fixed, point_fixed, tangent)
+        whole = build_structure(C, N, camera_index, point_index, camera_fixed, point_fixed, tangent, kernel=kernel)
         owned = torch.ones(N, dtype=torch.bool, device=device)
         if comm.world_size > 1:  # contiguous blocks of points per rank, and their observations
             owner = torch.arange(N, device=device) * comm.world_size // max(N, 1)
@@ -350,16 +351,16 @@ def bundle_adjust(
         if comm.world_size > 1:  # this rank's points, and every camera any rank sees
             local = owned[point_index]
             seen_cameras = torch.bincount(camera_index, minlength=C) > 0
+            local_index = camera_index[local], point_index[local]
             structure = build_structure(
-                C, N, camera_index[local], point_index[local], camera_fixed, point_fixed | ~owned, tangent, seen_cameras
+                C, N, *local_index, camera_fixed, point_fixed | ~owned, tangent, seen_cameras, kernel=kernel
             )
-            local_observations = camera_index[local], point_index[local], observations[local]
+            local_observations = *local_index, observations[local]
         else:  # one process: the whole problem (the same structure, built once)
             structure = whole
             local_observations = camera_index, point_index, observations
         unknowns = _shared_unknowns(structure, column_fixed, groups, model.num_intrinsics, columns) if sharing else None
         evaluator = Evaluator(model, structure, *local_observations, robust, comm, unknowns)
-        counts = torch.bincount(point_index, minlength=N)
         result = BundleAdjustmentResult(
             cameras=cameras.clone(),
             points=points.clone(),
@@ -374,8 +375,8 @@ def bundle_adjust(
             num_residuals=whole.num_residuals,
             unobserved_cameras=whole.unobserved_cameras,
             unobserved_points=whole.unobserved_points,
-            points_seen_once=int(((counts == 1) & ~point_fixed).sum()),
-            behind_camera=_behind(model, cameras, points, camera_index, point_index),
+            points_seen_once=whole.points_seen_once,
+            behind_camera=_behind(model, cameras, points, camera_index, point_index, kernel),
             solver=solver,
         )
         if whole.num_residuals < result.num_parameters:
@@ -434,8 +435,13 @@ def _behind(
     points: torch.Tensor,
     camera_index: torch.Tensor,
     point_index: torch.Tensor,
+    kernel: bool,
 ) -> int:
-    """Observations whose point is behind its camera (the model's own depth, ``<= 0``)."""
+    """Observations whose point is behind its camera (the model's own depth, ``<= 0``); with
+    ``kernel`` (the solve's ``use_cpp``) in one C++ pass for a model with a ``depth_sign``."""
+    sign = getattr(model, "depth_sign", None)
+    if kernel and sign is not None:
+        return int(torch.ops.torch_imgeom.ba_count_behind(cameras, points, camera_index, point_index, float(sign)))
     observed = cameras.index_select(0, camera_index), points.index_select(0, point_index)
     return int((model.depth(*observed) <= 0).sum())
 

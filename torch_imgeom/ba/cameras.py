@@ -32,6 +32,8 @@ class CameraModel(Protocol):
     # Optional: ``cpp_projection``, the qualified name (``"namespace::name"``) of an op with a CPU
     # kernel ``(cameras (O, P), points (O, 3)) -> (O, 2)`` and a ``name_jacobians`` twin
     # ``-> (x, J_camera, J_point)``: with it the whole loop can run in C++ (minimizer.cpp_loop_runs).
+    # Optional: ``depth_sign`` (1.0 or -1.0) where ``depth`` is ``depth_sign * (R(w) X + t)_z`` of the
+    # first 6 parameters ``w, t``: the behind-camera count then runs in C++ (``ba_count_behind``).
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """Predicted image points ``(O, 2)`` of points ``(O, 3)`` by cameras ``(O, num_params)``."""
@@ -53,6 +55,11 @@ def _camera_frame(cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     return rotate_angle_axis(cameras[..., 0:3], points) + cameras[..., 3:6]
 
 
+def _depth(sign: float, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """``sign * (R(w) X + t)_z``: a model's ``depth`` from its ``depth_sign``."""
+    return sign * _camera_frame(cameras, points)[..., 2]
+
+
 class BALCamera:
     """The BAL (Bundler, Snavely) camera of Ceres's BAL example: ``w (3), t (3), f, k1, k2``.
 
@@ -64,6 +71,7 @@ class BALCamera:
     num_params = 9
     num_intrinsics = 3
     cpp_projection = "torch_imgeom::project_points_bal"
+    depth_sign = -1.0  # the BAL camera looks down -z
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         return project_points_bal(cameras, points)
@@ -75,7 +83,7 @@ class BALCamera:
         return x, J_camera, J_X
 
     def depth(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        return -_camera_frame(cameras, points)[..., 2]  # the BAL camera looks down -z
+        return _depth(self.depth_sign, cameras, points)
 
 
 class NormalizedCamera:
@@ -90,6 +98,7 @@ class NormalizedCamera:
     num_params = 6
     num_intrinsics = 0
     cpp_projection = None  # its op takes omega and t apart: the Python loop
+    depth_sign = 1.0
 
     def project(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         return project_points_normalized(cameras[..., 0:3], cameras[..., 3:6], points)
@@ -101,7 +110,7 @@ class NormalizedCamera:
         return x, torch.cat([J_omega, J_t], dim=-1), J_X
 
     def depth(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        return _camera_frame(cameras, points)[..., 2]
+        return _depth(self.depth_sign, cameras, points)
 
 
 class ColmapCamera:
@@ -125,6 +134,7 @@ class ColmapCamera:
         name = self.camera_model.name  # type: ignore[attr-defined]
         self._posed_kernel = f"ba_project_{name.lower()}" if name in camera_models.CPP_MODELS else None
         self.cpp_projection = f"torch_imgeom::{self._posed_kernel}" if self._posed_kernel else None
+        self.depth_sign = 1.0
 
     def _posed(self, cameras: torch.Tensor, points: torch.Tensor, suffix: str) -> object | None:
         """The model's posed C++ kernel (``csrc/ba_camera_kernels.cpp``: rotation, translation and
@@ -165,7 +175,7 @@ class ColmapCamera:
         return x, J_camera, J_camera_point @ J_v
 
     def depth(self, cameras: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        return _camera_frame(cameras, points)[..., 2]
+        return _depth(self.depth_sign, cameras, points)
 
 
 CAMERA_MODELS: dict[str, type] = {"bal": BALCamera, "normalized": NormalizedCamera}

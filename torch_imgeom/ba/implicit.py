@@ -44,9 +44,7 @@ class Variables:
     def of_structure(cls, s: Structure) -> Variables:
         """The free cameras and points that some observation sees: a whole problem's
         ``Structure`` numbers them so already (``camera_slot``, ``point_slot``)."""
-        free_c = (s.camera_slot >= 0).nonzero().squeeze(-1)
-        free_p = (s.point_slot >= 0).nonzero().squeeze(-1)
-        return cls(free_c, free_p, s.tangent, s.camera_slot, s.point_slot)
+        return cls(s.free_cameras, s.free_points, s.tangent, s.camera_slot, s.point_slot)
 
     def assemble(
         self, xc: torch.Tensor, xp: torch.Tensor, cameras: torch.Tensor, points: torch.Tensor

@@ -27,15 +27,8 @@ from typing import Any
 
 import torch
 
-from .._backend import runs_on_cpp
 from ..lm import SolverOptions
-from .problem import Structure
-
-
-def use_cpp(x: torch.Tensor) -> bool:
-    """Whether bundle adjustment's kernels run in C++ for tensors like ``x``: the library's one
-    backend rule (``_backend.runs_on_cpp``: 'cpp' asked for with inputs it cannot run raises)."""
-    return runs_on_cpp("bundle_adjust", [x], has_kernel=True)
+from .problem import Structure, use_cpp
 
 
 @dataclass

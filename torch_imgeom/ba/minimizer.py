@@ -142,8 +142,7 @@ class Evaluator:
         self.model, self.s, self.loss, self.comm = model, structure, loss, comm
         self.camera_index, self.point_index, self.observations = camera_index, point_index, observations
         self.tangent = structure.tangent
-        self.free_cameras = (structure.camera_slot >= 0).nonzero().squeeze(-1)
-        self.free_points = (structure.point_slot >= 0).nonzero().squeeze(-1)
+        self.free_cameras, self.free_points = structure.free_cameras, structure.free_points
         # the camera-side unknowns: each free camera's own block, or columns shared between cameras
         self.unknowns: BlockUnknowns | SharedUnknowns = (
             unknowns if unknowns is not None else BlockUnknowns(self.free_cameras.numel(), self.tangent)
