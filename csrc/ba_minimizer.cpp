@@ -522,9 +522,19 @@ struct Minimizer {
         back_substitute(here.Jc, here.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets, inv, etr, y);
     model_cost_change = model.template item<double>();
     if (!(model_cost_change > 0.0)) return false;  // also false for nan
-    delta_cameras = -y * camera_scale;
-    delta_points = -y_points.view({-1}) * point_scale;
+    delta_cameras = unscaled_step(y, camera_scale);
+    delta_points = unscaled_step(y_points, point_scale);
     return true;
+  }
+
+  // -y * scale, element by element (two tensor ops per call were a tenth of a small solve's steps)
+  static Tensor unscaled_step(const Tensor& y, const Tensor& scale) {
+    TORCH_INTERNAL_ASSERT(y.is_contiguous() && scale.is_contiguous() && y.numel() == scale.numel());
+    Tensor out = at::empty({y.numel()}, y.options());
+    const T *yp = y.const_data_ptr<T>(), *sp = scale.const_data_ptr<T>();
+    T* op = out.mutable_data_ptr<T>();
+    for (int64_t i = 0; i < y.numel(); ++i) op[i] = -yp[i] * sp[i];
+    return out;
   }
 
   bool handle_invalid_step(int64_t iteration) {
@@ -628,6 +638,10 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
     const Tensor& point_offsets_arg, const Tensor& active_arg, const Tensor& free_cameras_arg,
     const Tensor& free_points_arg, int64_t tangent, c10::string_view projection, c10::string_view solver,
     int64_t loss, double loss_scale, at::ArrayRef<double> options) {
+  // The loop's own tensor ops need no autograd (the op has no derivative; its results are plain
+  // tensors): dispatched below the autograd and view-tracking kernels, which were a tenth of a small
+  // solve (a view's autograd metadata, the autograd kernel's checks, for every op on every iteration).
+  at::AutoDispatchBelowADInplaceOrView below_autograd;
   for (const Tensor* t : {&cameras_arg, &points_arg, &camera_index_arg, &point_index_arg, &observations_arg,
                           &obs_camera_arg, &point_order_arg, &point_offsets_arg, &active_arg, &free_cameras_arg,
                           &free_points_arg})
