@@ -523,6 +523,11 @@ def _structure_cases():
             point_fixed = torch.rand(N, generator=g) < fix_p
             seen_cameras = torch.rand(C, generator=g) < 0.7 if seen else None
             cases.append((C, N, ci, pi, camera_fixed, point_fixed, seen_cameras))
+    C, N, ci, pi, camera_fixed, point_fixed, _ = cases[5]  # strided: every other entry of longer tensors
+    twice = torch.stack([ci, torch.zeros_like(ci)], -1).flatten()[::2], torch.stack([pi, pi], -1).flatten()[::2]
+    masks = tuple(torch.stack([m, ~m], -1).flatten()[::2] for m in (camera_fixed, point_fixed))
+    assert not twice[0].is_contiguous() and torch.equal(twice[0], ci) and torch.equal(masks[1], point_fixed)
+    cases.append((C, N, *twice, *masks, None))
     return cases
 
 
@@ -615,9 +620,10 @@ def test_the_behind_count_op_counts_the_model_s_depths(model, dtype):
     cameras[0, :6] = 0.0  # no rotation: the depth is the point's z
     points = torch.randn(N, 3, generator=g, dtype=torch.float64)
     points[:4, 2] = 0.0  # on camera 0's plane: depth 0 counts as behind
+    points[4] = math.nan  # a nan depth is not <= 0: not counted by either
     cameras, points = cameras.to(dtype), points.to(dtype)
     ci, pi = torch.randint(0, C, (num_obs,), generator=g), torch.randint(0, N, (num_obs,), generator=g)
-    ci[:4], pi[:4] = 0, torch.arange(4)
+    ci[:5], pi[:5] = 0, torch.arange(5)
     expected = int((model.depth(cameras[ci], points[pi]) <= 0).sum())
     assert 0.3 * num_obs < expected < 0.7 * num_obs
     assert int(torch.ops.torch_imgeom.ba_count_behind(cameras, points, ci, pi, model.depth_sign)) == expected
