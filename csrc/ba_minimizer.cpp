@@ -736,7 +736,6 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
   return {out_cameras, out_points, h, s};
 }
 
-
 // torch_imgeom/ba/problem.py's build_structure in one pass over the observations (its torch twin
 // is about 25 small tensor ops: a quarter of a small solve's setup). The same arrays, the same
 // numbering: slots in camera and point order, each point's observations in observation order.
@@ -749,7 +748,8 @@ std::vector<Tensor> ba_structure(const Tensor& camera_index_arg, const Tensor& p
   const char* fn = "ba_structure";
   auto check_vector = [&](const char* name, const Tensor& t, at::ScalarType type) {
     TORCH_CHECK(t.device().is_cpu(), fn, ": argument '", name, "' must be on the CPU, got ", t.device());
-    TORCH_CHECK_TYPE(t.scalar_type() == type, fn, ": argument '", name, "' must be ", type, ", got ", t.scalar_type());
+    TORCH_CHECK_TYPE(t.scalar_type() == type, fn, ": argument '", name, "' must be ",
+                     type == at::kLong ? "int64" : "bool", ", got ", t.scalar_type());
     TORCH_CHECK_VALUE(t.dim() == 1, fn, ": argument '", name, "' must have shape (n,), got ",
                       ::imgeom::fmt_shape(t.sizes()));
   };

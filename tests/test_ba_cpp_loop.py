@@ -568,8 +568,8 @@ def test_the_structure_op_builds_the_torch_twin_s_structure():
             ValueError,
             r"'point_index' must have shape \(2,\) like 'camera_index', got \(3,\)",
         ),
-        ({"camera_index": torch.tensor([0, 1], dtype=torch.int32)}, TypeError, "'camera_index' must be Long, got Int"),
-        ({"camera_fixed": torch.zeros(3)}, TypeError, "'camera_fixed' must be Bool, got Float"),
+        ({"camera_index": torch.tensor([0, 1], dtype=torch.int32)}, TypeError, "'camera_index' must be int64, got Int"),
+        ({"camera_fixed": torch.zeros(3)}, TypeError, "'camera_fixed' must be bool, got Float"),
         (
             {"point_fixed": torch.zeros(2, 2, dtype=torch.bool)},
             ValueError,
