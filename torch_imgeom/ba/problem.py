@@ -98,47 +98,46 @@ def build_structure(
     (the solve's ``use_cpp``): built by the C++ op ``ba_structure``, else by torch ops (its twin;
     the same tensors, on any device).
     """
+    arrays = (camera_index, point_index, camera_fixed, point_fixed, seen_cameras)
     if kernel:
-        slots = torch.ops.torch_imgeom.ba_structure(camera_index, point_index, camera_fixed, point_fixed, seen_cameras)
-        camera_slot, point_slot, obs_camera, obs_point, order, offsets, active, free_cameras, free_points, counts = (
-            slots
-        )
-        unobserved_cameras, unobserved_points, seen_once, num_active = counts.tolist()
-        return Structure(
-            num_cameras=num_cameras,
-            num_points=num_points,
-            num_observations=camera_index.numel(),
-            tangent=tangent,
-            camera_slot=camera_slot,
-            point_slot=point_slot,
-            obs_camera=obs_camera,
-            obs_point=obs_point,
-            point_order=order,
-            point_offsets=offsets,
-            active=active,
-            free_cameras=free_cameras,
-            free_points=free_points,
-            unobserved_cameras=unobserved_cameras,
-            unobserved_points=unobserved_points,
-            points_seen_once=seen_once,
-            num_active=num_active,
-        )
-    return _build_structure_torch(
-        num_cameras, num_points, camera_index, point_index, camera_fixed, point_fixed, tangent, seen_cameras
+        *tensors, counts = torch.ops.torch_imgeom.ba_structure(*arrays)
+        numbers = counts.tolist()
+    else:
+        *tensors, numbers = _structure_torch(num_cameras, num_points, *arrays)
+    camera_slot, point_slot, obs_camera, obs_point, order, offsets, active, free_cameras, free_points = tensors
+    unobserved_cameras, unobserved_points, seen_once, num_active = numbers
+    return Structure(
+        num_cameras=num_cameras,
+        num_points=num_points,
+        num_observations=camera_index.numel(),
+        tangent=tangent,
+        camera_slot=camera_slot,
+        point_slot=point_slot,
+        obs_camera=obs_camera,
+        obs_point=obs_point,
+        point_order=order,
+        point_offsets=offsets,
+        active=active,
+        free_cameras=free_cameras,
+        free_points=free_points,
+        unobserved_cameras=unobserved_cameras,
+        unobserved_points=unobserved_points,
+        points_seen_once=seen_once,
+        num_active=num_active,
     )
 
 
-def _build_structure_torch(
+def _structure_torch(
     num_cameras: int,
     num_points: int,
     camera_index: torch.Tensor,
     point_index: torch.Tensor,
     camera_fixed: torch.Tensor,
     point_fixed: torch.Tensor,
-    tangent: int,
     seen_cameras: torch.Tensor | None,
-) -> Structure:
-    """``build_structure`` by torch ops (any device)."""
+) -> tuple:
+    """What the op ``ba_structure`` returns, by torch ops (any device): its nine tensors, then its
+    counts as ints (unobserved cameras, unobserved points, points seen once, active observations)."""
     device = camera_index.device
     if seen_cameras is None:
         seen_cameras = torch.bincount(camera_index, minlength=num_cameras) > 0
@@ -158,22 +157,11 @@ def _build_structure_torch(
     counts = torch.bincount(obs_point[free_obs], minlength=int(point_free.sum()))
     offsets = torch.zeros(counts.numel() + 1, dtype=torch.int64, device=device)
     offsets[1:] = torch.cumsum(counts, 0)
-    return Structure(
-        num_cameras=num_cameras,
-        num_points=num_points,
-        num_observations=camera_index.numel(),
-        tangent=tangent,
-        camera_slot=camera_slot,
-        point_slot=point_slot,
-        obs_camera=obs_camera,
-        obs_point=obs_point,
-        point_order=order,
-        point_offsets=offsets,
-        active=active,
-        free_cameras=camera_free.nonzero().squeeze(-1),
-        free_points=point_free.nonzero().squeeze(-1),
-        unobserved_cameras=int((~camera_fixed & ~seen_cameras).sum()),
-        unobserved_points=int((~point_fixed & ~seen_points).sum()),
-        points_seen_once=int(((point_counts == 1) & ~point_fixed).sum()),
-        num_active=int(active.sum()),
-    )
+    numbers = [
+        int((~camera_fixed & ~seen_cameras).sum()),
+        int((~point_fixed & ~seen_points).sum()),
+        int(((point_counts == 1) & ~point_fixed).sum()),
+        int(active.sum()),
+    ]
+    free = camera_free.nonzero().squeeze(-1), point_free.nonzero().squeeze(-1)
+    return camera_slot, point_slot, obs_camera, obs_point, order, offsets, active, *free, numbers
