@@ -209,9 +209,7 @@ def _vjp_error(op: Op, inputs: Inputs) -> float:
     return worst
 
 
-def _composition_errors(
-    op: Op, edge: Edge, references: dict[str, tuple[torch.Tensor, ...]] | None = None
-) -> dict[str, float]:
+def _composition_errors(op: Op, edge: Edge, references: dict[str, tuple[torch.Tensor, ...]]) -> dict[str, float]:
     """Worst relative error of each composition family on the edge inputs, float64.
 
     ``references``: the reference's results by the composition that computes them, filled here
@@ -219,7 +217,6 @@ def _composition_errors(
     _, expanded = _expanded(op, edge.inputs)
     probes = _compositions.probes_for(op, tuple(expanded), seed=17)
     worst: dict[str, float] = {}
-    references = {} if references is None else references
     for composition in _compositions.COMPOSITIONS:
         if composition.family not in FAMILY_HEADERS:
             continue
