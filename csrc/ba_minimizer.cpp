@@ -835,7 +835,7 @@ std::vector<Tensor> ba_structure(const Tensor& camera_index_arg, const Tensor& p
 // Observations whose point is behind its camera: sign * (R(w) X + t)_z <= 0 for cameras whose
 // first 6 parameters are w, t (the models' depth, torch_imgeom/ba/cameras.py: sign -1 for BAL's
 // camera, which looks down -z). One pass, no gathered copies; the Rodrigues rotation of
-// imgeom_math.h, as the rotate_angle_axis op's. The count as a 0-dim int64 tensor.
+// imgeom_math.h, as the rotate_angle_axis op's, its coefficients once per camera. The count as a 0-dim int64 tensor.
 Tensor ba_count_behind(const Tensor& cameras_arg, const Tensor& points_arg, const Tensor& camera_index_arg,
                         const Tensor& point_index_arg, double sign) {
   const char* fn = "ba_count_behind";
@@ -858,10 +858,12 @@ Tensor ba_count_behind(const Tensor& cameras_arg, const Tensor& points_arg, cons
   AT_DISPATCH_FLOATING_TYPES(cameras.scalar_type(), "ba_count_behind", [&] {
     using T = scalar_t;
     const T *cs = cameras.const_data_ptr<T>(), *ps = points.const_data_ptr<T>();
+    std::vector<::imgeom::Rodrigues<T>> k(cameras.size(0));  // per camera, not per observation
+    for (int64_t c = 0; c < cameras.size(0); ++c) k[c] = ::imgeom::rodrigues(cs + c * P, false);
     for (int64_t o = 0; o < O; ++o) {
       const T* camera = cs + ci[o] * P;
       T X[3];
-      ::imgeom::rotate_with(::imgeom::rodrigues(camera, false), camera, ps + pi[o] * 3, X);
+      ::imgeom::rotate_with(k[ci[o]], camera, ps + pi[o] * 3, X);
       behind += T(sign) * (X[2] + camera[5]) <= T(0);
     }
   });
