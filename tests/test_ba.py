@@ -617,14 +617,16 @@ print((status("VmHWM") - before) / problem.num_observations)
 @pytest.mark.parametrize(
     "solver, bound",
     [
-        # the C++ loop: one Jacobian (2 x 9 doubles: 144 bytes), residuals and predictions (32),
-        # the structure's index arrays (25) and the camera gather for the behind-camera count (96),
-        # measured 315-345; holding an unscaled and a scaled Jacobian and projecting every
-        # observation at once, as it did, is 720 or more
-        ("iterative_schur", 450),
+        # the C++ loop: one Jacobian (2 x 9 doubles: 144 bytes), residuals and predictions (32)
+        # and the structure's index arrays (25), measured 208-217 (315-345 while the behind-camera
+        # count gathered every observation's camera, 96 more); a second Jacobian is 144 more, and
+        # holding an unscaled and a scaled Jacobian and projecting every observation at once, as
+        # it did, 720 or more
+        ("iterative_schur", 330),
         # the Python loop: its linearization makes the full Jacobian, its tangent columns and the
-        # loss-corrected copies (about 420), measured 583; with the old step's Jacobians alive, 830
-        ("sparse_schur", 700),
+        # loss-corrected copies (about 420), measured 482-493 (583 with the gather); with the old
+        # step's Jacobians alive, 830 with the gather, about 734 without
+        ("sparse_schur", 620),
     ],
 )
 def test_a_solve_s_peak_memory_holds_one_linearization(solver, bound):
