@@ -809,8 +809,7 @@ std::vector<Tensor> ba_structure(const Tensor& camera_index_arg, const Tensor& p
           *offsets = point_offsets.mutable_data_ptr<int64_t>();
   bool* act = active.mutable_data_ptr<bool>();
   offsets[0] = 0;
-  for (int64_t p = 0, k = 0; p < N; ++p)
-    if (pslot[p] >= 0) offsets[k + 1] = offsets[k] + point_count[p], ++k;
+  for (int64_t k = 0; k < Nf; ++k) offsets[k + 1] = offsets[k] + point_count[fp[k]];
   int64_t num_active = 0;
   for (int64_t o = 0; o < O; ++o) {
     oc[o] = cslot[ci[o]];
@@ -835,11 +834,13 @@ std::vector<Tensor> ba_structure(const Tensor& camera_index_arg, const Tensor& p
 // Observations whose point is behind its camera: sign * (R(w) X + t)_z <= 0 for cameras whose
 // first 6 parameters are w, t (the models' depth, torch_imgeom/ba/cameras.py: sign -1 for BAL's
 // camera, which looks down -z). One pass, no gathered copies; the Rodrigues rotation of
-// imgeom_math.h, as the rotate_angle_axis op's, its coefficients once per camera. The count as a 0-dim int64 tensor.
+// imgeom_math.h, as the rotate_angle_axis op's, its coefficients once per camera. The count as a
+// 0-dim int64 tensor.
 Tensor ba_count_behind(const Tensor& cameras_arg, const Tensor& points_arg, const Tensor& camera_index_arg,
                         const Tensor& point_index_arg, double sign) {
   const char* fn = "ba_count_behind";
-  TORCH_CHECK(cameras_arg.device().is_cpu() && points_arg.device().is_cpu(), fn, ": tensors must be on the CPU");
+  for (const Tensor* t : {&cameras_arg, &points_arg, &camera_index_arg, &point_index_arg})
+    TORCH_CHECK(t->device().is_cpu(), fn, ": tensors must be on the CPU, got ", t->device());
   TORCH_CHECK_TYPE(cameras_arg.scalar_type() == at::kFloat || cameras_arg.scalar_type() == at::kDouble, fn,
                    ": argument 'cameras' must be float32 or float64, got ", cameras_arg.scalar_type());
   TORCH_CHECK_TYPE(points_arg.scalar_type() == cameras_arg.scalar_type(), fn,
