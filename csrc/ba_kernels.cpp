@@ -14,6 +14,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -120,20 +121,23 @@ void dispatch_nc(int64_t nc, const F& f) {
 
 // The elimination (its arguments checked, Jc, Jp and r contiguous) into S: dense ((Cf nc)^2),
 // the blocks of listed camera pairs (pair_offsets, pair_columns: see ba_eliminate_pairs) or none
-// (S empty); allocates and returns (S, rhs, blocks, ftf, inv, etr).
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_eliminate(
-    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
-    const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras,
-    bool dense, const int64_t* pair_offsets, const int64_t* pair_columns, int64_t num_pairs) {
+// (S empty), and (rhs, blocks, ftf, inv, etr): into out's tensors where they fit (reuse).
+void run_eliminate(const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera,
+                   const Tensor& point_order, const Tensor& point_offsets, const Tensor& camera_damping,
+                   const Tensor& point_damping, int64_t num_cameras, bool dense, const int64_t* pair_offsets,
+                   const int64_t* pair_columns, int64_t num_pairs, Elimination& out) {
   const int64_t O = Jc.size(0), nc = Jc.size(2), Cf = num_cameras, Nf = point_offsets.size(0) - 1;
   const auto opts = Jc.options();
-  // S is the largest result (82 MB at 400 COLMAP images), fresh at every step: huge pages
-  // (advise_huge_pages) took ba_eliminate there from 154 to 110-130 ms (benchmarks, 1 thread).
-  Tensor S = dense          ? ::imgeom::empty_output({Cf * nc, Cf * nc}, opts)
-             : pair_offsets ? ::imgeom::empty_output({num_pairs, nc, nc}, opts)
-                            : at::empty({0, 0}, opts);
-  Tensor rhs = at::empty({Cf * nc}, opts), blocks = at::empty({Cf, nc, nc}, opts), ftf = at::empty({Cf, nc, nc}, opts);
-  Tensor inv = at::empty({Nf, 3, 3}, opts), etr = at::empty({Nf, 3}, opts);
+  // S is the largest result (82 MB at 400 COLMAP images): huge pages (advise_huge_pages) took
+  // ba_eliminate there from 154 to 110-130 ms (benchmarks, 1 thread).
+  if (dense) reuse(out.S, {Cf * nc, Cf * nc}, opts, true);
+  else if (pair_offsets) reuse(out.S, {num_pairs, nc, nc}, opts, true);
+  else reuse(out.S, {0, 0}, opts);
+  reuse(out.rhs, {Cf * nc}, opts);
+  reuse(out.blocks, {Cf, nc, nc}, opts);
+  reuse(out.ftf, {Cf, nc, nc}, opts);
+  reuse(out.inv, {Nf, 3, 3}, opts);
+  reuse(out.etr, {Nf, 3}, opts);
   const Tensor Dc2 = camera_damping.contiguous(), Dp2 = point_damping.contiguous();
   bool missing = false;
   AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_eliminate", [&] {
@@ -147,15 +151,18 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_eliminate(
       kernel(Jc.const_data_ptr<scalar_t>(), Jp.const_data_ptr<scalar_t>(), r.const_data_ptr<scalar_t>(),
              obs_camera.const_data_ptr<int64_t>(), point_order.const_data_ptr<int64_t>(),
              point_offsets.const_data_ptr<int64_t>(), Dc2.const_data_ptr<scalar_t>(), Dp2.const_data_ptr<scalar_t>(),
-             O, Cf, Nf, static_cast<int>(nc), dense, S.numel() ? S.mutable_data_ptr<scalar_t>() : nullptr,
-             rhs.mutable_data_ptr<scalar_t>(), blocks.mutable_data_ptr<scalar_t>(), ftf.mutable_data_ptr<scalar_t>(),
-             inv.mutable_data_ptr<scalar_t>(), etr.mutable_data_ptr<scalar_t>(), pair_offsets, pair_columns,
-             num_pairs, &missing);
+             O, Cf, Nf, static_cast<int>(nc), dense, out.S.numel() ? out.S.mutable_data_ptr<scalar_t>() : nullptr,
+             out.rhs.mutable_data_ptr<scalar_t>(), out.blocks.mutable_data_ptr<scalar_t>(),
+             out.ftf.mutable_data_ptr<scalar_t>(), out.inv.mutable_data_ptr<scalar_t>(),
+             out.etr.mutable_data_ptr<scalar_t>(), pair_offsets, pair_columns, num_pairs, &missing);
     });
   });
   TORCH_CHECK_VALUE(!missing, "torch_imgeom.ba kernels: two cameras share a point (or a camera has no diagonal) "
                               "but pair_columns does not list the pair");
-  return {S, rhs, blocks, ftf, inv, etr};
+}
+
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> as_tuple(const Elimination& e) {
+  return {e.S, e.rhs, e.blocks, e.ftf, e.inv, e.etr};
 }
 
 std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
@@ -164,8 +171,10 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
     bool dense) {
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
   check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
-  return run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
-                       dense, nullptr, nullptr, 0);
+  Elimination out;
+  run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras, dense,
+                nullptr, nullptr, 0, out);
+  return as_tuple(out);
 }
 
 // ba_eliminate with S as the lower blocks of the camera pairs that share a point (the sparse
@@ -195,16 +204,17 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate_pairs(
                         "torch_imgeom.ba kernels: pair_columns of camera ", k,
                         " must be increasing partners 0..", k, ", got ", pc[i]);
   }
-  return run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
-                       false, po, pc, num_pairs);
+  Elimination out;
+  run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras, false,
+                po, pc, num_pairs, out);
+  return as_tuple(out);
 }
 
 // y_p = V_p^-1 (E_p^T r - sum_o W_o^T y_F) and, for the step s = -y, the model cost change
 // -sum_o m_o . (r_o + m_o / 2) with m_o = J_o s (its point part zero for a fixed point).
-std::tuple<Tensor, Tensor> ba_back_substitute(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in,
-                                              const Tensor& obs_camera, const Tensor& point_order,
-                                              const Tensor& point_offsets, const Tensor& point_inverse,
-                                              const Tensor& etr, const Tensor& y_cameras) {
+double run_back_substitute(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera,
+                           const Tensor& point_order, const Tensor& point_offsets, const Tensor& point_inverse,
+                           const Tensor& etr, const Tensor& y_cameras, Tensor& out) {
   const Tensor r = r_in.contiguous();
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous();
   check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
@@ -218,7 +228,7 @@ std::tuple<Tensor, Tensor> ba_back_substitute(const Tensor& Jc_in, const Tensor&
             r.sizes() == at::IntArrayRef({Jc.size(0), 2}),
         "residuals (O, 2), point_inverse, etr and y_cameras of J_camera's dtype");
   const Tensor inv = point_inverse.contiguous(), e = etr.contiguous(), y = y_cameras.contiguous();
-  Tensor out = at::empty({Nf, 3}, Jc.options());
+  reuse(out, {Nf, 3}, Jc.options());
   double model = 0;
   AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_back_substitute", [&] {
     const scalar_t *J = Jc.const_data_ptr<scalar_t>(), *E = Jp.const_data_ptr<scalar_t>();
@@ -278,12 +288,23 @@ std::tuple<Tensor, Tensor> ba_back_substitute(const Tensor& Jc_in, const Tensor&
       model += (-double(z0)) * (rv[2 * ob] - 0.5 * z0) + (-double(z1)) * (rv[2 * ob + 1] - 0.5 * z1);
     }
   });
-  // A 0-dim tensor, not a float: a float output would be a constant under torch.compile.
-  return {out, at::scalar_tensor(-model, at::kDouble)};
+  return -model;
 }
 
-Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& obs_camera, const Tensor& point_order,
-                       const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& ftf, const Tensor& x_in) {
+std::tuple<Tensor, Tensor> ba_back_substitute(const Tensor& Jc, const Tensor& Jp, const Tensor& r,
+                                              const Tensor& obs_camera, const Tensor& point_order,
+                                              const Tensor& point_offsets, const Tensor& point_inverse,
+                                              const Tensor& etr, const Tensor& y_cameras) {
+  Tensor out;
+  const double model =
+      run_back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras, out);
+  // A 0-dim tensor, not a float: a float output would be a constant under torch.compile.
+  return {out, at::scalar_tensor(model, at::kDouble)};
+}
+
+void run_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& obs_camera, const Tensor& point_order,
+                      const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& ftf, const Tensor& x_in,
+                      Tensor& out) {
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous();
   check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
   const int64_t Nf = point_offsets.size(0) - 1, nc = Jc.size(2), Cf = ftf.size(0);
@@ -294,7 +315,8 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
         "point_inverse, ftf and x of J_camera's dtype");
   check_indices(obs_camera, point_order, point_offsets, Cf);
   const Tensor inv = point_inverse.contiguous(), F = ftf.contiguous(), x = x_in.contiguous();
-  Tensor out = at::empty({Cf * nc}, Jc.options());
+  TORCH_CHECK(!out.defined() || !out.is_same(x_in), "ba_schur_matvec: out must not be x");
+  reuse(out, {Cf * nc}, Jc.options());
   AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_schur_matvec", [&] {
     const scalar_t *J = Jc.const_data_ptr<scalar_t>(), *E = Jp.const_data_ptr<scalar_t>();
     const scalar_t *I = inv.const_data_ptr<scalar_t>(), *Fp = F.const_data_ptr<scalar_t>();
@@ -345,6 +367,12 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
     for (int64_t c = 0; c < ch.count; ++c)
       for (int64_t i = 0; i < Cf * nc; ++i) o[i] += part[c * Cf * nc + i];
   });
+}
+
+Tensor ba_schur_matvec(const Tensor& Jc, const Tensor& Jp, const Tensor& obs_camera, const Tensor& point_order,
+                       const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& ftf, const Tensor& x) {
+  Tensor out;
+  run_schur_matvec(Jc, Jp, obs_camera, point_order, point_offsets, point_inverse, ftf, x, out);
   return out;
 }
 
@@ -352,9 +380,10 @@ Tensor ba_schur_matvec(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& o
 // scaled Jacobian, the gradient J^T r of the unscaled one, and whether everything is finite.
 // in_place: the scaled Jacobians overwrite Jc_in and Jp_in (contiguous), and are returned. Safe:
 // each entry is read (for the checks, the norms and the gradient) before its own slot is written.
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_scale(
-    const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera, const Tensor& point_order,
-    const Tensor& point_offsets, const Tensor& camera_scale_in, const Tensor& point_scale_in, bool in_place) {
+// The sums go into `sums`' tensors where they fit (reuse).
+bool run_scale(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera,
+               const Tensor& point_order, const Tensor& point_offsets, const Tensor& camera_scale_in,
+               const Tensor& point_scale_in, bool in_place, Tensor& Jcs, Tensor& Jps, ColumnSums& sums) {
   TORCH_CHECK(!in_place || (Jc_in.is_contiguous() && Jp_in.is_contiguous()), "ba_scale: in place needs contiguous Jacobians");
   const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
   check_inputs(Jc, Jp, obs_camera, point_order, point_offsets);
@@ -367,9 +396,12 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_scale(
         "residuals (O, 2), camera_scale and point_scale of J_camera's dtype");
   check_indices(obs_camera, point_order, point_offsets, Cf);
   const Tensor cs = camera_scale_in.contiguous(), ps = point_scale_in.contiguous();
-  Tensor Jcs = in_place ? Jc : at::empty_like(Jc), Jps = in_place ? Jp : at::empty_like(Jp);
-  Tensor cnorm = at::zeros({Cf, nc}, Jc.options()), pnorm = at::zeros({Nf, 3}, Jc.options());
-  Tensor cgrad = at::zeros({Cf, nc}, Jc.options()), pgrad = at::zeros({Nf, 3}, Jc.options());
+  Jcs = in_place ? Jc : at::empty_like(Jc);
+  Jps = in_place ? Jp : at::empty_like(Jp);
+  for (Tensor* t : {&sums.camera_norms, &sums.camera_gradient}) reuse(*t, {Cf, nc}, Jc.options(), false, true);
+  for (Tensor* t : {&sums.point_norms, &sums.point_gradient}) reuse(*t, {Nf, 3}, Jc.options(), false, true);
+  const Tensor &cnorm = sums.camera_norms, &pnorm = sums.point_norms, &cgrad = sums.camera_gradient,
+               &pgrad = sums.point_gradient;
   bool finite = true;
   AT_DISPATCH_FLOATING_TYPES(Jc.scalar_type(), "ba_scale", [&] {
     const scalar_t *J = Jc.const_data_ptr<scalar_t>(), *E = Jp.const_data_ptr<scalar_t>(), *rv = r.const_data_ptr<scalar_t>();
@@ -435,50 +467,64 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> run_scale(
     for (int64_t o = 0; o < O; ++o)
       if (!in_points[o]) std::fill(Es + o * 6, Es + o * 6 + 6, scalar_t(0));
   });
-  return {Jcs, Jps, cnorm, pnorm, cgrad, pgrad, at::scalar_tensor(finite, at::kBool)};
+  return finite;
 }
 
 std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_scale(
     const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
     const Tensor& point_offsets, const Tensor& camera_scale, const Tensor& point_scale) {
-  return run_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale, false);
+  Tensor Jcs, Jps;
+  ColumnSums sums;
+  const bool finite =
+      run_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale, false, Jcs, Jps, sums);
+  return {Jcs,
+          Jps,
+          sums.camera_norms,
+          sums.point_norms,
+          sums.camera_gradient,
+          sums.point_gradient,
+          at::scalar_tensor(finite, at::kBool)};
 }
 
 }  // namespace
 
-// ba_kernels.h: the kernels as ba_minimizer.cpp's loop calls them.
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> eliminate_dense(
-    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
-    const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras) {
-  return ba_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
-                      true);
+// ba_kernels.h: the kernels as ba_minimizer.cpp's loop calls them, into its reused tensors.
+void reuse(Tensor& t, at::IntArrayRef sizes, const at::TensorOptions& options, bool large_output, bool zeroed) {
+  if (!t.defined() || t.sizes() != sizes || t.scalar_type() != options.dtype().toScalarType()) {
+    t = large_output ? ::imgeom::empty_output(sizes, options) : at::empty(sizes, options);
+  }
+  if (zeroed) {  // raw: zero_() is a dispatch, and the loop's tensors are contiguous and its own
+    TORCH_INTERNAL_ASSERT(t.is_contiguous());
+    std::memset(t.data_ptr(), 0, t.nbytes());
+  }
 }
 
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor> scale_in_place(
-    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
-    const Tensor& point_offsets, const Tensor& camera_scale, const Tensor& point_scale) {
-  auto [Jcs, Jps, cn, pn, cg, pg, finite] =
-      run_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale, true);
-  return {cn, pn, cg, pg, finite};
+void eliminate(const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
+               const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping,
+               int64_t num_cameras, bool dense, Elimination& out) {
+  check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
+  run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras, dense,
+                nullptr, nullptr, 0, out);
 }
 
-std::tuple<Tensor, Tensor> back_substitute(const Tensor& Jc, const Tensor& Jp, const Tensor& r,
-                                           const Tensor& obs_camera, const Tensor& point_order,
-                                           const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& etr,
-                                           const Tensor& y_cameras) {
-  return ba_back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras);
+bool scale_in_place(const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera,
+                    const Tensor& point_order, const Tensor& point_offsets, const Tensor& camera_scale,
+                    const Tensor& point_scale, ColumnSums& sums) {
+  Tensor Jcs, Jps;
+  return run_scale(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_scale, point_scale, true, Jcs, Jps, sums);
 }
 
-Tensor schur_matvec(const Tensor& Jc, const Tensor& Jp, const Tensor& obs_camera, const Tensor& point_order,
-                    const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& ftf, const Tensor& x) {
-  return ba_schur_matvec(Jc, Jp, obs_camera, point_order, point_offsets, point_inverse, ftf, x);
+double back_substitute(const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera,
+                       const Tensor& point_order, const Tensor& point_offsets, const Tensor& point_inverse,
+                       const Tensor& etr, const Tensor& y_cameras, Tensor& y_points) {
+  return run_back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras,
+                             y_points);
 }
 
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> eliminate_points(
-    const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
-    const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras) {
-  return ba_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
-                      false);
+void schur_matvec(const Tensor& Jc, const Tensor& Jp, const Tensor& obs_camera, const Tensor& point_order,
+                  const Tensor& point_offsets, const Tensor& point_inverse, const Tensor& ftf, const Tensor& x,
+                  Tensor& out) {
+  run_schur_matvec(Jc, Jp, obs_camera, point_order, point_offsets, point_inverse, ftf, x, out);
 }
 
 }  // namespace ba

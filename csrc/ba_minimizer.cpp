@@ -128,7 +128,7 @@ struct Linearization {
 
 // What scaling a Linearization's columns found.
 struct Scaling {
-  Tensor camera_norms, point_norms;  // of the scaled columns, squared: (Cf * nc,), (Nf * 3,)
+  ColumnSums sums;  // the scaled columns' squared norms (Cf, nc), (Nf, 3), and the gradient
   double gradient_max_norm = 0;
   bool finite = false;
 };
@@ -148,12 +148,27 @@ struct Evaluator {
   const int64_t *free_cameras, *free_points;
   int64_t O, Cf, Nf, P, nc;
   Loss<T> loss;
+  // Reused from call to call (reuse) on a small problem (kept_buffers): the gathered cameras and
+  // points of a block, the predictions. On a large one they go after each use, as before (peak
+  // memory: kept, they measured about 35 more bytes per observation at the peak).
+  mutable Tensor gathered_cameras, gathered_points, prediction;
+
+  bool kept_buffers() const { return O <= kProjectionBlock; }
+  void release_buffers() const {
+    if (kept_buffers()) return;
+    gathered_cameras.reset();
+    gathered_points.reset();
+    prediction.reset();
+  }
 
   // The camera and the point of observations [b0, b1): a plain gather (index_select's dispatch and
   // checks were a tenth of a small solve; the indices are checked once, by ba_minimize)
-  std::pair<Tensor, Tensor> observed(const Tensor& cameras, const Tensor& points, int64_t b0, int64_t b1) const {
+  std::pair<const Tensor&, const Tensor&> observed(const Tensor& cameras, const Tensor& points, int64_t b0,
+                                                    int64_t b1) const {
     const int64_t n = b1 - b0;
-    Tensor c = at::empty({n, P}, cameras.options()), p = at::empty({n, 3}, points.options());
+    reuse(gathered_cameras, {n, P}, cameras.options());
+    reuse(gathered_points, {n, 3}, points.options());
+    const Tensor &c = gathered_cameras, &p = gathered_points;
     const T *cs = cameras.const_data_ptr<T>(), *ps = points.const_data_ptr<T>();
     T *cd = c.mutable_data_ptr<T>(), *pd = p.mutable_data_ptr<T>();
     const int64_t *ci = camera_index.const_data_ptr<int64_t>() + b0, *pi = point_index.const_data_ptr<int64_t>() + b0;
@@ -190,7 +205,8 @@ struct Evaluator {
 
   // (active cost, total cost), each inf where not finite
   std::pair<double, double> cost(const Tensor& cameras, const Tensor& points) const {
-    Tensor pred = at::empty({O, 2}, cameras.options());
+    reuse(prediction, {O, 2}, cameras.options());
+    const Tensor& pred = prediction;
     by_block([&](int64_t b0, int64_t b1) {
       const auto [c, p] = observed(cameras, points, b0, b1);
       const Tensor v = value.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p).contiguous();
@@ -207,15 +223,17 @@ struct Evaluator {
       acc[1] += cost;
       if (active[o]) acc[0] += cost;
     });
+    release_buffers();
     return {finite_or_inf(double(T(sums[0]))), finite_or_inf(double(T(sums[1])))};
   }
 
-  // The projection's prediction (O, 2), returned, and J_camera's tangent columns and J_point of
-  // every observation into L.Jc (O, 2, nc) and L.Jp (O, 2, 3), block by block.
-  Tensor project_with_jacobians(const Tensor& cameras, const Tensor& points, Linearization& L) const {
-    Tensor pred = at::empty({O, 2}, cameras.options());
-    L.Jc = at::empty({O, 2, nc}, cameras.options());
-    L.Jp = at::empty({O, 2, 3}, cameras.options());
+  // The projection's prediction (O, 2) into `prediction`, and J_camera's tangent columns and
+  // J_point of every observation into L.Jc (O, 2, nc) and L.Jp (O, 2, 3), block by block.
+  void project_with_jacobians(const Tensor& cameras, const Tensor& points, Linearization& L) const {
+    reuse(prediction, {O, 2}, cameras.options());
+    reuse(L.Jc, {O, 2, nc}, cameras.options());
+    reuse(L.Jp, {O, 2, 3}, cameras.options());
+    const Tensor& pred = prediction;
     T *pd = pred.mutable_data_ptr<T>(), *Jc = L.Jc.template mutable_data_ptr<T>(),
       *Jp = L.Jp.template mutable_data_ptr<T>();
     by_block([&](int64_t b0, int64_t b1) {
@@ -243,15 +261,14 @@ struct Evaluator {
         }
       });
     });
-    return pred;
   }
 
-  // Corrected residuals and Jacobians (Ceres's loss corrector) and the cost of the active ones.
-  Linearization linearize(const Tensor& cameras, const Tensor& points) const {
-    Linearization L;
-    const Tensor pred = project_with_jacobians(cameras, points, L);
-    L.r = at::empty({O, 2}, cameras.options());
-    const T* pp = pred.const_data_ptr<T>();
+  // Corrected residuals and Jacobians (Ceres's loss corrector) and the cost of the active ones,
+  // into L (its tensors reused: nothing reads the old linearization once a step is accepted).
+  void linearize(const Tensor& cameras, const Tensor& points, Linearization& L) const {
+    project_with_jacobians(cameras, points, L);
+    reuse(L.r, {O, 2}, cameras.options());
+    const T* pp = prediction.const_data_ptr<T>();
     const T* op = observations.const_data_ptr<T>();
     T *r = L.r.template mutable_data_ptr<T>(), *Jc = L.Jc.template mutable_data_ptr<T>(),
       *Jp = L.Jp.template mutable_data_ptr<T>();
@@ -274,36 +291,35 @@ struct Evaluator {
       for (int q = 0; q < 6; ++q) Jp[6 * o + q] *= root;
     });
     L.cost = finite_or_inf(double(T(sums[0])));
-    return L;
+    release_buffers();
   }
 
-  // L's Jacobian columns scaled in place; their squared norms and the gradient's max norm.
-  Scaling scale(Linearization& L, const Tensor& camera_scale, const Tensor& point_scale) const {
-    auto [cn, pn, cg, pg, finite] = ::imgeom::ba::scale_in_place(
-        L.Jc, L.Jp, L.r, obs_camera, point_order, point_offsets, camera_scale.view({Cf, nc}),
-        point_scale.view({Nf, 3}));
-    Scaling out;
-    out.camera_norms = cn.view({-1});
-    out.point_norms = pn.view({-1});
-    out.finite = finite.template item<bool>() && std::isfinite(L.cost);
+  // L's Jacobian columns scaled in place (camera_scale (Cf, nc), point_scale (Nf, 3)); their
+  // squared norms and the gradient's max norm into out.
+  void scale(Linearization& L, const Tensor& camera_scale, const Tensor& point_scale, Scaling& out) const {
+    const bool finite = ::imgeom::ba::scale_in_place(L.Jc, L.Jp, L.r, obs_camera, point_order, point_offsets,
+                                                     camera_scale, point_scale, out.sums);
+    out.finite = finite && std::isfinite(L.cost);
     double m = 0;
-    for (const Tensor* g : {&cg, &pg}) {
+    for (const Tensor* g : {&out.sums.camera_gradient, &out.sums.point_gradient}) {
       const T* gp = g->const_data_ptr<T>();
       for (int64_t i = 0; i < g->numel(); ++i) m = std::max(m, double(std::abs(gp[i])));
     }
     out.gradient_max_norm = m;
-    return out;
   }
 
-  // x + delta on the free parameters (the tangent's columns of free cameras, free points)
-  std::pair<Tensor, Tensor> plus(const Tensor& cameras, const Tensor& points, const T* dc, const T* dp) const {
-    Tensor c = cameras.clone(), p = points.clone();
+  // x + delta on the free parameters (the tangent's columns of free cameras, free points), into
+  // (c, p) (reused).
+  void plus(const Tensor& cameras, const Tensor& points, const T* dc, const T* dp, Tensor& c, Tensor& p) const {
+    reuse(c, cameras.sizes(), cameras.options());
+    reuse(p, points.sizes(), points.options());
+    std::copy_n(cameras.const_data_ptr<T>(), cameras.numel(), c.mutable_data_ptr<T>());
+    std::copy_n(points.const_data_ptr<T>(), points.numel(), p.mutable_data_ptr<T>());
     T *cp = c.mutable_data_ptr<T>(), *pp = p.mutable_data_ptr<T>();
     for (int64_t k = 0; k < Cf; ++k)
       for (int64_t a = 0; a < nc; ++a) cp[free_cameras[k] * P + a] += dc[k * nc + a];
     for (int64_t k = 0; k < Nf; ++k)
       for (int q = 0; q < 3; ++q) pp[free_points[k] * 3 + q] += dp[3 * k + q];
-    return {c, p};
   }
 
   // |x| over the free blocks (ambient: fixed intrinsics included), as Ceres
@@ -323,12 +339,12 @@ template <typename T>
 struct Strategy {
   T radius, decrease_factor = T(2);
   T max_radius;
-  Tensor damping(const Tensor& norms, double lo, double hi) const {
-    Tensor out = at::empty_like(norms);
+  // into out (reused), of norms' shape
+  void damping(const Tensor& norms, double lo, double hi, Tensor& out) const {
+    reuse(out, norms.sizes(), norms.options());
     const T* n = norms.const_data_ptr<T>();
     T* d = out.mutable_data_ptr<T>();
     for (int64_t i = 0; i < norms.numel(); ++i) d[i] = std::min(std::max(n[i], T(lo)), T(hi)) / radius;
-    return out;
   }
   void step_accepted(double quality) {
     const T c = T(2) * T(quality) - T(1);
@@ -347,9 +363,16 @@ struct Minimizer {
   const Options& o;
   bool dense;  // dense_schur, else iterative_schur
   std::chrono::steady_clock::time_point start = std::chrono::steady_clock::now();
-  Tensor cameras, points, camera_scale, point_scale;
+  Tensor cameras, points, camera_scale, point_scale;  // the scales (Cf, nc), (Nf, 3)
   Linearization here;  // its Jacobian scaled by (camera_scale, point_scale)
   Scaling scaling;
+  // A step's tensors, reused from step to step (reuse): the damping, the elimination (kept only
+  // for a small problem, release_large_step), the camera and point steps, the candidate point,
+  // and conjugate gradients' vectors.
+  Tensor camera_damping, point_damping, y, y_points, delta_cameras, delta_points, candidate_cameras, candidate_points;
+  Elimination elimination;
+  Tensor cg_block_inverse, cg_r, cg_z, cg_p, cg_q, cg_residual;
+  const bool keep_step = e.kept_buffers();
   Strategy<T> strategy;
   double cost = 0, total_cost = 0, initial_cost = 0, x_norm = 0, gradient_max_norm = 0;
   bool candidate_finite = true;
@@ -387,19 +410,29 @@ struct Minimizer {
   }
 
   // true when the solve stops
+  // 1 / (1 + sqrt(norm)) of each squared column norm, in T (the Python loop's torch ops)
+  static Tensor jacobi_scale(const Tensor& norms) {
+    Tensor out = at::empty_like(norms);
+    const T* n = norms.const_data_ptr<T>();
+    T* d = out.mutable_data_ptr<T>();
+    for (int64_t i = 0; i < norms.numel(); ++i) d[i] = T(1) / (T(1) + std::sqrt(n[i]));
+    return out;
+  }
+
   bool iteration_zero() {
-    here = e.linearize(cameras, points);
+    e.linearize(cameras, points, here);
     std::tie(cost, total_cost) = e.cost(cameras, points);
     initial_cost = total_cost;
     const auto opts = cameras.options();
-    Tensor ones_c = at::ones({e.Cf * e.nc}, opts), ones_p = at::ones({e.Nf * 3}, opts);
+    Tensor ones_c = at::ones({e.Cf, e.nc}, opts), ones_p = at::ones({e.Nf, 3}, opts);
     // Scaling by ones leaves the Jacobian's values as they are (x * 1 is x) and measures its columns.
-    const Scaling unscaled = e.scale(here, ones_c, ones_p);
+    Scaling unscaled;
+    e.scale(here, ones_c, ones_p, unscaled);
     if (!unscaled.finite) return stop(NUMERICAL_FAILURE, START_NOT_FINITE);
     if (o.jacobi_scaling) {  // once, at the start: 1 / (1 + |column|), as Ceres
-      camera_scale = 1.0 / (1.0 + at::sqrt(unscaled.camera_norms));
-      point_scale = 1.0 / (1.0 + at::sqrt(unscaled.point_norms));
-      scaling = e.scale(here, camera_scale, point_scale);
+      camera_scale = jacobi_scale(unscaled.sums.camera_norms);
+      point_scale = jacobi_scale(unscaled.sums.point_norms);
+      e.scale(here, camera_scale, point_scale, scaling);
     } else {
       camera_scale = ones_c;
       point_scale = ones_p;
@@ -423,19 +456,28 @@ struct Minimizer {
   bool conjugate_gradients(const Tensor& b, const Tensor& blocks, const Tensor& ftf, const Tensor& inv, Tensor& x,
                            int64_t& iterations) {
     const int64_t n = b.numel(), nc = e.nc;
-    x = at::zeros_like(b);
+    reuse(x, b.sizes(), b.options(), false, true);
     iterations = 0;
     const T* bp = b.const_data_ptr<T>();
     if (std::all_of(bp, bp + n, [](T v) { return v == T(0); })) return true;
-    const auto [factor, info] = at::linalg_cholesky_ex(blocks);
-    if (info.ne(0).any().template item<bool>()) return false;
-    const Tensor block_inverse = at::cholesky_inverse(factor).contiguous();
-    const T* B = block_inverse.const_data_ptr<T>();
-    auto matvec = [&](const Tensor& v) {
-      return schur_matvec(here.Jc, here.Jp, e.obs_camera, e.point_order, e.point_offsets, inv, ftf, v);
+    // The Schur-Jacobi preconditioner: each camera's block inverted here (linalg_cholesky_ex and
+    // cholesky_inverse were about ten tensor ops per step, most of a small solve's step).
+    TORCH_INTERNAL_ASSERT(blocks.is_contiguous() && blocks.numel() == n * nc);
+    reuse(cg_block_inverse, blocks.sizes(), blocks.options());
+    std::vector<T> work(nc * nc + 2 * nc);
+    const T* A = blocks.const_data_ptr<T>();
+    T* B = cg_block_inverse.mutable_data_ptr<T>();
+    for (int64_t k = 0; k < n / nc; ++k)
+      if (!::imgeom::cholesky_inverse(A + k * nc * nc, nc, B + k * nc * nc, work.data())) return false;
+    auto matvec = [&](const Tensor& v, Tensor& out) -> const Tensor& {
+      schur_matvec(here.Jc, here.Jp, e.obs_camera, e.point_order, e.point_offsets, inv, ftf, v, out);
+      return out;
     };
-    Tensor r = b.clone(), z = at::empty_like(b), p = at::zeros_like(b);
-    T *rp = r.mutable_data_ptr<T>(), *zp = z.mutable_data_ptr<T>(), *pp = p.mutable_data_ptr<T>(),
+    reuse(cg_r, b.sizes(), b.options());
+    reuse(cg_z, b.sizes(), b.options());
+    reuse(cg_p, b.sizes(), b.options(), false, true);
+    std::copy_n(bp, n, cg_r.mutable_data_ptr<T>());
+    T *rp = cg_r.mutable_data_ptr<T>(), *zp = cg_z.mutable_data_ptr<T>(), *pp = cg_p.mutable_data_ptr<T>(),
       *xp = x.mutable_data_ptr<T>();
     double rho = 1.0, Q0 = 0.0;
     for (int64_t it = 1; it <= o.max_linear_solver_iterations; ++it) {
@@ -456,16 +498,14 @@ struct Minimizer {
         if (beta == 0.0 || std::isinf(beta)) return false;
         for (int64_t i = 0; i < n; ++i) pp[i] = zp[i] + T(beta) * pp[i];
       }
-      const Tensor q = matvec(p);
-      const T* qp = q.const_data_ptr<T>();
+      const T* qp = matvec(cg_p, cg_q).template const_data_ptr<T>();
       const double pq = dot(pp, qp, n);
       if (pq <= 0 || std::isinf(pq)) break;  // indefinite: no more progress (the step is used)
       const double alpha = rho / pq;
       if (std::isinf(alpha)) return false;
       for (int64_t i = 0; i < n; ++i) xp[i] = xp[i] + T(alpha) * pp[i];
       if (it % o.residual_reset_period == 0) {  // from scratch: the recurrence drifts
-        const Tensor Ax = matvec(x);
-        const T* ap = Ax.const_data_ptr<T>();
+        const T* ap = matvec(x, cg_residual).template const_data_ptr<T>();
         for (int64_t i = 0; i < n; ++i) rp[i] = bp[i] - ap[i];
       } else {
         for (int64_t i = 0; i < n; ++i) rp[i] = rp[i] - T(alpha) * qp[i];
@@ -480,61 +520,72 @@ struct Minimizer {
     return true;
   }
 
-  // The LM step on the scaled Jacobian, unscaled: false where it is invalid.
-  bool compute_trust_region_step(Tensor& delta_cameras, Tensor& delta_points, double& model_cost_change,
-                                 int64_t& linear_iterations) {
-    const Tensor camera_damping = strategy.damping(scaling.camera_norms, o.min_diagonal, o.max_diagonal);
-    const Tensor point_damping = strategy.damping(scaling.point_norms, o.min_diagonal, o.max_diagonal);
-    auto [S, rhs, blocks, ftf, inv, etr] =
-        (dense ? eliminate_dense : eliminate_points)(here.Jc, here.Jp, here.r, e.obs_camera, e.point_order,
-                                                     e.point_offsets, camera_damping.view({e.Cf, e.nc}),
-                                                     point_damping.view({e.Nf, 3}), e.Cf);
-    Tensor y;
+  // The LM step on the scaled Jacobian, unscaled, into (delta_cameras, delta_points): false where
+  // it is invalid.
+  bool compute_trust_region_step(double& model_cost_change, int64_t& linear_iterations) {
+    const bool valid = trust_region_step(model_cost_change, linear_iterations);
+    if (!keep_step) {  // S and the point blocks: not alive beside the next Jacobian
+      elimination = Elimination();
+      y_points.reset();
+    }
+    return valid;
+  }
+
+  bool trust_region_step(double& model_cost_change, int64_t& linear_iterations) {
+    strategy.damping(scaling.sums.camera_norms, o.min_diagonal, o.max_diagonal, camera_damping);
+    strategy.damping(scaling.sums.point_norms, o.min_diagonal, o.max_diagonal, point_damping);
+    eliminate(here.Jc, here.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets, camera_damping, point_damping,
+              e.Cf, dense, elimination);
+    const Tensor &S = elimination.S, &rhs = elimination.rhs;
     linear_iterations = 1;
     if (!dense) {
-      if (!conjugate_gradients(rhs, blocks, ftf, inv, y, linear_iterations)) return false;
-    } else if (S.numel() == 0) {
-      y = rhs.clone();
-    } else if (S.size(0) <= kSmallSystem) {
-      y = at::empty_like(rhs);
-      if (!::imgeom::cholesky_solve<0>(S.template const_data_ptr<T>(), rhs.template const_data_ptr<T>(), S.size(0), y.mutable_data_ptr<T>()))
+      if (!conjugate_gradients(rhs, elimination.blocks, elimination.ftf, elimination.inv, y, linear_iterations))
         return false;
     } else {
-      // LAPACK's potrf on S in place (S is this step's own): S's row-major lower triangle is, read
-      // column-major, the upper triangle of the same symmetric matrix (uplo 'U', no copy), then
-      // U^T z = rhs and U y = z. Why not linalg_cholesky_ex: it zeroes the factor's other triangle
-      // row by row across a column-major layout (apply_triu_tril, about 2 ms of a 60 ms Ladybug
-      // iteration, serial), and each triangular solve was a dispatch with its own checks.
-      TORCH_CHECK(S.is_contiguous() && S.size(0) <= std::numeric_limits<int>::max(), "ba_minimize: S layout");
-      const int n = static_cast<int>(S.size(0));
-      T* U = S.template mutable_data_ptr<T>();
-      int status = 0;
-      at::native::lapackCholesky<T>('U', n, U, n, &status);
-      if (status != 0) return false;
-      y = rhs.clone();
-      at::native::blasTriangularSolve<T>('L', 'U', 'T', 'N', n, 1, U, n, y.mutable_data_ptr<T>(), n);
-      at::native::blasTriangularSolve<T>('L', 'U', 'N', 'N', n, 1, U, n, y.mutable_data_ptr<T>(), n);
+      reuse(y, rhs.sizes(), rhs.options());
+      T* yp = y.mutable_data_ptr<T>();
+      if (S.numel() == 0) {
+        std::copy_n(rhs.const_data_ptr<T>(), rhs.numel(), yp);
+      } else if (S.size(0) <= kSmallSystem) {
+        if (!::imgeom::cholesky_solve<0>(S.template const_data_ptr<T>(), rhs.template const_data_ptr<T>(), S.size(0),
+                                         yp))
+          return false;
+      } else {
+        // LAPACK's potrf on S in place (S is this step's own): S's row-major lower triangle is, read
+        // column-major, the upper triangle of the same symmetric matrix (uplo 'U', no copy), then
+        // U^T z = rhs and U y = z. Why not linalg_cholesky_ex: it zeroes the factor's other triangle
+        // row by row across a column-major layout (apply_triu_tril, about 2 ms of a 60 ms Ladybug
+        // iteration, serial), and each triangular solve was a dispatch with its own checks.
+        TORCH_CHECK(S.is_contiguous() && S.size(0) <= std::numeric_limits<int>::max(), "ba_minimize: S layout");
+        const int n = static_cast<int>(S.size(0));
+        T* U = elimination.S.template mutable_data_ptr<T>();
+        int status = 0;
+        at::native::lapackCholesky<T>('U', n, U, n, &status);
+        if (status != 0) return false;
+        std::copy_n(rhs.const_data_ptr<T>(), rhs.numel(), yp);
+        at::native::blasTriangularSolve<T>('L', 'U', 'T', 'N', n, 1, U, n, yp, n);
+        at::native::blasTriangularSolve<T>('L', 'U', 'N', 'N', n, 1, U, n, yp, n);
+      }
     }
     const T* yp = y.const_data_ptr<T>();
     for (int64_t i = 0; i < y.numel(); ++i)
       if (!std::isfinite(yp[i])) return false;
-    auto [y_points, model] =
-        back_substitute(here.Jc, here.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets, inv, etr, y);
-    model_cost_change = model.template item<double>();
+    model_cost_change = back_substitute(here.Jc, here.Jp, here.r, e.obs_camera, e.point_order, e.point_offsets,
+                                        elimination.inv, elimination.etr, y, y_points);
     if (!(model_cost_change > 0.0)) return false;  // also false for nan
-    delta_cameras = unscaled_step(y, camera_scale);
-    delta_points = unscaled_step(y_points, point_scale);
+    unscaled_step(y, camera_scale, delta_cameras);
+    unscaled_step(y_points, point_scale, delta_points);
     return true;
   }
 
-  // -y * scale, element by element (two tensor ops per call were a tenth of a small solve's steps)
-  static Tensor unscaled_step(const Tensor& y, const Tensor& scale) {
+  // -y * scale, element by element, into out (two tensor ops per call were a tenth of a small
+  // solve's steps)
+  static void unscaled_step(const Tensor& y, const Tensor& scale, Tensor& out) {
     TORCH_INTERNAL_ASSERT(y.is_contiguous() && scale.is_contiguous() && y.numel() == scale.numel());
-    Tensor out = at::empty({y.numel()}, y.options());
+    reuse(out, {y.numel()}, y.options());
     const T *yp = y.const_data_ptr<T>(), *sp = scale.const_data_ptr<T>();
     T* op = out.mutable_data_ptr<T>();
     for (int64_t i = 0; i < y.numel(); ++i) op[i] = -yp[i] * sp[i];
-    return out;
   }
 
   bool handle_invalid_step(int64_t iteration) {
@@ -547,17 +598,16 @@ struct Minimizer {
     return finalize_iteration(false);
   }
 
-  // false: the Jacobian at the accepted point is not finite
-  bool handle_successful_step(const Tensor& c, const Tensor& p, double candidate_cost, double candidate_total) {
-    // The old Jacobians go before the new ones are made (peak memory): the solve stops on a
-    // non-finite one, and nothing reads the old ones after an accepted step either way.
-    here = Linearization();
-    here = e.linearize(c, p);
-    scaling = e.scale(here, camera_scale, point_scale);
+  // The candidate becomes the point; false: the Jacobian there is not finite.
+  bool handle_successful_step(double candidate_cost, double candidate_total) {
+    // The new Jacobians overwrite the old ones (peak memory): the solve stops on a non-finite
+    // one, and nothing reads the old ones after an accepted step either way.
+    e.linearize(candidate_cameras, candidate_points, here);
+    e.scale(here, camera_scale, point_scale, scaling);
     if (!scaling.finite) return false;
     invalid_in_a_row = 0;
-    cameras = c;
-    points = p;
+    std::swap(cameras, candidate_cameras);  // the old point's tensors: the next candidate's
+    std::swap(points, candidate_points);
     cost = candidate_cost;
     total_cost = candidate_total;
     x_norm = e.norm(cameras, points);
@@ -567,16 +617,15 @@ struct Minimizer {
 
   bool iterate() {
     const int64_t iteration = int64_t(history.back()[0]) + 1;
-    Tensor dc, dp;
     double model_cost_change = 0;
     int64_t linear_iterations = 0;
-    if (!compute_trust_region_step(dc, dp, model_cost_change, linear_iterations)) return handle_invalid_step(iteration);
-    const T *dcp = dc.const_data_ptr<T>(), *dpp = dp.const_data_ptr<T>();
-    auto [c, p] = e.plus(cameras, points, dcp, dpp);
-    const auto [candidate_cost, candidate_total] = e.cost(c, p);
+    if (!compute_trust_region_step(model_cost_change, linear_iterations)) return handle_invalid_step(iteration);
+    const T *dcp = delta_cameras.const_data_ptr<T>(), *dpp = delta_points.const_data_ptr<T>();
+    e.plus(cameras, points, dcp, dpp, candidate_cameras, candidate_points);
+    const auto [candidate_cost, candidate_total] = e.cost(candidate_cameras, candidate_points);
     double dc2 = 0, dp2 = 0;
-    for (int64_t i = 0; i < dc.numel(); ++i) dc2 += double(dcp[i]) * double(dcp[i]);
-    for (int64_t i = 0; i < dp.numel(); ++i) dp2 += double(dpp[i]) * double(dpp[i]);
+    for (int64_t i = 0; i < delta_cameras.numel(); ++i) dc2 += double(dcp[i]) * double(dcp[i]);
+    for (int64_t i = 0; i < delta_points.numel(); ++i) dp2 += double(dpp[i]) * double(dpp[i]);
     const double step_norm = std::sqrt(double(T(dc2)) + double(T(dp2)));
     // A tiny step onto a non-finite cost is no convergence: the radius shrinks on.
     if (std::isfinite(candidate_cost) && step_norm <= o.parameter_tolerance * (x_norm + o.parameter_tolerance))
@@ -587,7 +636,7 @@ struct Minimizer {
     const double relative_decrease = cost_change / model_cost_change;
     bool successful;
     if (relative_decrease > o.min_relative_decrease) {
-      if (!handle_successful_step(c, p, candidate_cost, candidate_total))
+      if (!handle_successful_step(candidate_cost, candidate_total))
         return stop(NUMERICAL_FAILURE, ACCEPTED_NOT_FINITE);
       strategy.step_accepted(relative_decrease);
       successful = true;
@@ -720,7 +769,10 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
                    Nf,
                    P,
                    tangent,
-                   Loss<T>{int(loss), T(loss_scale), T(loss_scale * loss_scale), T(2.0 * loss_scale)}};
+                   Loss<T>{int(loss), T(loss_scale), T(loss_scale * loss_scale), T(2.0 * loss_scale)},
+                   {},
+                   {},
+                   {}};
     Minimizer<T> m(e, o, dense, cameras, points);
     m.run();
     out_cameras = m.cameras;

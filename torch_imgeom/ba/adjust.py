@@ -362,8 +362,8 @@ def bundle_adjust(
         unknowns = _shared_unknowns(structure, column_fixed, groups, model.num_intrinsics, columns) if sharing else None
         evaluator = Evaluator(model, structure, *local_observations, robust, comm, unknowns)
         result = BundleAdjustmentResult(
-            cameras=cameras.clone(),
-            points=points.clone(),
+            cameras=cameras,  # the solution's, or copies (not solved)
+            points=points,
             initial_cost=0.0,
             final_cost=0.0,
             iterations=0,
@@ -383,12 +383,13 @@ def bundle_adjust(
             cost = evaluator.cost(cameras, points)[1]
             result.initial_cost = result.final_cost = cost
             result.status = Status.TOO_FEW_RESIDUALS
+            result.cameras, result.points = cameras.clone(), points.clone()
             result.message = (
                 f"underdetermined: {result.num_parameters} free parameters, {whole.num_residuals} residuals; not solved"
             )
             result.time = time.perf_counter() - start
             return result
-        outcome = TrustRegionMinimizer(evaluator, opts, solver, callback).minimize(cameras, points)
+        outcome = TrustRegionMinimizer(evaluator, opts, solver, callback, kernel).minimize(cameras, points)
         final_points = outcome.points
         if comm.world_size > 1:  # every rank returns the whole problem
             final_points = comm.sum(torch.where(owned.unsqueeze(-1), outcome.points, torch.zeros_like(points)))

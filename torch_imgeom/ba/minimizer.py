@@ -237,8 +237,11 @@ class TrustRegionMinimizer:
         options: SolverOptions,
         solver: str,
         callback: Callable[[IterationSummary], None] | None = None,
+        kernel: bool | None = None,
     ) -> None:
+        """``kernel``: the solve's ``use_cpp``, where the caller has decided it (None: decided here)."""
         self.e, self.options, self.solver, self.callback = evaluator, options, solver, callback
+        self.kernel = kernel
         self.linear_solver = linear.LINEAR_SOLVERS[solver](options, evaluator.tangent)
         self.history: list[IterationSummary] = []
 
@@ -258,7 +261,7 @@ class TrustRegionMinimizer:
             and e.comm.world_size == 1
             and not e.unknowns.shared
             and cameras.dtype in (torch.float32, torch.float64)
-            and linear.use_cpp(points)
+            and (self.kernel if self.kernel is not None else linear.use_cpp(points))
             and runs_on_cpp(projection, (cameras, points), has_kernel=True)
         )
 
