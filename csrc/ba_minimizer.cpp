@@ -923,6 +923,62 @@ Tensor ba_count_behind(const Tensor& cameras_arg, const Tensor& points_arg, cons
   return at::scalar_tensor(behind, at::TensorOptions().dtype(at::kLong));
 }
 
+// What bundle_adjust's input checks look for (torch_imgeom/ba/adjust.py's _check_problem, whose
+// torch twin is about fourteen small tensor ops: a fifth of a small solve's call), in one pass over
+// each tensor. Returns int64 (8,): the first observation whose camera_index, then point_index, is
+// outside 0..C-1 (0..N-1), or -1; then, for observations, cameras and points in that order, the
+// first row with a non-finite entry (or -1) and how many rows have one.
+Tensor ba_find_bad_inputs(const Tensor& cameras_arg, const Tensor& points_arg, const Tensor& observations_arg,
+                          const Tensor& camera_index_arg, const Tensor& point_index_arg) {
+  const char* fn = "ba_find_bad_inputs";
+  for (const Tensor* t : {&cameras_arg, &points_arg, &observations_arg, &camera_index_arg, &point_index_arg})
+    TORCH_CHECK(t->device().is_cpu(), fn, ": tensors must be on the CPU, got ", t->device());
+  for (const auto& [name, t] : {std::pair<const char*, const Tensor*>{"cameras", &cameras_arg},
+                                {"points", &points_arg},
+                                {"observations", &observations_arg}}) {
+    TORCH_CHECK_TYPE(t->scalar_type() == at::kFloat || t->scalar_type() == at::kDouble, fn, ": argument '", name,
+                     "' must be float32 or float64, got ", t->scalar_type());
+    check_shape(t->dim() == 2, name, *t, "(n, k)", fn);
+  }
+  const int64_t O = observations_arg.size(0);
+  std::array<int64_t, 8> found;
+  found.fill(-1);
+  int k = 0;
+  for (const auto& [name, t, count] : {std::tuple<const char*, const Tensor*, int64_t>{"camera_index", &camera_index_arg,
+                                                                                        cameras_arg.size(0)},
+                                       {"point_index", &point_index_arg, points_arg.size(0)}}) {
+    TORCH_CHECK_TYPE(t->scalar_type() == at::kLong, fn, ": argument '", name, "' must be int64, got ", t->scalar_type());
+    check_shape(t->dim() == 1 && t->size(0) == O, name, *t, "(" + std::to_string(O) + ",) like 'observations'", fn);
+    const Tensor index = t->contiguous();
+    const int64_t* ip = index.const_data_ptr<int64_t>();
+    for (int64_t o = 0; o < O; ++o)
+      if (ip[o] < 0 || ip[o] >= count) {
+        found[k] = o;
+        break;
+      }
+    ++k;
+  }
+  for (const Tensor* arg : {&observations_arg, &cameras_arg, &points_arg}) {
+    const Tensor t = arg->contiguous();
+    const int64_t rows = t.size(0), cols = t.size(1);
+    int64_t first = -1, bad = 0;
+    AT_DISPATCH_FLOATING_TYPES(t.scalar_type(), "ba_find_bad_inputs", [&] {
+      const scalar_t* v = t.const_data_ptr<scalar_t>();
+      for (int64_t i = 0; i < rows; ++i) {
+        bool finite = true;
+        for (int64_t j = 0; j < cols; ++j) finite = finite && std::isfinite(v[i * cols + j]);
+        if (!finite && first < 0) first = i;
+        bad += !finite;
+      }
+    });
+    found[k++] = first;
+    found[k++] = bad;
+  }
+  Tensor out = at::empty({8}, at::TensorOptions().dtype(at::kLong));
+  std::copy(found.begin(), found.end(), out.mutable_data_ptr<int64_t>());
+  return out;
+}
+
 }  // namespace
 }  // namespace ba
 }  // namespace imgeom
@@ -937,10 +993,14 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
       "ba_structure(Tensor camera_index, Tensor point_index, Tensor camera_fixed, Tensor point_fixed, "
       "Tensor? seen_cameras=None) -> Tensor[]");
   m.def("ba_count_behind(Tensor cameras, Tensor points, Tensor camera_index, Tensor point_index, float sign) -> Tensor");
+  m.def(
+      "ba_find_bad_inputs(Tensor cameras, Tensor points, Tensor observations, Tensor camera_index, "
+      "Tensor point_index) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) {
   m.impl("ba_minimize", &imgeom::ba::ba_minimize);
   m.impl("ba_structure", &imgeom::ba::ba_structure);
   m.impl("ba_count_behind", &imgeom::ba::ba_count_behind);
+  m.impl("ba_find_bad_inputs", &imgeom::ba::ba_find_bad_inputs);
 }

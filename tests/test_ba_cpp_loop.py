@@ -602,6 +602,8 @@ def test_the_setup_ops_pass_opcheck(dtype):
     g = torch.Generator().manual_seed(4)
     cameras, points = torch.randn(C, 9, generator=g, dtype=dtype), torch.randn(N, 3, generator=g, dtype=dtype)
     torch.library.opcheck(torch.ops.torch_imgeom.ba_count_behind.default, (cameras, points, ci, pi, -1.0))
+    observations = torch.randn(ci.numel(), 2, generator=g, dtype=dtype)
+    torch.library.opcheck(torch.ops.torch_imgeom.ba_find_bad_inputs.default, (cameras, points, observations, ci, pi))
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
@@ -657,3 +659,104 @@ def test_the_behind_count_op_names_what_is_wrong():
     ):
         with pytest.raises(error, match=match):
             count(*args)
+
+
+def _bad_input_cases():
+    """(cameras, points, observations, camera_index, point_index) with non-finite rows and indices
+    out of range in various places, float32 and float64, strided, empty."""
+    g = torch.Generator().manual_seed(6)
+    cases = []
+    for dtype in (torch.float64, torch.float32):
+        C, N, num_obs = 4, 7, 25
+        good = (
+            torch.randn(C, 9, generator=g, dtype=dtype),
+            torch.randn(N, 3, generator=g, dtype=dtype),
+            torch.randn(num_obs, 2, generator=g, dtype=dtype),
+            torch.randint(0, C, (num_obs,), generator=g),
+            torch.randint(0, N, (num_obs,), generator=g),
+        )
+        cases.append(good)
+        for k, row, col, value in (
+            (0, 2, 8, math.nan),
+            (1, 6, 0, math.inf),
+            (2, 24, 1, -math.inf),
+            (2, 0, 0, math.nan),
+        ):
+            bad = [t.clone() for t in good]
+            bad[k][row, col] = value
+            bad[k][row - 1, 0] = math.nan  # a second row: the count
+            cases.append(tuple(bad))
+        for k, position, value in ((3, 0, C), (3, 24, -1), (4, 11, N), (4, 12, -5)):
+            bad = [t.clone() for t in good]
+            bad[k][position] = value
+            bad[k][position + 1 if position < 24 else 0] = value  # the first is named
+            cases.append(tuple(bad))
+        strided = (
+            good[0].t().contiguous().t(),
+            good[1][::1],
+            torch.randn(num_obs, 4, generator=g, dtype=dtype)[:, ::2],
+        )
+        cases.append((*strided, good[3].repeat(2)[::2], good[4]))
+    empty = torch.empty(0, 2, dtype=torch.float64), torch.empty(0, dtype=torch.int64)
+    cases.append(
+        (torch.zeros(1, 9, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64), *empty[:1], *empty[1:] * 2)
+    )
+    return cases
+
+
+@pytest.mark.parametrize("case", range(len(_bad_input_cases())))
+def test_the_input_check_op_finds_what_its_torch_twin_finds(case):
+    from torch_imgeom.ba.adjust import _first_not_finite, _first_out_of_range
+
+    cameras, points, observations, ci, pi = _bad_input_cases()[case]
+    found = torch.ops.torch_imgeom.ba_find_bad_inputs(cameras, points, observations, ci, pi).tolist()
+    expected = [_first_out_of_range(ci, cameras.shape[0]), _first_out_of_range(pi, points.shape[0])]
+    for value in (observations, cameras, points):
+        expected += _first_not_finite(value)
+    assert found == expected
+
+
+@pytest.mark.parametrize("case", range(len(_bad_input_cases())))
+def test_bundle_adjust_names_a_bad_input_alike_on_both_backends(case):
+    cameras, points, observations, ci, pi = _bad_input_cases()[case]
+    messages = []
+    for backend in ("cpp", "torch"):
+        with torch_imgeom.use_backend(backend):
+            try:
+                bundle_adjust(cameras, points, ci, pi, observations, max_iterations=1)
+                messages.append(None)
+            except ValueError as error:
+                messages.append(str(error))
+    assert messages[0] == messages[1]
+    assert (messages[0] is None) == (case in (0, 9, 10, 19, 20))  # the good, strided and empty problems
+
+
+def test_the_input_check_op_names_what_is_wrong():
+    cameras, points, observations, index = (
+        torch.zeros(2, 9, dtype=torch.float64),
+        torch.zeros(3, 3, dtype=torch.float64),
+        torch.zeros(2, 2, dtype=torch.float64),
+        torch.tensor([0, 1]),
+    )
+    find = torch.ops.torch_imgeom.ba_find_bad_inputs
+    assert find(cameras, points, observations, index, index).tolist() == [-1, -1, -1, 0, -1, 0, -1, 0]
+    for args, error, match in (
+        (
+            (cameras.int(), points, observations, index, index),
+            TypeError,
+            "'cameras' must be float32 or float64, got Int",
+        ),
+        (
+            (cameras, points[0], observations, index, index),
+            ValueError,
+            r"'points' must have shape \(n, k\), got \(3,\)",
+        ),
+        ((cameras, points, observations, index.int(), index), TypeError, "'camera_index' must be int64, got Int"),
+        (
+            (cameras, points, observations, index, index[:1]),
+            ValueError,
+            r"'point_index' must have shape \(2,\) like 'observations', got \(1,\)",
+        ),
+    ):
+        with pytest.raises(error, match=match):
+            find(*args)

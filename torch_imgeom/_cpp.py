@@ -371,10 +371,14 @@ def register_bundle_adjustment_fakes() -> None:
     def count_behind(cameras, points, camera_index, point_index, sign):  # noqa: ANN001, ANN202, ARG001
         return torch.empty((), dtype=torch.int64, device=cameras.device)
 
+    def find_bad_inputs(cameras, points, observations, camera_index, point_index):  # noqa: ANN001, ANN202, ARG001
+        return torch.empty(8, dtype=torch.int64, device=cameras.device)
+
     for name, fake in (
         ("minimize", minimize),
         ("structure", structure),
         ("count_behind", count_behind),
+        ("find_bad_inputs", find_bad_inputs),
         ("eliminate", eliminate),
         ("eliminate_pairs", eliminate_pairs),
         ("back_substitute", back_substitute),

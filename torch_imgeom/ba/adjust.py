@@ -144,7 +144,8 @@ def _check_problem(
     camera_index: torch.Tensor,
     point_index: torch.Tensor,
     observations: torch.Tensor,
-) -> None:
+) -> bool:
+    """Raise for a bad problem; return the solve's ``use_cpp`` (its kernels run for these tensors)."""
     for name, value, cols in (
         ("cameras", cameras, model.num_params),
         ("points", points, 3),
@@ -155,10 +156,11 @@ def _check_problem(
             raise ValueError(f"{fn}: argument '{name}' must have shape (*, {cols}), got {tuple(value.shape)}")
     check_same_dtype_device(fn, {"cameras": cameras, "points": points, "observations": observations})
     num_obs = observations.shape[0]
-    for name, idx, count in (
+    indices = (
         ("camera_index", camera_index, cameras.shape[0]),
         ("point_index", point_index, points.shape[0]),
-    ):
+    )
+    for name, idx, _ in indices:
         if not isinstance(idx, torch.Tensor) or idx.dtype != torch.int64:
             got = idx.dtype if isinstance(idx, torch.Tensor) else type(idx).__name__
             raise TypeError(f"{fn}: argument '{name}' must be an int64 tensor, got {got}")
@@ -168,14 +170,37 @@ def _check_problem(
             )
         if idx.device != observations.device:
             raise ValueError(f"{fn}: argument '{name}' must be on {observations.device}, got {idx.device}")
-        # the cheap test first (the setup of a small solve is most of its time); the culprit after
-        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= count):
-            i = int(((idx < 0) | (idx >= count)).nonzero().flatten()[0])
+    kernel = use_cpp(points)
+    values = (("observations", observations), ("cameras", cameras), ("points", points))
+    if kernel:  # one pass over each tensor, where the torch twin below is about fourteen small ops
+        found = torch.ops.torch_imgeom.ba_find_bad_inputs(cameras, points, observations, camera_index, point_index)
+        found = found.tolist()
+        first_out_of_range, first_not_finite = found[:2], [found[2:4], found[4:6], found[6:8]]
+    else:
+        first_out_of_range = [_first_out_of_range(idx, count) for _, idx, count in indices]
+        first_not_finite = [_first_not_finite(value) for _, value in values]
+    for (name, idx, count), i in zip(indices, first_out_of_range, strict=True):
+        if i >= 0:
             raise ValueError(f"{fn}: observation {i} has {name} {int(idx[i])}, expected 0..{count - 1}")
-    for name, value in (("observations", observations), ("cameras", cameras), ("points", points)):
-        if not bool(torch.isfinite(value).all()):
-            bad = (~torch.isfinite(value)).any(-1).nonzero().flatten()
-            raise ValueError(f"{fn}: {name} row {int(bad[0])} is not finite ({bad.numel()} such rows)")
+    for (name, _), (row, rows) in zip(values, first_not_finite, strict=True):
+        if row >= 0:
+            raise ValueError(f"{fn}: {name} row {row} is not finite ({rows} such rows)")
+    return kernel
+
+
+def _first_out_of_range(index: torch.Tensor, count: int) -> int:
+    """The first entry of ``index`` outside ``0..count-1``, or -1 (``ba_find_bad_inputs``'s twin)."""
+    if index.numel() == 0 or (int(index.min()) >= 0 and int(index.max()) < count):  # the cheap test first
+        return -1
+    return int(((index < 0) | (index >= count)).nonzero().flatten()[0])
+
+
+def _first_not_finite(value: torch.Tensor) -> tuple[int, int]:
+    """``(first row with a non-finite entry or -1, how many rows have one)`` (the op's twin)."""
+    if bool(torch.isfinite(value).all()):
+        return -1, 0
+    bad = (~torch.isfinite(value)).any(-1).nonzero().flatten()
+    return int(bad[0]), bad.numel()
 
 
 def bundle_adjust(
@@ -310,7 +335,7 @@ def bundle_adjust(
             f"{' with distributed=True' if distributed else ''} is not implemented for bundle adjustment; "
             "use backward='implicit' or 'gauss_newton' (one process), or backward='none' for detached results"
         )
-    _check_problem(fn, model, cameras, points, camera_index, point_index, observations)
+    kernel = _check_problem(fn, model, cameras, points, camera_index, point_index, observations)
     if fix_intrinsics and model.num_intrinsics == 0:
         raise ValueError(f"{fn}: fix_intrinsics=True, but the {model.name} has no intrinsics")
     device = cameras.device
@@ -340,7 +365,6 @@ def bundle_adjust(
     import time
 
     start = time.perf_counter()
-    kernel = use_cpp(points)
     with torch.no_grad(), threads_for_kernels(kernel):
         # Global facts first (every rank has the whole problem): what is observed at all.
         whole = build_structure(C, N, camera_index, point_index, camera_fixed, point_fixed, tangent, kernel=kernel)
