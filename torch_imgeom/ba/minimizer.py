@@ -261,8 +261,12 @@ class TrustRegionMinimizer:
             and e.comm.world_size == 1
             and not e.unknowns.shared
             and cameras.dtype in (torch.float32, torch.float64)
-            and (self.kernel if self.kernel is not None else linear.use_cpp(points))
-            and runs_on_cpp(projection, (cameras, points), has_kernel=True)
+            # the caller's use_cpp for these tensors (the same rule as runs_on_cpp of the projection)
+            and (
+                self.kernel
+                if self.kernel is not None
+                else linear.use_cpp(points) and runs_on_cpp(projection, (cameras, points), has_kernel=True)
+            )
         )
 
     def minimize_in_cpp(self, cameras: torch.Tensor, points: torch.Tensor) -> MinimizerOutcome:
