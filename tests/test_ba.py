@@ -618,7 +618,7 @@ print((status("VmHWM") - before) / problem.num_observations)
     "solver, bound",
     [
         # the C++ loop: one Jacobian (2 x 9 doubles: 144 bytes), residuals and predictions (32)
-        # and the structure's index arrays (25), measured 208-217 (315-345 while the behind-camera
+        # and the structure's index arrays (25), measured 208-230 (315-345 while the behind-camera
         # count gathered every observation's camera, 96 more); a second Jacobian is 144 more, and
         # holding an unscaled and a scaled Jacobian and projecting every observation at once, as
         # it did, 720 or more
