@@ -499,9 +499,10 @@ void reuse(Tensor& t, at::IntArrayRef sizes, const at::TensorOptions& options, b
   }
 }
 
-void eliminate(const Tensor& Jc, const Tensor& Jp, const Tensor& r, const Tensor& obs_camera, const Tensor& point_order,
-               const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping,
-               int64_t num_cameras, bool dense, Elimination& out) {
+void eliminate(const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera,
+               const Tensor& point_order, const Tensor& point_offsets, const Tensor& camera_damping,
+               const Tensor& point_damping, int64_t num_cameras, bool dense, Elimination& out) {
+  const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
   check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
   run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras, dense,
                 nullptr, nullptr, 0, out);

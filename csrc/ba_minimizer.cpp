@@ -367,8 +367,8 @@ struct Minimizer {
   Linearization here;  // its Jacobian scaled by (camera_scale, point_scale)
   Scaling scaling;
   // A step's tensors, reused from step to step (reuse): the damping, the elimination (kept only
-  // for a small problem, release_large_step), the camera and point steps, the candidate point,
-  // and conjugate gradients' vectors.
+  // for a small problem: keep_step), the camera and point steps, the candidate point, and
+  // conjugate gradients' vectors.
   Tensor camera_damping, point_damping, y, y_points, delta_cameras, delta_points, candidate_cameras, candidate_points;
   Elimination elimination;
   Tensor cg_block_inverse, cg_r, cg_z, cg_p, cg_q, cg_residual;
@@ -409,7 +409,6 @@ struct Minimizer {
     }
   }
 
-  // true when the solve stops
   // 1 / (1 + sqrt(norm)) of each squared column norm, in T (the Python loop's torch ops)
   static Tensor jacobi_scale(const Tensor& norms) {
     Tensor out = at::empty_like(norms);
@@ -419,6 +418,7 @@ struct Minimizer {
     return out;
   }
 
+  // true when the solve stops
   bool iteration_zero() {
     e.linearize(cameras, points, here);
     std::tie(cost, total_cost) = e.cost(cameras, points);
