@@ -25,6 +25,10 @@
 #include "lm_cholesky.h"
 #include "lm_status.h"
 
+#if defined(_OPENMP)
+#include <omp.h>
+#endif
+
 #include <algorithm>
 #include <array>
 #include <chrono>
@@ -979,6 +983,26 @@ Tensor ba_find_bad_inputs(const Tensor& cameras_arg, const Tensor& points_arg, c
   return out;
 }
 
+// MKL's per-thread count, where torch was built with MKL (a weak reference: null without it).
+// The C entry point: mkl_set_num_threads_local is the Fortran one, which takes a pointer.
+extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));
+
+// The calling thread's count for torch's own ops: OpenMP's (omp_set_num_threads is per thread) and
+// MKL's local one (0: MKL's global), set to (omp, mkl); returns the previous (omp, mkl). Unlike
+// torch.set_num_threads it leaves the process's setting alone, which threads whose first torch op
+// runs later start from (torch_imgeom._backend.threads_for_kernels).
+std::vector<int64_t> set_torch_threads_here(int64_t omp, int64_t mkl) {
+  TORCH_CHECK_VALUE(omp >= 1 && mkl >= 0, "_set_torch_threads_here: counts must be omp >= 1 and mkl >= 0, got ", omp,
+                    " and ", mkl);
+  int64_t previous_omp = 1, previous_mkl = 0;
+#if defined(_OPENMP)
+  previous_omp = omp_get_max_threads();
+  omp_set_num_threads(static_cast<int>(omp));
+#endif
+  if (MKL_Set_Num_Threads_Local) previous_mkl = MKL_Set_Num_Threads_Local(static_cast<int>(mkl));
+  return {previous_omp, previous_mkl};
+}
+
 }  // namespace
 }  // namespace ba
 }  // namespace imgeom
@@ -996,6 +1020,11 @@ TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) {
   m.def(
       "ba_find_bad_inputs(Tensor cameras, Tensor points, Tensor observations, Tensor camera_index, "
       "Tensor point_index) -> Tensor");
+  m.def("_set_torch_threads_here(int omp, int mkl) -> int[]");
+}
+
+TORCH_LIBRARY_IMPL(torch_imgeom, CompositeExplicitAutograd, m) {
+  m.impl("_set_torch_threads_here", &imgeom::ba::set_torch_threads_here);
 }
 
 TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) {

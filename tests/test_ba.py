@@ -294,49 +294,81 @@ def test_a_solve_leaves_the_thread_settings_as_it_found_them():
     assert result.converged
 
 
+def _fresh_thread(f):
+    """f() on a new thread (whose first torch op is in f), its result."""
+    import threading
+
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(f()))
+    t.start()
+    t.join()
+    return out[0]
+
+
 @pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
-def test_overlapping_solves_share_one_thread_setting_until_the_last_leaves():
-    """Solve A enters, B enters, A leaves while B runs: B keeps torch on one thread (a thread
-    started now sees 1) and its kernels on the caller's two; only B's exit restores 2. Before,
-    A's exit restored 2 under B, and B (entering at 1) ran its kernels on one thread."""
+def test_a_solve_changes_only_its_own_thread_s_counts():
+    """Inside threads_for_kernels: this thread's torch ops on 1 thread, its kernels on the 2 it
+    had; a thread started meanwhile, and every other thread, keep 2; all restored after. Before,
+    torch.set_num_threads(1) made every thread started during a solve keep 1."""
+    from torch_imgeom._backend import threads_for_kernels
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with threads_for_kernels(True):
+            inside = torch.get_num_threads(), torch.ops.torch_imgeom._set_kernel_threads(0)
+            torch.ops.torch_imgeom._set_kernel_threads(inside[1])
+            started_meanwhile = _fresh_thread(torch.get_num_threads)
+            with threads_for_kernels(True):  # nested (a solve inside a solve): its kernels keep 2
+                nested = torch.ops.torch_imgeom._set_kernel_threads(0)
+                torch.ops.torch_imgeom._set_kernel_threads(nested)
+        assert inside == (1, 2) and started_meanwhile == 2 and nested == 2
+        assert torch.get_num_threads() == 2 and torch.ops.torch_imgeom._set_kernel_threads(0) == 0
+        assert _fresh_thread(torch.get_num_threads) == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.skipif(not torch_imgeom.has_cpp_extension(), reason="C++ extension not built")
+def test_a_thread_born_during_another_s_solve_solves_with_the_same_bits():
+    """A thread whose first torch op runs while another thread solves, then solves itself once
+    that one is done: the bits of the same solve on this thread. Before, it started at 1 torch
+    thread (the other solve's torch.set_num_threads(1)), recorded 1 for its own solve and summed
+    over other chunks (about 1 concurrent run in 12 of the several-threads test failed so)."""
     import threading
 
     from torch_imgeom._backend import threads_for_kernels
 
-    def fresh_thread_count() -> int:
-        out: list[int] = []
-        t = threading.Thread(target=lambda: out.append(torch.get_num_threads()))
-        t.start()
-        t.join()
-        return out[0]
-
+    problem, _ = synthetic_problem(num_cameras=4, num_points=80, seed=1)
     before = torch.get_num_threads()
-    a_in, b_in, a_out, seen = threading.Event(), threading.Event(), threading.Event(), {}
-
-    def solve_a() -> None:
-        with threads_for_kernels(True):
-            a_in.set()
-            b_in.wait(30)
-        a_out.set()
-
-    def solve_b() -> None:
-        a_in.wait(30)
-        with threads_for_kernels(True):
-            b_in.set()
-            a_out.wait(30)
-            seen["torch"] = fresh_thread_count()
-            seen["kernels"] = torch.ops.torch_imgeom._set_kernel_threads(0)
-            torch.ops.torch_imgeom._set_kernel_threads(seen["kernels"])
-
     try:
         torch.set_num_threads(2)
-        workers = [threading.Thread(target=f) for f in (solve_a, solve_b)]
+        alone = bundle_adjust_bal(problem, **FIXED)
+        inside, born, done = threading.Event(), threading.Event(), threading.Event()
+        out = {}
+
+        def other() -> None:
+            with threads_for_kernels(True):
+                inside.set()
+                born.wait(30)
+            done.set()
+
+        def late() -> None:
+            inside.wait(30)
+            out["threads"] = torch.get_num_threads()  # this thread's first torch call, during the other's solve
+            born.set()
+            done.wait(30)
+            out["result"] = bundle_adjust_bal(problem, **FIXED)
+
+        workers = [threading.Thread(target=f) for f in (other, late)]
         for t in workers:
             t.start()
         for t in workers:
             t.join()
-        assert seen == {"torch": 1, "kernels": 2}
-        assert fresh_thread_count() == 2 and torch.get_num_threads() == 2
+        result = out["result"]
+        assert out["threads"] == 2
+        assert torch.equal(result.cameras, alone.cameras) and torch.equal(result.points, alone.points)
+        assert result.final_cost == alone.final_cost
     finally:
         torch.set_num_threads(before)
 

@@ -204,43 +204,32 @@ def runs_on_cpp(fn: str, inputs: Sequence[torch.Tensor], has_kernel: bool) -> bo
     return True
 
 
-# Solves inside threads_for_kernels on several Python threads at once: how many, and the torch
-# thread count the first found (the last to leave restores it).
-_HELD_LOCK = threading.Lock()
-_held = {"solves": 0, "threads": 1}
-
-
 @contextlib.contextmanager
 def threads_for_kernels(active: bool) -> Iterator[None]:
-    """Within: torch's own ops on one thread, this library's C++ kernels on the threads torch had.
+    """Within: this thread's torch ops on one thread, this library's C++ kernels on the threads
+    torch had here.
 
     For loops of many mid-sized ops (bundle adjustment): with OpenMP every torch op ends at a
     barrier that waits for a descheduled thread whenever another process holds a core (2
     threads ran 3x slower than 1); the kernels' own pool (``csrc/imgeom_parallel.h``) never
-    waits for a late thread. ``torch.set_num_threads`` is partly process-wide (the count new
-    threads start with, and what MKL reads), so solves on several Python threads at once share
-    one setting: the first in records torch's count, the last out restores it. Restoring it
-    when the first one left changed the setting under the other solve, which then gave other
-    bits than alone. A no-op when not ``active`` or with one thread.
+    waits for a late thread. Only the calling thread's counts change (OpenMP's, MKL's local one,
+    the kernels' override): ``torch.set_num_threads`` would also change the count that threads
+    start from, and a thread whose first torch op ran during another thread's solve kept 1 for
+    good, so its own solves chunked their sums otherwise and gave other bits than the same solve
+    on the main thread. A no-op when not ``active`` or with one thread.
     """
     if not active or not LOADED:
         yield
         return
-    with _HELD_LOCK:
-        if _held["solves"] == 0:
-            _held["threads"] = torch.get_num_threads()
-        _held["solves"] += 1
-        threads = _held["threads"]
-        if threads > 1:
-            torch.set_num_threads(1)  # this thread's OpenMP count too, which is per thread
-    # the kernels' count is a per-thread override (csrc/imgeom_parallel.h)
-    previous = torch.ops.torch_imgeom._set_kernel_threads(threads) if threads > 1 else None
+    threads = torch.get_num_threads()  # this thread's: a new thread starts from the process's
+    if threads <= 1:
+        yield
+        return
+    ops = torch.ops.torch_imgeom
+    previous = ops._set_torch_threads_here(1, 1)
+    previous_kernels = ops._set_kernel_threads(threads)  # a per-thread override (csrc/imgeom_parallel.h)
     try:
         yield
     finally:
-        if previous is not None:
-            torch.ops.torch_imgeom._set_kernel_threads(previous)
-        with _HELD_LOCK:
-            _held["solves"] -= 1
-            if _held["solves"] == 0 and threads > 1:
-                torch.set_num_threads(threads)
+        ops._set_kernel_threads(previous_kernels)
+        ops._set_torch_threads_here(*previous)
