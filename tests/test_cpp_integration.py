@@ -291,3 +291,34 @@ def test_torch_parallel_backend_is_used_by_the_kernels():
     finally:
         torch.set_num_threads(before)
     torch.testing.assert_close(results[0], results[1], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_call_with_nothing_to_differentiate_runs_the_kernel_below_autograd(name, monkeypatch):
+    """Under no_grad (or with no input requiring grad) a call and its explicit Jacobians run the
+    kernel below the autograd dispatch (_cpp.undifferentiated): the same values as the call that
+    builds a graph, and no graph. With a graph to build it is not used."""
+    from torch_imgeom import _cpp
+
+    case = CASES_BY_NAME[name]
+    inputs = make_inputs(case, [(4,), *[(1,)] * (case.arity - 1)], torch.float64, seed=12)
+    with_graph = case.fn(*(x.clone().requires_grad_(True) for x in inputs))
+    jacobians = case.op.explicit_jacobians(*inputs)
+    calls = []
+    original = _cpp.undifferentiated
+
+    def counted(op_name):
+        calls.append(op_name)
+        return original(op_name)
+
+    monkeypatch.setattr(_cpp, "undifferentiated", counted)
+    case.fn(*(x.clone().requires_grad_(True) for x in inputs))  # a graph: the Function
+    assert calls == []
+    with torch.no_grad():
+        value = case.fn(*(x.clone().requires_grad_(True) for x in inputs))
+    plain = case.fn(*inputs)
+    again = case.op.explicit_jacobians(*inputs)
+    assert calls == [name, name, f"{name}_jacobians"]
+    assert value.grad_fn is None and not value.requires_grad and plain.grad_fn is None
+    assert torch.equal(value, with_graph.detach()) and torch.equal(plain, value)
+    assert all(torch.equal(a, b) for a, b in zip(again, jacobians, strict=True))

@@ -21,6 +21,7 @@ formula, so that nothing a kernel computes ever has to be differentiated by auto
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +40,22 @@ if TYPE_CHECKING:
 def raw(name: str) -> Any:
     """``torch.ops.torch_imgeom.<name>``."""
     return getattr(torch.ops.torch_imgeom, name)
+
+
+@functools.cache
+def undifferentiated(name: str) -> Callable[..., Any]:
+    """``torch.ops.torch_imgeom.<name>`` dispatched below autograd, for a call with nothing to
+    differentiate (``needs_torch_formula`` false, not compiling): its autograd kernel is the
+    Python one ``register_autograd`` installs, about 10 us a call even under no_grad (rotate at 19
+    points: 21 -> 11 us), and it would only pass the call on. Its results have no graph."""
+    op = getattr(torch.ops.torch_imgeom, name).default
+    below = torch._C._AutoDispatchBelowAutograd
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        with below():
+            return op(*args, **kwargs)
+
+    return call
 
 
 def _as_tuple(x: torch.Tensor | Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:

@@ -186,8 +186,10 @@ class Op:
             # Dynamo traces the dispatcher op (fake kernel, registered autograd); with nothing to
             # differentiate (no_grad, no transform, no tangent), the kernel without the Function
             # around it (0.3-0.8 ms less per call: a solver's setup, inference)
-            if compiling or not _cpp.needs_torch_formula(inputs):
+            if compiling:
                 return _cpp.raw(self.name)(*inputs)
+            if not _cpp.needs_torch_formula(inputs):
+                return _cpp.undifferentiated(self.name)(*inputs)
             return self.cpp_function.apply(*inputs)  # type: ignore[union-attr]
         if compiling:
             if torch.is_grad_enabled() and any(x.requires_grad for x in inputs):
@@ -208,8 +210,11 @@ class Op:
         batch, sizes = self.validate(inputs)
         if out is not None:
             return self._jacobians_into(inputs, out, batch, sizes)
-        if self.runs_on_cpp(inputs) and (torch.compiler.is_compiling() or not _cpp.needs_torch_formula(inputs)):
-            return tuple(_cpp.raw(f"{self.name}_jacobians")(*inputs))
+        if self.runs_on_cpp(inputs):
+            if torch.compiler.is_compiling():
+                return tuple(_cpp.raw(f"{self.name}_jacobians")(*inputs))
+            if not _cpp.needs_torch_formula(inputs):
+                return tuple(_cpp.undifferentiated(f"{self.name}_jacobians")(*inputs))
         return self._shaped(self.jacobians(*inputs), batch, sizes)
 
     def _jacobians_into(
