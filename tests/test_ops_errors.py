@@ -153,3 +153,39 @@ def test_mixed_devices_are_an_error(case):
                 fn(*inputs)
             msg = str(info.value)
             assert f"'{names[i]}' on meta" in msg and "cpu" in msg, msg
+
+
+def _unseen_bad_inputs(case, good):
+    """Inputs like ``good`` that the op must reject: the first argument in int64; a fixed trailing
+    size one more; batches that do not broadcast (several arguments)."""
+    out = [[good[0].to(torch.int64), *good[1:]]]
+    for i, arg in enumerate(case.op.args):
+        if arg.tail and isinstance(arg.tail[-1], int):
+            out.append([*good[:i], torch.ones(*good[i].shape[:-1], good[i].shape[-1] + 1, dtype=F64), *good[i + 1 :]])
+            break
+    if len(good) > 1:
+        out.append([x[:1].expand(3 if i == 0 else 4, *x.shape[1:]).clone() for i, x in enumerate(good)])
+    return out
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_kept_validations_are_those_of_the_inputs(case, monkeypatch):
+    """Op.validate keeps a valid call's result by its inputs' (shape, dtype, device): a kept
+    result equals a fresh one and the caller's copy can be changed; calls it has not seen (a
+    wrong dtype, a trailing size one more, batches that do not broadcast) are checked and raise,
+    after valid calls and with the store cleared when full."""
+    import torch_imgeom._op as op_module
+    from torch_imgeom._checks import validate as fresh
+
+    op = case.op
+    good = [x[:1].expand(5, *x.shape[1:]).clone() for x in sample(case, (5,), F64)]
+    first = op.validate(good)
+    assert first == fresh(op.signature, good)
+    first[1]["spoiled"] = -1
+    assert op.validate(good) == fresh(op.signature, good)
+    monkeypatch.setattr(op_module, "_VALIDATED_KEPT", 1)  # every new layout clears the store
+    for bad in _unseen_bad_inputs(case, good):
+        for _ in range(2):
+            with pytest.raises((ValueError, TypeError), match=f"^{case.name}:"):
+                op.validate(bad)
+            assert op.validate(good) == fresh(op.signature, good)
