@@ -182,13 +182,15 @@ class Op:
 
         Valid inputs' results are kept by their tensors' (shape, dtype, device), which alone
         decide them (the checks were a third of a 19-point call: 15 of 49 us). An error is never
-        kept; tracing (Dynamo; fake tensors and their symbolic sizes, other subclasses) checks
-        every call.
+        kept; tracing (Dynamo; fake tensors, other subclasses, symbolic sizes) checks every call.
         """
         if not all(type(x) in _PLAIN_TENSORS for x in inputs) or torch.compiler.is_compiling():
             return validate_signature(self.signature, inputs)
         key = tuple((x.shape, x.dtype, x.device) for x in inputs)  # type: ignore[attr-defined]
-        found = self._validated.get(key)
+        try:
+            found = self._validated.get(key)
+        except TypeError:  # symbolic sizes (an AOT trace's plain tensors): not hashable
+            return validate_signature(self.signature, inputs)
         if found is None:
             found = validate_signature(self.signature, inputs)
             if len(self._validated) >= _VALIDATED_KEPT:
