@@ -169,11 +169,9 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> ba_eliminate(
     const Tensor& Jc_in, const Tensor& Jp_in, const Tensor& r_in, const Tensor& obs_camera, const Tensor& point_order,
     const Tensor& point_offsets, const Tensor& camera_damping, const Tensor& point_damping, int64_t num_cameras,
     bool dense) {
-  const Tensor Jc = Jc_in.contiguous(), Jp = Jp_in.contiguous(), r = r_in.contiguous();
-  check_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras);
   Elimination out;
-  run_eliminate(Jc, Jp, r, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras, dense,
-                nullptr, nullptr, 0, out);
+  eliminate(Jc_in, Jp_in, r_in, obs_camera, point_order, point_offsets, camera_damping, point_damping, num_cameras,
+            dense, out);
   return as_tuple(out);
 }
 

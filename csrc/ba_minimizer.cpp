@@ -371,12 +371,11 @@ struct Minimizer {
   Linearization here;  // its Jacobian scaled by (camera_scale, point_scale)
   Scaling scaling;
   // A step's tensors, reused from step to step (reuse): the damping, the elimination (kept only
-  // for a small problem: keep_step), the camera and point steps, the candidate point, and
+  // for a small problem: Evaluator::kept_buffers), the camera and point steps, the candidate point, and
   // conjugate gradients' vectors.
   Tensor camera_damping, point_damping, y, y_points, delta_cameras, delta_points, candidate_cameras, candidate_points;
   Elimination elimination;
   Tensor cg_block_inverse, cg_r, cg_z, cg_p, cg_q, cg_residual;
-  const bool keep_step = e.kept_buffers();
   Strategy<T> strategy;
   double cost = 0, total_cost = 0, initial_cost = 0, x_norm = 0, gradient_max_norm = 0;
   bool candidate_finite = true;
@@ -528,7 +527,7 @@ struct Minimizer {
   // it is invalid.
   bool compute_trust_region_step(double& model_cost_change, int64_t& linear_iterations) {
     const bool valid = trust_region_step(model_cost_change, linear_iterations);
-    if (!keep_step) {  // S and the point blocks: not alive beside the next Jacobian
+    if (!e.kept_buffers()) {  // S and the point blocks: not alive beside the next Jacobian
       elimination = Elimination();
       y_points.reset();
     }

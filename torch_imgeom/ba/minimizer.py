@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .._backend import runs_on_cpp
 from .._linalg import squared_norm
 from ..lm import LevenbergMarquardtStrategy, Loss, SolverOptions, Status
 from ..lm.losses import LOSS_CODES
@@ -236,10 +235,10 @@ class TrustRegionMinimizer:
         evaluator: Evaluator,
         options: SolverOptions,
         solver: str,
-        callback: Callable[[IterationSummary], None] | None = None,
-        kernel: bool | None = None,
+        callback: Callable[[IterationSummary], None] | None,
+        kernel: bool,
     ) -> None:
-        """``kernel``: the solve's ``use_cpp``, where the caller has decided it (None: decided here)."""
+        """``kernel``: the solve's ``use_cpp`` (``bundle_adjust`` decides it once)."""
         self.e, self.options, self.solver, self.callback = evaluator, options, solver, callback
         self.kernel = kernel
         self.linear_solver = linear.LINEAR_SOLVERS[solver](options, evaluator.tangent)
@@ -247,7 +246,7 @@ class TrustRegionMinimizer:
 
     # --- the loop --------------------------------------------------------------------------
 
-    def cpp_loop_runs(self, cameras: torch.Tensor, points: torch.Tensor) -> bool:
+    def cpp_loop_runs(self, cameras: torch.Tensor) -> bool:
         """Whether this solve runs in C++ (``csrc/ba_minimizer.cpp``): one process, dense or iterative Schur,
         block unknowns, no callback (it would see every iteration as it happens), and a camera
         model whose projection has C++ kernels that run for these tensors."""
@@ -261,12 +260,8 @@ class TrustRegionMinimizer:
             and e.comm.world_size == 1
             and not e.unknowns.shared
             and cameras.dtype in (torch.float32, torch.float64)
-            # the caller's use_cpp for these tensors (the same rule as runs_on_cpp of the projection)
-            and (
-                self.kernel
-                if self.kernel is not None
-                else linear.use_cpp(points) and runs_on_cpp(projection, (cameras, points), has_kernel=True)
-            )
+            # the solve's use_cpp: the same rule as runs_on_cpp of the projection for these tensors
+            and self.kernel
         )
 
     def minimize_in_cpp(self, cameras: torch.Tensor, points: torch.Tensor) -> MinimizerOutcome:
@@ -299,7 +294,7 @@ class TrustRegionMinimizer:
         return MinimizerOutcome(solved_cameras, solved_points, initial, final, status, message, self.history)
 
     def minimize(self, cameras: torch.Tensor, points: torch.Tensor) -> MinimizerOutcome:
-        if self.cpp_loop_runs(cameras, points):
+        if self.cpp_loop_runs(cameras):
             return self.minimize_in_cpp(cameras, points)
         self.start = time.perf_counter()
         self.cameras, self.points = cameras.clone(), points.clone()
