@@ -671,14 +671,20 @@ void check_shape(bool ok, const char* name, const Tensor& t, const std::string& 
 }
 
 // One index tensor: int64, CPU, (n,) with entries in [lo, hi)
+// The first i < n with p[i] outside [lo, hi), or -1.
+int64_t first_outside(const int64_t* p, int64_t n, int64_t lo, int64_t hi) {
+  for (int64_t i = 0; i < n; ++i)
+    if (p[i] < lo || p[i] >= hi) return i;
+  return -1;
+}
+
 void check_index(const char* name, const Tensor& t, int64_t n, int64_t lo, int64_t hi,
                  const char* fn = "ba_minimize") {
   TORCH_CHECK_TYPE(t.scalar_type() == at::kLong, fn, ": argument '", name, "' must be int64, got ", t.scalar_type());
   check_shape(t.dim() == 1 && (n < 0 || t.size(0) == n), name, t, "(" + (n < 0 ? std::string("n") : std::to_string(n)) + ",)", fn);
   const int64_t* p = t.const_data_ptr<int64_t>();
-  for (int64_t i = 0; i < t.numel(); ++i)
-    TORCH_CHECK_VALUE(p[i] >= lo && p[i] < hi, fn, ": argument '", name, "'[", i, "] is ", p[i], ", expected ", lo,
-                      "..", hi - 1);
+  const int64_t i = first_outside(p, t.numel(), lo, hi);
+  TORCH_CHECK_VALUE(i < 0, fn, ": argument '", name, "'[", i, "] is ", p[i], ", expected ", lo, "..", hi - 1);
 }
 
 // The solve from (cameras, points), in the Structure's index arrays (torch_imgeom/ba/problem.py).
@@ -953,13 +959,7 @@ Tensor ba_find_bad_inputs(const Tensor& cameras_arg, const Tensor& points_arg, c
     TORCH_CHECK_TYPE(t->scalar_type() == at::kLong, fn, ": argument '", name, "' must be int64, got ", t->scalar_type());
     check_shape(t->dim() == 1 && t->size(0) == O, name, *t, "(" + std::to_string(O) + ",) like 'observations'", fn);
     const Tensor index = t->contiguous();
-    const int64_t* ip = index.const_data_ptr<int64_t>();
-    for (int64_t o = 0; o < O; ++o)
-      if (ip[o] < 0 || ip[o] >= count) {
-        found[k] = o;
-        break;
-      }
-    ++k;
+    found[k++] = first_outside(index.const_data_ptr<int64_t>(), O, 0, count);
   }
   for (const Tensor* arg : {&observations_arg, &cameras_arg, &points_arg}) {
     const Tensor t = arg->contiguous();
