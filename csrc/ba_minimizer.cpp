@@ -32,6 +32,7 @@
 #include <algorithm>
 #include <array>
 #include <chrono>
+#include <initializer_list>
 #include <cmath>
 #include <limits>
 #include <optional>
@@ -670,6 +671,11 @@ void check_shape(bool ok, const char* name, const Tensor& t, const std::string& 
   TORCH_CHECK_VALUE(ok, fn, ": argument '", name, "' must have shape ", expected, ", got ", ::imgeom::fmt_shape(t.sizes()));
 }
 
+// fn's tensors are all on the CPU: its kernels read them as host arrays.
+void check_on_cpu(const char* fn, std::initializer_list<const Tensor*> tensors) {
+  for (const Tensor* t : tensors) TORCH_CHECK(t->device().is_cpu(), fn, ": tensors must be on the CPU, got ", t->device());
+}
+
 // One index tensor: int64, CPU, (n,) with entries in [lo, hi)
 // The first i < n with p[i] outside [lo, hi), or -1.
 int64_t first_outside(const int64_t* p, int64_t n, int64_t lo, int64_t hi) {
@@ -700,10 +706,9 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
   // tensors): dispatched below the autograd and view-tracking kernels, which were a tenth of a small
   // solve (a view's autograd metadata, the autograd kernel's checks, for every op on every iteration).
   at::AutoDispatchBelowADInplaceOrView below_autograd;
-  for (const Tensor* t : {&cameras_arg, &points_arg, &camera_index_arg, &point_index_arg, &observations_arg,
-                          &obs_camera_arg, &point_order_arg, &point_offsets_arg, &active_arg, &free_cameras_arg,
-                          &free_points_arg})
-    TORCH_CHECK(t->device().is_cpu(), "ba_minimize: tensors must be on the CPU, got ", t->device());
+  check_on_cpu("ba_minimize", {&cameras_arg, &points_arg, &camera_index_arg, &point_index_arg, &observations_arg,
+                               &obs_camera_arg, &point_order_arg, &point_offsets_arg, &active_arg, &free_cameras_arg,
+                               &free_points_arg});
   // contiguous first: the checks and the loop read them as flat arrays
   const Tensor cameras_in = cameras_arg.contiguous(), points_in = points_arg.contiguous(),
                camera_index_in = camera_index_arg.contiguous(), point_index_in = point_index_arg.contiguous(),
@@ -900,8 +905,7 @@ std::vector<Tensor> ba_structure(const Tensor& camera_index_arg, const Tensor& p
 Tensor ba_count_behind(const Tensor& cameras_arg, const Tensor& points_arg, const Tensor& camera_index_arg,
                         const Tensor& point_index_arg, double sign) {
   const char* fn = "ba_count_behind";
-  for (const Tensor* t : {&cameras_arg, &points_arg, &camera_index_arg, &point_index_arg})
-    TORCH_CHECK(t->device().is_cpu(), fn, ": tensors must be on the CPU, got ", t->device());
+  check_on_cpu(fn, {&cameras_arg, &points_arg, &camera_index_arg, &point_index_arg});
   TORCH_CHECK_TYPE(cameras_arg.scalar_type() == at::kFloat || cameras_arg.scalar_type() == at::kDouble, fn,
                    ": argument 'cameras' must be float32 or float64, got ", cameras_arg.scalar_type());
   TORCH_CHECK_TYPE(points_arg.scalar_type() == cameras_arg.scalar_type(), fn,
@@ -940,8 +944,7 @@ Tensor ba_count_behind(const Tensor& cameras_arg, const Tensor& points_arg, cons
 Tensor ba_find_bad_inputs(const Tensor& cameras_arg, const Tensor& points_arg, const Tensor& observations_arg,
                           const Tensor& camera_index_arg, const Tensor& point_index_arg) {
   const char* fn = "ba_find_bad_inputs";
-  for (const Tensor* t : {&cameras_arg, &points_arg, &observations_arg, &camera_index_arg, &point_index_arg})
-    TORCH_CHECK(t->device().is_cpu(), fn, ": tensors must be on the CPU, got ", t->device());
+  check_on_cpu(fn, {&cameras_arg, &points_arg, &observations_arg, &camera_index_arg, &point_index_arg});
   for (const auto& [name, t] : {std::pair<const char*, const Tensor*>{"cameras", &cameras_arg},
                                 {"points", &points_arg},
                                 {"observations", &observations_arg}}) {
