@@ -135,6 +135,7 @@ def _extension_setup() -> dict:
         ],
         depends=[
             "csrc/ba_kernels.h",
+            "csrc/ba_projections.h",
             "csrc/lm_status.h",
             "csrc/lm_cholesky.h",
             "csrc/imgeom_shapes.h",

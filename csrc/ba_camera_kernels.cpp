@@ -3,6 +3,7 @@
 // one pass from a camera row (w, t, params) and a world point to the pixel and both Jacobians. Not
 // ops of the registry (no Python twin of their own, no autograd): torch_imgeom/ba/cameras.py calls
 // them for tensors that need no derivatives, and its composed path is their tested reference.
+#include "ba_projections.h"
 #include "imgeom_ops.h"
 #include "imgeom_camera_ops.h"
 
@@ -15,3 +16,9 @@
 
 TORCH_LIBRARY_FRAGMENT(torch_imgeom, m) { IMGEOM_POSED_CAMERA_OPS(IMGEOM_POSED_DEFINE) }
 TORCH_LIBRARY_IMPL(torch_imgeom, CPU, m) { IMGEOM_POSED_CAMERA_OPS(IMGEOM_POSED_IMPL) }
+
+// Each model's functions for ba_minimize (ba_projections.h).
+#define IMGEOM_POSED_REGISTER(Op) &&::imgeom::ba::register_projection<Op>(6 + Op::kP)
+namespace {
+const bool kPosedProjectionsRegistered = true IMGEOM_POSED_CAMERA_OPS(IMGEOM_POSED_REGISTER);
+}  // namespace

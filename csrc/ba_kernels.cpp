@@ -8,6 +8,7 @@
 #include <ATen/Parallel.h>
 
 #include "ba_kernels.h"
+#include "ba_projections.h"
 #include "imgeom_parallel.h"
 #include "imgeom_sleef.h"
 #include <torch/library.h>
@@ -16,6 +17,8 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <map>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -518,6 +521,23 @@ double back_substitute(const Tensor& Jc, const Tensor& Jp, const Tensor& r, cons
                        const Tensor& etr, const Tensor& y_cameras, Tensor& y_points) {
   return run_back_substitute(Jc, Jp, r, obs_camera, point_order, point_offsets, point_inverse, etr, y_cameras,
                              y_points);
+}
+
+// The registry of ba_projections.h: filled while the library loads (each kernel translation unit's
+// static initializers), read afterwards.
+std::map<std::string, ProjectionFunctions>& projection_registry() {
+  static std::map<std::string, ProjectionFunctions> registry;
+  return registry;
+}
+
+void register_projection_functions(const std::string& qualified_name, const ProjectionFunctions& functions) {
+  projection_registry()[qualified_name] = functions;
+}
+
+const ProjectionFunctions* find_projection_functions(const std::string& qualified_name) {
+  const auto& registry = projection_registry();
+  const auto found = registry.find(qualified_name);
+  return found == registry.end() ? nullptr : &found->second;
 }
 
 void schur_matvec(const Tensor& Jc, const Tensor& Jp, const Tensor& obs_camera, const Tensor& point_order,

@@ -19,6 +19,7 @@
 #include <torch/library.h>
 
 #include "ba_kernels.h"
+#include "ba_projections.h"
 #include "imgeom_math.h"
 #include "imgeom_parallel.h"
 #include "imgeom_shapes.h"
@@ -143,6 +144,24 @@ struct Scaling {
 // observations at once they were 416 bytes per observation in float64, 830 MB at 2M.
 constexpr int64_t kProjectionBlock = 16384;
 
+// The largest camera row of a registered projection (ba_projections.h): 6 + 16 for COLMAP's
+// RAD_TAN_THIN_PRISM_FISHEYE.
+constexpr int64_t kMaxCameraRow = 32;
+
+// The functions of ba_minimize's projection, one observation at a time, where they pay: up to
+// kDirectProjectionMax observations, for a registered op of this camera row. Above, the op's lane
+// loops (several observations at a time, vector sines) win. Measured on synthetic problems, whole
+// ba_minimize calls, 1 thread: 728 observations 1.50 ms direct against 2.14 ms by the op, 1638
+// observations 6.07 against 3.02; dubrovnik-3-7 (19) 170 us against 251.
+constexpr int64_t kDirectProjectionMax = 1024;
+template <typename T>
+const PointProjection<T>* direct_projection(const std::string& op, int64_t O, int64_t P) {
+  if (O > kDirectProjectionMax) return nullptr;
+  const ProjectionFunctions* f = find_projection_functions(op);
+  if (f == nullptr || f->P != P || P > kMaxCameraRow) return nullptr;
+  return &f->template of<T>();
+}
+
 // Evaluator of minimizer.py: residuals, costs, Jacobians and Plus of the free parameters.
 template <typename T>
 struct Evaluator {
@@ -157,6 +176,9 @@ struct Evaluator {
   // points of a block, the predictions. On a large one they go after each use, as before (peak
   // memory: kept, they measured about 35 more bytes per observation at the peak).
   mutable Tensor gathered_cameras, gathered_points, prediction;
+  // The model's projection one observation at a time (ba_projections.h), on a small problem
+  // (direct_projection decides), or null: the ops above, block by block.
+  const PointProjection<T>* direct = nullptr;
 
   bool kept_buffers() const { return O <= kProjectionBlock; }
   void release_buffers() const {
@@ -186,6 +208,16 @@ struct Evaluator {
     return {c, p};
   }
 
+  // f(o, camera, X) for every observation o, its camera's and point's rows read in place.
+  template <typename F>
+  void each_observation(const Tensor& cameras, const Tensor& points, const F& f) const {
+    const T *cs = cameras.const_data_ptr<T>(), *ps = points.const_data_ptr<T>();
+    const int64_t *ci = camera_index.const_data_ptr<int64_t>(), *pi = point_index.const_data_ptr<int64_t>();
+    ::imgeom::parallel_for(0, O, 1024, [&](int64_t o0, int64_t o1) {
+      for (int64_t o = o0; o < o1; ++o) f(o, cs + ci[o] * P, ps + pi[o] * 3);
+    });
+  }
+
   // f(b0, b1) for each block of kProjectionBlock observations, in order.
   template <typename F>
   void by_block(F&& f) const {
@@ -212,12 +244,19 @@ struct Evaluator {
   std::pair<double, double> cost(const Tensor& cameras, const Tensor& points) const {
     reuse(prediction, {O, 2}, cameras.options());
     const Tensor& pred = prediction;
-    by_block([&](int64_t b0, int64_t b1) {
-      const auto [c, p] = observed(cameras, points, b0, b1);
-      const Tensor v = value.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p).contiguous();
-      check_prediction(v, b1 - b0, cameras);
-      std::copy_n(v.const_data_ptr<T>(), 2 * (b1 - b0), pred.mutable_data_ptr<T>() + 2 * b0);
-    });
+    if (direct) {
+      T* pd = pred.mutable_data_ptr<T>();
+      each_observation(cameras, points, [&](int64_t o, const T* camera, const T* X) {
+        direct->value(camera, X, pd + 2 * o);
+      });
+    } else {
+      by_block([&](int64_t b0, int64_t b1) {
+        const auto [c, p] = observed(cameras, points, b0, b1);
+        const Tensor v = value.redispatch(c10::DispatchKeySet(c10::DispatchKey::CPU), c, p).contiguous();
+        check_prediction(v, b1 - b0, cameras);
+        std::copy_n(v.const_data_ptr<T>(), 2 * (b1 - b0), pred.mutable_data_ptr<T>() + 2 * b0);
+      });
+    }
     const T *pp = pred.const_data_ptr<T>(), *op = observations.const_data_ptr<T>();
     const auto sums = chunked_sums<2>(O, [&](int64_t o, std::array<double, 2>& acc) {
       T r0, r1, s, rho, drho;
@@ -241,6 +280,15 @@ struct Evaluator {
     const Tensor& pred = prediction;
     T *pd = pred.mutable_data_ptr<T>(), *Jc = L.Jc.template mutable_data_ptr<T>(),
       *Jp = L.Jp.template mutable_data_ptr<T>();
+    if (direct) {
+      each_observation(cameras, points, [&](int64_t o, const T* camera, const T* X) {
+        T J[2 * kMaxCameraRow];
+        direct->jacobians(camera, X, pd + 2 * o, J, Jp + 6 * o);
+        std::copy_n(J, nc, Jc + o * 2 * nc);  // the tangent's columns of each row
+        std::copy_n(J + P, nc, Jc + o * 2 * nc + nc);
+      });
+      return;
+    }
     by_block([&](int64_t b0, int64_t b1) {
       const int64_t n = b1 - b0;
       const auto [c, p] = observed(cameras, points, b0, b1);
@@ -786,7 +834,8 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> ba_minimize(
                    Loss<T>{int(loss), T(loss_scale), T(loss_scale * loss_scale), T(2.0 * loss_scale)},
                    {},
                    {},
-                   {}};
+                   {},
+                   direct_projection<T>(name, O, P)};
     Minimizer<T> m(e, o, dense, cameras, points);
     m.run();
     out_cameras = m.cameras;

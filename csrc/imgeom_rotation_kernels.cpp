@@ -2,6 +2,7 @@
 // their own so that the build compiles them beside imgeom_kernels.cpp (their lane loops, two
 // copies of each, are most of the extension's compile time). Their schemas are defined with
 // every other op's in imgeom_kernels.cpp.
+#include "ba_projections.h"
 #include "imgeom_ops.h"
 
 namespace imgeom {
@@ -99,6 +100,9 @@ struct JacobiansKernel<ProjectPointsNormalizedOp> {
   static constexpr auto value = &normalized_jacobians_per_camera;
   static constexpr auto out = &normalized_jacobians_per_camera_out;
 };
+
+// BAL's camera model projects by project_points_bal: its functions for ba_minimize.
+const bool kBalProjectionRegistered = ba::register_projection<ProjectPointsBalOp>(9);
 
 }  // namespace imgeom
 

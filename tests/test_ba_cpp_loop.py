@@ -181,7 +181,9 @@ def test_the_cpp_loop_follows_the_options(loops, overrides):
         assert cpp.status == Status.MAX_ITERATIONS and cpp.iterations == overrides["max_iterations"] + 1
 
 
-@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV"])
+# one model of each kind: pinhole, fisheye, a custom map, the longest camera row (6 + 16); on a
+# problem this small the C++ loop projects by each model's registered functions (ba_projections.h)
+@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV", "OPENCV_FISHEYE", "EUCM", "RAD_TAN_THIN_PRISM_FISHEYE"])
 def test_the_cpp_loop_runs_colmap_models_as_the_python_loop(loops, model):
     problem, _ = synthetic_problem(num_cameras=4, num_points=80, seed=11)
     camera = ColmapCamera(model)
