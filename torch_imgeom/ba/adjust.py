@@ -368,11 +368,9 @@ def bundle_adjust(
     with torch.no_grad(), threads_for_kernels(kernel):
         # Global facts first (every rank has the whole problem): what is observed at all.
         whole = build_structure(C, N, camera_index, point_index, camera_fixed, point_fixed, tangent, kernel=kernel)
-        owned = torch.ones(N, dtype=torch.bool, device=device)
-        if comm.world_size > 1:  # contiguous blocks of points per rank, and their observations
+        if comm.world_size > 1:  # this rank's points (contiguous blocks), and every camera any rank sees
             owner = torch.arange(N, device=device) * comm.world_size // max(N, 1)
             owned = owner == comm.rank
-        if comm.world_size > 1:  # this rank's points, and every camera any rank sees
             local = owned[point_index]
             seen_cameras = torch.bincount(camera_index, minlength=C) > 0
             local_index = camera_index[local], point_index[local]

@@ -274,21 +274,11 @@ class TrustRegionMinimizer:
             s.point_offsets, s.active, e.free_cameras, e.free_points, e.tangent, _cpp_projection(e.model), self.solver,
             LOSS_CODES[e.loss.name], float(e.loss.scale), [float(getattr(o, name)) for name in _CPP_OPTIONS],
         )  # fmt: skip
-        for row in history.tolist():
-            self.history.append(
-                IterationSummary(
-                    iteration=int(row[0]),
-                    cost=row[1],
-                    cost_change=row[2],
-                    gradient_max_norm=row[3],
-                    step_norm=row[4],
-                    relative_decrease=row[5],
-                    trust_region_radius=row[6],
-                    linear_solver_iterations=int(row[7]),
-                    step_is_successful=bool(row[8]),
-                    time=row[9],
-                )
-            )
+        # the op's columns are IterationSummary's fields, in order (positional: a third of the keywords' time)
+        self.history.extend(
+            IterationSummary(int(i), cost, change, gradient, step, decrease, radius, int(linear), bool(ok), t)
+            for i, cost, change, gradient, step, decrease, radius, linear, ok, t in history.tolist()
+        )
         initial, final, status, reason, value = summary.tolist()
         status, message = _stopped(Status(int(status)), Reason(int(reason)), value)
         return MinimizerOutcome(solved_cameras, solved_points, initial, final, status, message, self.history)
