@@ -9,7 +9,7 @@
 // Usage:
 //   ceres_bal FILE [--solver dense_schur|iterative_schur|sparse_schur] [--fix-intrinsics]
 //             [--fix-first-camera] [--loss trivial|huber|cauchy] [--loss-scale S]
-//             [--threads N] [--max-iterations N] [--trace]
+//             [--threads N] [--max-iterations N] [--trace] [--repeat K]
 //
 // Output: with --trace, Ceres's per-iteration progress, one "iter," CSV line per iteration
 // (the first such line is the header) and summary.FullReport(); always the lines
@@ -17,8 +17,14 @@
 // "last_iteration: N" (summary.iterations.size() - 1), "termination: NAME", and last the three
 // lines "initial cost: %.9e", "final cost: %.9e", "time: %.6f s" (wall seconds of ceres::Solve).
 //
+// --repeat K solves K times in this process, each from the file's parameters (the trace is the
+// first solve's), and "time" is the fastest; "times: t1,...,tK" lists them all. A solve of a
+// millisecond measured once comes right after loading the file: K > 1 measures it warm, as the
+// benchmark measures this library's solves (benchmarks/ba/bench_ba.py).
+//
 // Build: make benchmarks/ba/ceres_bal (needs libceres-dev; `make ceres` installs it when missing).
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -143,7 +149,7 @@ class TraceCallback : public ceres::IterationCallback {
   std::fprintf(stderr,
                "usage: ceres_bal FILE [--solver dense_schur|iterative_schur|sparse_schur]\n"
                "       [--fix-intrinsics] [--fix-first-camera] [--loss trivial|huber|cauchy]\n"
-               "       [--loss-scale S] [--threads N] [--max-iterations N] [--trace]\n");
+               "       [--loss-scale S] [--threads N] [--max-iterations N] [--trace] [--repeat K]\n");
   std::exit(2);
 }
 
@@ -161,6 +167,7 @@ int main(int argc, char** argv) {
   bool fix_intrinsics = false;
   bool fix_first_camera = false;
   bool trace = false;
+  int repeat = 1;
 
   for (int i = 1; i < argc; ++i) {
     std::string arg = argv[i];
@@ -193,6 +200,8 @@ int main(int argc, char** argv) {
       fix_first_camera = true;
     } else if (arg == "--trace") {
       trace = true;
+    } else if (arg == "--repeat") {
+      repeat = std::atoi(next().c_str());
     } else if (arg == "-h" || arg == "--help") {
       Usage(nullptr);
     } else if (arg.rfind("--", 0) == 0) {
@@ -206,6 +215,7 @@ int main(int argc, char** argv) {
   if (file == nullptr) Usage("no FILE");
   if (threads < 1) Usage("--threads must be >= 1");
   if (max_iterations < 0) Usage("--max-iterations must be >= 0");
+  if (repeat < 1) Usage("--repeat must be >= 1");
   if (!(loss_scale > 0.0)) Usage("--loss-scale must be > 0");
 
   BALProblem bal;
@@ -263,10 +273,20 @@ int main(int argc, char** argv) {
   }
 
   ceres::Solver::Summary summary;
-  const auto start = std::chrono::steady_clock::now();
-  ceres::Solve(options, &problem, &summary);
-  const auto stop = std::chrono::steady_clock::now();
-  const double seconds = std::chrono::duration<double>(stop - start).count();
+  const std::vector<double> initial = bal.parameters;  // each repeat starts where the file does
+  std::vector<double> times;
+  for (int k = 0; k < repeat; ++k) {
+    if (k > 0) {
+      bal.parameters = initial;  // in place: the problem holds pointers into it
+      options.minimizer_progress_to_stdout = false;
+      options.callbacks.clear();
+    }
+    const auto start = std::chrono::steady_clock::now();
+    ceres::Solve(options, &problem, &summary);
+    const auto stop = std::chrono::steady_clock::now();
+    times.push_back(std::chrono::duration<double>(stop - start).count());
+  }
+  const double seconds = *std::min_element(times.begin(), times.end());
 
   if (trace) std::printf("%s\n", summary.FullReport().c_str());
   // "iterations" as Ceres's FullReport counts them ("Minimizer iterations"): successful plus
@@ -280,6 +300,11 @@ int main(int argc, char** argv) {
   std::printf("termination: %s\n", ceres::TerminationTypeToString(summary.termination_type));
   std::printf("initial cost: %.9e\n", summary.initial_cost);
   std::printf("final cost: %.9e\n", summary.final_cost);
+  if (repeat > 1) {
+    std::printf("times:");
+    for (int k = 0; k < repeat; ++k) std::printf("%s%.6f", k ? "," : " ", times[k]);
+    std::printf("\n");
+  }
   std::printf("time: %.6f s\n", seconds);
   return summary.IsSolutionUsable() ? 0 : 1;
 }
