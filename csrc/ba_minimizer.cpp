@@ -208,14 +208,13 @@ struct Evaluator {
     return {c, p};
   }
 
-  // f(o, camera, X) for every observation o, its camera's and point's rows read in place.
+  // f(o, camera, X) for every observation o, its camera's and point's rows read in place. On this
+  // thread: the direct path has at most kDirectProjectionMax observations, less work than a chunk.
   template <typename F>
   void each_observation(const Tensor& cameras, const Tensor& points, const F& f) const {
     const T *cs = cameras.const_data_ptr<T>(), *ps = points.const_data_ptr<T>();
     const int64_t *ci = camera_index.const_data_ptr<int64_t>(), *pi = point_index.const_data_ptr<int64_t>();
-    ::imgeom::parallel_for(0, O, 1024, [&](int64_t o0, int64_t o1) {
-      for (int64_t o = o0; o < o1; ++o) f(o, cs + ci[o] * P, ps + pi[o] * 3);
-    });
+    for (int64_t o = 0; o < O; ++o) f(o, cs + ci[o] * P, ps + pi[o] * 3);
   }
 
   // f(b0, b1) for each block of kProjectionBlock observations, in order.
