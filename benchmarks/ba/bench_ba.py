@@ -150,12 +150,14 @@ def compare(name: str, path: pathlib.Path, problem: object, modes: list[str], re
     for mode in modes:
         for solver in SOLVERS:
             for threads in (1, 2):
-                # how many solves in a row make a warm time (one per repeat for a long solve)
-                once = run_ceres(path, mode, solver, threads)["time"]
-                solves = max(1, min(MAX_WARM_SOLVES, int(WARM_SECONDS / max(once, 1e-6))))
+                # how many solves in a row make a warm time; a long solve runs once, and this first
+                # run is then its first repeat
+                first = run_ceres(path, mode, solver, threads)
+                solves = max(1, min(MAX_WARM_SOLVES, int(WARM_SECONDS / max(first["time"], 1e-6))))
                 ceres, ours = [], []
-                for _ in range(repeats):  # interleaved: both see the same machine load
-                    ceres.append({**run_ceres(path, mode, solver, threads, solves=solves), "solves": solves})
+                for k in range(repeats):  # interleaved: both see the same machine load
+                    run = first if k == 0 and solves == 1 else run_ceres(path, mode, solver, threads, solves=solves)
+                    ceres.append({**run, "solves": solves})
                     ours.append({**run_ours(problem, mode, solver, threads, solves=solves), "solves": solves})
                 c = min(ceres, key=lambda r: r["time"])
                 o = min(ours, key=lambda r: r["time"])
