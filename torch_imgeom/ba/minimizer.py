@@ -274,7 +274,7 @@ class TrustRegionMinimizer:
             s.point_offsets, s.active, e.free_cameras, e.free_points, e.tangent, _cpp_projection(e.model), self.solver,
             LOSS_CODES[e.loss.name], float(e.loss.scale), [float(getattr(o, name)) for name in _CPP_OPTIONS],
         )  # fmt: skip
-        # the op's columns are IterationSummary's fields, in order (positional: a third of the keywords' time)
+        # the op's columns are IterationSummary's fields, in order (positional: 20 us for 8 rows, keywords 32)
         self.history.extend(
             IterationSummary(int(i), cost, change, gradient, step, decrease, radius, int(linear), bool(ok), t)
             for i, cost, change, gradient, step, decrease, radius, linear, ok, t in history.tolist()
